@@ -1,0 +1,1 @@
+//! Naive baselines for the benches.

@@ -1,0 +1,373 @@
+//! The flow stage: frame queue in, 2 x 36 x 6 point flow out (p2m-reference.md section 4).
+//!
+//! # Contract
+//!
+//! Each tick the stage quantises the new flow frame to a [`GreyFrame`], pushes it on the
+//! 28-frame queue (filled with copies of the first frame at start-up or after a reset),
+//! and hands the estimator the pair `image0 = frames [0, 1, 2]` (oldest) and
+//! `image1 = frames [25, 26, 27]` (newest), 25 ticks = 0.5 s apart. The estimator returns a
+//! [`RawFlow`]: the displacement from `image0` to `image1` in pixels of the 96 x 16 frame,
+//! resampled to 36 x 6, channel 0 along elevation, channel 1 along azimuth (increasing
+//! index). The stage averages the last 5 raw flows (queue filled with copies at start) and
+//! divides channel 0 by 3.6 and channel 1 by 0.6: the [`PointFlow`], channels 1 and 2 of the
+//! policy input.
+//!
+//! The reference averages at 96 x 16 and then resizes; the resize is linear, so averaging
+//! the resized flows is the same up to f32 rounding, and it keeps the queue small.
+//!
+//! Any [`FlowEstimator`] plugs in: the [`BlockMatcher`] here (the baseline), the int8 network,
+//! or a float model through the shell's ONNX backend.
+
+use crate::dims::*;
+use crate::image::{FlowFrame, GreyFrame, FRAME_TO_MAP};
+use crate::queue::PrimedRing;
+
+/// Three grey frames stacked as channels.
+pub type FrameStack<'a> = [&'a GreyFrame; STACK];
+
+/// An estimator's output: displacement `image0 -> image1` in 96 x 16-frame pixels,
+/// `[channel][azimuth 36][elevation 6]`, channel 0 = elevation, 1 = azimuth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawFlow(pub [[[f32; MAP_H]; MAP_W]; 2]);
+
+impl RawFlow {
+    /// No motion.
+    pub const ZERO: RawFlow = RawFlow([[[0.0; MAP_H]; MAP_W]; 2]);
+}
+
+/// The stage's output, policy input channels 1 and 2: the 5-tick mean flow with channel 0
+/// (elevation) divided by [`FLOW_SCALE_EL`] and channel 1 (azimuth) by [`FLOW_SCALE_AZ`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointFlow(pub [[[f32; MAP_H]; MAP_W]; 2]);
+
+impl PointFlow {
+    /// No motion.
+    pub const ZERO: PointFlow = PointFlow([[[0.0; MAP_H]; MAP_W]; 2]);
+}
+
+/// A point-flow estimator: two frame stacks in, a [`RawFlow`] out. Must not fail or
+/// allocate; every output value must be finite.
+pub trait FlowEstimator {
+    /// Estimates the flow from `image0` (older) to `image1` (newer).
+    fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow);
+}
+
+/// Search radius of the block matcher along azimuth, pixels.
+pub const BM_RADIUS_AZ: usize = 6;
+/// Search radius along elevation, pixels.
+pub const BM_RADIUS_EL: usize = 2;
+/// Block half-width along azimuth (block = 5 pixels).
+pub const BM_HALF_AZ: usize = 2;
+/// Block half-height along elevation (block = 3 pixels).
+pub const BM_HALF_EL: usize = 1;
+const BM_CANDIDATES: usize = (2 * BM_RADIUS_AZ + 1) * (2 * BM_RADIUS_EL + 1);
+const PADDED_H: usize = FRAME_H + 2 * BM_RADIUS_EL;
+
+const _: () = {
+    // Worst-case block cost: 3 channels x 255 x block pixels must fit the u32 costs, and
+    // the displacements must fit i8.
+    assert!((STACK * 255 * (2 * BM_HALF_AZ + 1) * (2 * BM_HALF_EL + 1)) < u32::MAX as usize);
+    assert!(BM_RADIUS_AZ < FRAME_W / 2 && BM_RADIUS_EL < FRAME_H / 2);
+};
+
+/// Candidate displacements `(d_az, d_el)`, zero first, then by squared length, so the
+/// smallest motion wins ties (textureless and empty regions read zero flow).
+const fn candidates() -> [(i8, i8); BM_CANDIDATES] {
+    let mut out = [(0i8, 0i8); BM_CANDIDATES];
+    let mut n = 0;
+    let (ra, re) = (BM_RADIUS_AZ as i32, BM_RADIUS_EL as i32);
+    let mut len2 = 0;
+    while len2 <= ra * ra + re * re {
+        let mut da = -ra;
+        while da <= ra {
+            let mut de = -re;
+            while de <= re {
+                if da * da + de * de == len2 {
+                    out[n] = (da as i8, de as i8);
+                    n += 1;
+                }
+                de += 1;
+            }
+            da += 1;
+        }
+        len2 += 1;
+    }
+    assert!(n == BM_CANDIDATES);
+    out
+}
+static BM_ORDER: [(i8, i8); BM_CANDIDATES] = candidates();
+
+/// Integer block matching between the two stacks: the classical baseline flow estimator.
+///
+/// For every pixel of `image0` it searches displacements up to +-6 (azimuth, circular) and
+/// +-2 (elevation, zero outside the frame) pixels for the smallest sum of absolute
+/// differences over a 5 x 3 block and all three channels, then resamples the integer
+/// displacement field bilinearly to 36 x 6. Pure integer arithmetic up to that resample;
+/// the same bits on every target.
+#[derive(Clone)]
+pub struct BlockMatcher {
+    padded: [[[u8; PADDED_H]; FRAME_W]; STACK],
+    cost: [[u32; FRAME_H]; FRAME_W],
+    best: [[u32; FRAME_H]; FRAME_W],
+    disp: [[(i8, i8); FRAME_H]; FRAME_W],
+    field: [[[f32; FRAME_H]; FRAME_W]; 2],
+}
+
+impl Default for BlockMatcher {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl BlockMatcher {
+    /// A matcher with zeroed scratch.
+    pub const fn new() -> Self {
+        BlockMatcher {
+            padded: [[[0; PADDED_H]; FRAME_W]; STACK],
+            cost: [[0; FRAME_H]; FRAME_W],
+            best: [[0; FRAME_H]; FRAME_W],
+            disp: [[(0, 0); FRAME_H]; FRAME_W],
+            field: [[[0.0; FRAME_H]; FRAME_W]; 2],
+        }
+    }
+
+    /// The integer displacement `(d_az, d_el)` chosen for each 96 x 16 pixel by the last
+    /// call.
+    pub fn displacements(&self) -> &[[(i8, i8); FRAME_H]; FRAME_W] {
+        &self.disp
+    }
+
+    /// Per-pixel absolute differences for one candidate, box-summed over the block.
+    fn block_costs(&mut self, image0: &FrameStack<'_>, da: i8, de: i8) {
+        let mut pix = [[0u32; FRAME_H]; FRAME_W];
+        for c in 0..STACK {
+            let i0 = &image0[c].0;
+            for h in 0..FRAME_W {
+                let hs = (h as isize + da as isize).rem_euclid(FRAME_W as isize) as usize;
+                let off = (BM_RADIUS_EL as isize + de as isize) as usize;
+                let col1 = &self.padded[c][hs][off..off + FRAME_H];
+                for ((p, a), b) in pix[h].iter_mut().zip(i0[h].iter()).zip(col1.iter()) {
+                    *p += a.abs_diff(*b) as u32;
+                }
+            }
+        }
+        // Elevation box (zero outside the frame), then circular azimuth box.
+        let mut el = [[0u32; FRAME_H]; FRAME_W];
+        for h in 0..FRAME_W {
+            for v in 0..FRAME_H {
+                let lo = v.saturating_sub(BM_HALF_EL);
+                let hi = (v + BM_HALF_EL).min(FRAME_H - 1);
+                el[h][v] = pix[h][lo..=hi].iter().sum();
+            }
+        }
+        for h in 0..FRAME_W {
+            let mut acc = [0u32; FRAME_H];
+            for a in 0..=2 * BM_HALF_AZ {
+                let hs = (h + FRAME_W + a - BM_HALF_AZ) % FRAME_W;
+                for (x, y) in acc.iter_mut().zip(el[hs].iter()) {
+                    *x += *y;
+                }
+            }
+            self.cost[h] = acc;
+        }
+    }
+}
+
+impl FlowEstimator for BlockMatcher {
+    fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow) {
+        for c in 0..STACK {
+            for h in 0..FRAME_W {
+                let col = &mut self.padded[c][h];
+                *col = [0; PADDED_H];
+                col[BM_RADIUS_EL..BM_RADIUS_EL + FRAME_H].copy_from_slice(&image1[c].0[h]);
+            }
+        }
+        self.best = [[u32::MAX; FRAME_H]; FRAME_W];
+        for &(da, de) in BM_ORDER.iter() {
+            self.block_costs(image0, da, de);
+            for h in 0..FRAME_W {
+                for v in 0..FRAME_H {
+                    if self.cost[h][v] < self.best[h][v] {
+                        self.best[h][v] = self.cost[h][v];
+                        self.disp[h][v] = (da, de);
+                    }
+                }
+            }
+        }
+        for h in 0..FRAME_W {
+            for v in 0..FRAME_H {
+                let (da, de) = self.disp[h][v];
+                self.field[0][h][v] = de as f32;
+                self.field[1][h][v] = da as f32;
+            }
+        }
+        FRAME_TO_MAP.apply(&self.field[0], &mut out.0[0]);
+        FRAME_TO_MAP.apply(&self.field[1], &mut out.0[1]);
+    }
+}
+
+/// The whole flow stage: frame queue, estimator, 5-flow average, scaling.
+#[derive(Clone)]
+pub struct FlowStage<E> {
+    frames: PrimedRing<GreyFrame, FRAME_QUEUE_LEN>,
+    flows: PrimedRing<RawFlow, FLOW_AVG_LEN>,
+    estimator: E,
+    raw: RawFlow,
+    out: PointFlow,
+}
+
+impl<E: FlowEstimator> FlowStage<E> {
+    /// A stage around `estimator`, unprimed.
+    pub const fn new(estimator: E) -> Self {
+        FlowStage {
+            frames: PrimedRing::new(GreyFrame::EMPTY),
+            flows: PrimedRing::new(RawFlow::ZERO),
+            estimator,
+            raw: RawFlow::ZERO,
+            out: PointFlow::ZERO,
+        }
+    }
+
+    /// Empties both queues: the next tick refills them with copies of its frame and flow.
+    pub fn reset(&mut self) {
+        self.frames.reset();
+        self.flows.reset();
+    }
+
+    /// The frame queue (index 0 oldest).
+    pub fn frames(&self) -> &PrimedRing<GreyFrame, FRAME_QUEUE_LEN> {
+        &self.frames
+    }
+
+    /// The estimator.
+    pub fn estimator(&self) -> &E {
+        &self.estimator
+    }
+
+    /// The last raw flow.
+    pub fn raw(&self) -> &RawFlow {
+        &self.raw
+    }
+
+    /// The last point flow.
+    pub fn point_flow(&self) -> &PointFlow {
+        &self.out
+    }
+
+    /// The pair the estimator sees: `(image0, image1)`.
+    pub fn pair(&self) -> (FrameStack<'_>, FrameStack<'_>) {
+        let f = &self.frames;
+        let n = FRAME_QUEUE_LEN;
+        ([f.get(0), f.get(1), f.get(2)], [f.get(n - 3), f.get(n - 2), f.get(n - 1)])
+    }
+
+    /// Pushes the tick's frame and returns the point flow.
+    pub fn tick(&mut self, frame: &FlowFrame) -> &PointFlow {
+        self.frames.push(frame.quantise());
+        let f = &self.frames;
+        let n = FRAME_QUEUE_LEN;
+        let image0 = [f.get(0), f.get(1), f.get(2)];
+        let image1 = [f.get(n - 3), f.get(n - 2), f.get(n - 1)];
+        self.estimator.estimate(&image0, &image1, &mut self.raw);
+        // An estimator must return finite values; a non-finite one reads as no motion.
+        for v in self.raw.0.iter_mut().flatten().flatten() {
+            if !v.is_finite() {
+                *v = 0.0;
+            }
+        }
+        self.flows.push(self.raw);
+        let scale = [FLOW_SCALE_EL, FLOW_SCALE_AZ];
+        for (ch, s) in scale.iter().enumerate() {
+            for w in 0..MAP_W {
+                for h in 0..MAP_H {
+                    let mut sum = 0.0f32;
+                    for fl in self.flows.iter() {
+                        sum += fl.0[ch][w][h];
+                    }
+                    self.out.0[ch][w][h] = sum / FLOW_AVG_LEN as f32 / s;
+                }
+            }
+        }
+        &self.out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A fully textured frame (hashed grey levels), shifted by whole pixels.
+    fn scene(shift_az: isize, shift_el: isize) -> GreyFrame {
+        let mut f = GreyFrame::EMPTY;
+        for h in 0..FRAME_W {
+            for v in 0..FRAME_H {
+                let hs = (h as isize - shift_az).rem_euclid(FRAME_W as isize) as usize;
+                let vs = v as isize - shift_el;
+                if !(0..FRAME_H as isize).contains(&vs) {
+                    continue;
+                }
+                let vs = vs as usize;
+                let x = (hs as u32).wrapping_mul(2_654_435_761) ^ (vs as u32).wrapping_mul(40_503);
+                f.0[h][v] = (x.wrapping_mul(0x9E37_79B9) >> 24) as u8 | 1;
+            }
+        }
+        f
+    }
+
+    #[test]
+    fn recovers_a_known_shift_including_wraparound() {
+        let mut bm = BlockMatcher::new();
+        let a = scene(0, 0);
+        let b = scene(3, 1);
+        let mut out = RawFlow::ZERO;
+        bm.estimate(&[&a, &a, &a], &[&b, &b, &b], &mut out);
+        let d = bm.displacements();
+        let mut right = 0;
+        for h in 0..FRAME_W {
+            for v in 2..FRAME_H - 2 {
+                if d[h][v] == (3, 1) {
+                    right += 1;
+                }
+            }
+        }
+        assert!(right > (FRAME_W * (FRAME_H - 4)) * 95 / 100, "{right}");
+        // Wrapped columns (h near 0 and 95) included.
+        assert_eq!(d[0][8], (3, 1));
+        assert_eq!(d[95][8], (3, 1));
+        let mean_az: f32 = out.0[1].iter().flatten().sum::<f32>() / (MAP_W * MAP_H) as f32;
+        assert!((mean_az - 3.0).abs() < 0.3, "{mean_az}");
+    }
+
+    #[test]
+    fn empty_frames_give_zero_flow() {
+        let mut bm = BlockMatcher::new();
+        let e = GreyFrame::EMPTY;
+        let mut out = RawFlow([[[9.0; MAP_H]; MAP_W]; 2]);
+        bm.estimate(&[&e, &e, &e], &[&e, &e, &e], &mut out);
+        assert_eq!(out, RawFlow::ZERO);
+    }
+
+    #[test]
+    fn stage_starts_with_no_motion_and_scales_channels() {
+        struct Constant;
+        impl FlowEstimator for Constant {
+            fn estimate(&mut self, _: &FrameStack<'_>, _: &FrameStack<'_>, out: &mut RawFlow) {
+                *out = RawFlow([[[3.6; MAP_H]; MAP_W], [[0.6; MAP_H]; MAP_W]]);
+            }
+        }
+        let mut st = FlowStage::new(Constant);
+        let pf = *st.tick(&FlowFrame::EMPTY);
+        assert!(pf.0[0].iter().flatten().all(|v| (*v - 1.0).abs() < 1e-6));
+        assert!(pf.0[1].iter().flatten().all(|v| (*v - 1.0).abs() < 1e-6));
+
+        let mut st = FlowStage::new(BlockMatcher::new());
+        let mut f = FlowFrame::EMPTY;
+        f.0[10][5] = 200.0;
+        st.tick(&f);
+        assert!(st.frames().iter().all(|g| g.0[10][5] == 200));
+        assert_eq!(*st.point_flow(), PointFlow::ZERO);
+        st.reset();
+        st.tick(&FlowFrame::EMPTY);
+        assert!(st.frames().iter().all(|g| *g == GreyFrame::EMPTY));
+    }
+}

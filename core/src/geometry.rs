@@ -1,0 +1,444 @@
+//! The geometry tick: point batches and the current position in; the fine grid, the
+//! distance map and the flow frame out.
+//!
+//! # The point window
+//!
+//! Each tick must reflect the points of the last `W` ms, with distances measured from the
+//! drone's *current* position. The state keeps, per tick inside the window, a **slot** of
+//! world-frame hit points: the nearest point of each of the 1944 partitions as seen from the
+//! drone at that tick (before the height filter), stored as millimetre offsets from the
+//! drone's position at that tick (the Mid-360's own Cartesian-high resolution; every hit is
+//! within `d_max` of its anchor, so an `i16` always holds it). A tick then:
+//!
+//! 1. drops the slots older than `W` (a slot's time is its tick's time);
+//! 2. deskews every new batch by its own pose, classifies its points from the current
+//!    position and keeps each partition's nearest in a new slot;
+//! 3. re-measures the hits of every live slot from the current position (the reference's
+//!    "stores world-frame hit points and re-measures them each tick"), keeps each
+//!    partition's nearest, applies the height filter, and derives the distance map and the
+//!    flow frame.
+//!
+//! A slot holds at most 1944 hits whatever the sensor's point rate, so the state is fixed
+//! (about 123 KiB, asserted `<= 128 KiB` in a test) and a tick costs the new points plus at
+//! most `slots x 1944` re-measured hits, independent of how many raw points the window saw.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::dims::*;
+use crate::frame::{check_position, BatchTransform, Mount, PointBatch, PoseError};
+use crate::image::{DistanceMap, FineGrid, FlowFrame};
+use crate::raycast::{classify, DropCounts, DropReason, Nearest};
+
+/// Geometry configuration, validated by [`Geometry::new`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GeometryConfig {
+    /// Point window `W`, milliseconds, `1..=MAX_WINDOW_MS`.
+    pub window_ms: u32,
+    /// The fixed sensor mount.
+    pub mount: Mount,
+}
+
+impl GeometryConfig {
+    /// 100 ms window, sensor at the body origin.
+    pub const DEFAULT: GeometryConfig =
+        GeometryConfig { window_ms: DEFAULT_WINDOW_MS, mount: Mount::IDENTITY };
+}
+
+impl Default for GeometryConfig {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
+/// Why a [`GeometryConfig`] was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ConfigError {
+    /// `window_ms` is 0 or above [`MAX_WINDOW_MS`].
+    WindowMs {
+        /// The value given.
+        got: u32,
+        /// The largest accepted.
+        max: u32,
+    },
+    /// The mount rotation is not a rotation quaternion.
+    MountRotation(PoseError),
+    /// The mount offset is not finite or absurd.
+    MountOffset,
+}
+
+impl core::fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            ConfigError::WindowMs { got, max } => {
+                write!(f, "window_ms = {got} is outside 1..={max}")
+            }
+            ConfigError::MountRotation(e) => write!(f, "mount rotation: {e}"),
+            ConfigError::MountOffset => f.write_str("mount offset is not finite or absurd"),
+        }
+    }
+}
+
+impl core::error::Error for ConfigError {}
+
+/// What happened in one tick; cumulative totals are in [`Geometry::totals`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TickReport {
+    /// New points offered this tick.
+    pub points_in: u32,
+    /// New points that landed in a partition.
+    pub points_kept: u32,
+    /// New points dropped, per reason.
+    pub drops: DropCounts,
+    /// Batches refused for a bad pose (their points are not counted above).
+    pub bad_pose_batches: u32,
+    /// Batches older than the window.
+    pub stale_batches: u32,
+    /// Batches stamped after the tick's time.
+    pub future_batches: u32,
+    /// The current position was not finite: nothing was updated this tick.
+    pub bad_position: bool,
+    /// The tick's time was before the previous tick's: the window was cleared.
+    pub time_regressed: bool,
+    /// More ticks fell inside the window than there are slots: the oldest was dropped early.
+    pub window_truncated: bool,
+    /// Live slots after the tick, the new one included.
+    pub slots_live: u8,
+    /// Hits re-measured this tick.
+    pub hits_live: u32,
+}
+
+/// Cumulative counters since construction.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GeometryTotals {
+    /// Ticks run.
+    pub ticks: u32,
+    /// Point drops per reason.
+    pub drops: DropCounts,
+    /// Batches refused for a bad pose.
+    pub bad_pose_batches: u32,
+    /// Stale batches.
+    pub stale_batches: u32,
+    /// Future batches.
+    pub future_batches: u32,
+    /// Ticks skipped for a bad position.
+    pub bad_position_ticks: u32,
+    /// Window clears after time went backwards.
+    pub time_regressions: u32,
+    /// Slots dropped early.
+    pub window_truncations: u32,
+}
+
+#[derive(Clone)]
+struct Slot {
+    time_us: i64,
+    anchor: [f32; 3],
+    len: u16,
+    hits: [[i16; 3]; FINE_LEN],
+}
+
+impl Slot {
+    const EMPTY: Slot = Slot { time_us: 0, anchor: [0.0; 3], len: 0, hits: [[0; 3]; FINE_LEN] };
+}
+
+/// Rounds metres to the nearest hit quantum, ties away from zero; `as` saturates.
+#[inline]
+fn quantise(v: f32) -> i16 {
+    let s = v / HIT_QUANTUM_M;
+    (if s >= 0.0 { s + 0.5 } else { s - 0.5 }) as i16
+}
+
+/// The geometry stage's whole state. Build once with [`Geometry::new`]; every tick after
+/// that is infallible and allocation-free.
+#[derive(Clone)]
+pub struct Geometry {
+    window_us: i64,
+    mount_r: Matrix3<f32>,
+    mount_t: Vector3<f32>,
+    slots: [Slot; WINDOW_SLOTS],
+    /// Index of the newest slot; the live ones are the `live` slots ending there.
+    newest: usize,
+    live: usize,
+    last_time_us: Option<i64>,
+    nearest: Nearest,
+    fine: FineGrid,
+    map: DistanceMap,
+    frame: FlowFrame,
+    totals: GeometryTotals,
+}
+
+impl Geometry {
+    /// Validates the configuration and builds the state (about 123 KiB; on small stacks,
+    /// build it in a `static` or a `Box` on the caller's side).
+    ///
+    /// # Errors
+    /// A [`ConfigError`] naming the bad field.
+    pub fn new(cfg: &GeometryConfig) -> Result<Self, ConfigError> {
+        if cfg.window_ms == 0 || cfg.window_ms > MAX_WINDOW_MS {
+            return Err(ConfigError::WindowMs { got: cfg.window_ms, max: MAX_WINDOW_MS });
+        }
+        let mount_r = cfg.mount.rotation.to_matrix().map_err(ConfigError::MountRotation)?;
+        let mount_t = check_position(cfg.mount.offset_m).map_err(|_| ConfigError::MountOffset)?;
+        if mount_t.iter().any(|v| v.abs() > ABSURD_COORD_M) {
+            return Err(ConfigError::MountOffset);
+        }
+        Ok(Geometry {
+            window_us: cfg.window_ms as i64 * 1000,
+            mount_r,
+            mount_t,
+            slots: [Slot::EMPTY; WINDOW_SLOTS],
+            newest: 0,
+            live: 0,
+            last_time_us: None,
+            nearest: Nearest::new(),
+            fine: FineGrid::EMPTY,
+            map: DistanceMap::EMPTY,
+            frame: FlowFrame::EMPTY,
+            totals: GeometryTotals::default(),
+        })
+    }
+
+    /// Forgets every stored hit (a new flight, a teleport). Outputs keep their last values
+    /// until the next tick.
+    pub fn reset(&mut self) {
+        self.live = 0;
+        self.last_time_us = None;
+    }
+
+    /// The fine-grid distances of the last tick.
+    pub fn fine(&self) -> &FineGrid {
+        &self.fine
+    }
+
+    /// The distance map of the last tick.
+    pub fn distance_map(&self) -> &DistanceMap {
+        &self.map
+    }
+
+    /// The flow frame (grey, before quantisation) of the last tick.
+    pub fn flow_frame(&self) -> &FlowFrame {
+        &self.frame
+    }
+
+    /// Cumulative counters.
+    pub fn totals(&self) -> &GeometryTotals {
+        &self.totals
+    }
+
+    /// The configured window, microseconds.
+    pub fn window_us(&self) -> i64 {
+        self.window_us
+    }
+
+    fn slot_index(&self, age: usize) -> usize {
+        (self.newest + WINDOW_SLOTS - age % WINDOW_SLOTS) % WINDOW_SLOTS
+    }
+
+    /// Runs one tick at time `now_us` with the drone at `position_m` (world, metres) and the
+    /// batches that arrived since the last tick.
+    pub fn tick(
+        &mut self,
+        now_us: i64,
+        position_m: [f32; 3],
+        batches: &[PointBatch<'_>],
+    ) -> TickReport {
+        let mut rep = TickReport::default();
+        self.totals.ticks = self.totals.ticks.saturating_add(1);
+        let now = match check_position(position_m) {
+            Ok(p) => p,
+            Err(_) => {
+                rep.bad_position = true;
+                self.totals.bad_position_ticks = self.totals.bad_position_ticks.saturating_add(1);
+                return rep;
+            }
+        };
+        if self.last_time_us.is_some_and(|t| now_us < t) {
+            rep.time_regressed = true;
+            self.totals.time_regressions = self.totals.time_regressions.saturating_add(1);
+            self.live = 0;
+        }
+        self.last_time_us = Some(now_us);
+        let oldest_ok = now_us.saturating_sub(self.window_us);
+
+        // 1. Evict slots that left the window; make room for the new one.
+        while self.live > 0 && self.slots[self.slot_index(self.live - 1)].time_us <= oldest_ok {
+            self.live -= 1;
+        }
+        if self.live == WINDOW_SLOTS {
+            self.live -= 1;
+            rep.window_truncated = true;
+            self.totals.window_truncations = self.totals.window_truncations.saturating_add(1);
+        }
+        self.newest = (self.newest + 1) % WINDOW_SLOTS;
+        self.live += 1;
+
+        // 2. New points: deskew per batch, keep each partition's nearest in the new slot.
+        self.nearest.clear();
+        let slot = &mut self.slots[self.newest];
+        slot.time_us = now_us;
+        slot.anchor = position_m;
+        for b in batches {
+            if b.time_us > now_us {
+                rep.future_batches += 1;
+                continue;
+            }
+            if b.time_us <= oldest_ok {
+                rep.stale_batches += 1;
+                continue;
+            }
+            let tf = match BatchTransform::new(&self.mount_r, &self.mount_t, &b.pose, &now) {
+                Ok(t) => t,
+                Err(_) => {
+                    rep.bad_pose_batches += 1;
+                    continue;
+                }
+            };
+            for p in b.points {
+                rep.points_in = rep.points_in.saturating_add(1);
+                match sensor_check(*p).and_then(|()| {
+                    let q = tf.apply(*p);
+                    classify(q).map(|h| (h, q))
+                }) {
+                    Ok((hit, q)) => {
+                        rep.points_kept += 1;
+                        if self.nearest.offer(hit, q[2]) {
+                            slot.hits[hit.cell as usize] = [quantise(q[0]), quantise(q[1]), quantise(q[2])];
+                        }
+                    }
+                    Err(r) => rep.drops.add(r),
+                }
+            }
+        }
+        let mut n = 0usize;
+        for c in 0..FINE_LEN {
+            if self.nearest.occupied(c) {
+                slot.hits[n] = slot.hits[c];
+                n += 1;
+            }
+        }
+        slot.len = n as u16;
+
+        // 3. Re-measure every live slot's hits from the current position, oldest first.
+        self.nearest.clear();
+        let mut hits_live = 0u32;
+        for age in (0..self.live).rev() {
+            let s = &self.slots[self.slot_index(age)];
+            let shift = [
+                s.anchor[0] - position_m[0],
+                s.anchor[1] - position_m[1],
+                s.anchor[2] - position_m[2],
+            ];
+            for h in &s.hits[..s.len as usize] {
+                let p = [
+                    h[0] as f32 * HIT_QUANTUM_M + shift[0],
+                    h[1] as f32 * HIT_QUANTUM_M + shift[1],
+                    h[2] as f32 * HIT_QUANTUM_M + shift[2],
+                ];
+                if let Ok(hit) = classify(p) {
+                    self.nearest.offer(hit, p[2]);
+                }
+            }
+            hits_live += s.len as u32;
+        }
+        self.nearest.write_grid(&mut self.fine);
+        self.map = DistanceMap::from_fine(&self.fine);
+        self.frame = FlowFrame::from_fine(&self.fine);
+
+        rep.slots_live = self.live as u8;
+        rep.hits_live = hits_live;
+        let t = &mut self.totals;
+        t.drops.merge(&rep.drops);
+        t.bad_pose_batches = t.bad_pose_batches.saturating_add(rep.bad_pose_batches);
+        t.stale_batches = t.stale_batches.saturating_add(rep.stale_batches);
+        t.future_batches = t.future_batches.saturating_add(rep.future_batches);
+        rep
+    }
+}
+
+/// Sensor-frame checks that must happen before the transform: a Livox "no return" is the
+/// sensor origin, which the transform would move off the origin.
+#[inline]
+fn sensor_check(p: [f32; 3]) -> Result<(), DropReason> {
+    let [x, y, z] = p;
+    if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+        return Err(DropReason::NonFinite);
+    }
+    if x.abs() > ABSURD_COORD_M || y.abs() > ABSURD_COORD_M || z.abs() > ABSURD_COORD_M {
+        return Err(DropReason::Absurd);
+    }
+    let (x, y, z) = (x as f64, y as f64, z as f64);
+    if x * x + y * y + z * z < 1e-6 {
+        return Err(DropReason::Origin);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::{Pose, Quat};
+
+    fn batch(t: i64, pos: [f32; 3], pts: &[[f32; 3]]) -> PointBatch<'_> {
+        PointBatch { time_us: t, pose: Pose { position_m: pos, attitude: Quat::IDENTITY }, points: pts }
+    }
+
+    #[test]
+    fn state_fits_budget() {
+        assert!(core::mem::size_of::<Geometry>() <= 128 * 1024, "{}", core::mem::size_of::<Geometry>());
+    }
+
+    #[test]
+    fn config_is_validated() {
+        let mut c = GeometryConfig::DEFAULT;
+        c.window_ms = 0;
+        assert!(matches!(Geometry::new(&c), Err(ConfigError::WindowMs { .. })));
+        c.window_ms = MAX_WINDOW_MS + 1;
+        assert!(matches!(Geometry::new(&c), Err(ConfigError::WindowMs { .. })));
+        c.window_ms = 100;
+        c.mount.rotation = Quat::from_wxyz([0.0, 0.0, 0.0, 0.0]);
+        assert!(matches!(Geometry::new(&c), Err(ConfigError::MountRotation(_))));
+        c.mount = Mount::IDENTITY;
+        c.mount.offset_m[1] = f32::NAN;
+        assert_eq!(Geometry::new(&c).err(), Some(ConfigError::MountOffset));
+    }
+
+    #[test]
+    fn window_remeasures_from_current_position_and_expires() {
+        let mut g = Geometry::new(&GeometryConfig::DEFAULT).unwrap();
+        let pt = [[5.0f32, 0.1, 0.0]];
+        let r = g.tick(0, [0.0; 3], &[batch(0, [0.0; 3], &pt)]);
+        assert_eq!(r.points_kept, 1);
+        let cell = classify(pt[0]).unwrap();
+        assert!((g.fine().0[cell.h()][cell.v()] - 5.001).abs() < 2e-3);
+        // Drone moved 1 m towards it; no new points: the stored hit is re-measured.
+        for k in 1..5 {
+            g.tick(k * 20_000, [0.25 * k as f32, 0.0, 0.0], &[]);
+        }
+        let near = classify([4.0, 0.1, 0.0]).unwrap();
+        assert!((g.fine().0[near.h()][near.v()] - 4.001).abs() < 2e-3);
+        // 100 ms after its tick, the slot leaves the window.
+        let r = g.tick(100_000, [1.0, 0.0, 0.0], &[]);
+        assert_eq!(r.hits_live, 0);
+        assert!(g.fine().0.iter().flatten().all(|d| *d == D_MAX_M));
+    }
+
+    #[test]
+    fn bad_batches_and_positions_are_counted_not_used() {
+        let mut g = Geometry::new(&GeometryConfig::DEFAULT).unwrap();
+        let pt = [[5.0f32, 0.1, 0.0], [0.0, 0.0, 0.0], [f32::NAN, 1.0, 1.0]];
+        let mut bad = batch(999_500, [0.0; 3], &pt);
+        bad.pose.attitude = Quat::from_wxyz([f32::NAN, 0.0, 0.0, 0.0]);
+        let r = g.tick(
+            1_000_000,
+            [0.0; 3],
+            &[bad, batch(2_000_000, [0.0; 3], &pt), batch(0, [0.0; 3], &pt), batch(999_000, [0.0; 3], &pt)],
+        );
+        assert_eq!((r.bad_pose_batches, r.future_batches, r.stale_batches), (1, 1, 1));
+        assert_eq!((r.points_kept, r.drops.origin, r.drops.non_finite), (1, 1, 1));
+        let r = g.tick(1_020_000, [f32::NAN, 0.0, 0.0], &[]);
+        assert!(r.bad_position);
+        let r = g.tick(990_000, [0.0; 3], &[]);
+        assert!(r.time_regressed);
+        assert_eq!(g.totals().time_regressions, 1);
+    }
+}

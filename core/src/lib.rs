@@ -1,0 +1,51 @@
+//! # p2m-core: from LiDAR points to motion, with no heap
+//!
+//! `#![no_std]`, no `alloc`, no platform libm, no `unsafe`. Every buffer is a fixed-size
+//! field of a value built once by a validating constructor; after that no call can fail,
+//! panic or allocate, whatever the input (NaN points, garbage poses, time going backwards).
+//!
+//! ## Dataflow of one 50 Hz tick
+//!
+//! ```text
+//!  point batches (sensor frame, one pose each)            frame::PointBatch
+//!    -- deskew per batch: R(q_b)(R_m p + t_m) + P_b - P    frame::BatchTransform
+//!    -- classify: drop reasons, partition, distance        raycast::classify
+//!    -- nearest per partition, kept as a window slot        geometry::Geometry
+//!    -- re-measure the live slots from the current position, height filter
+//!  fine grid 108 x 18 (m)                                   image::FineGrid
+//!    -- 3 x 3 min-pool, (d_max - d) / d_max                 image::DistanceMap  (channel 0)
+//!    -- grey * 255, bilinear 96 x 16 (align_corners=False)  image::FlowFrame
+//!  frame queue (28), stacks 0.5 s apart                     flow::FlowStage
+//!    -- flow estimator (block matching; later the int8 net) flow::FlowEstimator
+//!    -- mean of 5, scaled 1/3.6, 1/0.6                      flow::PointFlow     (channels 1, 2)
+//! ```
+//!
+//! All sizes are named in [`dims`]; the numbers come from `p2m-reference.md`.
+//!
+//! ## Determinism
+//!
+//! Only IEEE-754 basic operations (no fused multiply-add is written, and Rust never
+//! contracts), correctly rounded `sqrt` from `libm`, and integer arithmetic are used, so a
+//! given input produces the same bits on x86_64, aarch64 and thumbv7em; the fixture tests
+//! check this under qemu.
+
+#![no_std]
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]
+
+#[cfg(test)]
+extern crate std;
+
+pub mod dims;
+pub mod flow;
+pub mod frame;
+pub mod geometry;
+pub mod image;
+pub mod queue;
+pub mod raycast;
+
+pub use flow::{BlockMatcher, FlowEstimator, FlowStage, PointFlow, RawFlow};
+pub use frame::{Mount, PointBatch, Pose, Quat};
+pub use geometry::{ConfigError, Geometry, GeometryConfig, TickReport};
+pub use image::{DistanceMap, FineGrid, FlowFrame, GreyFrame};
+pub use raycast::{classify, raycast, DropCounts, DropReason, Hit, Nearest};

@@ -1,0 +1,692 @@
+//! Raycast: points relative to the drone (world-aligned axes) into the fixed 108 x 18 grid.
+//!
+//! # Binning without approximate trigonometry
+//!
+//! A point's partition is decided by comparing it with the partition *boundaries*, never by
+//! rounding an approximate angle. Per axis:
+//!
+//! 1. a cheap key that is monotone in the angle (the tangent `small / large` inside a
+//!    quadrant for azimuth; the signed squared tangent `z |z| / r^2` for elevation), computed
+//!    with correctly rounded f32 division, indexes a lookup table that names the boundary
+//!    nearest to the point;
+//! 2. one exact-sign test against that boundary, evaluated in f64 from the f32 coordinates
+//!    (products of f32 values are exact in f64), picks the side.
+//!
+//! The tables are built at compile time, and the builder *proves* for every table cell,
+//! widened by one cell on each side to absorb the f32 rounding of the key, that the true
+//! angle lies between the named boundary's two neighbours; otherwise the build fails. The
+//! only error left is the f64 rounding of the side test: relative `< 2^-50`, so a point is
+//! placed as the real-number rule places it unless it lies within about `1e-14` rad of a
+//! boundary. The fixture tests check this against an independent f64 reference on points
+//! one f32 step either side of every boundary.
+//!
+//! Boundary directions are evaluated by const-evaluated Taylor series in f64 (error below
+//! `1e-15`), so the tables are the same bits on every target and no libm is involved.
+//!
+//! # Rules (p2m-reference.md section 2)
+//!
+//! A point `(x, y, z)` is dropped, with the first matching reason, when it is
+//! non-finite ([`DropReason::NonFinite`]); has a coordinate beyond [`ABSURD_COORD_M`]
+//! ([`DropReason::Absurd`]); lies within 1 mm of the origin ([`DropReason::Origin`]); lies on
+//! the vertical axis, `x == y == 0` ([`DropReason::VerticalAxis`]); has `d >= d_max`
+//! ([`DropReason::OutOfRange`]); or has an elevation outside the open interval (-7, 52)
+//! degrees ([`DropReason::OutOfFov`]). Kept points land in `h = floor(az / (360/108 deg))`,
+//! `v = floor((el + 7 deg) / (59/18 deg))` with `az = atan2(y, x)` wrapped to `[0, 360)`.
+//! Per partition the nearest point wins (the first one on an exact tie); the height filter
+//! is then applied to that winner only: it counts if `z` is in `[-1 m, +2 m]`, else the
+//! partition reads `d_max`, as does an empty one.
+
+use crate::dims::*;
+use crate::image::FineGrid;
+
+/// Why a point was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum DropReason {
+    /// A coordinate is NaN or infinite.
+    NonFinite,
+    /// A coordinate's magnitude exceeds [`ABSURD_COORD_M`].
+    Absurd,
+    /// Within 1 mm of the origin (Livox reports "no return" as the origin).
+    Origin,
+    /// On the vertical axis (`x == 0` and `y == 0`): azimuth undefined.
+    VerticalAxis,
+    /// Distance `>= d_max`.
+    OutOfRange,
+    /// Elevation outside the open interval (-7, 52) degrees.
+    OutOfFov,
+}
+
+impl DropReason {
+    /// Every reason, in the order they are tested (and in [`DropCounts::as_array`]).
+    pub const ALL: [DropReason; 6] = [
+        DropReason::NonFinite,
+        DropReason::Absurd,
+        DropReason::Origin,
+        DropReason::VerticalAxis,
+        DropReason::OutOfRange,
+        DropReason::OutOfFov,
+    ];
+
+    /// A stable small code (1..=6), used by fixtures.
+    pub const fn code(self) -> u8 {
+        match self {
+            DropReason::NonFinite => 1,
+            DropReason::Absurd => 2,
+            DropReason::Origin => 3,
+            DropReason::VerticalAxis => 4,
+            DropReason::OutOfRange => 5,
+            DropReason::OutOfFov => 6,
+        }
+    }
+
+    /// A short snake_case name, for logs.
+    pub const fn name(self) -> &'static str {
+        match self {
+            DropReason::NonFinite => "non_finite",
+            DropReason::Absurd => "absurd",
+            DropReason::Origin => "origin",
+            DropReason::VerticalAxis => "vertical_axis",
+            DropReason::OutOfRange => "out_of_range",
+            DropReason::OutOfFov => "out_of_fov",
+        }
+    }
+}
+
+impl core::fmt::Display for DropReason {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Points dropped, per reason (saturating counters).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DropCounts {
+    /// See [`DropReason::NonFinite`].
+    pub non_finite: u32,
+    /// See [`DropReason::Absurd`].
+    pub absurd: u32,
+    /// See [`DropReason::Origin`].
+    pub origin: u32,
+    /// See [`DropReason::VerticalAxis`].
+    pub vertical_axis: u32,
+    /// See [`DropReason::OutOfRange`].
+    pub out_of_range: u32,
+    /// See [`DropReason::OutOfFov`].
+    pub out_of_fov: u32,
+}
+
+impl DropCounts {
+    /// Counts one drop.
+    #[inline]
+    pub fn add(&mut self, reason: DropReason) {
+        let c = match reason {
+            DropReason::NonFinite => &mut self.non_finite,
+            DropReason::Absurd => &mut self.absurd,
+            DropReason::Origin => &mut self.origin,
+            DropReason::VerticalAxis => &mut self.vertical_axis,
+            DropReason::OutOfRange => &mut self.out_of_range,
+            DropReason::OutOfFov => &mut self.out_of_fov,
+        };
+        *c = c.saturating_add(1);
+    }
+
+    /// Adds another set of counts.
+    pub fn merge(&mut self, other: &DropCounts) {
+        for (a, b) in DropReason::ALL.iter().zip(other.as_array()) {
+            let c = self.get_mut(*a);
+            *c = c.saturating_add(b);
+        }
+    }
+
+    fn get_mut(&mut self, reason: DropReason) -> &mut u32 {
+        match reason {
+            DropReason::NonFinite => &mut self.non_finite,
+            DropReason::Absurd => &mut self.absurd,
+            DropReason::Origin => &mut self.origin,
+            DropReason::VerticalAxis => &mut self.vertical_axis,
+            DropReason::OutOfRange => &mut self.out_of_range,
+            DropReason::OutOfFov => &mut self.out_of_fov,
+        }
+    }
+
+    /// The counts in [`DropReason::ALL`] order.
+    pub const fn as_array(&self) -> [u32; 6] {
+        [
+            self.non_finite,
+            self.absurd,
+            self.origin,
+            self.vertical_axis,
+            self.out_of_range,
+            self.out_of_fov,
+        ]
+    }
+
+    /// All drops.
+    pub fn total(&self) -> u32 {
+        self.as_array().iter().fold(0u32, |a, b| a.saturating_add(*b))
+    }
+}
+
+/// Where a kept point landed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hit {
+    /// Flat cell id `h * FINE_H + v`.
+    pub cell: u16,
+    /// Squared distance, m^2, computed in f64 from the f32 coordinates.
+    pub d2: f64,
+}
+
+impl Hit {
+    /// Azimuth index `h` in `0..FINE_W`.
+    pub const fn h(&self) -> usize {
+        self.cell as usize / FINE_H
+    }
+    /// Elevation index `v` in `0..FINE_H`.
+    pub const fn v(&self) -> usize {
+        self.cell as usize % FINE_H
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Compile-time tables.
+
+const PI: f64 = core::f64::consts::PI;
+const DEG: f64 = PI / 180.0;
+
+/// sin(x) for |x| <= pi/2 by its Taylor series (terms shrink below 1e-30 well before the
+/// last one), evaluated at compile time.
+const fn sin_c(x: f64) -> f64 {
+    let x2 = x * x;
+    let mut term = x;
+    let mut sum = x;
+    let mut n = 1.0;
+    while n < 40.0 {
+        term = -term * x2 / ((2.0 * n) * (2.0 * n + 1.0));
+        sum += term;
+        n += 1.0;
+    }
+    sum
+}
+
+/// cos(x) for |x| <= pi/2, as [`sin_c`].
+const fn cos_c(x: f64) -> f64 {
+    let x2 = x * x;
+    let mut term = 1.0;
+    let mut sum = 1.0;
+    let mut n = 1.0;
+    while n < 40.0 {
+        term = -term * x2 / ((2.0 * n - 1.0) * (2.0 * n));
+        sum += term;
+        n += 1.0;
+    }
+    sum
+}
+
+const fn tan_c(x: f64) -> f64 {
+    sin_c(x) / cos_c(x)
+}
+
+/// Azimuth bin width, radians.
+const AZ_BIN: f64 = 2.0 * PI / FINE_W as f64;
+/// Boundaries inside a half quadrant (0..=45 deg) plus one beyond.
+const AZ_BOUNDS: usize = QUAD_BINS / 2 + 2;
+
+const fn az_cos_table() -> [f64; AZ_BOUNDS] {
+    let mut t = [0.0; AZ_BOUNDS];
+    let mut m = 0;
+    while m < AZ_BOUNDS {
+        t[m] = cos_c(m as f64 * AZ_BIN);
+        m += 1;
+    }
+    t
+}
+const fn az_sin_table() -> [f64; AZ_BOUNDS] {
+    let mut t = [0.0; AZ_BOUNDS];
+    let mut m = 0;
+    while m < AZ_BOUNDS {
+        t[m] = sin_c(m as f64 * AZ_BIN);
+        m += 1;
+    }
+    t
+}
+static AZ_COS: [f64; AZ_BOUNDS] = az_cos_table();
+static AZ_SIN: [f64; AZ_BOUNDS] = az_sin_table();
+
+/// Cells of the azimuth lookup over `t = small / large` in `[0, 1]`.
+const AZ_LUT_N: usize = 256;
+
+const fn az_lut() -> [u8; AZ_LUT_N] {
+    // Tangents of the boundaries and of the mid-angles between them, once.
+    let mut bound = [0.0f64; AZ_BOUNDS + 1];
+    let mut mid_t = [0.0f64; AZ_BOUNDS];
+    let mut m = 0;
+    while m < AZ_BOUNDS {
+        bound[m] = tan_c(m as f64 * AZ_BIN);
+        mid_t[m] = tan_c((m as f64 + 0.5) * AZ_BIN);
+        m += 1;
+    }
+    bound[AZ_BOUNDS] = tan_c(AZ_BOUNDS as f64 * AZ_BIN);
+    let mut lut = [0u8; AZ_LUT_N];
+    let n = AZ_LUT_N as f64;
+    let mut c = 0;
+    while c < AZ_LUT_N {
+        let mid = (c as f64 + 0.5) / n;
+        // Nearest boundary: count the mid-angles between boundaries below the cell middle.
+        let mut m = 0;
+        while m + 1 < AZ_BOUNDS && mid_t[m] <= mid {
+            m += 1;
+        }
+        // Proof obligation, widened by one cell each side for the f32 rounding of `t`.
+        let lo = if c == 0 { 0.0 } else { (c as f64 - 1.0) / n };
+        let hi = (c as f64 + 2.0) / n;
+        assert!(m == 0 || bound[m - 1] <= lo, "azimuth LUT too coarse");
+        assert!(hi < bound[m + 1], "azimuth LUT too coarse");
+        lut[c] = m as u8;
+        c += 1;
+    }
+    lut
+}
+static AZ_LUT: [u8; AZ_LUT_N] = az_lut();
+
+/// Elevation bin width, radians.
+const EL_BIN: f64 = (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) * DEG / FINE_H as f64;
+/// Elevation of boundary `k` (may be outside 0..=FINE_H for the virtual neighbours).
+const fn el_bound(k: i32) -> f64 {
+    FOV_EL_MIN_DEG * DEG + k as f64 * EL_BIN
+}
+/// Signed squared tangent, the elevation key: monotone in the angle on (-90, 90) deg.
+const fn ssq_tan(a: f64) -> f64 {
+    let t = tan_c(a);
+    if t < 0.0 {
+        -t * t
+    } else {
+        t * t
+    }
+}
+const EL_BOUNDS: usize = FINE_H + 1;
+const fn el_t2_table() -> [f64; EL_BOUNDS] {
+    let mut t = [0.0; EL_BOUNDS];
+    let mut k = 0;
+    while k < EL_BOUNDS {
+        let tk = tan_c(el_bound(k as i32));
+        t[k] = tk * tk;
+        k += 1;
+    }
+    t
+}
+const fn el_pos_table() -> [bool; EL_BOUNDS] {
+    let mut t = [false; EL_BOUNDS];
+    let mut k = 0;
+    while k < EL_BOUNDS {
+        t[k] = el_bound(k as i32) >= 0.0;
+        k += 1;
+    }
+    t
+}
+static EL_T2: [f64; EL_BOUNDS] = el_t2_table();
+static EL_POS: [bool; EL_BOUNDS] = el_pos_table();
+
+/// Elevation key range covered by the table: half a degree beyond the field of view, so a
+/// key outside it is out of view whatever its rounding.
+const EL_KEY_LO: f64 = -((7.5 * DEG) as f64);
+const EL_KEY_HI: f64 = (52.5 * DEG) as f64;
+const EL_LUT_N: usize = 8192;
+const EL_S_LO: f64 = ssq_tan(EL_KEY_LO);
+const EL_S_HI: f64 = ssq_tan(EL_KEY_HI);
+const EL_S_LO_F32: f32 = EL_S_LO as f32;
+const EL_S_HI_F32: f32 = EL_S_HI as f32;
+const EL_LUT_SCALE_F32: f32 = (EL_LUT_N as f64 / (EL_S_HI - EL_S_LO)) as f32;
+
+const fn el_lut() -> [u8; EL_LUT_N] {
+    // Keys of boundaries -1..=FINE_H+1 (index k + 1) and of the mid-angles, once.
+    let mut bound = [0.0f64; FINE_H + 3];
+    let mut mid_s = [0.0f64; FINE_H];
+    let mut k = 0;
+    while k < FINE_H + 3 {
+        bound[k] = ssq_tan(el_bound(k as i32 - 1));
+        if k < FINE_H {
+            mid_s[k] = ssq_tan(el_bound(k as i32) + 0.5 * EL_BIN);
+        }
+        k += 1;
+    }
+    let mut lut = [0u8; EL_LUT_N];
+    // The cell geometry as the runtime computes it (f32 scale), widened by one cell.
+    let width = 1.0 / EL_LUT_SCALE_F32 as f64;
+    let lo0 = EL_S_LO_F32 as f64;
+    let mut c = 0;
+    while c < EL_LUT_N {
+        let mid = lo0 + (c as f64 + 0.5) * width;
+        let mut m = 0;
+        while m < FINE_H && mid_s[m] <= mid {
+            m += 1;
+        }
+        let lo = lo0 + (c as f64 - 1.0) * width;
+        let hi = lo0 + (c as f64 + 2.0) * width;
+        assert!(bound[m] <= lo, "elevation LUT too coarse");
+        assert!(hi < bound[m + 2], "elevation LUT too coarse");
+        lut[c] = m as u8;
+        c += 1;
+    }
+    lut
+}
+static EL_LUT: [u8; EL_LUT_N] = el_lut();
+
+// ---------------------------------------------------------------------------------------
+// Classification.
+
+/// Squared distance below which a point counts as at the origin (1 mm).
+const ORIGIN_D2_M2: f64 = 1e-6;
+
+/// Classifies one point given relative to the drone in world-aligned axes.
+///
+/// Pure and total: every input, NaN included, gives a [`Hit`] or a [`DropReason`].
+#[inline]
+pub fn classify(p: [f32; 3]) -> Result<Hit, DropReason> {
+    let [x, y, z] = p;
+    if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+        return Err(DropReason::NonFinite);
+    }
+    if x.abs() > ABSURD_COORD_M || y.abs() > ABSURD_COORD_M || z.abs() > ABSURD_COORD_M {
+        return Err(DropReason::Absurd);
+    }
+    let (x64, y64, z64) = (x as f64, y as f64, z as f64);
+    let r2 = x64 * x64 + y64 * y64;
+    let d2 = r2 + z64 * z64;
+    if d2 < ORIGIN_D2_M2 {
+        return Err(DropReason::Origin);
+    }
+    if x == 0.0 && y == 0.0 {
+        return Err(DropReason::VerticalAxis);
+    }
+    if !(d2 < D_MAX2_M2) {
+        return Err(DropReason::OutOfRange);
+    }
+    let v = match elevation_bin(x, y, z, z64, r2) {
+        Some(v) => v,
+        None => return Err(DropReason::OutOfFov),
+    };
+    let h = azimuth_bin(x, y);
+    Ok(Hit { cell: (h * FINE_H + v) as u16, d2 })
+}
+
+/// `el >= boundary k`, decided from squares in f64 (exact products; two roundings).
+#[inline]
+fn el_at_least(k: usize, z64: f64, r2: f64) -> bool {
+    let k = if k < EL_BOUNDS { k } else { EL_BOUNDS - 1 };
+    let zz = z64 * z64;
+    let rhs = EL_T2[k] * r2;
+    if EL_POS[k] {
+        z64 >= 0.0 && zz >= rhs
+    } else {
+        z64 >= 0.0 || zz <= rhs
+    }
+}
+
+#[inline]
+fn elevation_bin(x: f32, y: f32, z: f32, z64: f64, r2: f64) -> Option<usize> {
+    let r2f = x * x + y * y;
+    let s = (z * z.abs()) / r2f;
+    // NaN (impossible here, r2f > 0 or s = inf) and out-of-table keys are out of view.
+    if !(s > EL_S_LO_F32 && s < EL_S_HI_F32) {
+        return None;
+    }
+    let c = ((s - EL_S_LO_F32) * EL_LUT_SCALE_F32) as usize;
+    let m = EL_LUT[if c < EL_LUT_N { c } else { EL_LUT_N - 1 }] as usize;
+    let bin = m as isize - !el_at_least(m, z64, r2) as isize;
+    if (0..FINE_H as isize).contains(&bin) {
+        Some(bin as usize)
+    } else {
+        None
+    }
+}
+
+#[inline]
+fn azimuth_bin(x: f32, y: f32) -> usize {
+    // Rotate into the quadrant's local frame (u > 0, w >= 0); quadrant q starts at q * 90 deg,
+    // a boundary, so local bins add to 27 q. Half-open quadrants put the axes where
+    // atan2 wrapped to [0, 360) puts them.
+    let (q, u, w) = if x > 0.0 && y >= 0.0 {
+        (0, x, y)
+    } else if x <= 0.0 && y > 0.0 {
+        (1, y, -x)
+    } else if x < 0.0 && y <= 0.0 {
+        (2, -x, -y)
+    } else {
+        (3, -y, x)
+    };
+    // Below 45 deg the local angle is beta = atan(w/u); above it, 90 deg - atan(u/w).
+    let upper = w > u;
+    let (small, large) = if upper { (u, w) } else { (w, u) };
+    let t = small / large;
+    let c = (t * AZ_LUT_N as f32) as usize;
+    let m = AZ_LUT[if c < AZ_LUT_N { c } else { AZ_LUT_N - 1 }] as usize;
+    let m = if m < AZ_BOUNDS { m } else { AZ_BOUNDS - 1 };
+    // beta >= boundary m  <=>  small cos - large sin >= 0 (exact products in f64).
+    let ge = small as f64 * AZ_COS[m] - large as f64 * AZ_SIN[m] >= 0.0;
+    let b = m.saturating_sub(!ge as usize);
+    let local = if upper { (QUAD_BINS - 1).saturating_sub(b) } else { b };
+    q * QUAD_BINS + local
+}
+
+// ---------------------------------------------------------------------------------------
+// Nearest-per-partition accumulation.
+
+/// The nearest point per partition, and whether it passes the height filter.
+///
+/// Fill with [`Nearest::offer`], read with [`Nearest::write_grid`]; [`Nearest::clear`] starts
+/// over. No allocation; about 17 KiB.
+#[derive(Clone)]
+pub struct Nearest {
+    d2: [f64; FINE_LEN],
+    in_band: [bool; FINE_LEN],
+}
+
+impl Default for Nearest {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Nearest {
+    /// An empty accumulator.
+    pub const fn new() -> Self {
+        Nearest { d2: [f64::INFINITY; FINE_LEN], in_band: [false; FINE_LEN] }
+    }
+
+    /// Forgets every point.
+    pub fn clear(&mut self) {
+        self.d2 = [f64::INFINITY; FINE_LEN];
+    }
+
+    /// Offers a classified point with its height `z` relative to the drone; returns whether
+    /// it is now its partition's nearest. Ties keep the earlier point.
+    #[inline]
+    pub fn offer(&mut self, hit: Hit, z: f32) -> bool {
+        let i = hit.cell as usize;
+        if i < FINE_LEN && hit.d2 < self.d2[i] {
+            self.d2[i] = hit.d2;
+            self.in_band[i] = (HEIGHT_LO_M..=HEIGHT_HI_M).contains(&z);
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Whether cell `i` holds a point (before the height filter).
+    #[inline]
+    pub fn occupied(&self, i: usize) -> bool {
+        i < FINE_LEN && self.d2[i] < f64::INFINITY
+    }
+
+    /// Writes distances: the nearest point's distance where it passes the height filter,
+    /// `d_max` elsewhere. `sqrt` is libm's correctly rounded one, so the bits match on
+    /// every target.
+    pub fn write_grid(&self, grid: &mut FineGrid) {
+        for (h, col) in grid.0.iter_mut().enumerate() {
+            for (v, out) in col.iter_mut().enumerate() {
+                let i = h * FINE_H + v;
+                let d2 = self.d2[i];
+                *out = if d2 < D_MAX2_M2 && self.in_band[i] {
+                    libm::sqrt(d2) as f32
+                } else {
+                    D_MAX_M
+                };
+            }
+        }
+    }
+}
+
+/// Raycasts a point set in one call: classify, keep the nearest per partition, filter.
+///
+/// `points` are relative to the drone in world-aligned axes. Returns the drop counts.
+pub fn raycast(points: &[[f32; 3]], nearest: &mut Nearest, grid: &mut FineGrid) -> DropCounts {
+    let mut drops = DropCounts::default();
+    nearest.clear();
+    for p in points {
+        match classify(*p) {
+            Ok(hit) => {
+                nearest.offer(hit, p[2]);
+            }
+            Err(r) => drops.add(r),
+        }
+    }
+    nearest.write_grid(grid);
+    drops
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn az_deg_f64(x: f32, y: f32) -> f64 {
+        let a = libm::atan2(y as f64, x as f64).to_degrees();
+        if a < 0.0 {
+            a + 360.0
+        } else {
+            a
+        }
+    }
+
+    #[test]
+    fn axes_land_on_quadrant_starts() {
+        let c = |x, y| classify([x, y, 0.0]).map(|h| h.h());
+        assert_eq!(c(1.0, 0.0), Ok(0));
+        assert_eq!(c(0.0, 1.0), Ok(27));
+        assert_eq!(c(-1.0, 0.0), Ok(54));
+        assert_eq!(c(0.0, -1.0), Ok(81));
+        assert_eq!(c(-1.0, -0.0), Ok(54));
+        assert_eq!(c(1.0, -0.0), Ok(0));
+        assert_eq!(c(1.0, -1e-30), Ok(107));
+    }
+
+    #[test]
+    fn drop_reasons_in_priority_order() {
+        assert_eq!(classify([f32::NAN, 0.0, 0.0]), Err(DropReason::NonFinite));
+        assert_eq!(classify([f32::INFINITY, 1e9, 0.0]), Err(DropReason::NonFinite));
+        assert_eq!(classify([1e9, 0.0, 0.0]), Err(DropReason::Absurd));
+        assert_eq!(classify([0.0, 0.0, 0.0]), Err(DropReason::Origin));
+        assert_eq!(classify([0.0, 0.0, 1.0]), Err(DropReason::VerticalAxis));
+        assert_eq!(classify([10.0, 0.0, 0.0]), Err(DropReason::OutOfRange));
+        assert_eq!(classify([6.0, 8.0, 0.0]), Err(DropReason::OutOfRange));
+        assert!(classify([9.999999, 0.0, 0.0]).is_ok());
+        assert_eq!(classify([1.0, 0.0, -0.5]), Err(DropReason::OutOfFov));
+        assert_eq!(classify([1.0, 0.0, 2.0]), Err(DropReason::OutOfFov));
+    }
+
+    /// Dense sweep of directions: every bin decision agrees with an f64 atan2 reference
+    /// wherever the reference is farther than 1e-9 rad from a boundary.
+    #[test]
+    fn agrees_with_f64_atan2_on_a_dense_sweep() {
+        let bin_deg = 360.0 / FINE_W as f64;
+        let mut checked = 0;
+        for i in 0..200_000u32 {
+            let a = (i as f64 + 0.37) * (2.0 * PI / 200_000.0);
+            let (x, y) = ((5.0 * libm::cos(a)) as f32, (5.0 * libm::sin(a)) as f32);
+            let az = az_deg_f64(x, y) / bin_deg;
+            if (az - libm::round(az)).abs() < 1e-9 {
+                continue;
+            }
+            let want = (libm::floor(az) as usize).min(FINE_W - 1);
+            assert_eq!(azimuth_bin(x, y), want, "x={x} y={y}");
+            checked += 1;
+        }
+        assert!(checked > 199_000);
+        let el_bin = (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) / FINE_H as f64;
+        for i in 0..100_000u32 {
+            let el = -10.0 + 65.0 * (i as f64 + 0.5) / 100_000.0;
+            let e = el * DEG;
+            let (r, z) = ((5.0 * libm::cos(e)) as f32, (5.0 * libm::sin(e)) as f32);
+            let el_ref = libm::atan2(z as f64, r as f64).to_degrees();
+            let k = (el_ref - FOV_EL_MIN_DEG) / el_bin;
+            if (k - libm::round(k)).abs() < 1e-9 {
+                continue;
+            }
+            let got = classify([r, 0.0, z]).map(|h| h.v());
+            if el_ref > FOV_EL_MIN_DEG && el_ref < FOV_EL_MAX_DEG {
+                assert_eq!(got, Ok((libm::floor(k) as usize).min(FINE_H - 1)), "el={el_ref}");
+            } else {
+                assert_eq!(got, Err(DropReason::OutOfFov), "el={el_ref}");
+            }
+        }
+    }
+
+    /// One f32 step either side of each azimuth boundary lands on its side.
+    #[test]
+    fn boundary_neighbours_land_on_their_side() {
+        for k in 0..FINE_W {
+            let a = k as f64 * AZ_BIN;
+            let x0 = (4.0 * libm::cos(a)) as f32;
+            let y0 = (4.0 * libm::sin(a)) as f32;
+            for (x, y) in [(x0, y0), (f32_next(x0), y0), (x0, f32_next(y0)), (f32_prev(x0), y0)]
+            {
+                if x == 0.0 && y == 0.0 {
+                    continue;
+                }
+                let az = az_deg_f64(x, y) / (360.0 / FINE_W as f64);
+                let exact_axis = x == 0.0 || y == 0.0;
+                if !exact_axis && (az - libm::round(az)).abs() < 1e-9 {
+                    continue; // closer to the boundary than f64 atan2 can tell
+                }
+                let want = if exact_axis {
+                    libm::round(az) as usize % FINE_W
+                } else {
+                    (libm::floor(az) as usize).min(FINE_W - 1)
+                };
+                assert_eq!(azimuth_bin(x, y), want, "k={k} x={x} y={y}");
+            }
+        }
+    }
+
+    fn f32_next(v: f32) -> f32 {
+        if v >= 0.0 {
+            f32::from_bits(v.to_bits() + 1)
+        } else {
+            f32::from_bits(v.to_bits() - 1)
+        }
+    }
+    fn f32_prev(v: f32) -> f32 {
+        if v > 0.0 {
+            f32::from_bits(v.to_bits() - 1)
+        } else {
+            f32::from_bits(v.to_bits() + 1)
+        }
+    }
+
+    #[test]
+    fn nearest_wins_then_height_filter() {
+        let mut n = Nearest::new();
+        let mut g = FineGrid::EMPTY;
+        // Far point in band, near point below band in the same cell: the cell reads d_max.
+        let drops = raycast(&[[5.0, 0.1, 0.0], [0.5, 0.01, -0.0], [2.0, 0.04, -0.01]], &mut n, &mut g);
+        assert_eq!(drops.total(), 0);
+        let h = classify([0.5, 0.01, 0.0]).unwrap();
+        assert!((g.0[h.h()][h.v()] - 0.5001).abs() < 1e-3);
+        let below = [[9.0, 0.1, -1.05f32], [9.8, 0.1, -0.9]];
+        raycast(&below, &mut n, &mut g);
+        let h = classify(below[0]).unwrap();
+        let h2 = classify(below[1]).unwrap();
+        assert_eq!(h.cell, h2.cell);
+        assert_eq!(g.0[h.h()][h.v()], D_MAX_M);
+    }
+}
