@@ -1,0 +1,164 @@
+//! Shared by the fixture tests and the recorder (`fixtures/record`, which includes this file
+//! by path): load a case of `fixtures/geometry/` and run the core on it.
+//!
+//! The layouts are described in `fixtures/gen_geometry.py`.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use p2m_core::{
+    classify, raycast, BlockMatcher, DistanceMap, FineGrid, FlowFrame, FlowStage, Geometry,
+    GeometryConfig, Mount, Nearest, PointBatch, Pose, Quat,
+};
+
+/// Fixture tolerances, in one place (cited by the README and the issue notes).
+pub mod tol {
+    /// Raycast cases: |core - reference| distance, metres. The core rounds a correctly
+    /// rounded f64 distance to f32 (<= 0.5 ulp = 4.8e-7 m at 10 m).
+    pub const RAYCAST_DIST_M: f64 = 2e-6;
+    /// Window cases: the core stores hits to the millimetre (<= 0.87 mm) and transforms in
+    /// f32; the reference is f64 throughout.
+    pub const WINDOW_DIST_M: f64 = 1.5e-3;
+    /// Distance-map values are distances / d_max; frames are distances * 25.5. Each gets
+    /// the distance tolerance scaled so, plus f32 rounding of the value itself.
+    pub fn map(dist_tol: f64) -> f64 {
+        dist_tol / 10.0 + 1e-6
+    }
+    /// See [`map`].
+    pub fn frame(dist_tol: f64) -> f64 {
+        dist_tol * 25.5 + 1e-4
+    }
+}
+
+pub fn fixtures_dir() -> PathBuf {
+    // From core/ (the tests) or fixtures/record/ (the recorder).
+    let base = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let from_core = base.join("../fixtures/geometry");
+    if from_core.is_dir() {
+        from_core
+    } else {
+        base.join("../geometry")
+    }
+}
+
+pub fn case_names() -> Vec<String> {
+    let txt = std::fs::read_to_string(fixtures_dir().join("cases.txt")).expect("cases.txt");
+    txt.lines().filter(|l| !l.trim().is_empty()).map(|l| l.trim().to_string()).collect()
+}
+
+fn bytes(dir: &Path, name: &str) -> Vec<u8> {
+    let p = dir.join(format!("{name}.bin"));
+    std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+pub fn has(dir: &Path, name: &str) -> bool {
+    dir.join(format!("{name}.bin")).exists()
+}
+
+pub fn f32s(dir: &Path, name: &str) -> Vec<f32> {
+    bytes(dir, name).chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
+}
+pub fn f64s(dir: &Path, name: &str) -> Vec<f64> {
+    bytes(dir, name).chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()
+}
+pub fn i32s(dir: &Path, name: &str) -> Vec<i32> {
+    bytes(dir, name).chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect()
+}
+pub fn i64s(dir: &Path, name: &str) -> Vec<i64> {
+    bytes(dir, name).chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()
+}
+
+pub fn write_f32(dir: &Path, name: &str, v: &[f32]) {
+    let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(dir.join(format!("{name}.bin")), b).unwrap();
+}
+pub fn write_i32(dir: &Path, name: &str, v: &[i32]) {
+    let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(dir.join(format!("{name}.bin")), b).unwrap();
+}
+pub fn write_i64(dir: &Path, name: &str, v: &[i64]) {
+    let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(dir.join(format!("{name}.bin")), b).unwrap();
+}
+
+/// What the core produced for a case, per tick, flattened in the fixtures' layouts.
+#[derive(Default)]
+pub struct Outputs {
+    pub fine: Vec<f32>,
+    pub dmap: Vec<f32>,
+    pub frame: Vec<f32>,
+    pub counts: Vec<i64>,
+    /// Raycast cases only.
+    pub bins: Vec<i32>,
+    /// Window cases only: the block-matching point flow after each tick.
+    pub flow: Vec<f32>,
+}
+
+impl Outputs {
+    fn push_images(&mut self, fine: &FineGrid, dmap: &DistanceMap, frame: &FlowFrame) {
+        self.fine.extend(fine.0.iter().flatten());
+        self.dmap.extend(dmap.0.iter().flatten());
+        self.frame.extend(frame.0.iter().flatten());
+    }
+}
+
+pub fn points(dir: &Path) -> Vec<[f32; 3]> {
+    f32s(dir, "points").chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+}
+
+/// Runs the core on a case.
+pub fn run_case(dir: &Path) -> Outputs {
+    let pts = points(dir);
+    let mut out = Outputs::default();
+    if !has(dir, "ticks") {
+        let mut nearest = Nearest::new();
+        let mut fine = FineGrid::EMPTY;
+        let drops = raycast(&pts, &mut nearest, &mut fine);
+        let dmap = DistanceMap::from_fine(&fine);
+        out.push_images(&fine, &dmap, &FlowFrame::from_fine(&fine));
+        out.bins = pts
+            .iter()
+            .map(|p| match classify(*p) {
+                Ok(h) => h.cell as i32,
+                Err(r) => -(r.code() as i32),
+            })
+            .collect();
+        let kept = out.bins.iter().filter(|b| **b >= 0).count() as i64;
+        out.counts = drops.as_array().iter().map(|c| *c as i64).chain([kept]).collect();
+        return out;
+    }
+    let cfg = f64s(dir, "config");
+    let mount = Mount {
+        rotation: Quat { w: cfg[1] as f32, x: cfg[2] as f32, y: cfg[3] as f32, z: cfg[4] as f32 },
+        offset_m: [cfg[5] as f32, cfg[6] as f32, cfg[7] as f32],
+    };
+    let mut geo = Geometry::new(&GeometryConfig { window_ms: cfg[0] as u32, mount }).unwrap();
+    let mut flow = FlowStage::new(BlockMatcher::new());
+    let ticks = f64s(dir, "ticks");
+    let batches = f64s(dir, "batches");
+    for (ti, t) in ticks.chunks_exact(4).enumerate() {
+        let bs: Vec<PointBatch<'_>> = batches
+            .chunks_exact(11)
+            .filter(|b| b[0] as usize == ti)
+            .map(|b| {
+                let (first, n) = (b[9] as usize, b[10] as usize);
+                PointBatch {
+                    time_us: b[1] as i64,
+                    pose: Pose {
+                        position_m: [b[2] as f32, b[3] as f32, b[4] as f32],
+                        attitude: Quat { w: b[5] as f32, x: b[6] as f32, y: b[7] as f32, z: b[8] as f32 },
+                    },
+                    points: &pts[first..first + n],
+                }
+            })
+            .collect();
+        let rep = geo.tick(t[0] as i64, [t[1] as f32, t[2] as f32, t[3] as f32], &bs);
+        out.push_images(geo.fine(), geo.distance_map(), geo.flow_frame());
+        out.counts.extend(rep.drops.as_array().iter().map(|c| *c as i64));
+        out.counts.push(rep.points_kept as i64);
+        let pf = flow.tick(geo.flow_frame());
+        out.flow.extend(pf.0.iter().flatten().flatten());
+    }
+    out
+}

@@ -1,0 +1,90 @@
+//! Golden fixtures: the core against the independent NumPy reference (within the
+//! tolerances of `common::tol`), and against its own recorded outputs (bit for bit, on
+//! every target this test runs on: x86_64 and, in CI, aarch64 under qemu).
+
+mod common;
+
+use common::*;
+
+fn close(what: &str, case: &str, got: &[f32], want: &[f32], tol: f64) -> usize {
+    assert_eq!(got.len(), want.len(), "{case}/{what}: length");
+    let mut bad = Vec::new();
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        if (*g as f64 - *w as f64).abs() > tol {
+            bad.push((i, *g, *w));
+        }
+    }
+    assert!(bad.is_empty(), "{case}/{what}: {} values off by more than {tol}; first: {:?}", bad.len(), &bad[..bad.len().min(5)]);
+    got.len()
+}
+
+fn bits(what: &str, case: &str, got: &[f32], want: &[f32]) {
+    assert_eq!(got.len(), want.len(), "{case}/{what}: length");
+    let bad: Vec<_> = got
+        .iter()
+        .zip(want)
+        .enumerate()
+        .filter(|(_, (g, w))| g.to_bits() != w.to_bits())
+        .map(|(i, (g, w))| (i, *g, *w))
+        .take(5)
+        .collect();
+    assert!(bad.is_empty(), "{case}/{what}: not bit-identical to the recorded core output; first: {bad:?}");
+}
+
+#[test]
+fn every_case_matches_the_reference_and_the_recorded_core() {
+    let names = case_names();
+    assert!(names.len() >= 10, "cases.txt lists {} cases", names.len());
+    for name in &names {
+        let dir = fixtures_dir().join(name);
+        let out = run_case(&dir);
+        let window = has(&dir, "ticks");
+        let tol = if window { tol::WINDOW_DIST_M } else { tol::RAYCAST_DIST_M };
+
+        // Against the independent reference.
+        assert_eq!(out.counts, i64s(&dir, "ref_counts"), "{name}: drop counts / kept");
+        close("fine", name, &out.fine, &f32s(&dir, "ref_fine"), tol);
+        close("dmap", name, &out.dmap, &f32s(&dir, "ref_dmap"), tol::map(tol));
+        close("frame", name, &out.frame, &f32s(&dir, "ref_frame"), tol::frame(tol));
+        if !window {
+            let want = i32s(&dir, "ref_bins");
+            let bad: Vec<_> = out
+                .bins
+                .iter()
+                .zip(&want)
+                .enumerate()
+                .filter(|(_, (g, w))| g != w)
+                .map(|(i, (g, w))| (i, points(&dir)[i], *g, *w))
+                .take(5)
+                .collect();
+            assert!(bad.is_empty(), "{name}: partition / drop reason differs: {bad:?}");
+        }
+
+        // Against the core's own recorded outputs, bit for bit.
+        bits("fine", name, &out.fine, &f32s(&dir, "core_fine"));
+        bits("dmap", name, &out.dmap, &f32s(&dir, "core_dmap"));
+        bits("frame", name, &out.frame, &f32s(&dir, "core_frame"));
+        assert_eq!(out.counts, i64s(&dir, "core_counts"), "{name}: recorded counts");
+        if window {
+            bits("flow", name, &out.flow, &f32s(&dir, "core_flow"));
+        } else {
+            assert_eq!(out.bins, i32s(&dir, "core_bins"), "{name}: recorded bins");
+        }
+    }
+}
+
+#[test]
+fn the_fixture_set_covers_what_it_claims() {
+    let dir = fixtures_dir();
+    let counts = |c: &str| i64s(&dir.join(c), "ref_counts");
+    // Bad points of every kind are present and counted.
+    let mixed = counts("random_mixed");
+    assert!(mixed[..6].iter().all(|c| *c > 0), "random_mixed lacks a drop reason: {mixed:?}");
+    let all_bad = counts("all_bad");
+    assert_eq!(all_bad[6], 0);
+    assert!(f32s(&dir.join("all_bad"), "ref_fine").iter().all(|d| *d == 10.0));
+    // Saturated: every partition occupied.
+    assert!(f32s(&dir.join("saturated"), "ref_fine").iter().all(|d| *d < 0.4));
+    // Moving: the window is exercised (ticks beyond the window length).
+    assert!(f64s(&dir.join("moving"), "ticks").len() / 4 > 5);
+}
