@@ -1,6 +1,10 @@
 //! Golden fixtures: the core against the independent NumPy reference (within the
 //! tolerances of `common::tol`), and against its own recorded outputs (bit for bit, on
 //! every target this test runs on: x86_64 and, in CI, aarch64 under qemu).
+//!
+//! A plain `main` (`harness = false`): libtest's runner from Debian's Rust 1.96 spins
+//! forever under Debian's qemu-aarch64 7.2 before running the first test (even an empty
+//! `assert_eq!(1 + 1, 2)`), while ordinary binaries run fine; this binary runs on both.
 
 mod common;
 
@@ -31,7 +35,6 @@ fn bits(what: &str, case: &str, got: &[f32], want: &[f32]) {
     assert!(bad.is_empty(), "{case}/{what}: not bit-identical to the recorded core output; first: {bad:?}");
 }
 
-#[test]
 fn every_case_matches_the_reference_and_the_recorded_core() {
     let names = case_names();
     assert!(names.len() >= 10, "cases.txt lists {} cases", names.len());
@@ -73,7 +76,6 @@ fn every_case_matches_the_reference_and_the_recorded_core() {
     }
 }
 
-#[test]
 fn the_fixture_set_covers_what_it_claims() {
     let dir = fixtures_dir();
     let counts = |c: &str| i64s(&dir.join(c), "ref_counts");
@@ -87,4 +89,16 @@ fn the_fixture_set_covers_what_it_claims() {
     assert!(f32s(&dir.join("saturated"), "ref_fine").iter().all(|d| *d < 0.4));
     // Moving: the window is exercised (ticks beyond the window length).
     assert!(f64s(&dir.join("moving"), "ticks").len() / 4 > 5);
+}
+
+fn main() {
+    let checks: [(&str, fn()); 2] = [
+        ("every_case_matches_the_reference_and_the_recorded_core", every_case_matches_the_reference_and_the_recorded_core),
+        ("the_fixture_set_covers_what_it_claims", the_fixture_set_covers_what_it_claims),
+    ];
+    for (name, f) in checks {
+        f();
+        println!("fixtures: {name} ... ok");
+    }
+    println!("fixtures: {} cases, all checks passed on {}", case_names().len(), std::env::consts::ARCH);
 }

@@ -1,1 +1,41 @@
-fn main() {}
+//! `p2m`: the flight-autonomy runtime's command line.
+//!
+//! Every command has `--help`. Errors are one line on stderr, `p2m: error: ...`, and exit
+//! code 2.
+
+mod args;
+mod cmd;
+mod npy;
+mod pcd;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// p2m: fly a quadrotor through static and moving obstacles from LiDAR points to motion.
+#[derive(Parser)]
+#[command(name = "p2m", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the geometry stages on one point cloud and write each stage's output as .npy.
+    Inspect(cmd::inspect::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Inspect(a) => cmd::inspect::run(&a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("p2m: error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,3 @@
+//! The user commands.
+
+pub mod inspect;
