@@ -3,6 +3,8 @@
 use std::io::BufWriter;
 use std::path::Path;
 
+use npyz::WriterBuilder;
+
 /// Writes a little-endian f32 array of the given shape.
 pub fn write_f32(path: &Path, shape: &[u64], data: &[f32]) -> Result<(), String> {
     let n: u64 = shape.iter().product();
@@ -11,7 +13,7 @@ pub fn write_f32(path: &Path, shape: &[u64], data: &[f32]) -> Result<(), String>
     }
     let f = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut w = BufWriter::new(f);
-    let mut writer = npyz::WriteOptions::new()
+    let mut writer = npyz::WriteOptions::<f32>::new()
         .default_dtype()
         .shape(shape)
         .writer(&mut w)
