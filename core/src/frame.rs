@@ -173,7 +173,8 @@ mod tests {
     #[test]
     fn yaw_90_maps_forward_to_world_y() {
         let s = core::f32::consts::FRAC_1_SQRT_2;
-        let pose = Pose { position_m: [1.0, 2.0, 3.0], attitude: Quat { w: s, x: 0.0, y: 0.0, z: s } };
+        let pose =
+            Pose { position_m: [1.0, 2.0, 3.0], attitude: Quat { w: s, x: 0.0, y: 0.0, z: s } };
         let t = BatchTransform::new(
             &Matrix3::identity(),
             &Vector3::zeros(),
@@ -187,7 +188,10 @@ mod tests {
 
     #[test]
     fn bad_quaternions_are_refused() {
-        assert_eq!(Quat::from_wxyz([f32::NAN, 0.0, 0.0, 0.0]).to_matrix(), Err(PoseError::NonFiniteAttitude));
+        assert_eq!(
+            Quat::from_wxyz([f32::NAN, 0.0, 0.0, 0.0]).to_matrix(),
+            Err(PoseError::NonFiniteAttitude)
+        );
         assert_eq!(Quat::from_wxyz([0.0; 4]).to_matrix(), Err(PoseError::NotUnit));
         assert_eq!(Quat::from_wxyz([2.0, 0.0, 0.0, 0.0]).to_matrix(), Err(PoseError::NotUnit));
         assert!(Quat::from_wxyz([1.05, 0.0, 0.0, 0.0]).to_matrix().is_ok());

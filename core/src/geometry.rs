@@ -13,10 +13,10 @@
 //! 1. drops the slots older than `W` (a slot's time is its tick's time);
 //! 2. deskews every new batch by its own pose, classifies its points from the current
 //!    position and keeps each partition's nearest in a new slot;
-//! 3. re-measures the hits of every live slot from the current position (the reference's
-//!    "stores world-frame hit points and re-measures them each tick"), keeps each
-//!    partition's nearest, applies the height filter, and derives the distance map and the
-//!    flow frame.
+//! 3. re-measures the hits of every older live slot from the current position (the
+//!    reference's "stores world-frame hit points and re-measures them each tick"), keeps
+//!    each partition's nearest among them and the new points (the newer one on an exact
+//!    tie), applies the height filter, and derives the distance map and the flow frame.
 //!
 //! A slot holds at most 1944 hits whatever the sensor's point rate, so the state is fixed
 //! (about 123 KiB, asserted `<= 128 KiB` in a test) and a tick costs the new points plus at
@@ -27,7 +27,7 @@ use nalgebra::{Matrix3, Vector3};
 use crate::dims::*;
 use crate::frame::{check_position, BatchTransform, Mount, PointBatch, PoseError};
 use crate::image::{DistanceMap, FineGrid, FlowFrame};
-use crate::raycast::{classify, DropCounts, DropReason, Nearest};
+use crate::raycast::{classify_coded, DropCounts, DropReason, Nearest, NO_CELL};
 
 /// Geometry configuration, validated by [`Geometry::new`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -142,10 +142,10 @@ impl Slot {
 }
 
 /// Rounds metres to the nearest hit quantum, ties away from zero; `as` saturates.
-#[inline]
+#[inline(always)]
 fn quantise(v: f32) -> i16 {
-    let s = v / HIT_QUANTUM_M;
-    (if s >= 0.0 { s + 0.5 } else { s - 0.5 }) as i16
+    let s = v * (1.0 / HIT_QUANTUM_M);
+    (s + f32::from_bits(0.5f32.to_bits() | (s.to_bits() & 0x8000_0000))) as i16
 }
 
 /// The geometry stage's whole state. Build once with [`Geometry::new`]; every tick after
@@ -293,21 +293,25 @@ impl Geometry {
                     continue;
                 }
             };
+            let mut tally = [0u32; 7];
             for p in b.points {
-                rep.points_in = rep.points_in.saturating_add(1);
-                match sensor_check(*p).and_then(|()| {
-                    let q = tf.apply(*p);
-                    classify(q).map(|h| (h, q))
-                }) {
-                    Ok((hit, q)) => {
-                        rep.points_kept += 1;
-                        if self.nearest.offer(hit, q[2]) {
-                            slot.hits[hit.cell as usize] = [quantise(q[0]), quantise(q[1]), quantise(q[2])];
-                        }
-                    }
-                    Err(r) => rep.drops.add(r),
-                }
+                let pre = sensor_code(*p);
+                let q = tf.apply(*p);
+                let (mut hit, code) = classify_coded(q);
+                // The sensor-frame verdict comes first; a point it drops lands nowhere.
+                let code = if pre != 0 { pre } else { code };
+                hit.cell = if pre != 0 { NO_CELL } else { hit.cell };
+                tally[code as usize % 7] += 1;
+                // Selects, not branches (see `Nearest::offer`).
+                let better = self.nearest.offer(hit, q[2]);
+                let cell = (hit.cell as usize).min(FINE_LEN - 1);
+                let new = [quantise(q[0]), quantise(q[1]), quantise(q[2])];
+                let old = slot.hits[cell];
+                slot.hits[cell] = if better { new } else { old };
             }
+            rep.points_in = rep.points_in.saturating_add(b.points.len() as u32);
+            rep.points_kept = rep.points_kept.saturating_add(tally[0]);
+            rep.drops.merge(&DropCounts::from_tally(&tally));
         }
         let mut n = 0usize;
         for c in 0..FINE_LEN {
@@ -318,10 +322,11 @@ impl Geometry {
         }
         slot.len = n as u16;
 
-        // 3. Re-measure every live slot's hits from the current position, oldest first.
-        self.nearest.clear();
-        let mut hits_live = 0u32;
-        for age in (0..self.live).rev() {
+        // 3. Re-measure the older slots' hits from the current position. The new slot's
+        //    hits were just measured from here: they are already in `nearest` (unquantised),
+        //    so on an exact tie the newer hit wins.
+        let mut hits_live = n as u32;
+        for age in (1..self.live).rev() {
             let s = &self.slots[self.slot_index(age)];
             let shift = [
                 s.anchor[0] - position_m[0],
@@ -334,9 +339,8 @@ impl Geometry {
                     h[1] as f32 * HIT_QUANTUM_M + shift[1],
                     h[2] as f32 * HIT_QUANTUM_M + shift[2],
                 ];
-                if let Ok(hit) = classify(p) {
-                    self.nearest.offer(hit, p[2]);
-                }
+                let (hit, _) = classify_coded(p);
+                self.nearest.offer(hit, p[2]);
             }
             hits_live += s.len as u32;
         }
@@ -355,36 +359,49 @@ impl Geometry {
     }
 }
 
-/// Sensor-frame checks that must happen before the transform: a Livox "no return" is the
-/// sensor origin, which the transform would move off the origin.
-#[inline]
-fn sensor_check(p: [f32; 3]) -> Result<(), DropReason> {
+/// Sensor-frame checks that must happen before the transform (a Livox "no return" is the
+/// sensor origin, which the transform would move off the origin): 0 = fine, else the
+/// [`DropReason::code`].
+#[inline(always)]
+fn sensor_code(p: [f32; 3]) -> u8 {
     let [x, y, z] = p;
-    if !(x.is_finite() && y.is_finite() && z.is_finite()) {
-        return Err(DropReason::NonFinite);
-    }
-    if x.abs() > ABSURD_COORD_M || y.abs() > ABSURD_COORD_M || z.abs() > ABSURD_COORD_M {
-        return Err(DropReason::Absurd);
-    }
+    let finite = x.is_finite() & y.is_finite() & z.is_finite();
+    let sane =
+        (x.abs() <= ABSURD_COORD_M) & (y.abs() <= ABSURD_COORD_M) & (z.abs() <= ABSURD_COORD_M);
     let (x, y, z) = (x as f64, y as f64, z as f64);
-    if x * x + y * y + z * z < 1e-6 {
-        return Err(DropReason::Origin);
+    let away = x * x + y * y + z * z >= 1e-6;
+    if !finite {
+        DropReason::NonFinite.code()
+    } else if !sane {
+        DropReason::Absurd.code()
+    } else if !away {
+        DropReason::Origin.code()
+    } else {
+        0
     }
-    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::frame::{Pose, Quat};
+    use crate::raycast::classify;
 
     fn batch(t: i64, pos: [f32; 3], pts: &[[f32; 3]]) -> PointBatch<'_> {
-        PointBatch { time_us: t, pose: Pose { position_m: pos, attitude: Quat::IDENTITY }, points: pts }
+        PointBatch {
+            time_us: t,
+            pose: Pose { position_m: pos, attitude: Quat::IDENTITY },
+            points: pts,
+        }
     }
 
     #[test]
     fn state_fits_budget() {
-        assert!(core::mem::size_of::<Geometry>() <= 128 * 1024, "{}", core::mem::size_of::<Geometry>());
+        assert!(
+            core::mem::size_of::<Geometry>() <= 128 * 1024,
+            "{}",
+            core::mem::size_of::<Geometry>()
+        );
     }
 
     #[test]
@@ -431,7 +448,12 @@ mod tests {
         let r = g.tick(
             1_000_000,
             [0.0; 3],
-            &[bad, batch(2_000_000, [0.0; 3], &pt), batch(0, [0.0; 3], &pt), batch(999_000, [0.0; 3], &pt)],
+            &[
+                bad,
+                batch(2_000_000, [0.0; 3], &pt),
+                batch(0, [0.0; 3], &pt),
+                batch(999_000, [0.0; 3], &pt),
+            ],
         );
         assert_eq!((r.bad_pose_batches, r.future_batches, r.stale_batches), (1, 1, 1));
         assert_eq!((r.points_kept, r.drops.origin, r.drops.non_finite), (1, 1, 1));

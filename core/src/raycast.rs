@@ -162,6 +162,18 @@ impl DropCounts {
         ]
     }
 
+    /// From per-code counts (index = [`DropReason::code`], index 0 = kept, ignored).
+    pub fn from_tally(t: &[u32; 7]) -> Self {
+        DropCounts {
+            non_finite: t[1],
+            absurd: t[2],
+            origin: t[3],
+            vertical_axis: t[4],
+            out_of_range: t[5],
+            out_of_fov: t[6],
+        }
+    }
+
     /// All drops.
     pub fn total(&self) -> u32 {
         self.as_array().iter().fold(0u32, |a, b| a.saturating_add(*b))
@@ -329,8 +341,8 @@ static EL_POS: [bool; EL_BOUNDS] = el_pos_table();
 
 /// Elevation key range covered by the table: half a degree beyond the field of view, so a
 /// key outside it is out of view whatever its rounding.
-const EL_KEY_LO: f64 = -((7.5 * DEG) as f64);
-const EL_KEY_HI: f64 = (52.5 * DEG) as f64;
+const EL_KEY_LO: f64 = -(7.5 * DEG);
+const EL_KEY_HI: f64 = 52.5 * DEG;
 const EL_LUT_N: usize = 8192;
 const EL_S_LO: f64 = ssq_tan(EL_KEY_LO);
 const EL_S_HI: f64 = ssq_tan(EL_KEY_HI);
@@ -380,84 +392,108 @@ const ORIGIN_D2_M2: f64 = 1e-6;
 
 /// Classifies one point given relative to the drone in world-aligned axes.
 ///
-/// Pure and total: every input, NaN included, gives a [`Hit`] or a [`DropReason`].
-#[inline]
+/// Pure and total: every input, NaN included, gives a [`Hit`] or a [`DropReason`]. The bin
+/// arithmetic itself is branch-free (selects and bit operations), since LiDAR points arrive
+/// in an order the branch predictor cannot learn; only the drop decisions branch.
+#[inline(always)]
 pub fn classify(p: [f32; 3]) -> Result<Hit, DropReason> {
+    let (hit, code) = classify_coded(p);
+    match code {
+        0 => Ok(hit),
+        1 => Err(DropReason::NonFinite),
+        2 => Err(DropReason::Absurd),
+        3 => Err(DropReason::Origin),
+        4 => Err(DropReason::VerticalAxis),
+        5 => Err(DropReason::OutOfRange),
+        _ => Err(DropReason::OutOfFov),
+    }
+}
+
+/// Cell id of a dropped point in [`classify_coded`]'s result: outside the grid, so
+/// [`Nearest::offer`] ignores it.
+pub const NO_CELL: u16 = FINE_LEN as u16;
+
+/// [`classify`] without a branch: the hit (cell [`NO_CELL`] when dropped) and the drop
+/// code (0 = kept, else [`DropReason::code`]). NaN and infinities flow through the
+/// arithmetic harmlessly (comparisons are false, casts saturate, table indices are clamped)
+/// and are sorted out by the final decision, which is arithmetic too.
+#[inline(always)]
+pub fn classify_coded(p: [f32; 3]) -> (Hit, u8) {
     let [x, y, z] = p;
-    if !(x.is_finite() && y.is_finite() && z.is_finite()) {
-        return Err(DropReason::NonFinite);
-    }
-    if x.abs() > ABSURD_COORD_M || y.abs() > ABSURD_COORD_M || z.abs() > ABSURD_COORD_M {
-        return Err(DropReason::Absurd);
-    }
+    let finite = x.is_finite() & y.is_finite() & z.is_finite();
+    let sane =
+        (x.abs() <= ABSURD_COORD_M) & (y.abs() <= ABSURD_COORD_M) & (z.abs() <= ABSURD_COORD_M);
     let (x64, y64, z64) = (x as f64, y as f64, z as f64);
     let r2 = x64 * x64 + y64 * y64;
     let d2 = r2 + z64 * z64;
-    if d2 < ORIGIN_D2_M2 {
-        return Err(DropReason::Origin);
-    }
-    if x == 0.0 && y == 0.0 {
-        return Err(DropReason::VerticalAxis);
-    }
-    if !(d2 < D_MAX2_M2) {
-        return Err(DropReason::OutOfRange);
-    }
-    let v = match elevation_bin(x, y, z, z64, r2) {
-        Some(v) => v,
-        None => return Err(DropReason::OutOfFov),
-    };
+    let not_origin = d2 >= ORIGIN_D2_M2;
+    let off_axis = (x != 0.0) | (y != 0.0);
+    let in_range = d2 < D_MAX2_M2;
+    let (v, in_fov) = elevation_bin(x, y, z, z64, r2);
     let h = azimuth_bin(x, y);
-    Ok(Hit { cell: (h * FINE_H + v) as u16, d2 })
+    // First failing test wins: code = 1 + number of tests passed before it.
+    let t1 = finite;
+    let t2 = t1 & sane;
+    let t3 = t2 & not_origin;
+    let t4 = t3 & off_axis;
+    let t5 = t4 & in_range;
+    let t6 = t5 & in_fov;
+    let passed = t1 as u8 + t2 as u8 + t3 as u8 + t4 as u8 + t5 as u8 + t6 as u8;
+    let code = if t6 { 0 } else { passed + 1 };
+    let cell = if t6 { (h * FINE_H + v) as u16 } else { NO_CELL };
+    (Hit { cell, d2 }, code)
 }
 
 /// `el >= boundary k`, decided from squares in f64 (exact products; two roundings).
-#[inline]
+#[inline(always)]
 fn el_at_least(k: usize, z64: f64, r2: f64) -> bool {
     let k = if k < EL_BOUNDS { k } else { EL_BOUNDS - 1 };
     let zz = z64 * z64;
     let rhs = EL_T2[k] * r2;
-    if EL_POS[k] {
-        z64 >= 0.0 && zz >= rhs
-    } else {
-        z64 >= 0.0 || zz <= rhs
-    }
+    let up = z64 >= 0.0;
+    let pos = EL_POS[k];
+    (pos & up & (zz >= rhs)) | (!pos & (up | (zz <= rhs)))
 }
 
-#[inline]
-fn elevation_bin(x: f32, y: f32, z: f32, z64: f64, r2: f64) -> Option<usize> {
+/// The elevation bin and whether the point is inside the field of view.
+#[inline(always)]
+fn elevation_bin(x: f32, y: f32, z: f32, z64: f64, r2: f64) -> (usize, bool) {
     let r2f = x * x + y * y;
     let s = (z * z.abs()) / r2f;
-    // NaN (impossible here, r2f > 0 or s = inf) and out-of-table keys are out of view.
-    if !(s > EL_S_LO_F32 && s < EL_S_HI_F32) {
-        return None;
-    }
+    // Keys outside the table (and NaN) are out of view whatever their rounding.
+    let in_table = (s > EL_S_LO_F32) & (s < EL_S_HI_F32);
     let c = ((s - EL_S_LO_F32) * EL_LUT_SCALE_F32) as usize;
     let m = EL_LUT[if c < EL_LUT_N { c } else { EL_LUT_N - 1 }] as usize;
     let bin = m as isize - !el_at_least(m, z64, r2) as isize;
-    if (0..FINE_H as isize).contains(&bin) {
-        Some(bin as usize)
-    } else {
-        None
-    }
+    let ok = in_table & (bin >= 0) & (bin < FINE_H as isize);
+    (if ok { bin as usize } else { 0 }, ok)
 }
 
-#[inline]
+/// `if c { a } else { b }` on the bits: no branch, whatever the compiler's mood.
+#[inline(always)]
+fn select_bits(c: bool, a: f32, b: f32) -> f32 {
+    let m = 0u32.wrapping_sub(c as u32);
+    f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
+}
+
+#[inline(always)]
 fn azimuth_bin(x: f32, y: f32) -> usize {
-    // Rotate into the quadrant's local frame (u > 0, w >= 0); quadrant q starts at q * 90 deg,
-    // a boundary, so local bins add to 27 q. Half-open quadrants put the axes where
-    // atan2 wrapped to [0, 360) puts them.
-    let (q, u, w) = if x > 0.0 && y >= 0.0 {
-        (0, x, y)
-    } else if x <= 0.0 && y > 0.0 {
-        (1, y, -x)
-    } else if x < 0.0 && y <= 0.0 {
-        (2, -x, -y)
-    } else {
-        (3, -y, x)
-    };
+    // Rotate into the quadrant's local frame (u > 0, w >= 0): first by 180 deg out of the
+    // lower half-plane, then by -90 deg out of the left quadrant. Quadrant q starts at
+    // q * 90 deg, a boundary, so local bins add to 27 q. The half-open conventions put the
+    // axes where atan2 wrapped to [0, 360) puts them (y = -0 counts as y = 0).
+    let lower = (y < 0.0) | ((y == 0.0) & (x < 0.0));
+    let flip = (lower as u32) << 31;
+    let x1 = f32::from_bits(x.to_bits() ^ flip);
+    let y1 = f32::from_bits(y.to_bits() ^ flip);
+    let left = x1 <= 0.0;
+    let u = select_bits(left, y1, x1);
+    let w = select_bits(left, -x1, y1);
+    let q = 2 * lower as usize + left as usize;
     // Below 45 deg the local angle is beta = atan(w/u); above it, 90 deg - atan(u/w).
     let upper = w > u;
-    let (small, large) = if upper { (u, w) } else { (w, u) };
+    let small = select_bits(upper, u, w);
+    let large = select_bits(upper, w, u);
     let t = small / large;
     let c = (t * AZ_LUT_N as f32) as usize;
     let m = AZ_LUT[if c < AZ_LUT_N { c } else { AZ_LUT_N - 1 }] as usize;
@@ -501,16 +537,19 @@ impl Nearest {
 
     /// Offers a classified point with its height `z` relative to the drone; returns whether
     /// it is now its partition's nearest. Ties keep the earlier point.
-    #[inline]
+    #[inline(always)]
     pub fn offer(&mut self, hit: Hit, z: f32) -> bool {
+        // Branch-free: whether a point is nearer than its partition's best is as random as
+        // the point order. A cell id out of range (impossible from `classify`) is ignored.
         let i = hit.cell as usize;
-        if i < FINE_LEN && hit.d2 < self.d2[i] {
-            self.d2[i] = hit.d2;
-            self.in_band[i] = (HEIGHT_LO_M..=HEIGHT_HI_M).contains(&z);
-            true
-        } else {
-            false
-        }
+        let valid = i < FINE_LEN;
+        let j = if valid { i } else { 0 };
+        let cur = self.d2[j];
+        let better = valid & (hit.d2 < cur);
+        self.d2[j] = if better { hit.d2 } else { cur };
+        let band = (HEIGHT_LO_M..=HEIGHT_HI_M).contains(&z);
+        self.in_band[j] = if better { band } else { self.in_band[j] };
+        better
     }
 
     /// Whether cell `i` holds a point (before the height filter).
@@ -527,11 +566,8 @@ impl Nearest {
             for (v, out) in col.iter_mut().enumerate() {
                 let i = h * FINE_H + v;
                 let d2 = self.d2[i];
-                *out = if d2 < D_MAX2_M2 && self.in_band[i] {
-                    libm::sqrt(d2) as f32
-                } else {
-                    D_MAX_M
-                };
+                *out =
+                    if d2 < D_MAX2_M2 && self.in_band[i] { libm::sqrt(d2) as f32 } else { D_MAX_M };
             }
         }
     }
@@ -541,18 +577,15 @@ impl Nearest {
 ///
 /// `points` are relative to the drone in world-aligned axes. Returns the drop counts.
 pub fn raycast(points: &[[f32; 3]], nearest: &mut Nearest, grid: &mut FineGrid) -> DropCounts {
-    let mut drops = DropCounts::default();
+    let mut tally = [0u32; 7];
     nearest.clear();
     for p in points {
-        match classify(*p) {
-            Ok(hit) => {
-                nearest.offer(hit, p[2]);
-            }
-            Err(r) => drops.add(r),
-        }
+        let (hit, code) = classify_coded(*p);
+        nearest.offer(hit, p[2]);
+        tally[code as usize % 7] += 1;
     }
     nearest.write_grid(grid);
-    drops
+    DropCounts::from_tally(&tally)
 }
 
 #[cfg(test)]
@@ -638,8 +671,7 @@ mod tests {
             let a = k as f64 * AZ_BIN;
             let x0 = (4.0 * libm::cos(a)) as f32;
             let y0 = (4.0 * libm::sin(a)) as f32;
-            for (x, y) in [(x0, y0), (f32_next(x0), y0), (x0, f32_next(y0)), (f32_prev(x0), y0)]
-            {
+            for (x, y) in [(x0, y0), (f32_next(x0), y0), (x0, f32_next(y0)), (f32_prev(x0), y0)] {
                 if x == 0.0 && y == 0.0 {
                     continue;
                 }
@@ -678,7 +710,8 @@ mod tests {
         let mut n = Nearest::new();
         let mut g = FineGrid::EMPTY;
         // Far point in band, near point below band in the same cell: the cell reads d_max.
-        let drops = raycast(&[[5.0, 0.1, 0.0], [0.5, 0.01, -0.0], [2.0, 0.04, -0.01]], &mut n, &mut g);
+        let drops =
+            raycast(&[[5.0, 0.1, 0.0], [0.5, 0.01, -0.0], [2.0, 0.04, -0.01]], &mut n, &mut g);
         assert_eq!(drops.total(), 0);
         let h = classify([0.5, 0.01, 0.0]).unwrap();
         assert!((g.0[h.h()][h.v()] - 0.5001).abs() < 1e-3);

@@ -18,7 +18,12 @@ fn close(what: &str, case: &str, got: &[f32], want: &[f32], tol: f64) -> usize {
             bad.push((i, *g, *w));
         }
     }
-    assert!(bad.is_empty(), "{case}/{what}: {} values off by more than {tol}; first: {:?}", bad.len(), &bad[..bad.len().min(5)]);
+    assert!(
+        bad.is_empty(),
+        "{case}/{what}: {} values off by more than {tol}; first: {:?}",
+        bad.len(),
+        &bad[..bad.len().min(5)]
+    );
     got.len()
 }
 
@@ -32,7 +37,10 @@ fn bits(what: &str, case: &str, got: &[f32], want: &[f32]) {
         .map(|(i, (g, w))| (i, *g, *w))
         .take(5)
         .collect();
-    assert!(bad.is_empty(), "{case}/{what}: not bit-identical to the recorded core output; first: {bad:?}");
+    assert!(
+        bad.is_empty(),
+        "{case}/{what}: not bit-identical to the recorded core output; first: {bad:?}"
+    );
 }
 
 fn every_case_matches_the_reference_and_the_recorded_core() {
@@ -93,12 +101,19 @@ fn the_fixture_set_covers_what_it_claims() {
 
 fn main() {
     let checks: [(&str, fn()); 2] = [
-        ("every_case_matches_the_reference_and_the_recorded_core", every_case_matches_the_reference_and_the_recorded_core),
+        (
+            "every_case_matches_the_reference_and_the_recorded_core",
+            every_case_matches_the_reference_and_the_recorded_core,
+        ),
         ("the_fixture_set_covers_what_it_claims", the_fixture_set_covers_what_it_claims),
     ];
     for (name, f) in checks {
         f();
         println!("fixtures: {name} ... ok");
     }
-    println!("fixtures: {} cases, all checks passed on {}", case_names().len(), std::env::consts::ARCH);
+    println!(
+        "fixtures: {} cases, all checks passed on {}",
+        case_names().len(),
+        std::env::consts::ARCH
+    );
 }

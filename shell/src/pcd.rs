@@ -104,7 +104,8 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<[f32; 3]>, PcdError> {
         let nums = |what: &str| -> Result<Vec<usize>, PcdError> {
             rest.iter()
                 .map(|t| {
-                    t.parse::<usize>().map_err(|_| header_err(line_no, format!("{what}: '{t}' is not a count")))
+                    t.parse::<usize>()
+                        .map_err(|_| header_err(line_no, format!("{what}: '{t}' is not a count")))
                 })
                 .collect()
         };
@@ -121,9 +122,17 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<[f32; 3]>, PcdError> {
                 ["ascii"] => break Data::Ascii,
                 ["binary"] => break Data::Binary,
                 ["binary_compressed"] => {
-                    return Err(header_err(line_no, "DATA binary_compressed is not supported (use ascii or binary)"))
+                    return Err(header_err(
+                        line_no,
+                        "DATA binary_compressed is not supported (use ascii or binary)",
+                    ))
                 }
-                _ => return Err(header_err(line_no, format!("DATA '{}' is not ascii or binary", rest.join(" ")))),
+                _ => {
+                    return Err(header_err(
+                        line_no,
+                        format!("DATA '{}' is not ascii or binary", rest.join(" ")),
+                    ))
+                }
             },
             other => return Err(header_err(line_no, format!("unknown header key '{other}'"))),
         }
@@ -134,16 +143,25 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<[f32; 3]>, PcdError> {
     let (tl, types) = types.ok_or(PcdError::MissingKey("TYPE"))?;
     let counts = match counts {
         Some((cl, c)) if c.len() != fields.len() => {
-            return Err(header_err(cl, format!("COUNT has {} entries for {} FIELDS", c.len(), fields.len())))
+            return Err(header_err(
+                cl,
+                format!("COUNT has {} entries for {} FIELDS", c.len(), fields.len()),
+            ))
         }
         Some((_, c)) => c,
         None => vec![1; fields.len()],
     };
     if sizes.len() != fields.len() {
-        return Err(header_err(sl, format!("SIZE has {} entries for {} FIELDS", sizes.len(), fields.len())));
+        return Err(header_err(
+            sl,
+            format!("SIZE has {} entries for {} FIELDS", sizes.len(), fields.len()),
+        ));
     }
     if types.len() != fields.len() {
-        return Err(header_err(tl, format!("TYPE has {} entries for {} FIELDS", types.len(), fields.len())));
+        return Err(header_err(
+            tl,
+            format!("TYPE has {} entries for {} FIELDS", types.len(), fields.len()),
+        ));
     }
     let (pl, n) = points.ok_or(PcdError::MissingKey("POINTS"))?;
     if let (Some(w), Some(h)) = (width, height) {
@@ -160,7 +178,10 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<[f32; 3]>, PcdError> {
         if types[i] != "F" || !(sizes[i] == 4 || sizes[i] == 8) || counts[i] != 1 {
             return Err(header_err(
                 tl,
-                format!("field '{name}' must be TYPE F, SIZE 4 or 8, COUNT 1 (is {} {} {})", types[i], sizes[i], counts[i]),
+                format!(
+                    "field '{name}' must be TYPE F, SIZE 4 or 8, COUNT 1 (is {} {} {})",
+                    types[i], sizes[i], counts[i]
+                ),
             ));
         }
         let token: usize = counts[..i].iter().sum();
@@ -203,7 +224,10 @@ fn parse_ascii(
         }
         last_line = line_no;
         if out.len() == n {
-            return Err(PcdError::Ascii { line: line_no, what: format!("more points than POINTS {n}") });
+            return Err(PcdError::Ascii {
+                line: line_no,
+                what: format!("more points than POINTS {n}"),
+            });
         }
         let toks: Vec<&str> = line.split_whitespace().collect();
         if toks.len() != tokens {
@@ -238,7 +262,7 @@ fn parse_binary(
     record: usize,
     layout: &XyzLayout,
 ) -> Result<Vec<[f32; 3]>, PcdError> {
-    let needed = n.checked_mul(record).unwrap_or(usize::MAX);
+    let needed = n.saturating_mul(record);
     let got = bytes.len().saturating_sub(start);
     if got < needed {
         return Err(PcdError::Truncated { offset: start, needed, got });
@@ -287,8 +311,12 @@ mod tests {
         let mut b = format!("{HEAD}DATA binary\n").into_bytes();
         let off = b.len();
         b.extend([0u8; 13]);
-        assert_eq!(parse(&b).unwrap_err(), PcdError::Truncated { offset: off, needed: 24, got: 13 });
-        let e = parse(b"VERSION 0.7\nFIELDS x y\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n").unwrap_err();
+        assert_eq!(
+            parse(&b).unwrap_err(),
+            PcdError::Truncated { offset: off, needed: 24, got: 13 }
+        );
+        let e = parse(b"VERSION 0.7\nFIELDS x y\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n")
+            .unwrap_err();
         assert_eq!(e.to_string(), "line 2: FIELDS has no 'z'");
         let e = parse(format!("{HEAD}DATA binary_compressed\n").as_bytes()).unwrap_err();
         assert!(e.to_string().starts_with("line 9: DATA binary_compressed"));

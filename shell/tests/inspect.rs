@@ -147,7 +147,9 @@ fn help_explains_every_flag() {
     let o = p2m().args(["inspect", "--help"]).output().unwrap();
     assert!(o.status.success());
     let h = String::from_utf8(o.stdout).unwrap();
-    for flag in ["--cloud", "--position", "--attitude", "--mount-rotation", "--mount-offset", "--out"] {
+    for flag in
+        ["--cloud", "--position", "--attitude", "--mount-rotation", "--mount-offset", "--out"]
+    {
         assert!(h.contains(flag), "{flag} missing from --help");
     }
 }

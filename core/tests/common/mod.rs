@@ -147,7 +147,12 @@ pub fn run_case(dir: &Path) -> Outputs {
                     time_us: b[1] as i64,
                     pose: Pose {
                         position_m: [b[2] as f32, b[3] as f32, b[4] as f32],
-                        attitude: Quat { w: b[5] as f32, x: b[6] as f32, y: b[7] as f32, z: b[8] as f32 },
+                        attitude: Quat {
+                            w: b[5] as f32,
+                            x: b[6] as f32,
+                            y: b[7] as f32,
+                            z: b[8] as f32,
+                        },
                     },
                     points: &pts[first..first + n],
                 }

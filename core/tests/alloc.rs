@@ -1,0 +1,67 @@
+//! Zero allocations per tick, proved with a counting global allocator over 1 000 ticks of
+//! the geometry and the flow stage at the Mid-360's rate. (The core has no `alloc` at all;
+//! this checks that nothing sneaks one in through a dependency.)
+
+#![allow(unsafe_code)] // a GlobalAlloc impl is unsafe by definition
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use p2m_core::dims::TICK_US;
+use p2m_core::{BlockMatcher, FlowStage, Geometry, GeometryConfig, PointBatch, Pose, Quat};
+
+struct Counting;
+
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn ticks_do_not_allocate() {
+    // Inputs prepared up front: 4 000 points per tick in 96-point batches, bad ones included.
+    let mut pts = Vec::with_capacity(4_000);
+    let mut s = 1u32;
+    for i in 0..4_000 {
+        s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+        let a = (s >> 8) as f32 / (1u32 << 24) as f32 * std::f32::consts::TAU;
+        let r = 0.5 + (i % 97) as f32 * 0.12;
+        let z = ((i % 23) as f32 - 8.0) * 0.15;
+        pts.push(if i % 500 == 0 { [f32::NAN, 0.0, 0.0] } else { [r * a.cos(), r * a.sin(), z] });
+    }
+    let mut geo = Box::new(Geometry::new(&GeometryConfig::DEFAULT).unwrap());
+    let mut flow = Box::new(FlowStage::new(BlockMatcher::new()));
+    let mut batches = Vec::with_capacity(42);
+    let before = ALLOCS.load(Ordering::SeqCst);
+    for k in 1..=1_000i64 {
+        batches.clear();
+        let now = k * TICK_US;
+        let yaw = k as f32 * 0.01;
+        let pose = Pose {
+            position_m: [0.01 * k as f32, 0.0, 2.0],
+            attitude: Quat { w: (yaw / 2.0).cos(), x: 0.0, y: 0.0, z: (yaw / 2.0).sin() },
+        };
+        for (i, c) in pts.chunks(96).enumerate() {
+            batches.push(PointBatch { time_us: now - TICK_US + i as i64 * 400, pose, points: c });
+        }
+        let rep = geo.tick(now, pose.position_m, &batches);
+        assert!(rep.points_kept > 0);
+        flow.tick(geo.flow_frame());
+    }
+    let during = ALLOCS.load(Ordering::SeqCst) - before;
+    assert_eq!(during, 0, "{during} allocations in 1 000 ticks");
+}
