@@ -27,7 +27,9 @@ use nalgebra::{Matrix3, Vector3};
 use crate::dims::*;
 use crate::frame::{check_position, BatchTransform, Mount, PointBatch, PoseError};
 use crate::image::{DistanceMap, FineGrid, FlowFrame};
-use crate::raycast::{classify_coded, DropCounts, DropReason, Nearest, NO_CELL};
+use crate::raycast::{
+    classify_chunk, tally_codes, Chunk, ChunkHits, DropCounts, DropReason, Nearest, CHUNK, NO_CELL,
+};
 
 /// Geometry configuration, validated by [`Geometry::new`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -161,6 +163,8 @@ pub struct Geometry {
     live: usize,
     last_time_us: Option<i64>,
     nearest: Nearest,
+    chunk: Chunk,
+    hits: ChunkHits,
     fine: FineGrid,
     map: DistanceMap,
     frame: FlowFrame,
@@ -191,6 +195,8 @@ impl Geometry {
             live: 0,
             last_time_us: None,
             nearest: Nearest::new(),
+            chunk: Chunk::EMPTY,
+            hits: ChunkHits::EMPTY,
             fine: FineGrid::EMPTY,
             map: DistanceMap::EMPTY,
             frame: FlowFrame::EMPTY,
@@ -294,20 +300,30 @@ impl Geometry {
                 }
             };
             let mut tally = [0u32; 7];
-            for p in b.points {
-                let pre = sensor_code(*p);
-                let q = tf.apply(*p);
-                let (mut hit, code) = classify_coded(q);
-                // The sensor-frame verdict comes first; a point it drops lands nowhere.
-                let code = if pre != 0 { pre } else { code };
-                hit.cell = if pre != 0 { NO_CELL } else { hit.cell };
-                tally[code as usize % 7] += 1;
-                // Selects, not branches (see `Nearest::offer`).
-                let better = self.nearest.offer(hit, q[2]);
-                let cell = (hit.cell as usize).min(FINE_LEN - 1);
-                let new = [quantise(q[0]), quantise(q[1]), quantise(q[2])];
-                let old = slot.hits[cell];
-                slot.hits[cell] = if better { new } else { old };
+            for part in b.points.chunks(CHUNK) {
+                self.chunk.n = 0;
+                let mut pre = [0u8; CHUNK];
+                for (k, p) in part.iter().enumerate() {
+                    pre[k] = sensor_code(*p);
+                    self.chunk.push(tf.apply(*p));
+                }
+                classify_chunk(&self.chunk, &mut self.hits);
+                for k in 0..self.chunk.n {
+                    // The sensor-frame verdict comes first; a point it drops lands nowhere.
+                    if pre[k] != 0 {
+                        self.hits.code[k] = pre[k];
+                        self.hits.hit[k].cell = NO_CELL;
+                    }
+                    let hit = self.hits.hit[k];
+                    let q = [self.chunk.x[k], self.chunk.y[k], self.chunk.z[k]];
+                    // Selects, not branches (see `Nearest::offer`).
+                    let better = self.nearest.offer(hit, q[2]);
+                    let cell = (hit.cell as usize).min(FINE_LEN - 1);
+                    let new = [quantise(q[0]), quantise(q[1]), quantise(q[2])];
+                    let old = slot.hits[cell];
+                    slot.hits[cell] = if better { new } else { old };
+                }
+                tally_codes(&self.hits.code, self.chunk.n, &mut tally);
             }
             rep.points_in = rep.points_in.saturating_add(b.points.len() as u32);
             rep.points_kept = rep.points_kept.saturating_add(tally[0]);
@@ -333,14 +349,19 @@ impl Geometry {
                 s.anchor[1] - position_m[1],
                 s.anchor[2] - position_m[2],
             ];
-            for h in &s.hits[..s.len as usize] {
-                let p = [
-                    h[0] as f32 * HIT_QUANTUM_M + shift[0],
-                    h[1] as f32 * HIT_QUANTUM_M + shift[1],
-                    h[2] as f32 * HIT_QUANTUM_M + shift[2],
-                ];
-                let (hit, _) = classify_coded(p);
-                self.nearest.offer(hit, p[2]);
+            for part in s.hits[..s.len as usize].chunks(CHUNK) {
+                self.chunk.n = 0;
+                for h in part {
+                    self.chunk.push([
+                        h[0] as f32 * HIT_QUANTUM_M + shift[0],
+                        h[1] as f32 * HIT_QUANTUM_M + shift[1],
+                        h[2] as f32 * HIT_QUANTUM_M + shift[2],
+                    ]);
+                }
+                classify_chunk(&self.chunk, &mut self.hits);
+                for k in 0..self.chunk.n {
+                    self.nearest.offer(self.hits.hit[k], self.chunk.z[k]);
+                }
             }
             hits_live += s.len as u32;
         }

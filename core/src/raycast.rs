@@ -506,16 +506,233 @@ fn azimuth_bin(x: f32, y: f32) -> usize {
 }
 
 // ---------------------------------------------------------------------------------------
+// The fast path: many points at once.
+//
+// The exact rule above costs two divisions, two table look-ups and f64 side tests per
+// point, in a dependency chain the compiler cannot spread over SIMD lanes. Most points are
+// far from every boundary, so `classify_chunk` first runs a lane-parallel approximation in
+// plain f32 arithmetic (no tables, no branches, no calls: it vectorises), which places a
+// point by `floor` of its angle in bins. Its error is bounded (`atan` polynomial <= 2e-6
+// rad, the inverse square root and f32 rounding below 2e-6 rad more, at most 7e-5 bins;
+// the test `fast_path_error_bound` measures it against f64 over a dense sweep); a point whose
+// angle lies within `UNSURE_BINS` (= 1e-3 bins, over 10 times the bound) of a boundary, or
+// whose squared distance lies within a relative 1e-5 of the origin or range limits, is
+// flagged and re-decided by the exact `classify_coded`. So the result is exactly the exact
+// rule's, at a fraction of the cost.
+
+/// Points classified per chunk by [`classify_chunk`].
+pub const CHUNK: usize = 64;
+
+/// Half-width, in bins, of the band around a boundary inside which the fast path defers to
+/// the exact rule.
+pub const UNSURE_BINS: f32 = 1e-3;
+
+/// `atan(t)` for `t` in `[0, 1]`: odd minimax polynomial, |error| <= 2e-6 rad evaluated in f32.
+#[inline(always)]
+fn atan01(t: f32) -> f32 {
+    let t2 = t * t;
+    t * (0.999_977_26
+        + t2 * (-0.332_623_47
+            + t2 * (0.193_543_46 + t2 * (-0.116_432_87 + t2 * (0.052_653_32 + t2 * -0.011_721_2)))))
+}
+
+/// `1/sqrt(x)` for normal positive `x`: bit-level first guess, three Newton steps
+/// (relative error below 1e-7); garbage (but no panic) for zero, subnormal or NaN input.
+#[inline(always)]
+fn rsqrt(x: f32) -> f32 {
+    let mut y = f32::from_bits(0x5f37_59df_u32.wrapping_sub(x.to_bits() >> 1));
+    let h = 0.5 * x;
+    y = y * (1.5 - h * y * y);
+    y = y * (1.5 - h * y * y);
+    y * (1.5 - h * y * y)
+}
+
+/// `floor(idx)` clamped to `-1..=31`, and whether `idx` is within [`UNSURE_BINS`] of an
+/// integer. `floor` by the round-to-nearest magic constant (exact for |idx| < 2^22; ties,
+/// which sit on integers, are flagged unsure anyway): a saturating `as` cast costs several
+/// vector instructions more.
+#[inline(always)]
+fn bin_of(idx: f32) -> (i32, bool) {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23
+    let idx = idx.clamp(-4.0, 40.0); // NaN stays NaN: masked later
+    let r = (idx - 0.5) + MAGIC;
+    let fl = r - MAGIC;
+    let i = (r.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32).clamp(-1, 31);
+    let frac = idx - fl;
+    (i, (frac < UNSURE_BINS) | (frac > 1.0 - UNSURE_BINS))
+}
+
+/// Structure-of-arrays input of [`classify_chunk`]; lanes `n..CHUNK` are ignored.
+#[derive(Clone)]
+pub struct Chunk {
+    /// x, metres, relative to the drone (world axes).
+    pub x: [f32; CHUNK],
+    /// y.
+    pub y: [f32; CHUNK],
+    /// z.
+    pub z: [f32; CHUNK],
+    /// Lanes in use.
+    pub n: usize,
+}
+
+impl Chunk {
+    /// An empty chunk.
+    pub const EMPTY: Chunk = Chunk { x: [0.0; CHUNK], y: [0.0; CHUNK], z: [0.0; CHUNK], n: 0 };
+
+    /// Appends a point; returns `false` (and drops nothing) when full.
+    #[inline(always)]
+    pub fn push(&mut self, p: [f32; 3]) -> bool {
+        if self.n < CHUNK {
+            self.x[self.n] = p[0];
+            self.y[self.n] = p[1];
+            self.z[self.n] = p[2];
+            self.n += 1;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// Per-lane results of [`classify_chunk`].
+#[derive(Clone)]
+pub struct ChunkHits {
+    /// The lane's hit ([`NO_CELL`] when dropped).
+    pub hit: [Hit; CHUNK],
+    /// 0 = kept, else the [`DropReason::code`].
+    pub code: [u8; CHUNK],
+}
+
+impl ChunkHits {
+    /// Empty results.
+    pub const EMPTY: ChunkHits =
+        ChunkHits { hit: [Hit { cell: NO_CELL, d2: 0.0 }; CHUNK], code: [0; CHUNK] };
+}
+
+/// Classifies the chunk's points: the same result as [`classify_coded`] per point.
+pub fn classify_chunk(c: &Chunk, out: &mut ChunkHits) {
+    let mut cell = [0u16; CHUNK];
+    let mut code = [0u8; CHUNK];
+    let mut unsure = [false; CHUNK];
+    let az_scale = (1.0 / AZ_BIN) as f32;
+    let el_scale = (1.0 / EL_BIN) as f32;
+    let el_lo = (FOV_EL_MIN_DEG * DEG) as f32;
+    let half_pi = core::f32::consts::FRAC_PI_2;
+    // Phase 1: lane-parallel approximation.
+    for i in 0..CHUNK {
+        let (x, y, z) = (c.x[i], c.y[i], c.z[i]);
+        let finite = x.is_finite() & y.is_finite() & z.is_finite();
+        let sane =
+            (x.abs() <= ABSURD_COORD_M) & (y.abs() <= ABSURD_COORD_M) & (z.abs() <= ABSURD_COORD_M);
+        let r2 = x * x + y * y;
+        let d2 = r2 + z * z;
+        let not_origin = d2 >= ORIGIN_D2_M2 as f32;
+        let off_axis = (x != 0.0) | (y != 0.0);
+        let in_range = d2 < D_MAX2_M2 as f32;
+        let unsure_d = ((d2 - D_MAX2_M2 as f32).abs() < 1e-5 * D_MAX2_M2 as f32)
+            | ((d2 - ORIGIN_D2_M2 as f32).abs() < 1e-5 * ORIGIN_D2_M2 as f32);
+        // Azimuth, as in `azimuth_bin` but with the angle approximated.
+        let lower = (y < 0.0) | ((y == 0.0) & (x < 0.0));
+        let x1 = if lower { -x } else { x };
+        let y1 = if lower { -y } else { y };
+        let left = x1 <= 0.0;
+        let u = if left { y1 } else { x1 };
+        let w = if left { -x1 } else { y1 };
+        let q = 2 * lower as i32 + left as i32;
+        let upper = w > u;
+        let small = if upper { u } else { w };
+        let large = if upper { w } else { u };
+        let beta = atan01(small / large);
+        let alpha = if upper { half_pi - beta } else { beta };
+        let (m, unsure_h) = bin_of(alpha * az_scale);
+        let h = q * QUAD_BINS as i32 + m.clamp(0, QUAD_BINS as i32 - 1);
+        // Elevation: atan(z / r) with r from the inverse square root.
+        let te = z * rsqrt(r2);
+        let a = te.abs();
+        let inv = a > 1.0;
+        let e = atan01(if inv { 1.0 / a } else { a });
+        let e = if inv { half_pi - e } else { e };
+        let el = if te < 0.0 { -e } else { e };
+        let idx = (el - el_lo) * el_scale;
+        let (v, unsure_v) = bin_of(idx);
+        let in_fov = (idx > 0.0) & (idx < FINE_H as f32);
+        let t1 = finite;
+        let t2 = t1 & sane;
+        let t3 = t2 & not_origin;
+        let t4 = t3 & off_axis;
+        let t5 = t4 & in_range;
+        let t6 = t5 & in_fov;
+        let passed = t1 as u8 + t2 as u8 + t3 as u8 + t4 as u8 + t5 as u8 + t6 as u8;
+        code[i] = if t6 { 0 } else { passed + 1 };
+        let vv = v.clamp(0, FINE_H as i32 - 1);
+        cell[i] = if t6 { (h * FINE_H as i32 + vv) as u16 } else { NO_CELL };
+        unsure[i] = t4 & (unsure_d | unsure_h | unsure_v);
+    }
+    // Phase 2: exact distances, and the exact rule for the few flagged lanes.
+    for i in 0..c.n.min(CHUNK) {
+        let p = [c.x[i], c.y[i], c.z[i]];
+        if unsure[i] {
+            let (hit, k) = classify_coded(p);
+            out.hit[i] = hit;
+            out.code[i] = k;
+        } else {
+            let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
+            out.hit[i] = Hit { cell: cell[i], d2: x * x + y * y + z * z };
+            out.code[i] = code[i];
+        }
+    }
+}
+
+/// Adds the codes of lanes `0..n` to a per-code tally (index 0 = kept). Counted by
+/// comparison into registers: incrementing `tally[code]` in memory would chain every point
+/// through a store and a load of the same counter.
+#[inline(always)]
+pub fn tally_codes(codes: &[u8; CHUNK], n: usize, tally: &mut [u32; 7]) {
+    let mut t = [0u32; 7];
+    for (i, c) in codes.iter().enumerate() {
+        let live = i < n;
+        for (k, tk) in t.iter_mut().enumerate() {
+            *tk += (live & (*c as usize == k)) as u32;
+        }
+    }
+    for (a, b) in tally.iter_mut().zip(t) {
+        *a += b;
+    }
+}
+
+/// Feeds points through [`classify_chunk`] in chunks, offering each hit to `nearest`, and
+/// returns the per-code tally (index 0 = kept).
+pub fn offer_all(points: &[[f32; 3]], nearest: &mut Nearest) -> [u32; 7] {
+    let mut tally = [0u32; 7];
+    let mut chunk = Chunk::EMPTY;
+    let mut hits = ChunkHits::EMPTY;
+    for part in points.chunks(CHUNK) {
+        chunk.n = 0;
+        for p in part {
+            chunk.push(*p);
+        }
+        classify_chunk(&chunk, &mut hits);
+        for i in 0..chunk.n {
+            nearest.offer(hits.hit[i], chunk.z[i]);
+        }
+        tally_codes(&hits.code, chunk.n, &mut tally);
+    }
+    tally
+}
+
+// ---------------------------------------------------------------------------------------
 // Nearest-per-partition accumulation.
 
 /// The nearest point per partition, and whether it passes the height filter.
 ///
 /// Fill with [`Nearest::offer`], read with [`Nearest::write_grid`]; [`Nearest::clear`] starts
-/// over. No allocation; about 17 KiB.
+/// over. No allocation; about 15 KiB. Each partition holds one key: the nearest squared
+/// distance, negated when that point fails the height filter (kept points are at least
+/// 1 mm away, so the sign is never ambiguous), `+inf` when empty: one load and one store
+/// per offer.
 #[derive(Clone)]
 pub struct Nearest {
-    d2: [f64; FINE_LEN],
-    in_band: [bool; FINE_LEN],
+    key: [f64; FINE_LEN],
 }
 
 impl Default for Nearest {
@@ -527,12 +744,12 @@ impl Default for Nearest {
 impl Nearest {
     /// An empty accumulator.
     pub const fn new() -> Self {
-        Nearest { d2: [f64::INFINITY; FINE_LEN], in_band: [false; FINE_LEN] }
+        Nearest { key: [f64::INFINITY; FINE_LEN] }
     }
 
     /// Forgets every point.
     pub fn clear(&mut self) {
-        self.d2 = [f64::INFINITY; FINE_LEN];
+        self.key = [f64::INFINITY; FINE_LEN];
     }
 
     /// Offers a classified point with its height `z` relative to the drone; returns whether
@@ -540,22 +757,22 @@ impl Nearest {
     #[inline(always)]
     pub fn offer(&mut self, hit: Hit, z: f32) -> bool {
         // Branch-free: whether a point is nearer than its partition's best is as random as
-        // the point order. A cell id out of range (impossible from `classify`) is ignored.
+        // the point order. A cell id out of range (a dropped point) is ignored.
         let i = hit.cell as usize;
         let valid = i < FINE_LEN;
         let j = if valid { i } else { 0 };
-        let cur = self.d2[j];
-        let better = valid & (hit.d2 < cur);
-        self.d2[j] = if better { hit.d2 } else { cur };
-        let band = (HEIGHT_LO_M..=HEIGHT_HI_M).contains(&z);
-        self.in_band[j] = if better { band } else { self.in_band[j] };
+        let cur = self.key[j];
+        let better = valid & (hit.d2 < cur.abs());
+        let band = (HEIGHT_LO_M <= z) & (z <= HEIGHT_HI_M);
+        let new = if band { hit.d2 } else { -hit.d2 };
+        self.key[j] = if better { new } else { cur };
         better
     }
 
     /// Whether cell `i` holds a point (before the height filter).
     #[inline]
     pub fn occupied(&self, i: usize) -> bool {
-        i < FINE_LEN && self.d2[i] < f64::INFINITY
+        i < FINE_LEN && self.key[i] < f64::INFINITY
     }
 
     /// Writes distances: the nearest point's distance where it passes the height filter,
@@ -564,10 +781,8 @@ impl Nearest {
     pub fn write_grid(&self, grid: &mut FineGrid) {
         for (h, col) in grid.0.iter_mut().enumerate() {
             for (v, out) in col.iter_mut().enumerate() {
-                let i = h * FINE_H + v;
-                let d2 = self.d2[i];
-                *out =
-                    if d2 < D_MAX2_M2 && self.in_band[i] { libm::sqrt(d2) as f32 } else { D_MAX_M };
+                let k = self.key[h * FINE_H + v];
+                *out = if k > 0.0 && k < D_MAX2_M2 { libm::sqrt(k) as f32 } else { D_MAX_M };
             }
         }
     }
@@ -577,13 +792,8 @@ impl Nearest {
 ///
 /// `points` are relative to the drone in world-aligned axes. Returns the drop counts.
 pub fn raycast(points: &[[f32; 3]], nearest: &mut Nearest, grid: &mut FineGrid) -> DropCounts {
-    let mut tally = [0u32; 7];
     nearest.clear();
-    for p in points {
-        let (hit, code) = classify_coded(*p);
-        nearest.offer(hit, p[2]);
-        tally[code as usize % 7] += 1;
-    }
+    let tally = offer_all(points, nearest);
     nearest.write_grid(grid);
     DropCounts::from_tally(&tally)
 }
@@ -703,6 +913,76 @@ mod tests {
         } else {
             f32::from_bits(v.to_bits() + 1)
         }
+    }
+
+    /// The fast path agrees with the exact rule on every point, near boundaries included.
+    #[test]
+    fn fast_path_matches_exact_rule() {
+        let mut seed = 0x1234_5678_9abc_def0u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let mut chunk = Chunk::EMPTY;
+        let mut out = ChunkHits::EMPTY;
+        for round in 0..20_000 {
+            chunk.n = 0;
+            for _ in 0..CHUNK {
+                let r = next();
+                let mut p = [
+                    ((r & 0xffff) as f32 / 65536.0 - 0.5) * 24.0,
+                    (((r >> 16) & 0xffff) as f32 / 65536.0 - 0.5) * 24.0,
+                    (((r >> 32) & 0xffff) as f32 / 65536.0 - 0.5) * 12.0,
+                ];
+                // Snap some points onto boundaries (one f32 step away at most).
+                match (r >> 48) % 8 {
+                    0 => {
+                        let k = ((r >> 52) % FINE_W as u64) as f64 * AZ_BIN;
+                        let d = 5.0 * (r >> 60) as f64 / 16.0 + 0.5;
+                        p = [(d * libm::cos(k)) as f32, (d * libm::sin(k)) as f32, 0.3];
+                    }
+                    1 => {
+                        let k = el_bound(((r >> 52) % (FINE_H as u64 + 1)) as i32);
+                        p = [(6.0 * libm::cos(k)) as f32, 0.5, (6.0 * libm::sin(k)) as f32];
+                    }
+                    2 => p[2] = 0.0,
+                    3 if round % 7 == 0 => p = [f32::NAN, p[1], 1e30],
+                    _ => {}
+                }
+                chunk.push(p);
+            }
+            classify_chunk(&chunk, &mut out);
+            for i in 0..CHUNK {
+                let p = [chunk.x[i], chunk.y[i], chunk.z[i]];
+                let (hit, code) = classify_coded(p);
+                assert_eq!((out.hit[i].cell, out.code[i]), (hit.cell, code), "{p:?}");
+                if code == 0 {
+                    assert_eq!(out.hit[i].d2, hit.d2);
+                }
+            }
+        }
+    }
+
+    /// The fast path's angle error is far inside its unsure band (measured, both axes).
+    #[test]
+    fn fast_path_error_bound() {
+        let mut worst = 0.0f64;
+        for i in 0..1_000_000u32 {
+            let t = i as f32 / 1_000_000.0;
+            worst = worst.max((atan01(t) as f64 - libm::atan(t as f64)).abs());
+        }
+        assert!(worst < 2e-6, "atan01 error {worst}");
+        let mut worst_r = 0.0f64;
+        for i in 1..100_000u32 {
+            let x = i as f32 * 1e-3;
+            worst_r = worst_r.max((rsqrt(x) as f64 * libm::sqrt(x as f64) - 1.0).abs());
+        }
+        assert!(worst_r < 1e-6, "rsqrt relative error {worst_r}");
+        // Bound in bins, both axes: polynomial + rsqrt + f32 rounding, against the band.
+        let bound_bins = (2e-6 + 1e-6 + 1e-6) / EL_BIN.min(AZ_BIN);
+        assert!(bound_bins * 10.0 < UNSURE_BINS as f64, "{bound_bins}");
     }
 
     #[test]
