@@ -120,14 +120,7 @@ impl DropCounts {
     /// Counts one drop.
     #[inline]
     pub fn add(&mut self, reason: DropReason) {
-        let c = match reason {
-            DropReason::NonFinite => &mut self.non_finite,
-            DropReason::Absurd => &mut self.absurd,
-            DropReason::Origin => &mut self.origin,
-            DropReason::VerticalAxis => &mut self.vertical_axis,
-            DropReason::OutOfRange => &mut self.out_of_range,
-            DropReason::OutOfFov => &mut self.out_of_fov,
-        };
+        let c = self.get_mut(reason);
         *c = c.saturating_add(1);
     }
 
@@ -431,17 +424,27 @@ pub fn classify_coded(p: [f32; 3]) -> (Hit, u8) {
     let in_range = d2 < D_MAX2_M2;
     let (v, in_fov) = elevation_bin(x, y, z, z64, r2);
     let h = azimuth_bin(x, y);
-    // First failing test wins: code = 1 + number of tests passed before it.
-    let t1 = finite;
-    let t2 = t1 & sane;
-    let t3 = t2 & not_origin;
-    let t4 = t3 & off_axis;
-    let t5 = t4 & in_range;
-    let t6 = t5 & in_fov;
-    let passed = t1 as u8 + t2 as u8 + t3 as u8 + t4 as u8 + t5 as u8 + t6 as u8;
-    let code = if t6 { 0 } else { passed + 1 };
-    let cell = if t6 { (h * FINE_H + v) as u16 } else { NO_CELL };
+    let code = verdict([finite, sane, not_origin, off_axis, in_range, in_fov]);
+    let cell = if code == 0 { (h * FINE_H + v) as u16 } else { NO_CELL };
     (Hit { cell, d2 }, code)
+}
+
+/// The drop code of a point from its six tests, in [`DropReason::ALL`] order: 0 when all
+/// pass, else the code of the first that fails (1 + the number passed before it). No
+/// branches.
+#[inline(always)]
+fn verdict(tests: [bool; 6]) -> u8 {
+    let mut all = true;
+    let mut passed = 0u8;
+    for t in tests {
+        all &= t;
+        passed += all as u8;
+    }
+    if all {
+        0
+    } else {
+        passed + 1
+    }
 }
 
 /// `el >= boundary k`, decided from squares in f64 (exact products; two roundings).
@@ -656,17 +659,10 @@ pub fn classify_chunk(c: &Chunk, out: &mut ChunkHits) {
         let idx = (el - el_lo) * el_scale;
         let (v, unsure_v) = bin_of(idx);
         let in_fov = (idx > 0.0) & (idx < FINE_H as f32);
-        let t1 = finite;
-        let t2 = t1 & sane;
-        let t3 = t2 & not_origin;
-        let t4 = t3 & off_axis;
-        let t5 = t4 & in_range;
-        let t6 = t5 & in_fov;
-        let passed = t1 as u8 + t2 as u8 + t3 as u8 + t4 as u8 + t5 as u8 + t6 as u8;
-        code[i] = if t6 { 0 } else { passed + 1 };
+        code[i] = verdict([finite, sane, not_origin, off_axis, in_range, in_fov]);
         let vv = v.clamp(0, FINE_H as i32 - 1);
-        cell[i] = if t6 { (h * FINE_H as i32 + vv) as u16 } else { NO_CELL };
-        unsure[i] = t4 & (unsure_d | unsure_h | unsure_v);
+        cell[i] = if code[i] == 0 { (h * FINE_H as i32 + vv) as u16 } else { NO_CELL };
+        unsure[i] = finite & sane & not_origin & off_axis & (unsure_d | unsure_h | unsure_v);
     }
     // Phase 2: exact distances, and the exact rule for the few flagged lanes.
     for i in 0..c.n.min(CHUNK) {
