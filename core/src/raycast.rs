@@ -516,9 +516,9 @@ fn azimuth_bin(x: f32, y: f32) -> usize {
 // far from every boundary, so `classify_chunk` first runs a lane-parallel approximation in
 // plain f32 arithmetic (no tables, no branches, no calls: it vectorises), which places a
 // point by `floor` of its angle in bins. Its error is bounded (`atan` polynomial <= 2e-6
-// rad, the inverse square root and f32 rounding below 2e-6 rad more, at most 7e-5 bins;
+// rad, the inverse square root and f32 rounding below 3.5e-6 rad more, under 1e-4 bins;
 // the test `fast_path_error_bound` measures it against f64 over a dense sweep); a point whose
-// angle lies within `UNSURE_BINS` (= 1e-3 bins, over 10 times the bound) of a boundary, or
+// angle lies within `UNSURE_BINS` (= 2e-3 bins, over 10 times the bound) of a boundary, or
 // whose squared distance lies within a relative 1e-5 of the origin or range limits, is
 // flagged and re-decided by the exact `classify_coded`. So the result is exactly the exact
 // rule's, at a fraction of the cost.
@@ -528,7 +528,7 @@ pub const CHUNK: usize = 64;
 
 /// Half-width, in bins, of the band around a boundary inside which the fast path defers to
 /// the exact rule.
-pub const UNSURE_BINS: f32 = 1e-3;
+pub const UNSURE_BINS: f32 = 2e-3;
 
 /// `atan(t)` for `t` in `[0, 1]`: odd minimax polynomial, |error| <= 2e-6 rad evaluated in f32.
 #[inline(always)]
@@ -539,14 +539,13 @@ fn atan01(t: f32) -> f32 {
             + t2 * (0.193_543_46 + t2 * (-0.116_432_87 + t2 * (0.052_653_32 + t2 * -0.011_721_2)))))
 }
 
-/// `1/sqrt(x)` for normal positive `x`: bit-level first guess, three Newton steps
-/// (relative error below 1e-7); garbage (but no panic) for zero, subnormal or NaN input.
+/// `1/sqrt(x)` for normal positive `x`: bit-level first guess, two Newton steps
+/// (relative error below 5e-6); garbage (but no panic) for zero, subnormal or NaN input.
 #[inline(always)]
 fn rsqrt(x: f32) -> f32 {
-    let mut y = f32::from_bits(0x5f37_59df_u32.wrapping_sub(x.to_bits() >> 1));
+    let y = f32::from_bits(0x5f37_59df_u32.wrapping_sub(x.to_bits() >> 1));
     let h = 0.5 * x;
-    y = y * (1.5 - h * y * y);
-    y = y * (1.5 - h * y * y);
+    let y = y * (1.5 - h * y * y);
     y * (1.5 - h * y * y)
 }
 
@@ -975,9 +974,10 @@ mod tests {
             let x = i as f32 * 1e-3;
             worst_r = worst_r.max((rsqrt(x) as f64 * libm::sqrt(x as f64) - 1.0).abs());
         }
-        assert!(worst_r < 1e-6, "rsqrt relative error {worst_r}");
-        // Bound in bins, both axes: polynomial + rsqrt + f32 rounding, against the band.
-        let bound_bins = (2e-6 + 1e-6 + 1e-6) / EL_BIN.min(AZ_BIN);
+        assert!(worst_r < 5e-6, "rsqrt relative error {worst_r}");
+        // Bound in bins, both axes: polynomial + rsqrt (a relative error r in z/r moves the
+        // angle by at most r/2) + f32 rounding, against the band.
+        let bound_bins = (2e-6 + 2.5e-6 + 1e-6) / EL_BIN.min(AZ_BIN);
         assert!(bound_bins * 10.0 < UNSURE_BINS as f64, "{bound_bins}");
     }
 
