@@ -7,7 +7,7 @@
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use p2m_benches::*;
 use p2m_core::dims::*;
-use p2m_core::flow::FlowEstimator;
+use p2m_core::flow::{block_match_reference, FlowEstimator};
 use p2m_core::{
     raycast, BlockMatcher, DistanceMap, FineGrid, FlowFrame, Geometry, GeometryConfig, GreyFrame,
     Nearest, PointBatch, RawFlow,
@@ -96,10 +96,16 @@ fn bench_block_matching(c: &mut Criterion) {
     g.bench_function("core", |bch| {
         bch.iter(|| bm.estimate(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]], &mut out))
     });
-    let ia = [a[0].0, a[1].0, a[2].0];
-    let ib = [b[0].0, b[1].0, b[2].0];
     let mut disp = [[(0i8, 0i8); FRAME_H]; FRAME_W];
-    g.bench_function("naive", |bch| bch.iter(|| naive_block_match(black_box(&ia), &ib, &mut disp)));
+    g.bench_function("reference", |bch| {
+        bch.iter(|| {
+            block_match_reference(
+                black_box(&[&a[0], &a[1], &a[2]]),
+                &[&b[0], &b[1], &b[2]],
+                &mut disp,
+            )
+        })
+    });
     g.finish();
 }
 

@@ -2,8 +2,7 @@
 //! to the straightforward version a first implementation would write.
 //!
 //! The baselines use libm's `atan2f` and float `floor` for binning (the approach the core's
-//! exact binning replaces), recompute resize coordinates per pixel, sum absolute differences
-//! per pixel and candidate without the separable box filter, and, for the whole tick, keep
+//! exact binning replaces), recompute resize coordinates per pixel, and, for the whole tick, keep
 //! every raw point of the window and raycast all of them again each tick.
 
 use p2m_core::dims::*;
@@ -129,50 +128,6 @@ pub fn naive_resize(src: &[[f32; FINE_H]; FINE_W], dst: &mut [[f32; FRAME_H]; FR
             let g = |a: usize, b: usize| src[a][b] as f64;
             *o = ((1.0 - la) * ((1.0 - lb) * g(a0, b0) + lb * g(a0, b1))
                 + la * ((1.0 - lb) * g(a1, b0) + lb * g(a1, b1))) as f32;
-        }
-    }
-}
-
-/// Naive block matching: for each pixel and candidate, sum the block directly.
-pub fn naive_block_match(
-    image0: &[[[u8; FRAME_H]; FRAME_W]; 3],
-    image1: &[[[u8; FRAME_H]; FRAME_W]; 3],
-    disp: &mut [[(i8, i8); FRAME_H]; FRAME_W],
-) {
-    let (ra, re) = (6i32, 2i32);
-    for h in 0..FRAME_W as i32 {
-        for v in 0..FRAME_H as i32 {
-            let mut best = (u32::MAX, 0i32, (0i8, 0i8));
-            for da in -ra..=ra {
-                for de in -re..=re {
-                    let mut sad = 0u32;
-                    for a in -2..=2 {
-                        for b in -1..=1 {
-                            let vv = v + b;
-                            if !(0..FRAME_H as i32).contains(&vv) {
-                                continue;
-                            }
-                            let h0 = (h + a).rem_euclid(FRAME_W as i32) as usize;
-                            let h1 = (h + a + da).rem_euclid(FRAME_W as i32) as usize;
-                            let v1 = vv + de;
-                            for c in 0..3 {
-                                let p0 = image0[c][h0][vv as usize];
-                                let p1 = if (0..FRAME_H as i32).contains(&v1) {
-                                    image1[c][h1][v1 as usize]
-                                } else {
-                                    0
-                                };
-                                sad += p0.abs_diff(p1) as u32;
-                            }
-                        }
-                    }
-                    let len2 = da * da + de * de;
-                    if sad < best.0 || (sad == best.0 && len2 < best.1) {
-                        best = (sad, len2, (da as i8, de as i8));
-                    }
-                }
-            }
-            disp[h as usize][v as usize] = best.2;
         }
     }
 }

@@ -64,9 +64,7 @@ const BM_CANDIDATES: usize = (2 * BM_RADIUS_AZ + 1) * (2 * BM_RADIUS_EL + 1);
 const PADDED_H: usize = FRAME_H + 2 * BM_RADIUS_EL;
 
 const _: () = {
-    // Worst-case block cost: 3 channels x 255 x block pixels must fit the u32 costs, and
-    // the displacements must fit i8.
-    assert!((STACK * 255 * (2 * BM_HALF_AZ + 1) * (2 * BM_HALF_EL + 1)) < u32::MAX as usize);
+    // The displacements must fit i8 and stay inside one wrap of the frame.
     assert!(BM_RADIUS_AZ < FRAME_W / 2 && BM_RADIUS_EL < FRAME_H / 2);
 };
 
@@ -95,23 +93,42 @@ const fn candidates() -> [(i8, i8); BM_CANDIDATES] {
     assert!(n == BM_CANDIDATES);
     out
 }
-static BM_ORDER: [(i8, i8); BM_CANDIDATES] = candidates();
-
 /// Integer block matching between the two stacks: the classical baseline flow estimator.
 ///
 /// For every pixel of `image0` it searches displacements up to +-6 (azimuth, circular) and
 /// +-2 (elevation, zero outside the frame) pixels for the smallest sum of absolute
-/// differences over a 5 x 3 block and all three channels, then resamples the integer
-/// displacement field bilinearly to 36 x 6. Pure integer arithmetic up to that resample;
-/// the same bits on every target.
+/// differences over a 5 x 3 block and all three channels (the first of the smallest in
+/// [`BM_ORDER`], so zero motion wins ties), then resamples the integer displacement field
+/// bilinearly to 36 x 6. Pure integer arithmetic up to that resample; the same bits on every
+/// target.
+///
+/// [`block_match_reference`] is the specification: plain loops, obviously right. This
+/// implementation gets the same answer (a test holds it to that) with circularly padded
+/// images, 16-lane `u16` rows and box sums that the compiler vectorises.
 #[derive(Clone)]
 pub struct BlockMatcher {
-    padded: [[[u8; PADDED_H]; FRAME_W]; STACK],
-    cost: [[u32; FRAME_H]; FRAME_W],
-    best: [[u32; FRAME_H]; FRAME_W],
+    /// `image1`, padded: azimuth wraps by [`BM_RADIUS_AZ`] columns each side, elevation has
+    /// [`BM_RADIUS_EL`] zero rows each side.
+    padded: [[[u8; PADDED_H]; PADDED_W]; STACK],
+    /// Per-pixel costs of one candidate with a zero row above and below.
+    pix: [[u16; FRAME_H + 2]; FRAME_W],
+    /// Elevation box sums, with azimuth wrap columns for the azimuth box.
+    el: [[u16; FRAME_H]; FRAME_W + 2 * BM_HALF_AZ],
+    best: [[u16; FRAME_H]; FRAME_W],
     disp: [[(i8, i8); FRAME_H]; FRAME_W],
     field: [[[f32; FRAME_H]; FRAME_W]; 2],
 }
+
+const PADDED_W: usize = FRAME_W + 2 * BM_RADIUS_AZ;
+
+const _: () = {
+    // The fast kernel sums in u16: 3 channels x 255 x 15 block pixels.
+    assert!(STACK * 255 * (2 * BM_HALF_AZ + 1) * (2 * BM_HALF_EL + 1) < u16::MAX as usize);
+    assert!(BM_HALF_EL == 1, "the elevation box is written for 3 rows");
+};
+
+/// Search order of the block matcher: `(d_az, d_el)`, zero first, then by squared length.
+pub static BM_ORDER: [(i8, i8); BM_CANDIDATES] = candidates();
 
 impl Default for BlockMatcher {
     fn default() -> Self {
@@ -123,8 +140,9 @@ impl BlockMatcher {
     /// A matcher with zeroed scratch.
     pub const fn new() -> Self {
         BlockMatcher {
-            padded: [[[0; PADDED_H]; FRAME_W]; STACK],
-            cost: [[0; FRAME_H]; FRAME_W],
+            padded: [[[0; PADDED_H]; PADDED_W]; STACK],
+            pix: [[0; FRAME_H + 2]; FRAME_W],
+            el: [[0; FRAME_H]; FRAME_W + 2 * BM_HALF_AZ],
             best: [[0; FRAME_H]; FRAME_W],
             disp: [[(0, 0); FRAME_H]; FRAME_W],
             field: [[[0.0; FRAME_H]; FRAME_W]; 2],
@@ -137,63 +155,111 @@ impl BlockMatcher {
         &self.disp
     }
 
-    /// Per-pixel absolute differences for one candidate, box-summed over the block.
-    fn block_costs(&mut self, image0: &FrameStack<'_>, da: i8, de: i8) {
-        let mut pix = [[0u32; FRAME_H]; FRAME_W];
+    /// Integer displacements only (no resample): what [`block_match_reference`] computes.
+    pub fn match_pixels(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
         for c in 0..STACK {
-            let i0 = &image0[c].0;
+            for hp in 0..PADDED_W {
+                let h = (hp + FRAME_W - BM_RADIUS_AZ) % FRAME_W;
+                let col = &mut self.padded[c][hp];
+                *col = [0; PADDED_H];
+                col[BM_RADIUS_EL..BM_RADIUS_EL + FRAME_H].copy_from_slice(&image1[c].0[h]);
+            }
+        }
+        self.best = [[u16::MAX; FRAME_H]; FRAME_W];
+        for &(da, de) in BM_ORDER.iter() {
+            let col_off = (BM_RADIUS_AZ as isize + da as isize) as usize;
+            let row_off = (BM_RADIUS_EL as isize + de as isize) as usize;
+            // Per-pixel sums of absolute differences over the three channels.
             for h in 0..FRAME_W {
-                let hs = (h as isize + da as isize).rem_euclid(FRAME_W as isize) as usize;
-                let off = (BM_RADIUS_EL as isize + de as isize) as usize;
-                let col1 = &self.padded[c][hs][off..off + FRAME_H];
-                for ((p, a), b) in pix[h].iter_mut().zip(i0[h].iter()).zip(col1.iter()) {
-                    *p += a.abs_diff(*b) as u32;
+                let mut acc = [0u16; FRAME_H];
+                for c in 0..STACK {
+                    let a = &image0[c].0[h];
+                    let b = &self.padded[c][h + col_off][row_off..row_off + FRAME_H];
+                    for v in 0..FRAME_H {
+                        acc[v] += a[v].abs_diff(b[v]) as u16;
+                    }
+                }
+                self.pix[h][1..=FRAME_H].copy_from_slice(&acc);
+            }
+            // Elevation box: three rows, zero outside (the padding rows stay zero).
+            for h in 0..FRAME_W {
+                let p = &self.pix[h];
+                let mut e = [0u16; FRAME_H];
+                for v in 0..FRAME_H {
+                    e[v] = p[v] + p[v + 1] + p[v + 2];
+                }
+                self.el[h + BM_HALF_AZ] = e;
+            }
+            for k in 0..BM_HALF_AZ {
+                self.el[k] = self.el[FRAME_W + k];
+                self.el[FRAME_W + BM_HALF_AZ + k] = self.el[BM_HALF_AZ + k];
+            }
+            // Azimuth box, then keep the first smallest.
+            for h in 0..FRAME_W {
+                let mut sum = [0u16; FRAME_H];
+                for a in 0..=2 * BM_HALF_AZ {
+                    let e = &self.el[h + a];
+                    for v in 0..FRAME_H {
+                        sum[v] += e[v];
+                    }
+                }
+                let best = &mut self.best[h];
+                let disp = &mut self.disp[h];
+                for v in 0..FRAME_H {
+                    let better = sum[v] < best[v];
+                    best[v] = if better { sum[v] } else { best[v] };
+                    disp[v] = if better { (da, de) } else { disp[v] };
                 }
             }
         }
-        // Elevation box (zero outside the frame), then circular azimuth box.
-        let mut el = [[0u32; FRAME_H]; FRAME_W];
-        for h in 0..FRAME_W {
-            for v in 0..FRAME_H {
-                let lo = v.saturating_sub(BM_HALF_EL);
-                let hi = (v + BM_HALF_EL).min(FRAME_H - 1);
-                el[h][v] = pix[h][lo..=hi].iter().sum();
-            }
-        }
-        for h in 0..FRAME_W {
-            let mut acc = [0u32; FRAME_H];
-            for a in 0..=2 * BM_HALF_AZ {
-                let hs = (h + FRAME_W + a - BM_HALF_AZ) % FRAME_W;
-                for (x, y) in acc.iter_mut().zip(el[hs].iter()) {
-                    *x += *y;
+    }
+}
+
+/// The block matcher's specification: for each pixel, each candidate in [`BM_ORDER`], the
+/// block sum written out directly; the first smallest wins.
+pub fn block_match_reference(
+    image0: &FrameStack<'_>,
+    image1: &FrameStack<'_>,
+    disp: &mut [[(i8, i8); FRAME_H]; FRAME_W],
+) {
+    let (w, hgt) = (FRAME_W as isize, FRAME_H as isize);
+    for h in 0..w {
+        for v in 0..hgt {
+            let mut best = (u32::MAX, (0i8, 0i8));
+            for &(da, de) in BM_ORDER.iter() {
+                let mut sad = 0u32;
+                for a in -(BM_HALF_AZ as isize)..=BM_HALF_AZ as isize {
+                    for b in -(BM_HALF_EL as isize)..=BM_HALF_EL as isize {
+                        let vv = v + b;
+                        if !(0..hgt).contains(&vv) {
+                            continue; // block rows outside the frame count nothing
+                        }
+                        let h0 = (h + a).rem_euclid(w) as usize;
+                        let h1 = (h + a + da as isize).rem_euclid(w) as usize;
+                        let v1 = vv + de as isize;
+                        for c in 0..STACK {
+                            let p0 = image0[c].0[h0][vv as usize];
+                            let p1 = if (0..hgt).contains(&v1) {
+                                image1[c].0[h1][v1 as usize]
+                            } else {
+                                0
+                            };
+                            sad += p0.abs_diff(p1) as u32;
+                        }
+                    }
+                }
+                if sad < best.0 {
+                    best = (sad, (da, de));
                 }
             }
-            self.cost[h] = acc;
+            disp[h as usize][v as usize] = best.1;
         }
     }
 }
 
 impl FlowEstimator for BlockMatcher {
     fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow) {
-        for c in 0..STACK {
-            for h in 0..FRAME_W {
-                let col = &mut self.padded[c][h];
-                *col = [0; PADDED_H];
-                col[BM_RADIUS_EL..BM_RADIUS_EL + FRAME_H].copy_from_slice(&image1[c].0[h]);
-            }
-        }
-        self.best = [[u32::MAX; FRAME_H]; FRAME_W];
-        for &(da, de) in BM_ORDER.iter() {
-            self.block_costs(image0, da, de);
-            for h in 0..FRAME_W {
-                for v in 0..FRAME_H {
-                    if self.cost[h][v] < self.best[h][v] {
-                        self.best[h][v] = self.cost[h][v];
-                        self.disp[h][v] = (da, de);
-                    }
-                }
-            }
-        }
+        self.match_pixels(image0, image1);
         for h in 0..FRAME_W {
             for v in 0..FRAME_H {
                 let (da, de) = self.disp[h][v];
@@ -336,6 +402,61 @@ mod tests {
         assert_eq!(d[95][8], (3, 1));
         let mean_az: f32 = out.0[1].iter().flatten().sum::<f32>() / (MAP_W * MAP_H) as f32;
         assert!((mean_az - 3.0).abs() < 0.3, "{mean_az}");
+    }
+
+    /// The fast kernel agrees with the reference on random, sparse and shifted frames.
+    #[test]
+    fn fast_kernel_matches_reference() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let mut bm = BlockMatcher::new();
+        let mut want = [[(0i8, 0i8); FRAME_H]; FRAME_W];
+        for case in 0..12 {
+            let mut frames = [GreyFrame::EMPTY; 6];
+            for f in frames.iter_mut() {
+                for h in 0..FRAME_W {
+                    for v in 0..FRAME_H {
+                        let r = next();
+                        f.0[h][v] = match case % 4 {
+                            0 => r as u8,
+                            1 => {
+                                if r % 5 == 0 {
+                                    (r >> 8) as u8
+                                } else {
+                                    0
+                                }
+                            }
+                            2 => {
+                                if (h / 8 + v / 4) % 2 == 0 {
+                                    200
+                                } else {
+                                    10
+                                }
+                            }
+                            _ => 255,
+                        };
+                    }
+                }
+            }
+            if case % 3 == 0 {
+                // A shifted copy, so there is a true displacement to find.
+                for k in 0..3 {
+                    frames[3 + k] = scene(0, 0);
+                    frames[k] = scene(-2, 1);
+                }
+            }
+            let (a, b) = frames.split_at(3);
+            let s0 = [&a[0], &a[1], &a[2]];
+            let s1 = [&b[0], &b[1], &b[2]];
+            bm.match_pixels(&s0, &s1);
+            block_match_reference(&s0, &s1, &mut want);
+            assert_eq!(bm.displacements(), &want, "case {case}");
+        }
     }
 
     #[test]
