@@ -3,7 +3,8 @@
 //!
 //! The baselines use libm's `atan2f` and float `floor` for binning (the approach the core's
 //! exact binning replaces), recompute resize coordinates per pixel, and, for the whole tick, keep
-//! every raw point of the window and raycast all of them again each tick.
+//! every raw point of the window and raycast all of them again each tick. The block
+//! matcher's baseline is the core's own reference kernel, `flow::block_match_reference`.
 
 use p2m_core::dims::*;
 use p2m_core::{FineGrid, Pose, Quat};
