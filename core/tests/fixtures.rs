@@ -99,8 +99,29 @@ fn the_fixture_set_covers_what_it_claims() {
     assert!(f64s(&dir.join("moving"), "ticks").len() / 4 > 5);
 }
 
+fn policy_matches_the_reference_and_the_recorded_core() {
+    let dir = policy_dir();
+    let got = run_policy(&dir);
+    let want = f32s(&dir, "ref_action");
+    assert_eq!(got.len(), want.len());
+    assert!(got.len() >= 3000, "at least 1 000 observations");
+    let mut worst = 0.0f64;
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        let err = (*g as f64 - *w as f64).abs();
+        let tol = tol::POLICY_ABS + tol::POLICY_REL * (*w as f64).abs();
+        assert!(err <= tol, "action {i}: core {g} reference {w} (tolerance {tol})");
+        worst = worst.max(err);
+    }
+    println!("fixtures: policy, worst |core - reference| = {worst:.2e}");
+    bits("policy", "policy", &got, &f32s(&dir, "core_action"));
+}
+
 fn main() {
-    let checks: [(&str, fn()); 2] = [
+    let checks: [(&str, fn()); 3] = [
+        (
+            "policy_matches_the_reference_and_the_recorded_core",
+            policy_matches_the_reference_and_the_recorded_core,
+        ),
         (
             "every_case_matches_the_reference_and_the_recorded_core",
             every_case_matches_the_reference_and_the_recorded_core,

@@ -29,6 +29,49 @@ pub mod tol {
     pub fn frame(dist_tol: f64) -> f64 {
         dist_tol * 25.5 + 1e-4
     }
+    /// Policy actions, core (f32) against the NumPy float64 reference: absolute part plus
+    /// a part relative to the action's magnitude (f32 sums over up to 432 terms and three
+    /// LayerNorms).
+    pub const POLICY_ABS: f64 = 1e-4;
+    /// See [`POLICY_ABS`].
+    pub const POLICY_REL: f64 = 1e-4;
+}
+
+pub fn policy_dir() -> PathBuf {
+    fixtures_dir().join("../policy")
+}
+
+/// The fixture's weights, loaded in model-file order.
+pub fn policy_weights(dir: &Path) -> Box<p2m_core::nn::PolicyWeights> {
+    let flat = f32s(dir, "weights");
+    let mut w = Box::new(p2m_core::nn::PolicyWeights::ZERO);
+    let mut at = 0;
+    for (name, t) in w.tensors_mut() {
+        t.copy_from_slice(&flat[at..at + t.len()]);
+        at += t.len();
+        let _ = name;
+    }
+    assert_eq!(at, flat.len(), "weights.bin length");
+    w
+}
+
+/// Runs the core's reference forward pass over every fixture observation.
+pub fn run_policy(dir: &Path) -> Vec<f32> {
+    use p2m_core::nn::*;
+    let w = policy_weights(dir);
+    let lidar = f32s(dir, "lidar");
+    let state = f32s(dir, "state");
+    let mut scratch = Box::new(PolicyScratch::new());
+    let n = state.len() / STATE_LEN;
+    let mut out = Vec::with_capacity(n * ACTION_LEN);
+    let per = OBS_C * p2m_core::dims::MAP_W * p2m_core::dims::MAP_H;
+    for i in 0..n {
+        let mut obs: Lidar = [[[0.0; 6]; 36]; 3];
+        obs.as_flattened_mut().as_flattened_mut().copy_from_slice(&lidar[i * per..(i + 1) * per]);
+        let st: [f32; STATE_LEN] = state[i * STATE_LEN..(i + 1) * STATE_LEN].try_into().unwrap();
+        out.extend(policy_forward_ref(&w, &obs, &st, &mut scratch));
+    }
+    out
 }
 
 pub fn fixtures_dir() -> PathBuf {

@@ -1,0 +1,390 @@
+//! Reference f32 kernels of the policy network, and the network itself
+//! (p2m-reference.md section 6).
+//!
+//! These are the specification: plain loops in PyTorch's layouts (conv weights
+//! `[out][in][kw][kh]` over tensors `[c][w][h]`, linear weights `[out][in]`), summed in a fixed
+//! order with no fused multiply-add, so every target produces the same bits. A faster kernel
+//! must reproduce them.
+//!
+//! Approximate functions and their error bounds (tested against f64 in `tests`):
+//! - ELU uses `libm::expm1f`: within 1 ulp of `e^x - 1` (libm's documented bound), checked
+//!   against f64 over [-20, 0] (|error| <= 1.2e-7 relative, 6e-8 absolute near 0).
+//! - LayerNorm uses `libm::sqrtf`, correctly rounded (IEEE), so exact.
+
+use crate::dims::{MAP_H, MAP_W};
+
+/// Policy input channels (distance map, elevation flow, azimuth flow).
+pub const OBS_C: usize = 3;
+/// State values: unit vector to the goal (3), velocity / 5 (3), last action / 10 (3).
+pub const STATE_LEN: usize = 9;
+/// Action: world-frame acceleration command, m/s^2.
+pub const ACTION_LEN: usize = 3;
+
+/// Conv1: 3 -> 4, kernel (5, 3), stride (1, 1), pad (2, 1).
+pub const C1: usize = 4;
+/// Conv2: 4 -> 16, stride (2, 1).
+pub const C2: usize = 16;
+/// Conv3: 16 -> 16, stride (2, 2).
+pub const C3: usize = 16;
+/// Kernel width (azimuth).
+pub const KW: usize = 5;
+/// Kernel height (elevation).
+pub const KH: usize = 3;
+/// Padding along azimuth.
+pub const PW: usize = 2;
+/// Padding along elevation.
+pub const PH: usize = 1;
+
+/// Output size of a convolution along one axis.
+pub const fn conv_out(input: usize, k: usize, stride: usize, pad: usize) -> usize {
+    (input + 2 * pad - k) / stride + 1
+}
+
+/// Conv1 output width and height.
+pub const W1: usize = conv_out(MAP_W, KW, 1, PW);
+/// Conv1 output height.
+pub const H1: usize = conv_out(MAP_H, KH, 1, PH);
+/// Conv2 output width.
+pub const W2: usize = conv_out(W1, KW, 2, PW);
+/// Conv2 output height.
+pub const H2: usize = conv_out(H1, KH, 1, PH);
+/// Conv3 output width.
+pub const W3: usize = conv_out(W2, KW, 2, PW);
+/// Conv3 output height.
+pub const H3: usize = conv_out(H2, KH, 2, PH);
+/// Flattened feature length (order c, w, h).
+pub const FLAT: usize = C3 * W3 * H3;
+/// Encoder output width.
+pub const FEAT: usize = 128;
+/// MLP width.
+pub const HIDDEN: usize = 256;
+/// LayerNorm epsilon.
+pub const LN_EPS: f32 = 1e-5;
+/// LeakyReLU negative slope.
+pub const LEAKY_SLOPE: f32 = 0.01;
+
+const _: () = {
+    assert!(W1 == 36 && H1 == 6);
+    assert!(W2 == 18 && H2 == 6);
+    assert!(W3 == 9 && H3 == 3);
+    assert!(FLAT == 432, "spec: flatten to 432");
+};
+
+/// A 2-D convolution, reference loops. `w` is `[co][ci][kw][kh]` flattened; padding is zero.
+///
+/// # Panics
+/// Never for the sizes the types allow: the shape relation is a compile-time assert and `w`'s
+/// length is fixed by the type.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_ref<
+    const CI: usize,
+    const CO: usize,
+    const IW: usize,
+    const IH: usize,
+    const OW: usize,
+    const OH: usize,
+    const SW: usize,
+    const SH: usize,
+>(
+    input: &[[[f32; IH]; IW]; CI],
+    w: &[[[[f32; KH]; KW]; CI]; CO],
+    b: &[f32; CO],
+    out: &mut [[[f32; OH]; OW]; CO],
+) {
+    const { assert!(OW == conv_out(IW, KW, SW, PW) && OH == conv_out(IH, KH, SH, PH)) };
+    for co in 0..CO {
+        for ow in 0..OW {
+            for oh in 0..OH {
+                let mut acc = b[co];
+                for ci in 0..CI {
+                    for kw in 0..KW {
+                        let iw = (ow * SW + kw) as isize - PW as isize;
+                        if iw < 0 || iw >= IW as isize {
+                            continue;
+                        }
+                        for kh in 0..KH {
+                            let ih = (oh * SH + kh) as isize - PH as isize;
+                            if ih < 0 || ih >= IH as isize {
+                                continue;
+                            }
+                            acc += w[co][ci][kw][kh] * input[ci][iw as usize][ih as usize];
+                        }
+                    }
+                }
+                out[co][ow][oh] = acc;
+            }
+        }
+    }
+}
+
+/// `y = W x + b`, reference loop; `w` is `[out][in]`.
+pub fn dense_ref<const I: usize, const O: usize>(
+    x: &[f32; I],
+    w: &[[f32; I]; O],
+    b: &[f32; O],
+    y: &mut [f32; O],
+) {
+    for o in 0..O {
+        let mut acc = b[o];
+        for i in 0..I {
+            acc += w[o][i] * x[i];
+        }
+        y[o] = acc;
+    }
+}
+
+/// ELU with alpha = 1, in place.
+pub fn elu<const N: usize>(x: &mut [f32; N]) {
+    for v in x.iter_mut() {
+        if *v <= 0.0 {
+            *v = libm::expm1f(*v);
+        }
+    }
+}
+
+/// LeakyReLU with slope [`LEAKY_SLOPE`], in place.
+pub fn leaky_relu<const N: usize>(x: &mut [f32; N]) {
+    for v in x.iter_mut() {
+        if *v < 0.0 {
+            *v *= LEAKY_SLOPE;
+        }
+    }
+}
+
+/// LayerNorm over the whole vector (biased variance, as PyTorch), with affine `g`, `b`.
+pub fn layer_norm<const N: usize>(x: &mut [f32; N], g: &[f32; N], b: &[f32; N]) {
+    let mut sum = 0.0f32;
+    for v in x.iter() {
+        sum += *v;
+    }
+    let mean = sum / N as f32;
+    let mut var = 0.0f32;
+    for v in x.iter() {
+        let d = *v - mean;
+        var += d * d;
+    }
+    let inv = 1.0 / libm::sqrtf(var / N as f32 + LN_EPS);
+    for i in 0..N {
+        x[i] = (x[i] - mean) * inv * g[i] + b[i];
+    }
+}
+
+/// The policy's weights, in PyTorch's layouts (the names are those of the model file).
+#[derive(Clone)]
+#[allow(missing_docs)]
+pub struct PolicyWeights {
+    pub conv1_w: [[[[f32; KH]; KW]; OBS_C]; C1],
+    pub conv1_b: [f32; C1],
+    pub conv2_w: [[[[f32; KH]; KW]; C1]; C2],
+    pub conv2_b: [f32; C2],
+    pub conv3_w: [[[[f32; KH]; KW]; C2]; C3],
+    pub conv3_b: [f32; C3],
+    pub fc_w: [[f32; FLAT]; FEAT],
+    pub fc_b: [f32; FEAT],
+    pub ln0_g: [f32; FEAT],
+    pub ln0_b: [f32; FEAT],
+    pub mlp1_w: [[f32; FEAT + STATE_LEN]; HIDDEN],
+    pub mlp1_b: [f32; HIDDEN],
+    pub ln1_g: [f32; HIDDEN],
+    pub ln1_b: [f32; HIDDEN],
+    pub mlp2_w: [[f32; HIDDEN]; HIDDEN],
+    pub mlp2_b: [f32; HIDDEN],
+    pub ln2_g: [f32; HIDDEN],
+    pub ln2_b: [f32; HIDDEN],
+    pub actor_w: [[f32; HIDDEN]; ACTION_LEN],
+    pub actor_b: [f32; ACTION_LEN],
+}
+
+impl PolicyWeights {
+    /// All zeros (fill before use).
+    pub const ZERO: PolicyWeights = PolicyWeights {
+        conv1_w: [[[[0.0; KH]; KW]; OBS_C]; C1],
+        conv1_b: [0.0; C1],
+        conv2_w: [[[[0.0; KH]; KW]; C1]; C2],
+        conv2_b: [0.0; C2],
+        conv3_w: [[[[0.0; KH]; KW]; C2]; C3],
+        conv3_b: [0.0; C3],
+        fc_w: [[0.0; FLAT]; FEAT],
+        fc_b: [0.0; FEAT],
+        ln0_g: [0.0; FEAT],
+        ln0_b: [0.0; FEAT],
+        mlp1_w: [[0.0; FEAT + STATE_LEN]; HIDDEN],
+        mlp1_b: [0.0; HIDDEN],
+        ln1_g: [0.0; HIDDEN],
+        ln1_b: [0.0; HIDDEN],
+        mlp2_w: [[0.0; HIDDEN]; HIDDEN],
+        mlp2_b: [0.0; HIDDEN],
+        ln2_g: [0.0; HIDDEN],
+        ln2_b: [0.0; HIDDEN],
+        actor_w: [[0.0; HIDDEN]; ACTION_LEN],
+        actor_b: [0.0; ACTION_LEN],
+    };
+
+    /// Every tensor as a flat mutable slice, in model-file order (PyTorch names).
+    pub fn tensors_mut(&mut self) -> [(&'static str, &mut [f32]); 20] {
+        [
+            ("conv1.weight", self.conv1_w.as_flattened_mut().as_flattened_mut().as_flattened_mut()),
+            ("conv1.bias", &mut self.conv1_b),
+            ("conv2.weight", self.conv2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut()),
+            ("conv2.bias", &mut self.conv2_b),
+            ("conv3.weight", self.conv3_w.as_flattened_mut().as_flattened_mut().as_flattened_mut()),
+            ("conv3.bias", &mut self.conv3_b),
+            ("fc.weight", self.fc_w.as_flattened_mut()),
+            ("fc.bias", &mut self.fc_b),
+            ("ln0.weight", &mut self.ln0_g),
+            ("ln0.bias", &mut self.ln0_b),
+            ("mlp1.weight", self.mlp1_w.as_flattened_mut()),
+            ("mlp1.bias", &mut self.mlp1_b),
+            ("ln1.weight", &mut self.ln1_g),
+            ("ln1.bias", &mut self.ln1_b),
+            ("mlp2.weight", self.mlp2_w.as_flattened_mut()),
+            ("mlp2.bias", &mut self.mlp2_b),
+            ("ln2.weight", &mut self.ln2_g),
+            ("ln2.bias", &mut self.ln2_b),
+            ("actor.weight", self.actor_w.as_flattened_mut()),
+            ("actor.bias", &mut self.actor_b),
+        ]
+    }
+
+    /// Number of parameters evaluated at run time.
+    pub const PARAMS: usize = C1 * OBS_C * KW * KH
+        + C1
+        + C2 * C1 * KW * KH
+        + C2
+        + C3 * C2 * KW * KH
+        + C3
+        + FEAT * FLAT
+        + 3 * FEAT
+        + HIDDEN * (FEAT + STATE_LEN)
+        + 3 * HIDDEN
+        + HIDDEN * HIDDEN
+        + 3 * HIDDEN
+        + ACTION_LEN * HIDDEN
+        + ACTION_LEN;
+}
+
+/// The policy input: `[channel][azimuth 36][elevation 6]`.
+pub type Lidar = [[[f32; MAP_H]; MAP_W]; OBS_C];
+
+/// Activations of one forward pass (no allocation; about 6 KiB).
+#[derive(Clone)]
+pub struct PolicyScratch {
+    a1: [[[f32; H1]; W1]; C1],
+    a2: [[[f32; H2]; W2]; C2],
+    a3: [[[f32; H3]; W3]; C3],
+    feat: [f32; FEAT],
+    cat: [f32; FEAT + STATE_LEN],
+    h1: [f32; HIDDEN],
+    h2: [f32; HIDDEN],
+}
+
+impl Default for PolicyScratch {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl PolicyScratch {
+    /// Zeroed.
+    pub const fn new() -> Self {
+        PolicyScratch {
+            a1: [[[0.0; H1]; W1]; C1],
+            a2: [[[0.0; H2]; W2]; C2],
+            a3: [[[0.0; H3]; W3]; C3],
+            feat: [0.0; FEAT],
+            cat: [0.0; FEAT + STATE_LEN],
+            h1: [0.0; HIDDEN],
+            h2: [0.0; HIDDEN],
+        }
+    }
+}
+
+fn elu3<const C: usize, const W: usize, const H: usize>(a: &mut [[[f32; H]; W]; C]) {
+    for plane in a.iter_mut() {
+        for col in plane.iter_mut() {
+            elu(col);
+        }
+    }
+}
+
+/// The policy mean: the reference forward pass.
+pub fn policy_forward_ref(
+    w: &PolicyWeights,
+    lidar: &Lidar,
+    state: &[f32; STATE_LEN],
+    s: &mut PolicyScratch,
+) -> [f32; ACTION_LEN] {
+    conv2d_ref::<OBS_C, C1, MAP_W, MAP_H, W1, H1, 1, 1>(lidar, &w.conv1_w, &w.conv1_b, &mut s.a1);
+    elu3(&mut s.a1);
+    conv2d_ref::<C1, C2, W1, H1, W2, H2, 2, 1>(&s.a1, &w.conv2_w, &w.conv2_b, &mut s.a2);
+    elu3(&mut s.a2);
+    conv2d_ref::<C2, C3, W2, H2, W3, H3, 2, 2>(&s.a2, &w.conv3_w, &w.conv3_b, &mut s.a3);
+    elu3(&mut s.a3);
+    let mut flat = [0.0f32; FLAT];
+    for (i, v) in s.a3.iter().flatten().flatten().enumerate() {
+        flat[i] = *v;
+    }
+    dense_ref(&flat, &w.fc_w, &w.fc_b, &mut s.feat);
+    layer_norm(&mut s.feat, &w.ln0_g, &w.ln0_b);
+    s.cat[..FEAT].copy_from_slice(&s.feat);
+    s.cat[FEAT..].copy_from_slice(state);
+    dense_ref(&s.cat, &w.mlp1_w, &w.mlp1_b, &mut s.h1);
+    leaky_relu(&mut s.h1);
+    layer_norm(&mut s.h1, &w.ln1_g, &w.ln1_b);
+    dense_ref(&s.h1, &w.mlp2_w, &w.mlp2_b, &mut s.h2);
+    leaky_relu(&mut s.h2);
+    layer_norm(&mut s.h2, &w.ln2_g, &w.ln2_b);
+    let mut a = [0.0f32; ACTION_LEN];
+    dense_ref(&s.h2, &w.actor_w, &w.actor_b, &mut a);
+    a
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shapes_and_parameter_count_match_the_spec() {
+        // ml-stack.md counts 163 868 parameters for the actor and critic heads (log-std
+        // not included); the run-time path is that minus the critic head (256 + 1).
+        assert_eq!(PolicyWeights::PARAMS + HIDDEN + 1, 163_868);
+    }
+
+    #[test]
+    fn elu_error_bound_against_f64() {
+        let mut worst_rel = 0.0f64;
+        for i in 0..200_000 {
+            let x = -20.0 * i as f32 / 200_000.0;
+            let got = libm::expm1f(x) as f64;
+            let want = libm::expm1(x as f64);
+            let rel = if want != 0.0 { ((got - want) / want).abs() } else { got.abs() };
+            worst_rel = worst_rel.max(rel);
+        }
+        assert!(worst_rel <= 1.2e-7, "expm1f relative error {worst_rel}");
+        // Positive side: identity, exact.
+        let mut v = [0.5f32, 3.0, 1e-30];
+        elu(&mut v);
+        assert_eq!(v, [0.5, 3.0, 1e-30]);
+    }
+
+    #[test]
+    fn layer_norm_normalises() {
+        let mut x = [1.0f32, 2.0, 3.0, 4.0];
+        layer_norm(&mut x, &[1.0; 4], &[0.0; 4]);
+        let mean: f32 = x.iter().sum::<f32>() / 4.0;
+        let var: f32 = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / 4.0;
+        assert!(mean.abs() < 1e-6 && (var - 1.0).abs() < 1e-4, "{mean} {var}");
+    }
+
+    #[test]
+    fn conv_matches_a_hand_computed_value() {
+        // One input channel of ones, one output, all-ones kernel: an interior output sums
+        // the 15 taps, a corner output only the 3 x 2 in-frame ones.
+        let input = [[[1.0f32; 6]; 36]; 1];
+        let w = [[[[1.0f32; KH]; KW]; 1]; 1];
+        let mut out = [[[0.0f32; 6]; 36]; 1];
+        conv2d_ref::<1, 1, 36, 6, 36, 6, 1, 1>(&input, &w, &[0.5], &mut out);
+        assert_eq!(out[0][10][3], 15.5);
+        assert_eq!(out[0][0][0], 6.5);
+    }
+}
