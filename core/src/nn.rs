@@ -117,6 +117,147 @@ pub fn conv2d_ref<
     }
 }
 
+/// The same convolution with the loops turned inside out: for each tap `(ci, kw, kh)` in the
+/// reference's order, add `w * input` to a whole row of outputs. Every output receives the
+/// same additions in the same order as in [`conv2d_ref`], so the bits are identical, and the
+/// inner loop runs over independent outputs, which the compiler vectorises.
+pub fn conv2d_rows<
+    const CI: usize,
+    const CO: usize,
+    const IW: usize,
+    const IH: usize,
+    const OW: usize,
+    const OH: usize,
+    const SW: usize,
+    const SH: usize,
+>(
+    input: &[[[f32; IH]; IW]; CI],
+    w: &[[[[f32; KH]; KW]; CI]; CO],
+    b: &[f32; CO],
+    out: &mut [[[f32; OH]; OW]; CO],
+) {
+    const { assert!(OW == conv_out(IW, KW, SW, PW) && OH == conv_out(IH, KH, SH, PH)) };
+    for co in 0..CO {
+        let o = &mut out[co];
+        for col in o.iter_mut() {
+            *col = [b[co]; OH];
+        }
+        for ci in 0..CI {
+            let x = &input[ci];
+            for kw in 0..KW {
+                // Output columns whose input column ow * SW + kw - PW is inside the frame.
+                let ow_lo = PW.saturating_sub(kw).div_ceil(SW);
+                let ow_hi = ((IW + PW - kw - 1) / SW + 1).min(OW);
+                for kh in 0..KH {
+                    let wk = w[co][ci][kw][kh];
+                    let oh_lo = PH.saturating_sub(kh).div_ceil(SH);
+                    let oh_hi = ((IH + PH - kh - 1) / SH + 1).min(OH);
+                    for ow in ow_lo..ow_hi {
+                        let xc = &x[ow * SW + kw - PW];
+                        let oc = &mut o[ow];
+                        for oh in oh_lo..oh_hi {
+                            oc[oh] += wk * xc[oh * SH + kh - PH];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The same convolution vectorised across output channels: weights transposed to
+/// `[ci][kw][kh][co]`, and for each output position the `CO` sums advance together over the
+/// taps in the reference's order, skipping the same padding taps: identical bits to
+/// [`conv2d_ref`].
+pub fn conv2d_co<
+    const CI: usize,
+    const CO: usize,
+    const IW: usize,
+    const IH: usize,
+    const OW: usize,
+    const OH: usize,
+    const SW: usize,
+    const SH: usize,
+>(
+    input: &[[[f32; IH]; IW]; CI],
+    wt: &[[[[f32; CO]; KH]; KW]; CI],
+    b: &[f32; CO],
+    out: &mut [[[f32; OH]; OW]; CO],
+) {
+    const { assert!(OW == conv_out(IW, KW, SW, PW) && OH == conv_out(IH, KH, SH, PH)) };
+    for ow in 0..OW {
+        let kw_lo = PW.saturating_sub(ow * SW);
+        let kw_hi = (IW + PW - ow * SW).min(KW);
+        for oh in 0..OH {
+            let kh_lo = PH.saturating_sub(oh * SH);
+            let kh_hi = (IH + PH - oh * SH).min(KH);
+            let mut acc = *b;
+            for ci in 0..CI {
+                for kw in kw_lo..kw_hi {
+                    let xc = &input[ci][ow * SW + kw - PW];
+                    for kh in kh_lo..kh_hi {
+                        let x = xc[oh * SH + kh - PH];
+                        for (a, w) in acc.iter_mut().zip(wt[ci][kw][kh].iter()) {
+                            *a += *w * x;
+                        }
+                    }
+                }
+            }
+            for co in 0..CO {
+                out[co][ow][oh] = acc[co];
+            }
+        }
+    }
+}
+
+/// Transposes conv weights `[co][ci][kw][kh]` to `[ci][kw][kh][co]` for [`conv2d_co`].
+pub fn conv_weights_t<const CI: usize, const CO: usize>(
+    w: &[[[[f32; KH]; KW]; CI]; CO],
+    t: &mut [[[[f32; CO]; KH]; KW]; CI],
+) {
+    for co in 0..CO {
+        for ci in 0..CI {
+            for kw in 0..KW {
+                for kh in 0..KH {
+                    t[ci][kw][kh][co] = w[co][ci][kw][kh];
+                }
+            }
+        }
+    }
+}
+
+/// `y = W x + b` from the transposed weights `wt = W^T` (`[in][out]`): for each input, add
+/// its column to all outputs. Each output sums in the same order as [`dense_ref`] (bias, then
+/// inputs 0, 1, ...), so the bits are identical; the inner loop vectorises across outputs.
+pub fn dense_t<const I: usize, const O: usize>(
+    x: &[f32; I],
+    wt: &[[f32; O]; I],
+    b: &[f32; O],
+    y: &mut [f32; O],
+) {
+    // Blocks of outputs small enough to stay in registers across all inputs.
+    const BLOCK: usize = 32;
+    let mut o0 = 0;
+    while o0 + BLOCK <= O {
+        let mut acc = [0.0f32; BLOCK];
+        acc.copy_from_slice(&b[o0..o0 + BLOCK]);
+        for (xi, col) in x.iter().zip(wt.iter()) {
+            for (a, w) in acc.iter_mut().zip(col[o0..o0 + BLOCK].iter()) {
+                *a += *w * *xi;
+            }
+        }
+        y[o0..o0 + BLOCK].copy_from_slice(&acc);
+        o0 += BLOCK;
+    }
+    for o in o0..O {
+        let mut acc = b[o];
+        for (xi, col) in x.iter().zip(wt.iter()) {
+            acc += col[o] * *xi;
+        }
+        y[o] = acc;
+    }
+}
+
 /// `y = W x + b`, reference loop; `w` is `[out][in]`.
 pub fn dense_ref<const I: usize, const O: usize>(
     x: &[f32; I],
@@ -339,9 +480,153 @@ pub fn policy_forward_ref(
     a
 }
 
+fn transpose<const I: usize, const O: usize>(w: &[[f32; I]; O], t: &mut [[f32; O]; I]) {
+    for o in 0..O {
+        for i in 0..I {
+            t[i][o] = w[o][i];
+        }
+    }
+}
+
+/// The policy prepared for fast inference: dense weights transposed once, kernels that give
+/// the reference's bits ([`policy_forward_ref`]) several times faster.
+#[derive(Clone)]
+pub struct Policy {
+    w: PolicyWeights,
+    conv1_t: [[[[f32; C1]; KH]; KW]; OBS_C],
+    conv2_t: [[[[f32; C2]; KH]; KW]; C1],
+    conv3_t: [[[[f32; C3]; KH]; KW]; C2],
+    fc_t: [[f32; FEAT]; FLAT],
+    mlp1_t: [[f32; HIDDEN]; FEAT + STATE_LEN],
+    mlp2_t: [[f32; HIDDEN]; HIDDEN],
+    actor_t: [[f32; ACTION_LEN]; HIDDEN],
+    s: PolicyScratch,
+}
+
+impl Policy {
+    /// Prepares `w` (about 1.3 MB: keep it in a `static` or a `Box`).
+    pub fn prepare(w: &PolicyWeights, out: &mut Policy) {
+        out.w = w.clone();
+        conv_weights_t(&w.conv1_w, &mut out.conv1_t);
+        conv_weights_t(&w.conv2_w, &mut out.conv2_t);
+        conv_weights_t(&w.conv3_w, &mut out.conv3_t);
+        transpose(&w.fc_w, &mut out.fc_t);
+        transpose(&w.mlp1_w, &mut out.mlp1_t);
+        transpose(&w.mlp2_w, &mut out.mlp2_t);
+        transpose(&w.actor_w, &mut out.actor_t);
+    }
+
+    /// All zeros, to be filled by [`Policy::prepare`].
+    pub const ZERO: Policy = Policy {
+        w: PolicyWeights::ZERO,
+        conv1_t: [[[[0.0; C1]; KH]; KW]; OBS_C],
+        conv2_t: [[[[0.0; C2]; KH]; KW]; C1],
+        conv3_t: [[[[0.0; C3]; KH]; KW]; C2],
+        fc_t: [[0.0; FEAT]; FLAT],
+        mlp1_t: [[0.0; HIDDEN]; FEAT + STATE_LEN],
+        mlp2_t: [[0.0; HIDDEN]; HIDDEN],
+        actor_t: [[0.0; ACTION_LEN]; HIDDEN],
+        s: PolicyScratch::new(),
+    };
+
+    /// The weights this policy was prepared from.
+    pub fn weights(&self) -> &PolicyWeights {
+        &self.w
+    }
+
+    /// The policy mean for one observation; the same bits as [`policy_forward_ref`].
+    pub fn forward(&mut self, lidar: &Lidar, state: &[f32; STATE_LEN]) -> [f32; ACTION_LEN] {
+        let (w, s) = (&self.w, &mut self.s);
+        conv2d_co::<OBS_C, C1, MAP_W, MAP_H, W1, H1, 1, 1>(
+            lidar,
+            &self.conv1_t,
+            &w.conv1_b,
+            &mut s.a1,
+        );
+        elu3(&mut s.a1);
+        conv2d_co::<C1, C2, W1, H1, W2, H2, 2, 1>(&s.a1, &self.conv2_t, &w.conv2_b, &mut s.a2);
+        elu3(&mut s.a2);
+        conv2d_co::<C2, C3, W2, H2, W3, H3, 2, 2>(&s.a2, &self.conv3_t, &w.conv3_b, &mut s.a3);
+        elu3(&mut s.a3);
+        let mut flat = [0.0f32; FLAT];
+        for (i, v) in s.a3.iter().flatten().flatten().enumerate() {
+            flat[i] = *v;
+        }
+        dense_t(&flat, &self.fc_t, &w.fc_b, &mut s.feat);
+        layer_norm(&mut s.feat, &w.ln0_g, &w.ln0_b);
+        s.cat[..FEAT].copy_from_slice(&s.feat);
+        s.cat[FEAT..].copy_from_slice(state);
+        dense_t(&s.cat, &self.mlp1_t, &w.mlp1_b, &mut s.h1);
+        leaky_relu(&mut s.h1);
+        layer_norm(&mut s.h1, &w.ln1_g, &w.ln1_b);
+        dense_t(&s.h1, &self.mlp2_t, &w.mlp2_b, &mut s.h2);
+        leaky_relu(&mut s.h2);
+        layer_norm(&mut s.h2, &w.ln2_g, &w.ln2_b);
+        let mut a = [0.0f32; ACTION_LEN];
+        dense_t(&s.h2, &self.actor_t, &w.actor_b, &mut a);
+        a
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::boxed::Box;
+
+    fn seeded(seed: u64) -> impl FnMut() -> f32 {
+        let mut s = seed | 1;
+        move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.4
+        }
+    }
+
+    /// The fast kernels give the reference's bits: every layer shape of the network, odd
+    /// shapes, and whole forward passes.
+    #[test]
+    fn fast_kernels_are_bit_identical_to_the_reference() {
+        let mut r = seeded(7);
+        let mut input = [[[0.0f32; 6]; 36]; 3];
+        input.as_flattened_mut().as_flattened_mut().iter_mut().for_each(|v| *v = r());
+        let mut w = [[[[0.0f32; KH]; KW]; 3]; 5];
+        w.as_flattened_mut()
+            .as_flattened_mut()
+            .as_flattened_mut()
+            .iter_mut()
+            .for_each(|v| *v = r());
+        let b = [0.1, -0.2, 0.3, 0.0, 1.0];
+        let (mut a, mut c) = ([[[0.0f32; 3]; 18]; 5], [[[0.0f32; 3]; 18]; 5]);
+        conv2d_ref::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &w, &b, &mut a);
+        conv2d_rows::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &w, &b, &mut c);
+        assert_eq!(a, c);
+        let mut wt = [[[[0.0f32; 5]; KH]; KW]; 3];
+        conv_weights_t(&w, &mut wt);
+        conv2d_co::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &wt, &b, &mut c);
+        assert_eq!(a, c);
+        let (mut a, mut c) = ([[[0.0f32; 6]; 36]; 5], [[[0.0f32; 6]; 36]; 5]);
+        conv2d_ref::<3, 5, 36, 6, 36, 6, 1, 1>(&input, &w, &b, &mut a);
+        conv2d_rows::<3, 5, 36, 6, 36, 6, 1, 1>(&input, &w, &b, &mut c);
+        assert_eq!(a, c);
+
+        let mut pw = Box::new(PolicyWeights::ZERO);
+        for (name, t) in pw.tensors_mut() {
+            let gain = name.starts_with("ln") && name.ends_with("weight");
+            t.iter_mut().for_each(|v| *v = if gain { 1.0 + r() } else { r() });
+        }
+        let mut p = Box::new(Policy::ZERO);
+        Policy::prepare(&pw, &mut p);
+        let mut s = Box::new(PolicyScratch::new());
+        for _ in 0..50 {
+            let mut obs: Lidar = [[[0.0; 6]; 36]; 3];
+            obs.as_flattened_mut().as_flattened_mut().iter_mut().for_each(|v| *v = 2.5 * r());
+            let st: [f32; STATE_LEN] = core::array::from_fn(|_| 4.0 * r());
+            let want = policy_forward_ref(&pw, &obs, &st, &mut s);
+            let got = p.forward(&obs, &st);
+            assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits));
+        }
+    }
 
     #[test]
     fn shapes_and_parameter_count_match_the_spec() {

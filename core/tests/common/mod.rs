@@ -61,6 +61,8 @@ pub fn run_policy(dir: &Path) -> Vec<f32> {
     let w = policy_weights(dir);
     let lidar = f32s(dir, "lidar");
     let state = f32s(dir, "state");
+    let mut policy = Box::new(Policy::ZERO);
+    Policy::prepare(&w, &mut policy);
     let mut scratch = Box::new(PolicyScratch::new());
     let n = state.len() / STATE_LEN;
     let mut out = Vec::with_capacity(n * ACTION_LEN);
@@ -69,7 +71,9 @@ pub fn run_policy(dir: &Path) -> Vec<f32> {
         let mut obs: Lidar = [[[0.0; 6]; 36]; 3];
         obs.as_flattened_mut().as_flattened_mut().copy_from_slice(&lidar[i * per..(i + 1) * per]);
         let st: [f32; STATE_LEN] = state[i * STATE_LEN..(i + 1) * STATE_LEN].try_into().unwrap();
-        out.extend(policy_forward_ref(&w, &obs, &st, &mut scratch));
+        let fast = policy.forward(&obs, &st);
+        assert_eq!(fast, policy_forward_ref(&w, &obs, &st, &mut scratch), "fast != reference");
+        out.extend(fast);
     }
     out
 }
