@@ -41,6 +41,7 @@ pub mod flow;
 pub mod frame;
 pub mod geometry;
 pub mod image;
+pub mod model;
 pub mod nn;
 pub mod queue;
 pub mod raycast;

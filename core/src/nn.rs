@@ -12,6 +12,18 @@
 //! - LayerNorm uses `libm::sqrtf`, correctly rounded (IEEE), so exact.
 
 use crate::dims::{MAP_H, MAP_W};
+use crate::model::{ModelError, ModelKind, ModelView};
+
+/// A shape padded with ones to rank 4.
+const fn shape4(s: &[u32]) -> [u32; 4] {
+    let mut out = [1u32; 4];
+    let mut i = 0;
+    while i < s.len() && i < 4 {
+        out[i] = s[i];
+        i += 1;
+    }
+    out
+}
 
 /// Policy input channels (distance map, elevation flow, azimuth flow).
 pub const OBS_C: usize = 3;
@@ -387,6 +399,90 @@ impl PolicyWeights {
         ]
     }
 
+    /// Every tensor's model-file name and shape (PyTorch's), in file order.
+    pub const SHAPES: [(&'static str, &'static [u32]); 20] = [
+        ("conv1.weight", &[C1 as u32, OBS_C as u32, KW as u32, KH as u32]),
+        ("conv1.bias", &[C1 as u32]),
+        ("conv2.weight", &[C2 as u32, C1 as u32, KW as u32, KH as u32]),
+        ("conv2.bias", &[C2 as u32]),
+        ("conv3.weight", &[C3 as u32, C2 as u32, KW as u32, KH as u32]),
+        ("conv3.bias", &[C3 as u32]),
+        ("fc.weight", &[FEAT as u32, FLAT as u32]),
+        ("fc.bias", &[FEAT as u32]),
+        ("ln0.weight", &[FEAT as u32]),
+        ("ln0.bias", &[FEAT as u32]),
+        ("mlp1.weight", &[HIDDEN as u32, (FEAT + STATE_LEN) as u32]),
+        ("mlp1.bias", &[HIDDEN as u32]),
+        ("ln1.weight", &[HIDDEN as u32]),
+        ("ln1.bias", &[HIDDEN as u32]),
+        ("mlp2.weight", &[HIDDEN as u32, HIDDEN as u32]),
+        ("mlp2.bias", &[HIDDEN as u32]),
+        ("ln2.weight", &[HIDDEN as u32]),
+        ("ln2.bias", &[HIDDEN as u32]),
+        ("actor.weight", &[ACTION_LEN as u32, HIDDEN as u32]),
+        ("actor.bias", &[ACTION_LEN as u32]),
+    ];
+
+    /// Tensors carried in a policy file but not evaluated at run time (PPO's critic head
+    /// and the action log-std); checked when present.
+    pub const CARRIED: [(&'static str, &'static [u32]); 3] = [
+        ("critic.weight", &[1, HIDDEN as u32]),
+        ("critic.bias", &[1]),
+        ("log_std", &[ACTION_LEN as u32]),
+    ];
+
+    /// Every tensor as a flat slice, in model-file order.
+    pub fn tensors(&self) -> [(&'static str, &[f32]); 20] {
+        [
+            ("conv1.weight", self.conv1_w.as_flattened().as_flattened().as_flattened()),
+            ("conv1.bias", &self.conv1_b),
+            ("conv2.weight", self.conv2_w.as_flattened().as_flattened().as_flattened()),
+            ("conv2.bias", &self.conv2_b),
+            ("conv3.weight", self.conv3_w.as_flattened().as_flattened().as_flattened()),
+            ("conv3.bias", &self.conv3_b),
+            ("fc.weight", self.fc_w.as_flattened()),
+            ("fc.bias", &self.fc_b),
+            ("ln0.weight", &self.ln0_g),
+            ("ln0.bias", &self.ln0_b),
+            ("mlp1.weight", self.mlp1_w.as_flattened()),
+            ("mlp1.bias", &self.mlp1_b),
+            ("ln1.weight", &self.ln1_g),
+            ("ln1.bias", &self.ln1_b),
+            ("mlp2.weight", self.mlp2_w.as_flattened()),
+            ("mlp2.bias", &self.mlp2_b),
+            ("ln2.weight", &self.ln2_g),
+            ("ln2.bias", &self.ln2_b),
+            ("actor.weight", self.actor_w.as_flattened()),
+            ("actor.bias", &self.actor_b),
+        ]
+    }
+
+    /// Loads the weights from a checked policy file: the kind, every name and shape of
+    /// [`Self::SHAPES`] (and of [`Self::CARRIED`] where present), every value finite.
+    ///
+    /// # Errors
+    /// The first problem, as a [`ModelError`]; `self` may then be partly overwritten.
+    pub fn load(&mut self, view: &ModelView<'_>) -> Result<(), ModelError> {
+        if view.kind() != ModelKind::Policy.code() {
+            return Err(ModelError::WrongKind {
+                expected: ModelKind::Policy.code(),
+                got: view.kind(),
+            });
+        }
+        for (name, shape) in Self::CARRIED {
+            if view.find(name).is_some() {
+                view.f32_tensor(name, shape4(shape))?;
+            }
+        }
+        for ((name, shape), (_, dst)) in Self::SHAPES.iter().zip(self.tensors_mut()) {
+            let t = view.f32_tensor(name, shape4(shape))?;
+            for (d, v) in dst.iter_mut().zip(t.f32s()) {
+                *d = v;
+            }
+        }
+        Ok(())
+    }
+
     /// Number of parameters evaluated at run time.
     pub const PARAMS: usize = C1 * OBS_C * KW * KH
         + C1
@@ -626,6 +722,120 @@ mod tests {
             let got = p.forward(&obs, &st);
             assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits));
         }
+    }
+
+    fn random_weights(seed: u64) -> Box<PolicyWeights> {
+        let mut r = seeded(seed);
+        let mut pw = Box::new(PolicyWeights::ZERO);
+        for (name, t) in pw.tensors_mut() {
+            let gain = name.starts_with("ln") && name.ends_with("weight");
+            t.iter_mut().for_each(|v| *v = if gain { 1.0 + r() } else { r() });
+        }
+        pw
+    }
+
+    fn encode_policy(
+        w: &PolicyWeights,
+        extra: &[crate::model::TensorOut<'_>],
+    ) -> std::vec::Vec<u8> {
+        use crate::model::{encode, encoded_len, TensorOut};
+        let mut list: std::vec::Vec<TensorOut<'_>> = PolicyWeights::SHAPES
+            .iter()
+            .zip(w.tensors())
+            .map(|((name, shape), (_, data))| TensorOut { name, shape, data })
+            .collect();
+        list.extend_from_slice(extra);
+        let mut buf = std::vec![0u8; encoded_len(&list)];
+        let n = encode(ModelKind::Policy, &list, &mut buf).unwrap();
+        assert_eq!(n, buf.len());
+        buf
+    }
+
+    #[test]
+    fn model_file_round_trips() {
+        let w = random_weights(11);
+        let critic = [0.5f32; HIDDEN];
+        let extra = [crate::model::TensorOut {
+            name: "critic.weight",
+            shape: &[1, HIDDEN as u32],
+            data: &critic,
+        }];
+        let bytes = encode_policy(&w, &extra);
+        let view = ModelView::parse(&bytes).unwrap();
+        assert_eq!(view.len(), 21);
+        let mut back = Box::new(PolicyWeights::ZERO);
+        back.load(&view).unwrap();
+        for ((_, a), (_, b)) in w.tensors().iter().zip(back.tensors()) {
+            assert_eq!(*a, b);
+        }
+    }
+
+    #[test]
+    fn damaged_model_files_are_refused_with_typed_errors() {
+        use crate::model::ModelError as E;
+        let w = random_weights(12);
+        let good = encode_policy(&w, &[]);
+        let mut out = Box::new(PolicyWeights::ZERO);
+        let load =
+            |b: &[u8], out: &mut PolicyWeights| ModelView::parse(b).and_then(|v| out.load(&v));
+        // Truncated at many lengths, including inside the header and the table.
+        for cut in (0..good.len()).step_by(997).chain([0, 7, 63, 64, 100, good.len() - 1]) {
+            match load(&good[..cut], &mut out) {
+                Err(E::Truncated { .. }) => {}
+                other => panic!("cut at {cut}: {other:?}"),
+            }
+        }
+        // Any single flipped bit is caught (by the checksum, or before it).
+        for (k, pos) in (0..good.len()).step_by(331).enumerate() {
+            let mut b = good.clone();
+            b[pos] ^= 1 << (k % 8);
+            assert!(load(&b, &mut out).is_err(), "flip at {pos} accepted");
+        }
+        let mut b = good.clone();
+        b[8] = 2;
+        assert_eq!(load(&b, &mut out), Err(E::UnsupportedVersion { got: 2 }));
+        let mut b = good.clone();
+        b[0] = b'Q';
+        assert_eq!(load(&b, &mut out), Err(E::BadMagic));
+        // Wrong shape: a user's checkpoint with an 8-channel first conv.
+        let mut wrong = std::vec::Vec::new();
+        for ((name, shape), (_, data)) in PolicyWeights::SHAPES.iter().zip(w.tensors()) {
+            wrong.push((name, if *name == "conv1.bias" { &[2u32, 2][..] } else { *shape }, data));
+        }
+        let list: std::vec::Vec<_> = wrong
+            .iter()
+            .map(|(n, s, d)| crate::model::TensorOut { name: n, shape: s, data: d })
+            .collect();
+        let mut buf = std::vec![0u8; crate::model::encoded_len(&list)];
+        crate::model::encode(ModelKind::Policy, &list, &mut buf).unwrap();
+        assert_eq!(
+            load(&buf, &mut out),
+            Err(E::WrongShape { name: "conv1.bias", expected: [4, 1, 1, 1], got: [2, 2, 1, 1] })
+        );
+        // A NaN weight.
+        let mut nan = w.clone();
+        nan.mlp2_w[3][7] = f32::NAN;
+        assert_eq!(
+            load(&encode_policy(&nan, &[]), &mut out),
+            Err(E::NonFinite { name: "mlp2.weight", index: 3 * HIDDEN + 7 })
+        );
+        // A missing tensor.
+        let list: std::vec::Vec<_> = PolicyWeights::SHAPES
+            .iter()
+            .zip(w.tensors())
+            .filter(|((n, _), _)| *n != "ln2.bias")
+            .map(|((name, shape), (_, data))| crate::model::TensorOut { name, shape, data })
+            .collect();
+        let mut buf = std::vec![0u8; crate::model::encoded_len(&list)];
+        crate::model::encode(ModelKind::Policy, &list, &mut buf).unwrap();
+        assert_eq!(load(&buf, &mut out), Err(E::MissingTensor("ln2.bias")));
+        // A carried tensor of the wrong shape.
+        let bad_std = [0.0f32; 4];
+        let extra = [crate::model::TensorOut { name: "log_std", shape: &[4], data: &bad_std }];
+        assert!(matches!(
+            load(&encode_policy(&w, &extra), &mut out),
+            Err(E::WrongShape { name: "log_std", .. })
+        ));
     }
 
     #[test]

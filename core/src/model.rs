@@ -1,0 +1,525 @@
+//! The core's model file: a small header, a tensor table and aligned little-endian data,
+//! read in place from a `&[u8]` (a file in the shell, `include_bytes!` or flash on firmware).
+//!
+//! # Layout (version 1, all integers little-endian)
+//!
+//! ```text
+//! header, 64 bytes
+//!    0  magic       b"P2MMODEL"
+//!    8  version     u16 = 1
+//!   10  kind        u16 (1 = policy)
+//!   12  n_tensors   u32 (<= MAX_TENSORS)
+//!   16  table_off   u32 = 64
+//!   20  data_off    u32 (64-aligned, = 64 + 64 n_tensors rounded up)
+//!   24  data_len    u32
+//!   28  reserved    u32 = 0
+//!   32  crc64       u64: CRC-64/XZ of every byte from 64 to the end
+//!   40  reserved    24 bytes = 0
+//! tensor table, 64 bytes per tensor
+//!    0  name        40 bytes, ASCII, NUL-padded
+//!   40  dtype       u8 (1 = f32)
+//!   41  rank        u8 (1..=4)
+//!   42  reserved    u16 = 0
+//!   44  shape       4 x u32 (unused dimensions 1)
+//!   60  offset      u32 into the data, 16-aligned
+//! data
+//! ```
+//!
+//! [`ModelView::parse`] checks the header, the table and the checksum once and returns a
+//! typed [`ModelError`] naming the first problem; loading a network then checks every name
+//! and shape it needs and that every value is finite. After that nothing can fail.
+
+use core::fmt;
+
+/// File magic.
+pub const MAGIC: [u8; 8] = *b"P2MMODEL";
+/// The format version this core reads and writes.
+pub const VERSION: u16 = 1;
+/// Header length.
+pub const HEADER_LEN: usize = 64;
+/// Tensor table entry length.
+pub const ENTRY_LEN: usize = 64;
+/// Longest tensor name.
+pub const NAME_LEN: usize = 40;
+/// Most tensors in one file.
+pub const MAX_TENSORS: usize = 64;
+/// Alignment of the data section.
+pub const DATA_ALIGN: usize = 64;
+/// Alignment of each tensor inside the data.
+pub const TENSOR_ALIGN: usize = 16;
+
+const CRC: crc::Crc<u64> = crc::Crc::<u64>::new(&crc::CRC_64_XZ);
+
+/// What a model file holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ModelKind {
+    /// The P2M policy network (f32).
+    Policy,
+}
+
+impl ModelKind {
+    /// The header code.
+    pub const fn code(self) -> u16 {
+        match self {
+            ModelKind::Policy => 1,
+        }
+    }
+}
+
+/// Element type of a tensor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Dtype {
+    /// IEEE-754 binary32, little-endian.
+    F32,
+}
+
+impl Dtype {
+    /// Bytes per element.
+    pub const fn size(self) -> usize {
+        match self {
+            Dtype::F32 => 4,
+        }
+    }
+    const fn code(self) -> u8 {
+        match self {
+            Dtype::F32 => 1,
+        }
+    }
+    const fn from_code(c: u8) -> Option<Dtype> {
+        match c {
+            1 => Some(Dtype::F32),
+            _ => None,
+        }
+    }
+}
+
+/// Why a model file was refused. The first problem found is reported.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ModelError {
+    /// The file ends before `needed` bytes.
+    Truncated {
+        /// Bytes the header or table says the file has.
+        needed: usize,
+        /// Bytes present.
+        got: usize,
+    },
+    /// Not a p2m model file.
+    BadMagic,
+    /// A format version this core does not read.
+    UnsupportedVersion {
+        /// The file's version.
+        got: u16,
+    },
+    /// The file holds another kind of model.
+    WrongKind {
+        /// The kind asked for.
+        expected: u16,
+        /// The file's kind.
+        got: u16,
+    },
+    /// The header's layout fields are inconsistent (which field).
+    BadHeader(&'static str),
+    /// More than [`MAX_TENSORS`] tensors.
+    TooManyTensors {
+        /// The count in the header.
+        got: u32,
+    },
+    /// The checksum does not match: the file is damaged.
+    ChecksumMismatch {
+        /// Stored in the header.
+        stored: u64,
+        /// Computed over the file.
+        computed: u64,
+    },
+    /// Table entry `index` is malformed (which field).
+    BadEntry {
+        /// Table index.
+        index: usize,
+        /// The field.
+        field: &'static str,
+    },
+    /// A tensor the network needs is absent.
+    MissingTensor(&'static str),
+    /// A tensor has the wrong shape.
+    WrongShape {
+        /// Its name.
+        name: &'static str,
+        /// The shape the network needs.
+        expected: [u32; 4],
+        /// The file's.
+        got: [u32; 4],
+    },
+    /// A tensor has the wrong element type.
+    WrongDtype(&'static str),
+    /// A value is NaN or infinite.
+    NonFinite {
+        /// The tensor.
+        name: &'static str,
+        /// Element index.
+        index: usize,
+    },
+}
+
+impl fmt::Display for ModelError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ModelError::Truncated { needed, got } => {
+                write!(f, "truncated: {needed} bytes needed, {got} present")
+            }
+            ModelError::BadMagic => f.write_str("not a p2m model file (bad magic)"),
+            ModelError::UnsupportedVersion { got } => {
+                write!(f, "format version {got} is not supported (this build reads {VERSION})")
+            }
+            ModelError::WrongKind { expected, got } => {
+                write!(f, "model kind {got}, expected {expected}")
+            }
+            ModelError::BadHeader(field) => write!(f, "header field {field} is inconsistent"),
+            ModelError::TooManyTensors { got } => {
+                write!(f, "{got} tensors (at most {MAX_TENSORS})")
+            }
+            ModelError::ChecksumMismatch { stored, computed } => write!(
+                f,
+                "checksum mismatch (stored {stored:016x}, computed {computed:016x}): the file is damaged"
+            ),
+            ModelError::BadEntry { index, field } => {
+                write!(f, "tensor table entry {index}: bad {field}")
+            }
+            ModelError::MissingTensor(n) => write!(f, "tensor '{n}' is missing"),
+            ModelError::WrongShape { name, expected, got } => {
+                write!(f, "tensor '{name}' has shape {got:?}, expected {expected:?}")
+            }
+            ModelError::WrongDtype(n) => write!(f, "tensor '{n}' has the wrong element type"),
+            ModelError::NonFinite { name, index } => {
+                write!(f, "tensor '{name}' element {index} is not finite")
+            }
+        }
+    }
+}
+
+impl core::error::Error for ModelError {}
+
+fn u16_at(b: &[u8], o: usize) -> u16 {
+    u16::from_le_bytes([b[o], b[o + 1]])
+}
+fn u32_at(b: &[u8], o: usize) -> u32 {
+    u32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]])
+}
+fn u64_at(b: &[u8], o: usize) -> u64 {
+    let mut a = [0u8; 8];
+    a.copy_from_slice(&b[o..o + 8]);
+    u64::from_le_bytes(a)
+}
+
+/// One tensor of a checked file: its name, type, shape and bytes.
+#[derive(Debug, Clone, Copy)]
+pub struct TensorView<'a> {
+    name: &'a [u8],
+    /// Element type.
+    pub dtype: Dtype,
+    /// Shape, unused dimensions 1.
+    pub shape: [u32; 4],
+    /// Rank.
+    pub rank: u8,
+    data: &'a [u8],
+}
+
+impl<'a> TensorView<'a> {
+    /// The name (ASCII).
+    pub fn name(&self) -> &'a str {
+        core::str::from_utf8(self.name).unwrap_or("")
+    }
+
+    /// Elements.
+    pub fn len(&self) -> usize {
+        self.data.len() / self.dtype.size()
+    }
+
+    /// Whether it has no elements.
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    /// The f32 values, decoded from little-endian in place.
+    pub fn f32s(&self) -> impl Iterator<Item = f32> + 'a {
+        self.data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+    }
+}
+
+/// A checked model file, borrowed.
+#[derive(Debug, Clone, Copy)]
+pub struct ModelView<'a> {
+    bytes: &'a [u8],
+    kind: u16,
+    n: usize,
+    data_off: usize,
+}
+
+impl<'a> ModelView<'a> {
+    /// Checks the header, the tensor table and the checksum.
+    ///
+    /// # Errors
+    /// The first problem, as a [`ModelError`].
+    pub fn parse(bytes: &'a [u8]) -> Result<Self, ModelError> {
+        if bytes.len() < HEADER_LEN {
+            return Err(ModelError::Truncated { needed: HEADER_LEN, got: bytes.len() });
+        }
+        if bytes[..8] != MAGIC {
+            return Err(ModelError::BadMagic);
+        }
+        let version = u16_at(bytes, 8);
+        if version != VERSION {
+            return Err(ModelError::UnsupportedVersion { got: version });
+        }
+        let kind = u16_at(bytes, 10);
+        let n = u32_at(bytes, 12);
+        if n as usize > MAX_TENSORS {
+            return Err(ModelError::TooManyTensors { got: n });
+        }
+        let n = n as usize;
+        if u32_at(bytes, 16) as usize != HEADER_LEN {
+            return Err(ModelError::BadHeader("table_off"));
+        }
+        let data_off = u32_at(bytes, 20) as usize;
+        if data_off != data_offset(n) {
+            return Err(ModelError::BadHeader("data_off"));
+        }
+        let data_len = u32_at(bytes, 24) as usize;
+        if u32_at(bytes, 28) != 0 || bytes[40..64].iter().any(|b| *b != 0) {
+            return Err(ModelError::BadHeader("reserved"));
+        }
+        let needed = data_off + data_len;
+        if bytes.len() < needed {
+            return Err(ModelError::Truncated { needed, got: bytes.len() });
+        }
+        if bytes.len() > needed {
+            return Err(ModelError::BadHeader("data_len"));
+        }
+        let stored = u64_at(bytes, 32);
+        let computed = CRC.checksum(&bytes[HEADER_LEN..]);
+        if stored != computed {
+            return Err(ModelError::ChecksumMismatch { stored, computed });
+        }
+        let view = ModelView { bytes, kind, n, data_off };
+        for i in 0..n {
+            view.entry(i)?;
+        }
+        Ok(view)
+    }
+
+    /// The model kind code.
+    pub fn kind(&self) -> u16 {
+        self.kind
+    }
+
+    /// Tensors in the file.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// Whether the file holds no tensors.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Table entry `i`, checked.
+    ///
+    /// # Errors
+    /// [`ModelError::BadEntry`] naming the field.
+    pub fn entry(&self, i: usize) -> Result<TensorView<'a>, ModelError> {
+        let bad = |field| ModelError::BadEntry { index: i, field };
+        if i >= self.n {
+            return Err(bad("index"));
+        }
+        let e = &self.bytes[HEADER_LEN + i * ENTRY_LEN..HEADER_LEN + (i + 1) * ENTRY_LEN];
+        let name_len = e[..NAME_LEN].iter().position(|b| *b == 0).unwrap_or(NAME_LEN);
+        let name = &e[..name_len];
+        if name.is_empty()
+            || !name.iter().all(|b| b.is_ascii_graphic())
+            || e[name_len..NAME_LEN].iter().any(|b| *b != 0)
+        {
+            return Err(bad("name"));
+        }
+        let dtype = Dtype::from_code(e[40]).ok_or(bad("dtype"))?;
+        let rank = e[41];
+        if !(1..=4).contains(&rank) {
+            return Err(bad("rank"));
+        }
+        if u16_at(e, 42) != 0 {
+            return Err(bad("reserved"));
+        }
+        let mut shape = [1u32; 4];
+        let mut count: usize = 1;
+        for (d, s) in shape.iter_mut().enumerate() {
+            *s = u32_at(e, 44 + 4 * d);
+            if (d as u8) >= rank && *s != 1 {
+                return Err(bad("shape"));
+            }
+            count = count.checked_mul(*s as usize).ok_or(bad("shape"))?;
+        }
+        let offset = u32_at(e, 60) as usize;
+        if offset % TENSOR_ALIGN != 0 {
+            return Err(bad("offset alignment"));
+        }
+        let data = &self.bytes[self.data_off..];
+        let len = count.checked_mul(dtype.size()).ok_or(bad("shape"))?;
+        let end = offset.checked_add(len).ok_or(bad("offset"))?;
+        if end > data.len() {
+            return Err(bad("offset"));
+        }
+        Ok(TensorView { name, dtype, shape, rank, data: &data[offset..end] })
+    }
+
+    /// The tensor named `name`.
+    pub fn find(&self, name: &str) -> Option<TensorView<'a>> {
+        (0..self.n).filter_map(|i| self.entry(i).ok()).find(|t| t.name == name.as_bytes())
+    }
+
+    /// The tensor `name` as f32 with exactly `shape`, every value finite.
+    ///
+    /// # Errors
+    /// Missing, wrong type, wrong shape or non-finite.
+    pub fn f32_tensor(
+        &self,
+        name: &'static str,
+        shape: [u32; 4],
+    ) -> Result<TensorView<'a>, ModelError> {
+        let t = self.find(name).ok_or(ModelError::MissingTensor(name))?;
+        if t.dtype != Dtype::F32 {
+            return Err(ModelError::WrongDtype(name));
+        }
+        if t.shape != shape {
+            return Err(ModelError::WrongShape { name, expected: shape, got: t.shape });
+        }
+        if let Some(index) = t.f32s().position(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite { name, index });
+        }
+        Ok(t)
+    }
+}
+
+const fn round_up(v: usize, a: usize) -> usize {
+    v.div_ceil(a) * a
+}
+
+const fn data_offset(n: usize) -> usize {
+    round_up(HEADER_LEN + n * ENTRY_LEN, DATA_ALIGN)
+}
+
+/// A tensor to write: name, shape (rank 1..=4) and f32 values.
+#[derive(Debug, Clone, Copy)]
+pub struct TensorOut<'a> {
+    /// Name, ASCII, at most [`NAME_LEN`] bytes.
+    pub name: &'a str,
+    /// Shape.
+    pub shape: &'a [u32],
+    /// Values (`shape`'s product of them).
+    pub data: &'a [f32],
+}
+
+/// Why [`encode`] could not write a file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum EncodeError {
+    /// The output buffer is shorter than [`encoded_len`].
+    BufferTooSmall {
+        /// Bytes needed.
+        needed: usize,
+    },
+    /// Tensor `index` has a bad name, rank, or a data length that is not its shape's.
+    BadTensor {
+        /// Index in the list.
+        index: usize,
+    },
+    /// More than [`MAX_TENSORS`] tensors, or a file over 4 GiB.
+    TooLarge,
+}
+
+impl fmt::Display for EncodeError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            EncodeError::BufferTooSmall { needed } => {
+                write!(f, "output buffer needs {needed} bytes")
+            }
+            EncodeError::BadTensor { index } => {
+                write!(f, "tensor {index} has a bad name, rank or length")
+            }
+            EncodeError::TooLarge => f.write_str("too many tensors or too much data"),
+        }
+    }
+}
+
+impl core::error::Error for EncodeError {}
+
+/// Bytes [`encode`] writes for these tensors.
+pub fn encoded_len(tensors: &[TensorOut<'_>]) -> usize {
+    let mut len = 0;
+    for t in tensors {
+        len = round_up(len, TENSOR_ALIGN) + t.data.len() * 4;
+    }
+    data_offset(tensors.len()) + round_up(len, TENSOR_ALIGN)
+}
+
+/// Writes a model file into `out` (no allocation); returns its length.
+///
+/// # Errors
+/// An [`EncodeError`].
+pub fn encode(
+    kind: ModelKind,
+    tensors: &[TensorOut<'_>],
+    out: &mut [u8],
+) -> Result<usize, EncodeError> {
+    if tensors.len() > MAX_TENSORS {
+        return Err(EncodeError::TooLarge);
+    }
+    let total = encoded_len(tensors);
+    if total > u32::MAX as usize {
+        return Err(EncodeError::TooLarge);
+    }
+    if out.len() < total {
+        return Err(EncodeError::BufferTooSmall { needed: total });
+    }
+    let out = &mut out[..total];
+    out.fill(0);
+    let data_off = data_offset(tensors.len());
+    let mut at = 0usize;
+    for (i, t) in tensors.iter().enumerate() {
+        let bad = EncodeError::BadTensor { index: i };
+        let count: usize = t.shape.iter().map(|d| *d as usize).product();
+        if t.name.is_empty()
+            || t.name.len() > NAME_LEN
+            || !t.name.bytes().all(|b| b.is_ascii_graphic())
+            || !(1..=4).contains(&t.shape.len())
+            || count != t.data.len()
+        {
+            return Err(bad);
+        }
+        at = round_up(at, TENSOR_ALIGN);
+        let e = &mut out[HEADER_LEN + i * ENTRY_LEN..HEADER_LEN + (i + 1) * ENTRY_LEN];
+        e[..t.name.len()].copy_from_slice(t.name.as_bytes());
+        e[40] = Dtype::F32.code();
+        e[41] = t.shape.len() as u8;
+        for d in 0..4 {
+            let s = t.shape.get(d).copied().unwrap_or(1);
+            e[44 + 4 * d..48 + 4 * d].copy_from_slice(&s.to_le_bytes());
+        }
+        e[60..64].copy_from_slice(&(at as u32).to_le_bytes());
+        for (k, v) in t.data.iter().enumerate() {
+            let o = data_off + at + 4 * k;
+            out[o..o + 4].copy_from_slice(&v.to_le_bytes());
+        }
+        at += t.data.len() * 4;
+    }
+    out[..8].copy_from_slice(&MAGIC);
+    out[8..10].copy_from_slice(&VERSION.to_le_bytes());
+    out[10..12].copy_from_slice(&kind.code().to_le_bytes());
+    out[12..16].copy_from_slice(&(tensors.len() as u32).to_le_bytes());
+    out[16..20].copy_from_slice(&(HEADER_LEN as u32).to_le_bytes());
+    out[20..24].copy_from_slice(&(data_off as u32).to_le_bytes());
+    out[24..28].copy_from_slice(&((total - data_off) as u32).to_le_bytes());
+    let crc = CRC.checksum(&out[HEADER_LEN..]);
+    out[32..40].copy_from_slice(&crc.to_le_bytes());
+    Ok(total)
+}
