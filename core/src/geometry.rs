@@ -172,12 +172,55 @@ pub struct Geometry {
 }
 
 impl Geometry {
-    /// Validates the configuration and builds the state (about 123 KiB; on small stacks,
-    /// build it in a `static` or a `Box` on the caller's side).
+    /// The default configuration ([`GeometryConfig::DEFAULT`]), valid by construction and
+    /// const, so a geometry can live in a `static`.
+    pub const BLANK: Geometry = Geometry {
+        window_us: DEFAULT_WINDOW_MS as i64 * 1000,
+        mount_r: Matrix3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0),
+        mount_t: Vector3::new(0.0, 0.0, 0.0),
+        slots: [Slot::EMPTY; WINDOW_SLOTS],
+        newest: 0,
+        live: 0,
+        last_time_us: None,
+        nearest: Nearest::new(),
+        chunk: Chunk::EMPTY,
+        hits: ChunkHits::EMPTY,
+        fine: FineGrid::EMPTY,
+        map: DistanceMap::EMPTY,
+        frame: FlowFrame::EMPTY,
+        totals: GeometryTotals {
+            ticks: 0,
+            drops: DropCounts {
+                non_finite: 0,
+                absurd: 0,
+                origin: 0,
+                vertical_axis: 0,
+                out_of_range: 0,
+                out_of_fov: 0,
+            },
+            bad_pose_batches: 0,
+            stale_batches: 0,
+            future_batches: 0,
+            bad_position_ticks: 0,
+            time_regressions: 0,
+            window_truncations: 0,
+        },
+    };
+
+    /// Re-configures in place (the window is cleared).
     ///
     /// # Errors
-    /// A [`ConfigError`] naming the bad field.
-    pub fn new(cfg: &GeometryConfig) -> Result<Self, ConfigError> {
+    /// A [`ConfigError`] naming the bad field; `self` is unchanged then.
+    pub fn configure(&mut self, cfg: &GeometryConfig) -> Result<(), ConfigError> {
+        let (window_us, mount_r, mount_t) = Self::validate(cfg)?;
+        self.window_us = window_us;
+        self.mount_r = mount_r;
+        self.mount_t = mount_t;
+        self.reset();
+        Ok(())
+    }
+
+    fn validate(cfg: &GeometryConfig) -> Result<(i64, Matrix3<f32>, Vector3<f32>), ConfigError> {
         if cfg.window_ms == 0 || cfg.window_ms > MAX_WINDOW_MS {
             return Err(ConfigError::WindowMs { got: cfg.window_ms, max: MAX_WINDOW_MS });
         }
@@ -186,22 +229,18 @@ impl Geometry {
         if mount_t.iter().any(|v| v.abs() > ABSURD_COORD_M) {
             return Err(ConfigError::MountOffset);
         }
-        Ok(Geometry {
-            window_us: cfg.window_ms as i64 * 1000,
-            mount_r,
-            mount_t,
-            slots: [Slot::EMPTY; WINDOW_SLOTS],
-            newest: 0,
-            live: 0,
-            last_time_us: None,
-            nearest: Nearest::new(),
-            chunk: Chunk::EMPTY,
-            hits: ChunkHits::EMPTY,
-            fine: FineGrid::EMPTY,
-            map: DistanceMap::EMPTY,
-            frame: FlowFrame::EMPTY,
-            totals: GeometryTotals::default(),
-        })
+        Ok((cfg.window_ms as i64 * 1000, mount_r, mount_t))
+    }
+
+    /// Validates the configuration and builds the state (about 123 KiB; on small stacks,
+    /// build it in a `static` or a `Box` on the caller's side).
+    ///
+    /// # Errors
+    /// A [`ConfigError`] naming the bad field.
+    pub fn new(cfg: &GeometryConfig) -> Result<Self, ConfigError> {
+        let mut g = Self::BLANK;
+        g.configure(cfg)?;
+        Ok(g)
     }
 
     /// Forgets every stored hit (a new flight, a teleport). Outputs keep their last values

@@ -43,6 +43,7 @@ pub mod geometry;
 pub mod image;
 pub mod model;
 pub mod nn;
+pub mod pipeline;
 pub mod queue;
 pub mod raycast;
 
@@ -50,4 +51,5 @@ pub use flow::{BlockMatcher, FlowEstimator, FlowStage, PointFlow, RawFlow};
 pub use frame::{Mount, PointBatch, Pose, Quat};
 pub use geometry::{ConfigError, Geometry, GeometryConfig, TickReport};
 pub use image::{DistanceMap, FineGrid, FlowFrame, GreyFrame};
+pub use pipeline::{Command, Pipeline, PipelineError, TickStatus, VehicleState};
 pub use raycast::{classify, raycast, DropCounts, DropReason, Hit, Nearest};

@@ -1,0 +1,140 @@
+//! The whole tick: configuration, the policy command, and the safe command on every kind of
+//! stale or bad input.
+
+mod common;
+
+use p2m_core::dims::TICK_US;
+use p2m_core::model::{encode, encoded_len, ModelKind, TensorOut};
+use p2m_core::nn::{Policy, PolicyWeights};
+use p2m_core::pipeline::{brake, BRAKE_LIMIT_M_S2};
+use p2m_core::{BlockMatcher, GeometryConfig, Pipeline, PointBatch, Pose, Quat, VehicleState};
+
+fn model_bytes(w: &PolicyWeights) -> Vec<u8> {
+    let list: Vec<TensorOut<'_>> = PolicyWeights::SHAPES
+        .iter()
+        .zip(w.tensors())
+        .map(|((name, shape), (_, data))| TensorOut { name, shape, data })
+        .collect();
+    let mut buf = vec![0u8; encoded_len(&list)];
+    encode(ModelKind::Policy, &list, &mut buf).unwrap();
+    buf
+}
+
+fn points() -> Vec<[f32; 3]> {
+    (0..600)
+        .map(|i| {
+            let a = i as f32 * 0.37;
+            let r = 2.0 + (i % 7) as f32;
+            [r * a.cos(), r * a.sin(), 0.2 * ((i % 5) as f32 - 2.0)]
+        })
+        .collect()
+}
+
+fn state(t: i64, v: [f32; 3]) -> VehicleState {
+    VehicleState {
+        time_us: t,
+        position_m: [0.0, 0.0, 2.0],
+        velocity_m_s: v,
+        attitude: Quat::IDENTITY,
+    }
+}
+
+/// Runs `f` on a thread with room for the 1.5 MB pipeline built in place.
+fn big_stack(f: impl FnOnce() + Send + 'static) {
+    std::thread::Builder::new().stack_size(64 << 20).spawn(f).unwrap().join().unwrap();
+}
+
+#[test]
+fn commands_come_from_the_policy_only_when_everything_is_fresh() {
+    big_stack(|| {
+        let w = common::policy_weights(&common::policy_dir());
+        let bytes = model_bytes(&w);
+        let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+        let pts = points();
+        let goal = [0.0, 30.0, 2.0];
+        let batch = |t| PointBatch {
+            time_us: t,
+            pose: Pose { position_m: [0.0, 0.0, 2.0], attitude: Quat::IDENTITY },
+            points: &pts,
+        };
+
+        // Unconfigured: brake.
+        let c = p.tick(0, &[batch(0)], &state(0, [1.0, 0.0, 0.0]), goal);
+        assert!(c.status.not_configured && !c.status.policy_command);
+        assert_eq!(c.accel_m_s2, brake(&[1.0, 0.0, 0.0]));
+
+        // A damaged model is refused, naming the problem.
+        let mut bad = bytes.clone();
+        bad[500] ^= 4;
+        let e = p.configure(&GeometryConfig::DEFAULT, &bad).unwrap_err();
+        assert!(e.to_string().contains("checksum"), "{e}");
+        assert!(p.configure(&GeometryConfig::DEFAULT, &bytes[..100]).is_err());
+        p.configure(&GeometryConfig::DEFAULT, &bytes).unwrap();
+
+        // Fresh inputs: the policy's command, equal to a forward pass on the same inputs.
+        let mut check = Box::new(Policy::ZERO);
+        Policy::prepare(&w, &mut check);
+        let mut t = 0;
+        let mut last = [0.0f32; 3];
+        for k in 0..40 {
+            t = k * TICK_US;
+            let s = state(t, [0.5, 1.0, 0.0]);
+            let c = p.tick(t, &[batch(t)], &s, goal);
+            assert!(c.status.policy_command, "tick {k}: {:?}", c.status);
+            let obs =
+                [0.0, 1.0, 0.0, 0.1, 0.2, 0.0, last[0] / 10.0, last[1] / 10.0, last[2] / 10.0];
+            let want = check.forward(p.lidar(), &obs);
+            assert_eq!(c.accel_m_s2, want);
+            last = c.accel_m_s2;
+        }
+
+        // Stale state: brake, flagged.
+        t += TICK_US;
+        let c = p.tick(t, &[batch(t)], &state(t - 150_000, [2.0, 0.0, 0.0]), goal);
+        assert!(c.status.state_stale && !c.status.policy_command);
+        assert_eq!(c.accel_m_s2, [-4.0, 0.0, 0.0]);
+        // A state from the future is stale too.
+        let c = p.tick(t, &[batch(t)], &state(t + 50_000, [0.0; 3]), goal);
+        assert!(c.status.state_stale);
+
+        // NaN velocity: bad state, zero command.
+        t += TICK_US;
+        let c = p.tick(t, &[batch(t)], &state(t, [f32::NAN, 0.0, 0.0]), goal);
+        assert!(c.status.state_bad && c.accel_m_s2 == [0.0; 3]);
+
+        // LiDAR silent for more than 100 ms: brake, clamped.
+        let mut c = p.tick(t, &[], &state(t, [0.0; 3]), goal);
+        for _ in 0..6 {
+            t += TICK_US;
+            c = p.tick(t, &[], &state(t, [10.0, 0.0, 0.0]), goal);
+        }
+        assert!(c.status.lidar_stale && !c.status.policy_command);
+        assert!((c.accel_m_s2[0] + BRAKE_LIMIT_M_S2).abs() < 1e-6);
+
+        // A NaN goal.
+        t += TICK_US;
+        let c = p.tick(t, &[batch(t)], &state(t, [0.0; 3]), [f32::NAN, 0.0, 0.0]);
+        assert!(c.status.goal_bad && !c.status.policy_command);
+        assert!(p.counters().safe_commands >= 6);
+    });
+}
+
+#[test]
+fn an_out_of_range_output_never_leaves_the_tick() {
+    big_stack(|| {
+        let mut w = common::policy_weights(&common::policy_dir());
+        w.actor_b = [100.0, 0.0, 0.0];
+        let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+        p.configure(&GeometryConfig::DEFAULT, &model_bytes(&w)).unwrap();
+        let pts = points();
+        let b = [PointBatch {
+            time_us: 0,
+            pose: Pose { position_m: [0.0, 0.0, 2.0], attitude: Quat::IDENTITY },
+            points: &pts,
+        }];
+        let c = p.tick(0, &b, &state(0, [1.0, 0.0, 0.0]), [0.0, 10.0, 2.0]);
+        assert!(c.status.output_bad && !c.status.policy_command);
+        assert_eq!(c.accel_m_s2, brake(&[1.0, 0.0, 0.0]));
+        assert_eq!(p.counters().output_bad, 1);
+    });
+}
