@@ -38,5 +38,45 @@ fn bench_policy(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_policy);
+/// The whole tick: 4 000 new points in 96-point batches, 100 ms window, block-matching
+/// flow, policy. Built on a big-stack thread, benched there.
+fn bench_pipeline(c: &mut Criterion) {
+    use p2m_benches::{pose_at, scan_points};
+    use p2m_core::dims::TICK_US;
+    use p2m_core::{BlockMatcher, GeometryConfig, Pipeline, PointBatch, VehicleState};
+    let model =
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/policy/policy.p2mm"))
+            .unwrap();
+    let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+    p.configure(&GeometryConfig::DEFAULT, &model).unwrap();
+    let mut rng = Rng::new(99);
+    let ticks: Vec<Vec<[f32; 3]>> = (0..16).map(|_| scan_points(&mut rng, 4_000)).collect();
+    let mut k = 0u64;
+    c.bench_function("pipeline_tick/4000pts_blockmatching", |b| {
+        b.iter(|| {
+            k += 1;
+            let now = k as i64 * TICK_US;
+            let pose = pose_at(k);
+            let pts = &ticks[k as usize % ticks.len()];
+            let mut batches = [PointBatch { time_us: now, pose, points: &[] }; 42];
+            let n = pts.chunks(96).count();
+            for (i, ch) in pts.chunks(96).enumerate() {
+                batches[i] = PointBatch {
+                    time_us: now - TICK_US + (i as i64 + 1) * TICK_US / 42,
+                    pose,
+                    points: ch,
+                };
+            }
+            let s = VehicleState {
+                time_us: now,
+                position_m: pose.position_m,
+                velocity_m_s: [0.0, 0.5, 0.0],
+                attitude: pose.attitude,
+            };
+            p.tick(now, black_box(&batches[..n]), &s, [0.0, 40.0, 2.0])
+        })
+    });
+}
+
+criterion_group!(benches, bench_policy, bench_pipeline);
 criterion_main!(benches);

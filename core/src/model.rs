@@ -299,7 +299,8 @@ impl<'a> ModelView<'a> {
         }
         let stored = u64_at(bytes, 32);
         let computed = CRC.checksum(&bytes[HEADER_LEN..]);
-        if stored != computed {
+        // Under the fuzzer the checksum is not checked, so mutations reach the table checks.
+        if stored != computed && !cfg!(fuzzing) {
             return Err(ModelError::ChecksumMismatch { stored, computed });
         }
         let view = ModelView { bytes, kind, n, data_off };

@@ -8,7 +8,10 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use p2m_core::dims::TICK_US;
-use p2m_core::{BlockMatcher, FlowStage, Geometry, GeometryConfig, PointBatch, Pose, Quat};
+use p2m_core::{
+    BlockMatcher, FlowStage, Geometry, GeometryConfig, Pipeline, PointBatch, Pose, Quat,
+    VehicleState,
+};
 
 struct Counting;
 
@@ -33,6 +36,57 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn ticks_do_not_allocate() {
+    // One test function, so nothing else allocates while the counter runs. The pipeline is
+    // built in place on a thread with a large stack.
+    std::thread::Builder::new()
+        .stack_size(64 << 20)
+        .spawn(|| {
+            geometry_and_flow();
+            whole_pipeline();
+        })
+        .unwrap()
+        .join()
+        .unwrap();
+}
+
+fn whole_pipeline() {
+    let model =
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/policy/policy.p2mm"))
+            .unwrap();
+    let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+    p.configure(&GeometryConfig::DEFAULT, &model).unwrap();
+    let pts: Vec<[f32; 3]> = (0..4_000)
+        .map(|i| {
+            let a = i as f32 * 0.0157;
+            let r = 1.0 + (i % 89) as f32 * 0.1;
+            [r * a.cos(), r * a.sin(), ((i % 13) as f32 - 6.0) * 0.1]
+        })
+        .collect();
+    let mut batches = Vec::with_capacity(42);
+    let before = ALLOCS.load(Ordering::SeqCst);
+    let mut policy_ticks = 0;
+    for k in 1..=1_000i64 {
+        batches.clear();
+        let now = k * TICK_US;
+        let pose = Pose { position_m: [0.0, 0.01 * k as f32, 2.0], attitude: Quat::IDENTITY };
+        for c in pts.chunks(96) {
+            batches.push(PointBatch { time_us: now, pose, points: c });
+        }
+        let s = VehicleState {
+            time_us: now,
+            position_m: pose.position_m,
+            velocity_m_s: [0.0, 0.5, 0.0],
+            attitude: Quat::IDENTITY,
+        };
+        let c = p.tick(now, &batches, &s, [0.0, 40.0, 2.0]);
+        policy_ticks += c.status.policy_command as u32;
+    }
+    let during = ALLOCS.load(Ordering::SeqCst) - before;
+    assert_eq!(during, 0, "{during} allocations in 1 000 pipeline ticks");
+    assert!(policy_ticks > 900, "{policy_ticks}");
+}
+
+fn geometry_and_flow() {
     // Inputs prepared up front: 4 000 points per tick in 96-point batches, bad ones included.
     let mut pts = Vec::with_capacity(4_000);
     let mut s = 1u32;

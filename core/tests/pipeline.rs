@@ -138,3 +138,40 @@ fn an_out_of_range_output_never_leaves_the_tick() {
         assert_eq!(p.counters().output_bad, 1);
     });
 }
+
+/// Stack used by a tick, measured by running ticks on a thread whose whole stack is 32 KiB
+/// (Linux's minimum is 16 KiB): an overflow would abort the test binary. The pipeline itself
+/// lives on the heap.
+#[test]
+fn a_tick_fits_in_a_32_kib_stack() {
+    let w = common::policy_weights(&common::policy_dir());
+    let bytes = model_bytes(&w);
+    let mut p = std::thread::Builder::new()
+        .stack_size(64 << 20)
+        .spawn(move || {
+            let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+            p.configure(&GeometryConfig::DEFAULT, &bytes).unwrap();
+            p
+        })
+        .unwrap()
+        .join()
+        .unwrap();
+    let pts = points();
+    let done = std::thread::Builder::new()
+        .stack_size(32 * 1024)
+        .spawn(move || {
+            let mut ok = 0;
+            for k in 0..30 {
+                let t = k * TICK_US;
+                let pose = Pose { position_m: [0.0, 0.0, 2.0], attitude: Quat::IDENTITY };
+                let b = [PointBatch { time_us: t, pose, points: &pts }];
+                let c = p.tick(t, &b, &state(t, [0.3, 0.0, 0.0]), [0.0, 20.0, 2.0]);
+                ok += c.status.policy_command as u32;
+            }
+            ok
+        })
+        .unwrap()
+        .join()
+        .unwrap();
+    assert_eq!(done, 30);
+}
