@@ -6,6 +6,7 @@
 mod args;
 mod cmd;
 mod npy;
+mod onnx;
 mod pcd;
 
 use std::process::ExitCode;
@@ -24,6 +25,9 @@ struct Cli {
 enum Command {
     /// Run the geometry stages on one point cloud and write each stage's output as .npy.
     Inspect(cmd::inspect::Args),
+    /// Import, export and run policy models (core model files and ONNX).
+    #[command(subcommand)]
+    Model(cmd::model::Cmd),
 }
 
 fn main() -> ExitCode {
@@ -44,6 +48,7 @@ fn main() -> ExitCode {
     };
     let result = match cli.command {
         Command::Inspect(a) => cmd::inspect::run(&a),
+        Command::Model(c) => cmd::model::run(&c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

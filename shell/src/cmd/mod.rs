@@ -1,3 +1,4 @@
 //! The user commands.
 
 pub mod inspect;
+pub mod model;

@@ -1,0 +1,172 @@
+//! `p2m model`: import, export and run policy models.
+
+use std::path::{Path, PathBuf};
+
+use p2m_core::model::{encode, encoded_len, ModelKind, ModelView, TensorOut, MAGIC};
+use p2m_core::nn::{Lidar, Policy, PolicyWeights, ACTION_LEN, OBS_C, STATE_LEN};
+
+use crate::{npy, onnx};
+
+/// Import, export and run policy models (core model files and ONNX).
+#[derive(clap::Subcommand)]
+pub enum Cmd {
+    /// Convert an ONNX policy with the released P2M architecture (for example a
+    /// torch.onnx.export of a P2M checkpoint at opset 17) into a core model file.
+    Import {
+        /// The ONNX file.
+        #[arg(value_name = "IN.onnx")]
+        input: PathBuf,
+        /// The core model file to write.
+        #[arg(long, value_name = "OUT")]
+        out: PathBuf,
+    },
+    /// Write a core policy model file as ONNX (opset 17).
+    Export {
+        /// The core model file.
+        #[arg(value_name = "IN")]
+        input: PathBuf,
+        /// The ONNX file to write.
+        #[arg(long, value_name = "OUT.onnx")]
+        out: PathBuf,
+    },
+    /// Run a policy on a batch of observations.
+    Run {
+        /// A core model file or an ONNX policy.
+        #[arg(value_name = "MODEL")]
+        model: PathBuf,
+        /// Observations, f32 .npy of shape N x 3 x 36 x 6.
+        #[arg(long, value_name = "L.npy")]
+        lidar: PathBuf,
+        /// States, f32 .npy of shape N x 9.
+        #[arg(long, value_name = "S.npy")]
+        state: PathBuf,
+        /// Actions to write, f32 .npy of shape N x 3.
+        #[arg(long, value_name = "A.npy")]
+        out: PathBuf,
+        /// core: the no_std core's kernels; onnx: the float ONNX model through tract-onnx.
+        #[arg(long, value_enum, default_value = "core")]
+        backend: Backend,
+    },
+}
+
+/// Which implementation runs the policy.
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum Backend {
+    /// p2m-core's kernels.
+    Core,
+    /// tract-onnx on the ONNX graph.
+    Onnx,
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, String> {
+    std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Loads policy weights from a core model file or an ONNX file (by magic).
+pub fn load_weights(path: &Path) -> Result<Box<PolicyWeights>, String> {
+    let bytes = read(path)?;
+    if bytes.starts_with(&MAGIC) {
+        let view = ModelView::parse(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+        let mut w = Box::new(PolicyWeights::ZERO);
+        w.load(&view).map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(w)
+    } else {
+        onnx::import(&bytes).map_err(|e| format!("{}: {e}", path.display()))
+    }
+}
+
+/// A core model file for these weights.
+pub fn model_file(w: &PolicyWeights) -> Vec<u8> {
+    let list: Vec<TensorOut<'_>> = PolicyWeights::SHAPES
+        .iter()
+        .zip(w.tensors())
+        .map(|((name, shape), (_, data))| TensorOut { name, shape, data })
+        .collect();
+    let mut buf = vec![0u8; encoded_len(&list)];
+    encode(ModelKind::Policy, &list, &mut buf).expect("the policy's own tensors always encode");
+    buf
+}
+
+fn read_npy(path: &Path, tail: &[u64]) -> Result<(usize, Vec<f32>), String> {
+    let bytes = read(path)?;
+    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| format!("{}: {e}", path.display()))?;
+    let shape = npy.shape().to_vec();
+    if shape.len() != tail.len() + 1 || shape[1..] != *tail {
+        return Err(format!(
+            "{}: shape {shape:?}, expected [N, {}]",
+            path.display(),
+            tail.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
+        ));
+    }
+    let data =
+        npy.into_vec::<f32>().map_err(|e| format!("{}: {e} (f32 expected)", path.display()))?;
+    Ok((shape[0] as usize, data))
+}
+
+/// Runs the command.
+pub fn run(cmd: &Cmd) -> Result<(), String> {
+    match cmd {
+        Cmd::Import { input, out } => {
+            let w = onnx::import(&read(input)?).map_err(|e| format!("{}: {e}", input.display()))?;
+            write(out, &model_file(&w))?;
+            println!("imported {} into {}", input.display(), out.display());
+        }
+        Cmd::Export { input, out } => {
+            let w = load_weights(input)?;
+            write(out, &onnx::export(&w))?;
+            println!("exported {} to {}", input.display(), out.display());
+        }
+        Cmd::Run { model, lidar, state, out, backend } => {
+            let (n, l) = read_npy(lidar, &[OBS_C as u64, 36, 6])?;
+            let (m, s) = read_npy(state, &[STATE_LEN as u64])?;
+            if n != m {
+                return Err(format!(
+                    "{} has {n} observations, {} has {m}",
+                    lidar.display(),
+                    state.display()
+                ));
+            }
+            let per = OBS_C * 36 * 6;
+            let obs = |i: usize| -> (Lidar, [f32; STATE_LEN]) {
+                let mut o: Lidar = [[[0.0; 6]; 36]; OBS_C];
+                o.as_flattened_mut().as_flattened_mut().copy_from_slice(&l[i * per..(i + 1) * per]);
+                (o, s[i * STATE_LEN..(i + 1) * STATE_LEN].try_into().expect("length checked"))
+            };
+            let mut actions = Vec::with_capacity(n * ACTION_LEN);
+            match backend {
+                Backend::Core => {
+                    let w = load_weights(model)?;
+                    let mut p = Box::new(Policy::ZERO);
+                    Policy::prepare(&w, &mut p);
+                    for i in 0..n {
+                        let (o, st) = obs(i);
+                        actions.extend(p.forward(&o, &st));
+                    }
+                }
+                Backend::Onnx => {
+                    let bytes = read(model)?;
+                    let onnx_bytes = if bytes.starts_with(&MAGIC) {
+                        onnx::export(&*load_weights(model)?)
+                    } else {
+                        bytes
+                    };
+                    let t = onnx::TractPolicy::load(&onnx_bytes)
+                        .map_err(|e| format!("{}: {e:#}", model.display()))?;
+                    for i in 0..n {
+                        let (o, st) = obs(i);
+                        actions.extend(
+                            t.run(&o, &st).map_err(|e| format!("{}: {e:#}", model.display()))?,
+                        );
+                    }
+                }
+            }
+            npy::write_f32(out, &[n as u64, ACTION_LEN as u64], &actions)?;
+            println!("{n} actions written to {}", out.display());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,192 @@
+//! `p2m model`: ONNX both ways and both backends, through the real binary, on the policy
+//! fixture (seeded random weights, 1 000 observations).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use prost::Message;
+use tract_onnx::pb;
+
+/// |tract - core| on an action (f32 graphs, different summation orders); the fixture's
+/// worst case is 1.2e-5. The one tolerance for the float backend.
+const TRACT_ABS: f32 = 1e-4;
+const TRACT_REL: f32 = 1e-4;
+
+fn p2m(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_p2m")).args(args).output().unwrap()
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("p2m-model-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn f32s(path: &Path) -> Vec<f32> {
+    std::fs::read(path)
+        .unwrap()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+fn write_npy(path: &Path, shape: &[u64], data: &[f32]) {
+    use npyz::WriterBuilder;
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = npyz::WriteOptions::<f32>::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(&mut f)
+        .begin_nd()
+        .unwrap();
+    w.extend(data.iter().copied()).unwrap();
+    w.finish().unwrap();
+}
+
+fn read_npy(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap();
+    npyz::NpyFile::new(&bytes[..]).unwrap().into_vec::<f32>().unwrap()
+}
+
+fn ok(o: &std::process::Output) {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn export_import_and_both_backends_agree() {
+    let d = tmp("agree");
+    let fx = repo().join("fixtures/policy");
+    let model = fx.join("policy.p2mm");
+    let onnx = d.join("p.onnx");
+    ok(&p2m(&["model", "export", model.to_str().unwrap(), "--out", onnx.to_str().unwrap()]));
+    let back = d.join("back.p2mm");
+    ok(&p2m(&["model", "import", onnx.to_str().unwrap(), "--out", back.to_str().unwrap()]));
+    assert_eq!(
+        std::fs::read(&back).unwrap(),
+        std::fs::read(&model).unwrap(),
+        "import(export(m)) != m"
+    );
+
+    let (l, s) = (d.join("L.npy"), d.join("S.npy"));
+    write_npy(&l, &[1000, 3, 36, 6], &f32s(&fx.join("lidar.bin")));
+    write_npy(&s, &[1000, 9], &f32s(&fx.join("state.bin")));
+    let (ac, ao) = (d.join("core.npy"), d.join("onnx.npy"));
+    let args = |m: &Path, out: &Path, backend: &str| {
+        p2m(&[
+            "model",
+            "run",
+            m.to_str().unwrap(),
+            "--lidar",
+            l.to_str().unwrap(),
+            "--state",
+            s.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            backend,
+        ])
+    };
+    ok(&args(&model, &ac, "core"));
+    ok(&args(&onnx, &ao, "onnx"));
+    let core = read_npy(&ac);
+    let tract = read_npy(&ao);
+    assert_eq!(core.len(), 3000);
+    // The core backend flies the recorded bits; tract agrees within the tolerance.
+    assert_eq!(core, f32s(&fx.join("core_action.bin")));
+    for (i, (c, t)) in core.iter().zip(&tract).enumerate() {
+        assert!(
+            (c - t).abs() <= TRACT_ABS + TRACT_REL * c.abs(),
+            "action {i}: core {c}, tract {t}"
+        );
+    }
+    // An ONNX model runs on the core backend too (imported on the fly).
+    let ac2 = d.join("core2.npy");
+    ok(&args(&onnx, &ac2, "core"));
+    assert_eq!(read_npy(&ac2), core);
+}
+
+fn exported() -> pb::ModelProto {
+    let d = tmp("exp");
+    let onnx = d.join("p.onnx");
+    let model = repo().join("fixtures/policy/policy.p2mm");
+    ok(&p2m(&["model", "export", model.to_str().unwrap(), "--out", onnx.to_str().unwrap()]));
+    pb::ModelProto::decode(&std::fs::read(onnx).unwrap()[..]).unwrap()
+}
+
+fn import_err(m: &pb::ModelProto, name: &str) -> String {
+    let d = tmp(name);
+    let f = d.join("bad.onnx");
+    std::fs::write(&f, m.encode_to_vec()).unwrap();
+    let o = p2m(&["model", "import", f.to_str().unwrap(), "--out", d.join("x").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    String::from_utf8(o.stderr).unwrap()
+}
+
+#[test]
+fn unsupported_graphs_are_refused_naming_the_node() {
+    // An activation that is not the released one.
+    let mut m = exported();
+    let g = m.graph.as_mut().unwrap();
+    let elu = g.node.iter_mut().find(|n| n.name == "elu2").unwrap();
+    elu.op_type = "Relu".into();
+    let e = import_err(&m, "relu");
+    assert!(e.contains("node 3 ('Relu', 'elu2')") && e.contains("expected Elu"), "{e}");
+
+    // A wrong stride.
+    let mut m = exported();
+    let g = m.graph.as_mut().unwrap();
+    let conv = g.node.iter_mut().find(|n| n.name == "conv2").unwrap();
+    conv.attribute.iter_mut().find(|a| a.name == "strides").unwrap().ints = vec![1, 1];
+    let e = import_err(&m, "stride");
+    assert!(e.contains("('Conv', 'conv2')") && e.contains("strides"), "{e}");
+
+    // A mis-shaped weight.
+    let mut m = exported();
+    let g = m.graph.as_mut().unwrap();
+    let t = g.initializer.iter_mut().find(|t| t.name == "fc.weight").unwrap();
+    t.dims = vec![64, 864];
+    let e = import_err(&m, "shape");
+    assert!(e.contains("('Gemm', 'fc')") && e.contains("[64, 864]"), "{e}");
+
+    // Renamed everything: structure, not names, is what is matched.
+    let mut m = exported();
+    let g = m.graph.as_mut().unwrap();
+    let rename = |s: &mut String| *s = format!("onnx::{}_{}", s.replace('.', "_"), s.len());
+    for n in g.node.iter_mut() {
+        rename(&mut n.name);
+        n.input.iter_mut().for_each(rename);
+        n.output.iter_mut().for_each(rename);
+    }
+    g.initializer.iter_mut().for_each(|t| rename(&mut t.name));
+    g.input.iter_mut().for_each(|v| rename(&mut v.name));
+    g.output.iter_mut().for_each(|v| rename(&mut v.name));
+    let d = tmp("renamed");
+    let f = d.join("r.onnx");
+    std::fs::write(&f, m.encode_to_vec()).unwrap();
+    let out = d.join("r.p2mm");
+    ok(&p2m(&["model", "import", f.to_str().unwrap(), "--out", out.to_str().unwrap()]));
+    assert_eq!(
+        std::fs::read(out).unwrap(),
+        std::fs::read(repo().join("fixtures/policy/policy.p2mm")).unwrap()
+    );
+
+    // Not ONNX at all; a damaged core file.
+    let d = tmp("junk");
+    let f = d.join("junk.onnx");
+    std::fs::write(&f, b"\x08\xff\xff\xff garbage").unwrap();
+    let o = p2m(&["model", "import", f.to_str().unwrap(), "--out", d.join("x").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let mut core = std::fs::read(repo().join("fixtures/policy/policy.p2mm")).unwrap();
+    core.truncate(1000);
+    let f = d.join("trunc.p2mm");
+    std::fs::write(&f, core).unwrap();
+    let o =
+        p2m(&["model", "export", f.to_str().unwrap(), "--out", d.join("x.onnx").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("truncated"));
+}
