@@ -3,11 +3,7 @@
 //! Every command has `--help`. Errors are one line on stderr, `p2m: error: ...`, and exit
 //! code 2.
 
-mod args;
-mod cmd;
-mod npy;
-mod onnx;
-mod pcd;
+use p2m::cmd;
 
 use std::process::ExitCode;
 

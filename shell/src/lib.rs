@@ -1,0 +1,9 @@
+//! The `p2m` shell: the user commands and the std-side parts of the runtime (file formats,
+//! the tract-onnx float backend). The binary is `src/main.rs`; the library is what the
+//! benches and tests reuse.
+
+pub mod args;
+pub mod cmd;
+pub mod npy;
+pub mod onnx;
+pub mod pcd;
