@@ -204,13 +204,26 @@ pub fn conv2d_co<
             let kh_lo = PH.saturating_sub(oh * SH);
             let kh_hi = (IH + PH - oh * SH).min(KH);
             let mut acc = *b;
+            let full_h = kh_lo == 0 && kh_hi == KH;
             for ci in 0..CI {
                 for kw in kw_lo..kw_hi {
                     let xc = &input[ci][ow * SW + kw - PW];
-                    for kh in kh_lo..kh_hi {
-                        let x = xc[oh * SH + kh - PH];
-                        for (a, w) in acc.iter_mut().zip(wt[ci][kw][kh].iter()) {
-                            *a += *w * x;
+                    let wk = &wt[ci][kw];
+                    if full_h {
+                        // Interior rows: all KH taps, in order, with a fixed trip count.
+                        let base = oh * SH - PH;
+                        for kh in 0..KH {
+                            let x = xc[base + kh];
+                            for (a, w) in acc.iter_mut().zip(wk[kh].iter()) {
+                                *a += *w * x;
+                            }
+                        }
+                    } else {
+                        for kh in kh_lo..kh_hi {
+                            let x = xc[oh * SH + kh - PH];
+                            for (a, w) in acc.iter_mut().zip(wk[kh].iter()) {
+                                *a += *w * x;
+                            }
                         }
                     }
                 }
