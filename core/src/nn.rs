@@ -616,13 +616,29 @@ impl Policy {
     /// Prepares `w` (about 1.3 MB: keep it in a `static` or a `Box`).
     pub fn prepare(w: &PolicyWeights, out: &mut Policy) {
         out.w = w.clone();
-        conv_weights_t(&w.conv1_w, &mut out.conv1_t);
-        conv_weights_t(&w.conv2_w, &mut out.conv2_t);
-        conv_weights_t(&w.conv3_w, &mut out.conv3_t);
-        transpose(&w.fc_w, &mut out.fc_t);
-        transpose(&w.mlp1_w, &mut out.mlp1_t);
-        transpose(&w.mlp2_w, &mut out.mlp2_t);
-        transpose(&w.actor_w, &mut out.actor_t);
+        out.transpose_all();
+    }
+
+    /// Loads the weights of a checked policy file in place (see [`PolicyWeights::load`])
+    /// and prepares them, without a second copy of the weights.
+    ///
+    /// # Errors
+    /// The first problem, as a [`ModelError`]; the policy must not be used then.
+    pub fn load(&mut self, view: &ModelView<'_>) -> Result<(), ModelError> {
+        self.w.load(view)?;
+        self.transpose_all();
+        Ok(())
+    }
+
+    fn transpose_all(&mut self) {
+        let w = &self.w;
+        conv_weights_t(&w.conv1_w, &mut self.conv1_t);
+        conv_weights_t(&w.conv2_w, &mut self.conv2_t);
+        conv_weights_t(&w.conv3_w, &mut self.conv3_t);
+        transpose(&w.fc_w, &mut self.fc_t);
+        transpose(&w.mlp1_w, &mut self.mlp1_t);
+        transpose(&w.mlp2_w, &mut self.mlp2_t);
+        transpose(&w.actor_w, &mut self.actor_t);
     }
 
     /// All zeros, to be filled by [`Policy::prepare`].

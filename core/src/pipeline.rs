@@ -17,7 +17,7 @@ use crate::flow::{FlowEstimator, FlowStage, PointFlow};
 use crate::frame::{PointBatch, Quat};
 use crate::geometry::{ConfigError, Geometry, GeometryConfig, TickReport};
 use crate::model::{ModelError, ModelView};
-use crate::nn::{Lidar, Policy, PolicyWeights, ACTION_LEN, OBS_C, STATE_LEN};
+use crate::nn::{Lidar, Policy, ACTION_LEN, OBS_C, STATE_LEN};
 
 /// Velocity normaliser of the state vector, m/s (`vel_max`).
 pub const V_REF_M_S: f32 = 5.0;
@@ -113,12 +113,12 @@ pub struct Command {
     pub status: TickStatus,
 }
 
-/// The whole tick's state. Large (about 1.5 MB, the policy's prepared weights included):
+/// The whole tick's state. Large (about 1.5 MB, the policy's weights and their transposed
+/// copies included):
 /// keep it in a `static` or a `Box`.
 pub struct Pipeline<E> {
     geometry: Geometry,
     flow: FlowStage<E>,
-    weights: PolicyWeights,
     policy: Policy,
     lidar: Lidar,
     last_action: [f32; ACTION_LEN],
@@ -152,7 +152,6 @@ impl<E: FlowEstimator> Pipeline<E> {
         Pipeline {
             geometry: Geometry::BLANK,
             flow: FlowStage::new(estimator),
-            weights: PolicyWeights::ZERO,
             policy: Policy::ZERO,
             lidar: [[[0.0; MAP_H]; MAP_W]; OBS_C],
             last_action: [0.0; ACTION_LEN],
@@ -182,8 +181,7 @@ impl<E: FlowEstimator> Pipeline<E> {
         self.configured = false;
         self.geometry.configure(cfg).map_err(PipelineError::Geometry)?;
         let view = ModelView::parse(policy_model).map_err(PipelineError::Model)?;
-        self.weights.load(&view).map_err(PipelineError::Model)?;
-        Policy::prepare(&self.weights, &mut self.policy);
+        self.policy.load(&view).map_err(PipelineError::Model)?;
         self.reset();
         self.configured = true;
         Ok(())

@@ -1,0 +1,83 @@
+/*
+ * p2m: the point-to-motion tick as a C ABI (a no_std static library, libp2m_capi.a).
+ *
+ * One p2m_pipeline holds everything (geometry window, frame and flow queues, block-matching
+ * flow, the policy); it lives in memory the caller provides, sized and aligned here. Nothing
+ * allocates. Every function checks its pointers and returns P2M_ERR_* instead of crashing.
+ *
+ *   static p2m_pipeline p;                         // 1.5 MiB: static or heap, not stack
+ *   p2m_pipeline_init(&p, model, model_len, 100);  // a core policy model file (.p2mm)
+ *   p2m_pipeline_tick(&p, now_us, batches, n, &state, goal, &cmd);
+ *
+ * The numbers below are asserted by the Rust side at compile time and by the C test
+ * (capi/tests/check.c) at run time.
+ */
+#ifndef P2M_H
+#define P2M_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define P2M_PIPELINE_SIZE 1572864
+#define P2M_PIPELINE_ALIGN 16
+#define P2M_MAX_BATCHES 64
+
+#define P2M_ERR_NULL (-1)    /* a required pointer is NULL */
+#define P2M_ERR_ALIGN (-2)   /* the pipeline storage is not P2M_PIPELINE_ALIGN-aligned */
+#define P2M_ERR_CONFIG (-3)  /* window_ms out of range (1..=120) */
+#define P2M_ERR_MODEL (-4)   /* the model file was refused (damaged, wrong shape, NaN...) */
+#define P2M_ERR_BATCHES (-5) /* more than P2M_MAX_BATCHES batches in one tick */
+#define P2M_ERR_UNINIT (-6)  /* p2m_pipeline_init has not succeeded on this storage */
+
+/* p2m_command.flags */
+#define P2M_FLAG_POLICY_COMMAND (1u << 0) /* the command is the policy's; else the safe brake */
+#define P2M_FLAG_NOT_CONFIGURED (1u << 1)
+#define P2M_FLAG_STATE_STALE (1u << 2)    /* older than 100 ms, or from the future */
+#define P2M_FLAG_STATE_BAD (1u << 3)      /* a non-finite value */
+#define P2M_FLAG_GOAL_BAD (1u << 4)
+#define P2M_FLAG_LIDAR_STALE (1u << 5)    /* no points accepted for 100 ms */
+#define P2M_FLAG_OUTPUT_BAD (1u << 6)     /* policy output non-finite or above 15 m/s^2 */
+
+typedef struct p2m_pipeline {
+    _Alignas(P2M_PIPELINE_ALIGN) unsigned char opaque[P2M_PIPELINE_SIZE];
+} p2m_pipeline;
+
+/* Sensor-frame points sharing a timestamp and the vehicle pose at capture. 56 bytes on
+ * 64-bit targets. */
+typedef struct p2m_batch {
+    int64_t time_us;
+    float position_m[3];     /* world, z up */
+    float attitude_wxyz[4];  /* body to world, Hamilton */
+    const float *points_xyz; /* 3 * n_points floats */
+    uint32_t n_points;
+} p2m_batch;
+
+/* The vehicle state estimate. 48 bytes. */
+typedef struct p2m_state {
+    int64_t time_us;
+    float position_m[3];
+    float velocity_m_s[3];
+    float attitude_wxyz[4];
+} p2m_state;
+
+/* The command of a tick. 16 bytes. */
+typedef struct p2m_command {
+    float accel_m_s2[3]; /* world frame, gravity excluded */
+    uint32_t flags;      /* P2M_FLAG_* */
+} p2m_command;
+
+size_t p2m_pipeline_size(void);
+size_t p2m_pipeline_align(void);
+int32_t p2m_pipeline_init(p2m_pipeline *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
+int32_t p2m_pipeline_tick(p2m_pipeline *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
+                          const p2m_state *state, const float goal_m[3], p2m_command *out);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* P2M_H */

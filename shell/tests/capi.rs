@@ -1,0 +1,43 @@
+//! The C ABI end to end: builds `capi/` (a no_std staticlib, its own workspace), compiles
+//! `capi/tests/check.c` with gcc against `capi/include/p2m.h`, and runs it on the recorded
+//! tick sequence: every command must equal the Rust pipeline's bit for bit, and the header's
+//! sizes must equal the library's.
+
+use std::path::Path;
+use std::process::Command;
+
+#[test]
+fn c_program_reproduces_the_rust_pipeline() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let target = root.join("target/capi");
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let st = Command::new(cargo)
+        .args(["build", "--release", "--quiet", "--manifest-path"])
+        .arg(root.join("capi/Cargo.toml"))
+        .arg("--target-dir")
+        .arg(&target)
+        .status()
+        .unwrap();
+    assert!(st.success(), "building capi failed");
+    let exe = target.join("check");
+    let st = Command::new("gcc")
+        .args(["-O2", "-std=c11", "-Wall", "-Wextra", "-Werror", "-I"])
+        .arg(root.join("capi/include"))
+        .arg(root.join("capi/tests/check.c"))
+        .arg(target.join("release/libp2m_capi.a"))
+        .arg("-o")
+        .arg(&exe)
+        .status()
+        .expect("gcc");
+    assert!(st.success(), "gcc failed");
+    let fx = root.join("fixtures");
+    let out = Command::new(&exe)
+        .arg(fx.join("policy/policy.p2mm"))
+        .arg(fx.join("capi/ticks.bin"))
+        .arg(fx.join("capi/expected.bin"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("80 ticks") && text.contains("0 mismatches"), "{text}");
+}
