@@ -132,7 +132,7 @@ fn slot_ptr(p: *mut P2mPipeline) -> Result<*mut Slot, i32> {
     if p.is_null() {
         return Err(ERR_NULL);
     }
-    if (p as usize) % PIPELINE_ALIGN != 0 {
+    if !(p as usize).is_multiple_of(PIPELINE_ALIGN) {
         return Err(ERR_ALIGN);
     }
     Ok(p.cast::<Slot>())
