@@ -84,5 +84,20 @@ fn bench_pipeline(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench_policy, bench_pipeline);
+/// Loading a policy model file: parse and check (CRC-64 over 655 KB, table, names, shapes,
+/// finiteness), copy, transpose.
+fn bench_model_load(c: &mut Criterion) {
+    let bytes =
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/policy/policy.p2mm"))
+            .unwrap();
+    let mut p = Box::new(Policy::ZERO);
+    c.bench_function("model_load/policy_655KB", |b| {
+        b.iter(|| {
+            let view = p2m_core::model::ModelView::parse(black_box(&bytes)).unwrap();
+            p.load(&view).unwrap();
+        })
+    });
+}
+
+criterion_group!(benches, bench_policy, bench_pipeline, bench_model_load);
 criterion_main!(benches);

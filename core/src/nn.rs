@@ -283,6 +283,44 @@ pub fn dense_t<const I: usize, const O: usize>(
     }
 }
 
+/// Output block of [`dense_blocked`].
+pub const DENSE_BLOCK: usize = 32;
+
+/// `y = W x + b` with the weights in output blocks, `wb[k][i][j] = W[k * 32 + j][i]`: each
+/// block's 32 sums stay in registers while its weights stream contiguously. Each output sums
+/// in [`dense_ref`]'s order, so the bits are identical.
+pub fn dense_blocked<const I: usize, const O: usize, const NB: usize>(
+    x: &[f32; I],
+    wb: &[[[f32; DENSE_BLOCK]; I]; NB],
+    b: &[f32; O],
+    y: &mut [f32; O],
+) {
+    const { assert!(NB * DENSE_BLOCK == O) };
+    for (k, block) in wb.iter().enumerate() {
+        let mut acc = [0.0f32; DENSE_BLOCK];
+        acc.copy_from_slice(&b[k * DENSE_BLOCK..(k + 1) * DENSE_BLOCK]);
+        for (xi, wrow) in x.iter().zip(block.iter()) {
+            for (a, w) in acc.iter_mut().zip(wrow.iter()) {
+                *a += *w * *xi;
+            }
+        }
+        y[k * DENSE_BLOCK..(k + 1) * DENSE_BLOCK].copy_from_slice(&acc);
+    }
+}
+
+fn block_weights<const I: usize, const O: usize, const NB: usize>(
+    w: &[[f32; I]; O],
+    out: &mut [[[f32; DENSE_BLOCK]; I]; NB],
+) {
+    for (k, block) in out.iter_mut().enumerate() {
+        for (i, row) in block.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = w[k * DENSE_BLOCK + j][i];
+            }
+        }
+    }
+}
+
 /// `y = W x + b`, reference loop; `w` is `[out][in]`.
 pub fn dense_ref<const I: usize, const O: usize>(
     x: &[f32; I],
@@ -605,9 +643,9 @@ pub struct Policy {
     conv1_t: [[[[f32; C1]; KH]; KW]; OBS_C],
     conv2_t: [[[[f32; C2]; KH]; KW]; C1],
     conv3_t: [[[[f32; C3]; KH]; KW]; C2],
-    fc_t: [[f32; FEAT]; FLAT],
-    mlp1_t: [[f32; HIDDEN]; FEAT + STATE_LEN],
-    mlp2_t: [[f32; HIDDEN]; HIDDEN],
+    fc_t: [[[f32; DENSE_BLOCK]; FLAT]; FEAT / DENSE_BLOCK],
+    mlp1_t: [[[f32; DENSE_BLOCK]; FEAT + STATE_LEN]; HIDDEN / DENSE_BLOCK],
+    mlp2_t: [[[f32; DENSE_BLOCK]; HIDDEN]; HIDDEN / DENSE_BLOCK],
     actor_t: [[f32; ACTION_LEN]; HIDDEN],
     s: PolicyScratch,
 }
@@ -635,9 +673,9 @@ impl Policy {
         conv_weights_t(&w.conv1_w, &mut self.conv1_t);
         conv_weights_t(&w.conv2_w, &mut self.conv2_t);
         conv_weights_t(&w.conv3_w, &mut self.conv3_t);
-        transpose(&w.fc_w, &mut self.fc_t);
-        transpose(&w.mlp1_w, &mut self.mlp1_t);
-        transpose(&w.mlp2_w, &mut self.mlp2_t);
+        block_weights(&w.fc_w, &mut self.fc_t);
+        block_weights(&w.mlp1_w, &mut self.mlp1_t);
+        block_weights(&w.mlp2_w, &mut self.mlp2_t);
         transpose(&w.actor_w, &mut self.actor_t);
     }
 
@@ -647,9 +685,9 @@ impl Policy {
         conv1_t: [[[[0.0; C1]; KH]; KW]; OBS_C],
         conv2_t: [[[[0.0; C2]; KH]; KW]; C1],
         conv3_t: [[[[0.0; C3]; KH]; KW]; C2],
-        fc_t: [[0.0; FEAT]; FLAT],
-        mlp1_t: [[0.0; HIDDEN]; FEAT + STATE_LEN],
-        mlp2_t: [[0.0; HIDDEN]; HIDDEN],
+        fc_t: [[[0.0; DENSE_BLOCK]; FLAT]; FEAT / DENSE_BLOCK],
+        mlp1_t: [[[0.0; DENSE_BLOCK]; FEAT + STATE_LEN]; HIDDEN / DENSE_BLOCK],
+        mlp2_t: [[[0.0; DENSE_BLOCK]; HIDDEN]; HIDDEN / DENSE_BLOCK],
         actor_t: [[0.0; ACTION_LEN]; HIDDEN],
         s: PolicyScratch::new(),
     };
@@ -677,14 +715,14 @@ impl Policy {
         for (i, v) in s.a3.iter().flatten().flatten().enumerate() {
             flat[i] = *v;
         }
-        dense_t(&flat, &self.fc_t, &w.fc_b, &mut s.feat);
+        dense_blocked(&flat, &self.fc_t, &w.fc_b, &mut s.feat);
         layer_norm(&mut s.feat, &w.ln0_g, &w.ln0_b);
         s.cat[..FEAT].copy_from_slice(&s.feat);
         s.cat[FEAT..].copy_from_slice(state);
-        dense_t(&s.cat, &self.mlp1_t, &w.mlp1_b, &mut s.h1);
+        dense_blocked(&s.cat, &self.mlp1_t, &w.mlp1_b, &mut s.h1);
         leaky_relu(&mut s.h1);
         layer_norm(&mut s.h1, &w.ln1_g, &w.ln1_b);
-        dense_t(&s.h1, &self.mlp2_t, &w.mlp2_b, &mut s.h2);
+        dense_blocked(&s.h1, &self.mlp2_t, &w.mlp2_b, &mut s.h2);
         leaky_relu(&mut s.h2);
         layer_norm(&mut s.h2, &w.ln2_g, &w.ln2_b);
         let mut a = [0.0f32; ACTION_LEN];
