@@ -7,3 +7,4 @@ pub mod cmd;
 pub mod npy;
 pub mod onnx;
 pub mod pcd;
+pub mod picture;

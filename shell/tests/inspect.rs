@@ -76,6 +76,23 @@ fn writes_the_three_stage_outputs() {
 }
 
 #[test]
+fn png_shows_the_three_stages() {
+    let out = tmp("png");
+    run_ok(&repo().join("fixtures/clouds/sample.pcd"), &out, &["--png"]);
+    let dec = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(out.join("stages.png")).unwrap(),
+    ));
+    let mut r = dec.read_info().unwrap();
+    let mut buf = vec![0; r.output_buffer_size()];
+    let info = r.next_frame(&mut buf).unwrap();
+    // 18 x 8 + 6 x 24 + 16 x 9 rows, two 4-pixel gaps; 864 columns.
+    assert_eq!((info.width, info.height), (864, 144 + 144 + 144 + 8));
+    // Not blank: the sample's obstacles show up in more than one colour.
+    let px: std::collections::HashSet<&[u8]> = buf.chunks(3).collect();
+    assert!(px.len() > 10, "{} colours", px.len());
+}
+
+#[test]
 fn ascii_and_binary_clouds_give_identical_outputs() {
     let (a, b) = (tmp("a"), tmp("b"));
     run_ok(&repo().join("fixtures/clouds/sample.pcd"), &a, &[]);

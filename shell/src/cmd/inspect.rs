@@ -30,6 +30,10 @@ pub struct Args {
     /// Output directory (created if missing).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Also write stages.png: the fine grid, the distance map and the flow frame as
+    /// pictures (azimuth 0..360 deg left to right, elevation up; yellow = near).
+    #[arg(long)]
+    pub png: bool,
 }
 
 /// Runs the command.
@@ -78,5 +82,14 @@ pub fn run(a: &Args) -> Result<(), String> {
         }
     }
     println!("wrote fine_distances.npy, distance_map.npy, flow_frame.npy to {}", a.out.display());
+    if a.png {
+        crate::picture::geometry(
+            &out("stages.png"),
+            geo.fine(),
+            geo.distance_map(),
+            geo.flow_frame(),
+        )?;
+        println!("wrote {}", out("stages.png").display());
+    }
     Ok(())
 }
