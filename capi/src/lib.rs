@@ -245,14 +245,7 @@ pub unsafe extern "C" fn p2m_pipeline_tick(
         attitude: quat(&st.attitude_wxyz),
     };
     let c = slot.pipeline.tick(now_us, &list[..n_batches], &vs, goal);
-    let f = &c.status;
-    let flags = f.policy_command as u32
-        | (f.not_configured as u32) << 1
-        | (f.state_stale as u32) << 2
-        | (f.state_bad as u32) << 3
-        | (f.goal_bad as u32) << 4
-        | (f.lidar_stale as u32) << 5
-        | (f.output_bad as u32) << 6;
+    let flags = c.status.flags();
     // SAFETY: checked non-null above.
     unsafe { out.write(P2mCommand { accel_m_s2: c.accel_m_s2, flags }) };
     0

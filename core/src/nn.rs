@@ -508,6 +508,42 @@ impl PolicyWeights {
         ]
     }
 
+    /// Bytes of the policy's model file as [`PolicyWeights::encode`] writes it.
+    pub const FILE_LEN: usize = {
+        let mut len: usize = 0;
+        let mut i = 0;
+        while i < Self::SHAPES.len() {
+            let shape = Self::SHAPES[i].1;
+            let mut n = 1;
+            let mut d = 0;
+            while d < shape.len() {
+                n *= shape[d] as usize;
+                d += 1;
+            }
+            len = len.div_ceil(crate::model::TENSOR_ALIGN) * crate::model::TENSOR_ALIGN + 4 * n;
+            i += 1;
+        }
+        let table = crate::model::HEADER_LEN + Self::SHAPES.len() * crate::model::ENTRY_LEN;
+        table.div_ceil(crate::model::DATA_ALIGN) * crate::model::DATA_ALIGN
+            + len.div_ceil(crate::model::TENSOR_ALIGN) * crate::model::TENSOR_ALIGN
+    };
+
+    /// Writes the weights as a core policy model file into `out` (at least
+    /// [`Self::FILE_LEN`] bytes); returns its length. No allocation.
+    ///
+    /// # Errors
+    /// [`EncodeError::BufferTooSmall`](crate::model::EncodeError) for a short buffer.
+    pub fn encode(&self, out: &mut [u8]) -> Result<usize, crate::model::EncodeError> {
+        let t = self.tensors();
+        let list: [crate::model::TensorOut<'_>; 20] =
+            core::array::from_fn(|i| crate::model::TensorOut {
+                name: Self::SHAPES[i].0,
+                shape: Self::SHAPES[i].1,
+                data: t[i].1,
+            });
+        crate::model::encode(ModelKind::Policy, &list, out)
+    }
+
     /// Loads the weights from a checked policy file: the kind, every name and shape of
     /// [`Self::SHAPES`] (and of [`Self::CARRIED`] where present), every value finite.
     ///

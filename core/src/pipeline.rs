@@ -87,6 +87,35 @@ pub struct TickStatus {
     pub geometry: TickReport,
 }
 
+/// Bit of [`TickStatus::flags`]: the command is the policy's.
+pub const FLAG_POLICY_COMMAND: u32 = 1 << 0;
+/// Bit of [`TickStatus::flags`]: not configured.
+pub const FLAG_NOT_CONFIGURED: u32 = 1 << 1;
+/// Bit of [`TickStatus::flags`]: stale state.
+pub const FLAG_STATE_STALE: u32 = 1 << 2;
+/// Bit of [`TickStatus::flags`]: bad state.
+pub const FLAG_STATE_BAD: u32 = 1 << 3;
+/// Bit of [`TickStatus::flags`]: bad goal.
+pub const FLAG_GOAL_BAD: u32 = 1 << 4;
+/// Bit of [`TickStatus::flags`]: stale LiDAR.
+pub const FLAG_LIDAR_STALE: u32 = 1 << 5;
+/// Bit of [`TickStatus::flags`]: bad policy output.
+pub const FLAG_OUTPUT_BAD: u32 = 1 << 6;
+
+impl TickStatus {
+    /// The status as `FLAG_*` bits (the C ABI's `P2M_FLAG_*`).
+    pub fn flags(&self) -> u32 {
+        let bit = |on: bool, f: u32| if on { f } else { 0 };
+        bit(self.policy_command, FLAG_POLICY_COMMAND)
+            | bit(self.not_configured, FLAG_NOT_CONFIGURED)
+            | bit(self.state_stale, FLAG_STATE_STALE)
+            | bit(self.state_bad, FLAG_STATE_BAD)
+            | bit(self.goal_bad, FLAG_GOAL_BAD)
+            | bit(self.lidar_stale, FLAG_LIDAR_STALE)
+            | bit(self.output_bad, FLAG_OUTPUT_BAD)
+    }
+}
+
 /// Cumulative counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct PipelineCounters {

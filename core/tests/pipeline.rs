@@ -4,19 +4,13 @@
 mod common;
 
 use p2m_core::dims::TICK_US;
-use p2m_core::model::{encode, encoded_len, ModelKind, TensorOut};
 use p2m_core::nn::{Policy, PolicyWeights};
 use p2m_core::pipeline::{brake, BRAKE_LIMIT_M_S2};
 use p2m_core::{BlockMatcher, GeometryConfig, Pipeline, PointBatch, Pose, Quat, VehicleState};
 
 fn model_bytes(w: &PolicyWeights) -> Vec<u8> {
-    let list: Vec<TensorOut<'_>> = PolicyWeights::SHAPES
-        .iter()
-        .zip(w.tensors())
-        .map(|((name, shape), (_, data))| TensorOut { name, shape, data })
-        .collect();
-    let mut buf = vec![0u8; encoded_len(&list)];
-    encode(ModelKind::Policy, &list, &mut buf).unwrap();
+    let mut buf = vec![0u8; PolicyWeights::FILE_LEN];
+    w.encode(&mut buf).unwrap();
     buf
 }
 

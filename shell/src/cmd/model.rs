@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use p2m_core::model::{encode, encoded_len, ModelKind, ModelView, TensorOut, MAGIC};
+use p2m_core::model::{ModelView, MAGIC};
 use p2m_core::nn::{Lidar, Policy, PolicyWeights, ACTION_LEN, OBS_C, STATE_LEN};
 
 use crate::{npy, onnx};
@@ -81,13 +81,8 @@ pub fn load_weights(path: &Path) -> Result<Box<PolicyWeights>, String> {
 
 /// A core model file for these weights.
 pub fn model_file(w: &PolicyWeights) -> Vec<u8> {
-    let list: Vec<TensorOut<'_>> = PolicyWeights::SHAPES
-        .iter()
-        .zip(w.tensors())
-        .map(|((name, shape), (_, data))| TensorOut { name, shape, data })
-        .collect();
-    let mut buf = vec![0u8; encoded_len(&list)];
-    encode(ModelKind::Policy, &list, &mut buf).expect("the policy's own tensors always encode");
+    let mut buf = vec![0u8; PolicyWeights::FILE_LEN];
+    w.encode(&mut buf).expect("FILE_LEN bytes always hold the policy");
     buf
 }
 
