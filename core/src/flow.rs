@@ -115,6 +115,8 @@ pub struct BlockMatcher {
     /// Elevation box sums, with azimuth wrap columns for the azimuth box.
     el: [[u16; FRAME_H]; FRAME_W + 2 * BM_HALF_AZ],
     best: [[u16; FRAME_H]; FRAME_W],
+    /// Index into [`BM_ORDER`] of each pixel's best candidate so far (16 lanes of u8).
+    best_k: [[u8; FRAME_H]; FRAME_W],
     disp: [[(i8, i8); FRAME_H]; FRAME_W],
     field: [[[f32; FRAME_H]; FRAME_W]; 2],
 }
@@ -122,6 +124,7 @@ pub struct BlockMatcher {
 const PADDED_W: usize = FRAME_W + 2 * BM_RADIUS_AZ;
 
 const _: () = {
+    assert!(BM_CANDIDATES <= 256, "candidate indices are u8");
     // The fast kernel sums in u16: 3 channels x 255 x 15 block pixels.
     assert!(STACK * 255 * (2 * BM_HALF_AZ + 1) * (2 * BM_HALF_EL + 1) < u16::MAX as usize);
     assert!(BM_HALF_EL == 1, "the elevation box is written for 3 rows");
@@ -144,6 +147,7 @@ impl BlockMatcher {
             pix: [[0; FRAME_H + 2]; FRAME_W],
             el: [[0; FRAME_H]; FRAME_W + 2 * BM_HALF_AZ],
             best: [[0; FRAME_H]; FRAME_W],
+            best_k: [[0; FRAME_H]; FRAME_W],
             disp: [[(0, 0); FRAME_H]; FRAME_W],
             field: [[[0.0; FRAME_H]; FRAME_W]; 2],
         }
@@ -166,7 +170,8 @@ impl BlockMatcher {
             }
         }
         self.best = [[u16::MAX; FRAME_H]; FRAME_W];
-        for &(da, de) in BM_ORDER.iter() {
+        self.best_k = [[0; FRAME_H]; FRAME_W];
+        for (k, &(da, de)) in BM_ORDER.iter().enumerate() {
             let col_off = (BM_RADIUS_AZ as isize + da as isize) as usize;
             let row_off = (BM_RADIUS_EL as isize + de as isize) as usize;
             // Per-pixel sums of absolute differences over the three channels.
@@ -190,26 +195,39 @@ impl BlockMatcher {
                 }
                 self.el[h + BM_HALF_AZ] = e;
             }
-            for k in 0..BM_HALF_AZ {
-                self.el[k] = self.el[FRAME_W + k];
-                self.el[FRAME_W + BM_HALF_AZ + k] = self.el[BM_HALF_AZ + k];
+            for j in 0..BM_HALF_AZ {
+                self.el[j] = self.el[FRAME_W + j];
+                self.el[FRAME_W + BM_HALF_AZ + j] = self.el[BM_HALF_AZ + j];
             }
-            // Azimuth box, then keep the first smallest.
+            // Azimuth box as a sliding sum (exact: every partial sum fits u16), then keep the
+            // first smallest.
+            let mut sum = [0u16; FRAME_H];
+            for a in 0..2 * BM_HALF_AZ {
+                for v in 0..FRAME_H {
+                    sum[v] += self.el[a][v];
+                }
+            }
+            let kk = k as u8;
             for h in 0..FRAME_W {
-                let mut sum = [0u16; FRAME_H];
-                for a in 0..=2 * BM_HALF_AZ {
-                    let e = &self.el[h + a];
-                    for v in 0..FRAME_H {
-                        sum[v] += e[v];
-                    }
+                let (add, sub) = (&self.el[h + 2 * BM_HALF_AZ], &self.el[h]);
+                let mut next = [0u16; FRAME_H];
+                for v in 0..FRAME_H {
+                    sum[v] += add[v];
+                    next[v] = sum[v] - sub[v];
                 }
                 let best = &mut self.best[h];
-                let disp = &mut self.disp[h];
+                let bk = &mut self.best_k[h];
                 for v in 0..FRAME_H {
                     let better = sum[v] < best[v];
                     best[v] = if better { sum[v] } else { best[v] };
-                    disp[v] = if better { (da, de) } else { disp[v] };
+                    bk[v] = if better { kk } else { bk[v] };
                 }
+                sum = next;
+            }
+        }
+        for h in 0..FRAME_W {
+            for v in 0..FRAME_H {
+                self.disp[h][v] = BM_ORDER[self.best_k[h][v] as usize % BM_CANDIDATES];
             }
         }
     }
