@@ -158,11 +158,35 @@ impl BatchTransform {
         Ok(BatchTransform { r: rb * mount_r, t: rb * mount_t + (pb - now) })
     }
 
-    /// Applies the transform to one point.
-    #[inline]
+    /// Applies the transform to one point: each coordinate is `((r0 x + r1 y) + r2 z) + t`,
+    /// the order [`BatchTransform::apply_lanes`] uses too.
+    #[inline(always)]
     pub fn apply(&self, p: [f32; 3]) -> [f32; 3] {
-        let v = self.r * Vector3::new(p[0], p[1], p[2]) + self.t;
-        [v.x, v.y, v.z]
+        let r = &self.r;
+        let row = |i: usize| r[(i, 0)] * p[0] + r[(i, 1)] * p[1] + r[(i, 2)] * p[2] + self.t[i];
+        [row(0), row(1), row(2)]
+    }
+
+    /// Applies the transform to every lane of structure-of-arrays coordinates, in place, in
+    /// the same order as [`BatchTransform::apply`] (so the same bits); vectorises.
+    #[inline(always)]
+    pub fn apply_lanes<const N: usize>(
+        &self,
+        x: &mut [f32; N],
+        y: &mut [f32; N],
+        z: &mut [f32; N],
+    ) {
+        let r = &self.r;
+        let (r00, r01, r02) = (r[(0, 0)], r[(0, 1)], r[(0, 2)]);
+        let (r10, r11, r12) = (r[(1, 0)], r[(1, 1)], r[(1, 2)]);
+        let (r20, r21, r22) = (r[(2, 0)], r[(2, 1)], r[(2, 2)]);
+        let (t0, t1, t2) = (self.t[0], self.t[1], self.t[2]);
+        for i in 0..N {
+            let (a, b, c) = (x[i], y[i], z[i]);
+            x[i] = r00 * a + r01 * b + r02 * c + t0;
+            y[i] = r10 * a + r11 * b + r12 * c + t1;
+            z[i] = r20 * a + r21 * b + r22 * c + t2;
+        }
     }
 }
 

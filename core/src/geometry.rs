@@ -143,11 +143,15 @@ impl Slot {
     const EMPTY: Slot = Slot { time_us: 0, anchor: [0.0; 3], len: 0, hits: [[0; 3]; FINE_LEN] };
 }
 
-/// Rounds metres to the nearest hit quantum, ties away from zero; `as` saturates.
+/// Rounds metres to the nearest hit quantum (ties to even), saturating at the `i16` range.
+/// By the round-to-nearest magic constant (exact below 2^22): a saturating float-to-int
+/// `as` costs several vector instructions more. NaN gives an arbitrary value; only kept
+/// points, which are finite and within `d_max`, are ever stored.
 #[inline(always)]
 fn quantise(v: f32) -> i16 {
-    let s = v * (1.0 / HIT_QUANTUM_M);
-    (s + f32::from_bits(0.5f32.to_bits() | (s.to_bits() & 0x8000_0000))) as i16
+    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23
+    let s = (v * (1.0 / HIT_QUANTUM_M)).clamp(-32767.0, 32767.0);
+    (s + MAGIC).to_bits().wrapping_sub(MAGIC.to_bits()) as i16
 }
 
 /// The geometry stage's whole state. Build once with [`Geometry::new`]; every tick after
@@ -340,29 +344,35 @@ impl Geometry {
             };
             let mut tally = [0u32; 7];
             for part in b.points.chunks(CHUNK) {
-                self.chunk.n = 0;
+                let c = &mut self.chunk;
+                c.n = 0;
+                for p in part {
+                    c.push(*p);
+                }
+                // Lane-parallel: the sensor-frame verdict, then the transform in place.
                 let mut pre = [0u8; CHUNK];
-                for (k, p) in part.iter().enumerate() {
-                    pre[k] = sensor_code(*p);
-                    self.chunk.push(tf.apply(*p));
+                for i in 0..CHUNK {
+                    pre[i] = sensor_code(c.x[i], c.y[i], c.z[i]);
                 }
-                classify_chunk(&self.chunk, &mut self.hits);
-                for k in 0..self.chunk.n {
+                tf.apply_lanes(&mut c.x, &mut c.y, &mut c.z);
+                classify_chunk(c, &mut self.hits);
+                let mut q = [[0i16; 3]; CHUNK];
+                for i in 0..CHUNK {
+                    q[i] = [quantise(c.x[i]), quantise(c.y[i]), quantise(c.z[i])];
+                }
+                for k in 0..c.n {
                     // The sensor-frame verdict comes first; a point it drops lands nowhere.
-                    if pre[k] != 0 {
-                        self.hits.code[k] = pre[k];
-                        self.hits.hit[k].cell = NO_CELL;
-                    }
-                    let hit = self.hits.hit[k];
-                    let q = [self.chunk.x[k], self.chunk.y[k], self.chunk.z[k]];
+                    let dropped = pre[k] != 0;
+                    self.hits.code[k] = if dropped { pre[k] } else { self.hits.code[k] };
+                    let mut hit = self.hits.hit[k];
+                    hit.cell = if dropped { NO_CELL } else { hit.cell };
                     // Selects, not branches (see `Nearest::offer`).
-                    let better = self.nearest.offer(hit, q[2]);
+                    let better = self.nearest.offer(hit, c.z[k]);
                     let cell = (hit.cell as usize).min(FINE_LEN - 1);
-                    let new = [quantise(q[0]), quantise(q[1]), quantise(q[2])];
                     let old = slot.hits[cell];
-                    slot.hits[cell] = if better { new } else { old };
+                    slot.hits[cell] = if better { q[k] } else { old };
                 }
-                tally_codes(&self.hits.code, self.chunk.n, &mut tally);
+                tally_codes(&self.hits.code, c.n, &mut tally);
             }
             rep.points_in = rep.points_in.saturating_add(b.points.len() as u32);
             rep.points_kept = rep.points_kept.saturating_add(tally[0]);
@@ -421,24 +431,19 @@ impl Geometry {
 
 /// Sensor-frame checks that must happen before the transform (a Livox "no return" is the
 /// sensor origin, which the transform would move off the origin): 0 = fine, else the
-/// [`DropReason::code`].
+/// [`DropReason::code`] (non-finite, absurd, origin). Branch-free.
 #[inline(always)]
-fn sensor_code(p: [f32; 3]) -> u8 {
-    let [x, y, z] = p;
+fn sensor_code(x: f32, y: f32, z: f32) -> u8 {
     let finite = x.is_finite() & y.is_finite() & z.is_finite();
     let sane =
         (x.abs() <= ABSURD_COORD_M) & (y.abs() <= ABSURD_COORD_M) & (z.abs() <= ABSURD_COORD_M);
-    let (x, y, z) = (x as f64, y as f64, z as f64);
-    let away = x * x + y * y + z * z >= 1e-6;
-    if !finite {
-        DropReason::NonFinite.code()
-    } else if !sane {
-        DropReason::Absurd.code()
-    } else if !away {
-        DropReason::Origin.code()
-    } else {
-        0
-    }
+    let (a, b, c) = (x as f64, y as f64, z as f64);
+    let away = a * a + b * b + c * c >= 1e-6;
+    let code = crate::raycast::verdict([finite, sane, away]);
+    debug_assert!(
+        code == 0 || code == DropReason::NonFinite.code() || code <= DropReason::Origin.code()
+    );
+    code
 }
 
 #[cfg(test)]

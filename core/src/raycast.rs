@@ -433,7 +433,7 @@ pub fn classify_coded(p: [f32; 3]) -> (Hit, u8) {
 /// pass, else the code of the first that fails (1 + the number passed before it). No
 /// branches.
 #[inline(always)]
-fn verdict(tests: [bool; 6]) -> u8 {
+pub(crate) fn verdict<const N: usize>(tests: [bool; N]) -> u8 {
     let mut all = true;
     let mut passed = 0u8;
     for t in tests {
@@ -524,7 +524,7 @@ fn azimuth_bin(x: f32, y: f32) -> usize {
 // rule's, at a fraction of the cost.
 
 /// Points classified per chunk by [`classify_chunk`].
-pub const CHUNK: usize = 64;
+pub const CHUNK: usize = 32;
 
 /// Half-width, in bins, of the band around a boundary inside which the fast path defers to
 /// the exact rule.
