@@ -18,16 +18,20 @@
 //!  frame queue (28), stacks 0.5 s apart                     flow::FlowStage
 //!    -- flow estimator (block matching; later the int8 net) flow::FlowEstimator
 //!    -- mean of 5, scaled 1/3.6, 1/0.6                      flow::PointFlow     (channels 1, 2)
+//!  lidar 3 x 36 x 6 + state 9 (goal direction, v/5, a/10)
+//!    -- policy: 3 convs + ELU, 432 -> 128 + LN, MLP        nn::Policy          (weights: model)
+//!  acceleration command, or the safe brake on bad input   pipeline::Pipeline
 //! ```
 //!
-//! All sizes are named in [`dims`]; the numbers come from `p2m-reference.md`.
+//! All sizes are named in [`dims`]; the numbers come from `p2m-reference.md`. Policy
+//! weights come from a core model file ([`model`]), read in place and checked once.
 //!
 //! ## Determinism
 //!
 //! Only IEEE-754 basic operations (no fused multiply-add is written, and Rust never
-//! contracts), correctly rounded `sqrt` from `libm`, and integer arithmetic are used, so a
-//! given input produces the same bits on x86_64, aarch64 and thumbv7em; the fixture tests
-//! check this under qemu.
+//! contracts), correctly rounded `sqrt` and the software `expm1f` from `libm`, and integer
+//! arithmetic are used, so a given input produces the same bits on x86_64, aarch64 and
+//! thumbv7em; the fixture tests check this under qemu.
 
 #![no_std]
 #![forbid(unsafe_code)]
