@@ -177,10 +177,6 @@ pub unsafe extern "C" fn p2m_pipeline_init(
     }
 }
 
-fn quat(q: &[f32; 4]) -> Quat {
-    Quat::from_wxyz(*q)
-}
-
 /// Runs one tick; writes the command to `out`. 0 on success, else `P2M_ERR_*` (then `out`
 /// holds zero acceleration and no flags).
 ///
@@ -232,7 +228,7 @@ pub unsafe extern "C" fn p2m_pipeline_tick(
         };
         *item = PointBatch {
             time_us: b.time_us,
-            pose: Pose { position_m: b.position_m, attitude: quat(&b.attitude_wxyz) },
+            pose: Pose { position_m: b.position_m, attitude: Quat::from_wxyz(b.attitude_wxyz) },
             points: pts,
         };
     }
@@ -242,7 +238,7 @@ pub unsafe extern "C" fn p2m_pipeline_tick(
         time_us: st.time_us,
         position_m: st.position_m,
         velocity_m_s: st.velocity_m_s,
-        attitude: quat(&st.attitude_wxyz),
+        attitude: Quat::from_wxyz(st.attitude_wxyz),
     };
     let c = slot.pipeline.tick(now_us, &list[..n_batches], &vs, goal);
     let flags = c.status.flags();

@@ -290,6 +290,12 @@ impl FlowEstimator for BlockMatcher {
     }
 }
 
+/// The oldest three frames and the newest three.
+fn pair_of(f: &PrimedRing<GreyFrame, FRAME_QUEUE_LEN>) -> (FrameStack<'_>, FrameStack<'_>) {
+    let n = FRAME_QUEUE_LEN;
+    ([f.get(0), f.get(1), f.get(2)], [f.get(n - 3), f.get(n - 2), f.get(n - 1)])
+}
+
 /// The whole flow stage: frame queue, estimator, 5-flow average, scaling.
 #[derive(Clone)]
 pub struct FlowStage<E> {
@@ -340,18 +346,13 @@ impl<E: FlowEstimator> FlowStage<E> {
 
     /// The pair the estimator sees: `(image0, image1)`.
     pub fn pair(&self) -> (FrameStack<'_>, FrameStack<'_>) {
-        let f = &self.frames;
-        let n = FRAME_QUEUE_LEN;
-        ([f.get(0), f.get(1), f.get(2)], [f.get(n - 3), f.get(n - 2), f.get(n - 1)])
+        pair_of(&self.frames)
     }
 
     /// Pushes the tick's frame and returns the point flow.
     pub fn tick(&mut self, frame: &FlowFrame) -> &PointFlow {
         self.frames.push(frame.quantise());
-        let f = &self.frames;
-        let n = FRAME_QUEUE_LEN;
-        let image0 = [f.get(0), f.get(1), f.get(2)];
-        let image1 = [f.get(n - 3), f.get(n - 2), f.get(n - 1)];
+        let (image0, image1) = pair_of(&self.frames);
         self.estimator.estimate(&image0, &image1, &mut self.raw);
         // An estimator must return finite values; a non-finite one reads as no motion.
         for v in self.raw.0.iter_mut().flatten().flatten() {

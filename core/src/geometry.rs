@@ -28,7 +28,8 @@ use crate::dims::*;
 use crate::frame::{check_position, BatchTransform, Mount, PointBatch, PoseError};
 use crate::image::{DistanceMap, FineGrid, FlowFrame};
 use crate::raycast::{
-    classify_chunk, tally_codes, Chunk, ChunkHits, DropCounts, DropReason, Nearest, CHUNK, NO_CELL,
+    classify_chunk, tally_codes, verdict, Chunk, ChunkHits, DropCounts, Nearest, CHUNK, NO_CELL,
+    ORIGIN_D2_M2,
 };
 
 /// Geometry configuration, validated by [`Geometry::new`].
@@ -324,6 +325,7 @@ impl Geometry {
         // 2. New points: deskew per batch, keep each partition's nearest in the new slot.
         self.nearest.clear();
         let slot = &mut self.slots[self.newest];
+        let mut tally = [0u32; 7];
         slot.time_us = now_us;
         slot.anchor = position_m;
         for b in batches {
@@ -342,7 +344,6 @@ impl Geometry {
                     continue;
                 }
             };
-            let mut tally = [0u32; 7];
             for part in b.points.chunks(CHUNK) {
                 let c = &mut self.chunk;
                 c.n = 0;
@@ -375,9 +376,9 @@ impl Geometry {
                 tally_codes(&self.hits.code, c.n, &mut tally);
             }
             rep.points_in = rep.points_in.saturating_add(b.points.len() as u32);
-            rep.points_kept = rep.points_kept.saturating_add(tally[0]);
-            rep.drops.merge(&DropCounts::from_tally(&tally));
         }
+        rep.points_kept = tally[0];
+        rep.drops = DropCounts::from_tally(&tally);
         let mut n = 0usize;
         for c in 0..FINE_LEN {
             if self.nearest.occupied(c) {
@@ -431,19 +432,17 @@ impl Geometry {
 
 /// Sensor-frame checks that must happen before the transform (a Livox "no return" is the
 /// sensor origin, which the transform would move off the origin): 0 = fine, else the
-/// [`DropReason::code`] (non-finite, absurd, origin). Branch-free.
+/// [`DropReason::code`](crate::raycast::DropReason::code) (non-finite, absurd, origin).
+/// Branch-free.
 #[inline(always)]
 fn sensor_code(x: f32, y: f32, z: f32) -> u8 {
     let finite = x.is_finite() & y.is_finite() & z.is_finite();
     let sane =
         (x.abs() <= ABSURD_COORD_M) & (y.abs() <= ABSURD_COORD_M) & (z.abs() <= ABSURD_COORD_M);
     let (a, b, c) = (x as f64, y as f64, z as f64);
-    let away = a * a + b * b + c * c >= 1e-6;
-    let code = crate::raycast::verdict([finite, sane, away]);
-    debug_assert!(
-        code == 0 || code == DropReason::NonFinite.code() || code <= DropReason::Origin.code()
-    );
-    code
+    let away = a * a + b * b + c * c >= ORIGIN_D2_M2;
+    // Codes 1, 2, 3: the first three of `DropReason::ALL`.
+    verdict([finite, sane, away])
 }
 
 #[cfg(test)]

@@ -129,54 +129,6 @@ pub fn conv2d_ref<
     }
 }
 
-/// The same convolution with the loops turned inside out: for each tap `(ci, kw, kh)` in the
-/// reference's order, add `w * input` to a whole row of outputs. Every output receives the
-/// same additions in the same order as in [`conv2d_ref`], so the bits are identical, and the
-/// inner loop runs over independent outputs, which the compiler vectorises.
-pub fn conv2d_rows<
-    const CI: usize,
-    const CO: usize,
-    const IW: usize,
-    const IH: usize,
-    const OW: usize,
-    const OH: usize,
-    const SW: usize,
-    const SH: usize,
->(
-    input: &[[[f32; IH]; IW]; CI],
-    w: &[[[[f32; KH]; KW]; CI]; CO],
-    b: &[f32; CO],
-    out: &mut [[[f32; OH]; OW]; CO],
-) {
-    const { assert!(OW == conv_out(IW, KW, SW, PW) && OH == conv_out(IH, KH, SH, PH)) };
-    for co in 0..CO {
-        let o = &mut out[co];
-        for col in o.iter_mut() {
-            *col = [b[co]; OH];
-        }
-        for ci in 0..CI {
-            let x = &input[ci];
-            for kw in 0..KW {
-                // Output columns whose input column ow * SW + kw - PW is inside the frame.
-                let ow_lo = PW.saturating_sub(kw).div_ceil(SW);
-                let ow_hi = ((IW + PW - kw - 1) / SW + 1).min(OW);
-                for kh in 0..KH {
-                    let wk = w[co][ci][kw][kh];
-                    let oh_lo = PH.saturating_sub(kh).div_ceil(SH);
-                    let oh_hi = ((IH + PH - kh - 1) / SH + 1).min(OH);
-                    for ow in ow_lo..ow_hi {
-                        let xc = &x[ow * SW + kw - PW];
-                        let oc = &mut o[ow];
-                        for oh in oh_lo..oh_hi {
-                            oc[oh] += wk * xc[oh * SH + kh - PH];
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
 /// The same convolution vectorised across output channels: weights transposed to
 /// `[ci][kw][kh][co]`, and for each output position the `CO` sums advance together over the
 /// taps in the reference's order, skipping the same padding taps: identical bits to
@@ -631,6 +583,36 @@ fn elu3<const C: usize, const W: usize, const H: usize>(a: &mut [[[f32; H]; W]; 
     }
 }
 
+/// The layers after the convolutions, shared by both forward passes: flatten, encoder
+/// linear + LayerNorm, concat the state, two LeakyReLU + LayerNorm layers, the actor. Each
+/// `dense_*` runs one linear layer (weights and bias from `w` or the caller's layout).
+#[allow(clippy::too_many_arguments)]
+fn forward_tail(
+    w: &PolicyWeights,
+    s: &mut PolicyScratch,
+    state: &[f32; STATE_LEN],
+    dense_fc: impl FnOnce(&[f32; FLAT], &mut [f32; FEAT]),
+    dense_mlp1: impl FnOnce(&[f32; FEAT + STATE_LEN], &mut [f32; HIDDEN]),
+    dense_mlp2: impl FnOnce(&[f32; HIDDEN], &mut [f32; HIDDEN]),
+    dense_actor: impl FnOnce(&[f32; HIDDEN], &mut [f32; ACTION_LEN]),
+) -> [f32; ACTION_LEN] {
+    let mut flat = [0.0f32; FLAT];
+    flat.copy_from_slice(s.a3.as_flattened().as_flattened());
+    dense_fc(&flat, &mut s.feat);
+    layer_norm(&mut s.feat, &w.ln0_g, &w.ln0_b);
+    s.cat[..FEAT].copy_from_slice(&s.feat);
+    s.cat[FEAT..].copy_from_slice(state);
+    dense_mlp1(&s.cat, &mut s.h1);
+    leaky_relu(&mut s.h1);
+    layer_norm(&mut s.h1, &w.ln1_g, &w.ln1_b);
+    dense_mlp2(&s.h1, &mut s.h2);
+    leaky_relu(&mut s.h2);
+    layer_norm(&mut s.h2, &w.ln2_g, &w.ln2_b);
+    let mut a = [0.0f32; ACTION_LEN];
+    dense_actor(&s.h2, &mut a);
+    a
+}
+
 /// The policy mean: the reference forward pass.
 pub fn policy_forward_ref(
     w: &PolicyWeights,
@@ -644,23 +626,15 @@ pub fn policy_forward_ref(
     elu3(&mut s.a2);
     conv2d_ref::<C2, C3, W2, H2, W3, H3, 2, 2>(&s.a2, &w.conv3_w, &w.conv3_b, &mut s.a3);
     elu3(&mut s.a3);
-    let mut flat = [0.0f32; FLAT];
-    for (i, v) in s.a3.iter().flatten().flatten().enumerate() {
-        flat[i] = *v;
-    }
-    dense_ref(&flat, &w.fc_w, &w.fc_b, &mut s.feat);
-    layer_norm(&mut s.feat, &w.ln0_g, &w.ln0_b);
-    s.cat[..FEAT].copy_from_slice(&s.feat);
-    s.cat[FEAT..].copy_from_slice(state);
-    dense_ref(&s.cat, &w.mlp1_w, &w.mlp1_b, &mut s.h1);
-    leaky_relu(&mut s.h1);
-    layer_norm(&mut s.h1, &w.ln1_g, &w.ln1_b);
-    dense_ref(&s.h1, &w.mlp2_w, &w.mlp2_b, &mut s.h2);
-    leaky_relu(&mut s.h2);
-    layer_norm(&mut s.h2, &w.ln2_g, &w.ln2_b);
-    let mut a = [0.0f32; ACTION_LEN];
-    dense_ref(&s.h2, &w.actor_w, &w.actor_b, &mut a);
-    a
+    forward_tail(
+        w,
+        s,
+        state,
+        |x, y| dense_ref(x, &w.fc_w, &w.fc_b, y),
+        |x, y| dense_ref(x, &w.mlp1_w, &w.mlp1_b, y),
+        |x, y| dense_ref(x, &w.mlp2_w, &w.mlp2_b, y),
+        |x, y| dense_ref(x, &w.actor_w, &w.actor_b, y),
+    )
 }
 
 fn transpose<const I: usize, const O: usize>(w: &[[f32; I]; O], t: &mut [[f32; O]; I]) {
@@ -728,11 +702,6 @@ impl Policy {
         s: PolicyScratch::new(),
     };
 
-    /// The weights this policy was prepared from.
-    pub fn weights(&self) -> &PolicyWeights {
-        &self.w
-    }
-
     /// The policy mean for one observation; the same bits as [`policy_forward_ref`].
     pub fn forward(&mut self, lidar: &Lidar, state: &[f32; STATE_LEN]) -> [f32; ACTION_LEN] {
         let (w, s) = (&self.w, &mut self.s);
@@ -747,23 +716,15 @@ impl Policy {
         elu3(&mut s.a2);
         conv2d_co::<C2, C3, W2, H2, W3, H3, 2, 2>(&s.a2, &self.conv3_t, &w.conv3_b, &mut s.a3);
         elu3(&mut s.a3);
-        let mut flat = [0.0f32; FLAT];
-        for (i, v) in s.a3.iter().flatten().flatten().enumerate() {
-            flat[i] = *v;
-        }
-        dense_blocked(&flat, &self.fc_t, &w.fc_b, &mut s.feat);
-        layer_norm(&mut s.feat, &w.ln0_g, &w.ln0_b);
-        s.cat[..FEAT].copy_from_slice(&s.feat);
-        s.cat[FEAT..].copy_from_slice(state);
-        dense_blocked(&s.cat, &self.mlp1_t, &w.mlp1_b, &mut s.h1);
-        leaky_relu(&mut s.h1);
-        layer_norm(&mut s.h1, &w.ln1_g, &w.ln1_b);
-        dense_blocked(&s.h1, &self.mlp2_t, &w.mlp2_b, &mut s.h2);
-        leaky_relu(&mut s.h2);
-        layer_norm(&mut s.h2, &w.ln2_g, &w.ln2_b);
-        let mut a = [0.0f32; ACTION_LEN];
-        dense_t(&s.h2, &self.actor_t, &w.actor_b, &mut a);
-        a
+        forward_tail(
+            w,
+            s,
+            state,
+            |x, y| dense_blocked(x, &self.fc_t, &w.fc_b, y),
+            |x, y| dense_blocked(x, &self.mlp1_t, &w.mlp1_b, y),
+            |x, y| dense_blocked(x, &self.mlp2_t, &w.mlp2_b, y),
+            |x, y| dense_t(x, &self.actor_t, &w.actor_b, y),
+        )
     }
 }
 
@@ -797,23 +758,17 @@ mod tests {
             .for_each(|v| *v = r());
         let b = [0.1, -0.2, 0.3, 0.0, 1.0];
         let (mut a, mut c) = ([[[0.0f32; 3]; 18]; 5], [[[0.0f32; 3]; 18]; 5]);
-        conv2d_ref::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &w, &b, &mut a);
-        conv2d_rows::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &w, &b, &mut c);
-        assert_eq!(a, c);
         let mut wt = [[[[0.0f32; 5]; KH]; KW]; 3];
         conv_weights_t(&w, &mut wt);
+        conv2d_ref::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &w, &b, &mut a);
         conv2d_co::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &wt, &b, &mut c);
         assert_eq!(a, c);
         let (mut a, mut c) = ([[[0.0f32; 6]; 36]; 5], [[[0.0f32; 6]; 36]; 5]);
         conv2d_ref::<3, 5, 36, 6, 36, 6, 1, 1>(&input, &w, &b, &mut a);
-        conv2d_rows::<3, 5, 36, 6, 36, 6, 1, 1>(&input, &w, &b, &mut c);
+        conv2d_co::<3, 5, 36, 6, 36, 6, 1, 1>(&input, &wt, &b, &mut c);
         assert_eq!(a, c);
 
-        let mut pw = Box::new(PolicyWeights::ZERO);
-        for (name, t) in pw.tensors_mut() {
-            let gain = name.starts_with("ln") && name.ends_with("weight");
-            t.iter_mut().for_each(|v| *v = if gain { 1.0 + r() } else { r() });
-        }
+        let pw = random_weights(7);
         let mut p = Box::new(Policy::ZERO);
         Policy::prepare(&pw, &mut p);
         let mut s = Box::new(PolicyScratch::new());

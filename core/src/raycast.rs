@@ -381,7 +381,7 @@ static EL_LUT: [u8; EL_LUT_N] = el_lut();
 // Classification.
 
 /// Squared distance below which a point counts as at the origin (1 mm).
-const ORIGIN_D2_M2: f64 = 1e-6;
+pub(crate) const ORIGIN_D2_M2: f64 = 1e-6;
 
 /// Classifies one point given relative to the drone in world-aligned axes.
 ///
@@ -479,12 +479,15 @@ fn select_bits(c: bool, a: f32, b: f32) -> f32 {
     f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
 }
 
+/// A point's quadrant and its half of it, for both azimuth paths: `(q, upper, small,
+/// large)` with the local angle `beta = atan(small / large)` in [0, 45] deg, the azimuth
+/// being `q * 90 + beta` (lower half) or `q * 90 + 90 - beta` (`upper`). The point is
+/// rotated by 180 deg out of the lower half-plane, then by -90 deg out of the left
+/// quadrant; quadrant q starts at q * 90 deg, a boundary, so local bins add to 27 q. The
+/// half-open conventions put the axes where atan2 wrapped to [0, 360) puts them (y = -0
+/// counts as y = 0). Selects on bits, no branches.
 #[inline(always)]
-fn azimuth_bin(x: f32, y: f32) -> usize {
-    // Rotate into the quadrant's local frame (u > 0, w >= 0): first by 180 deg out of the
-    // lower half-plane, then by -90 deg out of the left quadrant. Quadrant q starts at
-    // q * 90 deg, a boundary, so local bins add to 27 q. The half-open conventions put the
-    // axes where atan2 wrapped to [0, 360) puts them (y = -0 counts as y = 0).
+fn octant(x: f32, y: f32) -> (u32, bool, f32, f32) {
     let lower = (y < 0.0) | ((y == 0.0) & (x < 0.0));
     let flip = (lower as u32) << 31;
     let x1 = f32::from_bits(x.to_bits() ^ flip);
@@ -492,11 +495,13 @@ fn azimuth_bin(x: f32, y: f32) -> usize {
     let left = x1 <= 0.0;
     let u = select_bits(left, y1, x1);
     let w = select_bits(left, -x1, y1);
-    let q = 2 * lower as usize + left as usize;
-    // Below 45 deg the local angle is beta = atan(w/u); above it, 90 deg - atan(u/w).
     let upper = w > u;
-    let small = select_bits(upper, u, w);
-    let large = select_bits(upper, w, u);
+    (2 * lower as u32 + left as u32, upper, select_bits(upper, u, w), select_bits(upper, w, u))
+}
+
+#[inline(always)]
+fn azimuth_bin(x: f32, y: f32) -> usize {
+    let (q, upper, small, large) = octant(x, y);
     let t = small / large;
     let c = (t * AZ_LUT_N as f32) as usize;
     let m = AZ_LUT[if c < AZ_LUT_N { c } else { AZ_LUT_N - 1 }] as usize;
@@ -505,7 +510,7 @@ fn azimuth_bin(x: f32, y: f32) -> usize {
     let ge = small as f64 * AZ_COS[m] - large as f64 * AZ_SIN[m] >= 0.0;
     let b = m.saturating_sub(!ge as usize);
     let local = if upper { (QUAD_BINS - 1).saturating_sub(b) } else { b };
-    q * QUAD_BINS + local
+    q as usize * QUAD_BINS + local
 }
 
 // ---------------------------------------------------------------------------------------
@@ -633,17 +638,9 @@ pub fn classify_chunk(c: &Chunk, out: &mut ChunkHits) {
         let in_range = d2 < D_MAX2_M2 as f32;
         let unsure_d = ((d2 - D_MAX2_M2 as f32).abs() < 1e-5 * D_MAX2_M2 as f32)
             | ((d2 - ORIGIN_D2_M2 as f32).abs() < 1e-5 * ORIGIN_D2_M2 as f32);
-        // Azimuth, as in `azimuth_bin` but with the angle approximated.
-        let lower = (y < 0.0) | ((y == 0.0) & (x < 0.0));
-        let x1 = if lower { -x } else { x };
-        let y1 = if lower { -y } else { y };
-        let left = x1 <= 0.0;
-        let u = if left { y1 } else { x1 };
-        let w = if left { -x1 } else { y1 };
-        let q = 2 * lower as i32 + left as i32;
-        let upper = w > u;
-        let small = if upper { u } else { w };
-        let large = if upper { w } else { u };
+        // Azimuth: the octant as in `azimuth_bin`, the angle approximated.
+        let (q, upper, small, large) = octant(x, y);
+        let q = q as i32;
         let beta = atan01(small / large);
         let alpha = if upper { half_pi - beta } else { beta };
         let (m, unsure_h) = bin_of(alpha * az_scale);

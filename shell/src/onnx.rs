@@ -389,36 +389,13 @@ pub fn import(bytes: &[u8]) -> Result<Box<PolicyWeights>, ImportError> {
     }
     x = graph.out(f);
 
-    // Linear layers: Gemm with transB = 1 (PyTorch), or transB = 0 with [in, out] weights.
     let linear = |x: &str,
                   what: &str,
                   o: usize,
                   i_dim: usize|
      -> Result<(usize, Vec<f32>, Vec<f32>), ImportError> {
         let i = graph.next(x, "Gemm", what)?;
-        let trans_b = graph.attr(i, "transB").map_or(0, |a| a.i);
-        let alpha = graph.attr(i, "alpha").map_or(1.0, |a| a.f);
-        let beta = graph.attr(i, "beta").map_or(1.0, |a| a.f);
-        graph.check(i, alpha == 1.0 && beta == 1.0, "Gemm alpha and beta must be 1")?;
-        graph.check(
-            i,
-            graph.attr(i, "transA").is_none_or(|a| a.i == 0),
-            "Gemm transA must be 0",
-        )?;
-        let wv = if trans_b == 1 {
-            graph.weight(i, 1, &[o as i64, i_dim as i64])?
-        } else {
-            let t = graph.weight(i, 1, &[i_dim as i64, o as i64])?;
-            let mut out = vec![0.0; o * i_dim];
-            for r in 0..i_dim {
-                for c in 0..o {
-                    out[c * i_dim + r] = t[r * o + c];
-                }
-            }
-            out
-        };
-        let bv = graph.weight(i, 2, &[o as i64])?;
-        Ok((i, wv, bv))
+        linear_at(&graph, i, o, i_dim)
     };
     let layer_norm =
         |x: &str, what: &str, n: usize| -> Result<(usize, Vec<f32>, Vec<f32>), ImportError> {
@@ -502,6 +479,8 @@ pub fn import(bytes: &[u8]) -> Result<Box<PolicyWeights>, ImportError> {
     Ok(w)
 }
 
+/// The weights of the linear layer at Gemm node `i`: transB = 1 (PyTorch), or transB = 0
+/// with `[in, out]` weights; alpha = beta = 1, transA = 0.
 fn linear_at(
     graph: &Graph<'_>,
     i: usize,
@@ -509,8 +488,24 @@ fn linear_at(
     i_dim: usize,
 ) -> Result<(usize, Vec<f32>, Vec<f32>), ImportError> {
     let trans_b = graph.attr(i, "transB").map_or(0, |a| a.i);
-    graph.check(i, trans_b == 1, "the actor Gemm must have transB = 1")?;
-    Ok((i, graph.weight(i, 1, &[o as i64, i_dim as i64])?, graph.weight(i, 2, &[o as i64])?))
+    let alpha = graph.attr(i, "alpha").map_or(1.0, |a| a.f);
+    let beta = graph.attr(i, "beta").map_or(1.0, |a| a.f);
+    graph.check(i, alpha == 1.0 && beta == 1.0, "Gemm alpha and beta must be 1")?;
+    graph.check(i, graph.attr(i, "transA").is_none_or(|a| a.i == 0), "Gemm transA must be 0")?;
+    let wv = if trans_b == 1 {
+        graph.weight(i, 1, &[o as i64, i_dim as i64])?
+    } else {
+        let t = graph.weight(i, 1, &[i_dim as i64, o as i64])?;
+        let mut out = vec![0.0; o * i_dim];
+        for r in 0..i_dim {
+            for c in 0..o {
+                out[c * i_dim + r] = t[r * o + c];
+            }
+        }
+        out
+    };
+    let bv = graph.weight(i, 2, &[o as i64])?;
+    Ok((i, wv, bv))
 }
 
 /// An ONNX policy run by tract-onnx, batch 1.

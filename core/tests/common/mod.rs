@@ -46,10 +46,9 @@ pub fn policy_weights(dir: &Path) -> Box<p2m_core::nn::PolicyWeights> {
     let flat = f32s(dir, "weights");
     let mut w = Box::new(p2m_core::nn::PolicyWeights::ZERO);
     let mut at = 0;
-    for (name, t) in w.tensors_mut() {
+    for (_, t) in w.tensors_mut() {
         t.copy_from_slice(&flat[at..at + t.len()]);
         at += t.len();
-        let _ = name;
     }
     assert_eq!(at, flat.len(), "weights.bin length");
     w
