@@ -19,6 +19,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Fly a few benchmark trials with the shipped models (or the expert until a policy
+    /// ships), print the metrics and write a plot per row.
+    Demo(cmd::demo::Args),
+    /// Run the paper's benchmark rows: seeded trials in parallel, a Markdown table, JSON and
+    /// top-down plots.
+    Bench(cmd::bench::Args),
     /// Run the geometry stages on one point cloud and write each stage's output as .npy.
     Inspect(cmd::inspect::Args),
     /// Import, export and run policy models (core model files and ONNX).
@@ -43,6 +49,8 @@ fn main() -> ExitCode {
         }
     };
     let result = match cli.command {
+        Command::Demo(a) => cmd::demo::run(&a),
+        Command::Bench(a) => cmd::bench::run(&a),
         Command::Inspect(a) => cmd::inspect::run(&a),
         Command::Model(c) => cmd::model::run(&c),
     };

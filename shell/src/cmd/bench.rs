@@ -1,0 +1,179 @@
+//! `p2m bench`: the paper's benchmark rows, flown in parallel, as a table, JSON and plots.
+
+use std::path::{Path, PathBuf};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use p2m_sim::bench::{markdown, report, run_row, ControllerFactory, RowReport, RunOptions};
+use p2m_sim::episode::Controller;
+use p2m_sim::expert::Expert;
+use p2m_sim::plot::row_svg;
+use p2m_sim::policy::PolicyController;
+use p2m_sim::scenario::{self, Scenario, ROWS};
+
+/// Where `--controller policy` finds the shipped policy.
+pub const SHIPPED_POLICY: &str = "models/policy.p2mm";
+
+/// Run benchmark rows: N seeded trials each, in parallel on all cores, and report per row
+/// the success rate, average speed, tick latency, path ratio, safety distance and minimum
+/// clearance (definitions: the p2m-sim crate's `bench` module).
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// A shipped row (t1-7d7s, t1-13d13s, t1-25d19s, t1-25d, t1-44s, t2-slow, t2-medium,
+    /// t2-fast, or training, held-walk, held-stop, held-thrown); repeatable.
+    #[arg(long, value_name = "NAME")]
+    pub row: Vec<String>,
+    /// Every Table I and Table II row.
+    #[arg(long)]
+    pub all: bool,
+    /// A scenario file of your own (TOML, as in sim/scenarios/); repeatable.
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Vec<PathBuf>,
+    /// Trials per row.
+    #[arg(long, default_value_t = 100)]
+    pub trials: usize,
+    /// Row seed: trial i flies with a seed derived from it and i.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// `expert` (privileged planner), `policy` (the shipped models/policy.p2mm) or a policy
+    /// model file (P2MMODEL), flown through the core pipeline on the emulated Mid-360.
+    #[arg(long, default_value = "expert", value_name = "expert|policy|MODEL")]
+    pub controller: String,
+    /// Write every row and trial as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Write a top-down SVG plot per row into this directory.
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
+    /// Trials drawn in each plot (the first ones).
+    #[arg(long, default_value_t = 10)]
+    pub plot_trials: usize,
+    /// Worker threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Leave the latency t_p out (null), so the JSON is byte-identical run to run.
+    #[arg(long)]
+    pub no_timing: bool,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Builds controllers of the chosen kind.
+pub fn controller_factory(
+    kind: &str,
+    scn: &Scenario,
+) -> Result<(String, Box<ControllerFactory>), String> {
+    if kind == "expert" {
+        return Ok((
+            "expert".into(),
+            Box::new(|| Box::new(Expert::default()) as Box<dyn Controller>),
+        ));
+    }
+    let path = if kind == "policy" { Path::new(SHIPPED_POLICY) } else { Path::new(kind) };
+    let bytes = std::fs::read(path).map_err(|e| {
+        if kind == "policy" {
+            format!("{SHIPPED_POLICY}: {e}: no policy ships yet; use --controller expert or a model file")
+        } else {
+            format!("{}: {e}", path.display())
+        }
+    })?;
+    let name =
+        path.file_stem().map_or_else(|| kind.to_string(), |s| s.to_string_lossy().into_owned());
+    // Check the model once here, so a bad file is one clear error.
+    PolicyController::new(&name, &bytes, &scn.lidar)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let lidar = scn.lidar;
+    let n = name.clone();
+    Ok((
+        name,
+        Box::new(move || match PolicyController::new(&n, &bytes, &lidar) {
+            Ok(c) => Box::new(c) as Box<dyn Controller>,
+            // Checked above, so this does not happen; if it did, the row would show it as
+            // a hover controller, not as the policy.
+            Err(e) => {
+                eprintln!(
+                    "p2m: error: the policy failed to load in a worker ({e}); that worker hovers"
+                );
+                Box::new(p2m_sim::episode::Hover) as Box<dyn Controller>
+            }
+        }),
+    ))
+}
+
+/// The scenarios the arguments name, in order.
+pub fn scenarios(a: &Args) -> Result<Vec<Scenario>, String> {
+    let mut out = Vec::new();
+    let names: Vec<String> =
+        if a.all { ROWS.iter().map(|s| s.to_string()).collect() } else { a.row.clone() };
+    for n in &names {
+        out.push(scenario::builtin(n).map_err(|e| e.to_string())?);
+    }
+    for f in &a.scenario {
+        out.push(Scenario::load(f).map_err(|e| e.to_string())?);
+    }
+    if out.is_empty() {
+        return Err("name a row (--row NAME), --all or --scenario FILE".into());
+    }
+    Ok(out)
+}
+
+/// Flies the rows and writes the outputs; returns the reports.
+pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
+    if a.trials == 0 {
+        return Err("--trials must be at least 1".into());
+    }
+    let threads =
+        a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new((a.trials * scns.len()) as u64);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{prefix:>10} [{bar:40}] {pos}/{len} trials {elapsed} (eta {eta})",
+            )
+            .map_err(|e| e.to_string())?
+            .progress_chars("=> "),
+        );
+        b
+    };
+    if let Some(d) = &a.plot {
+        std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))?;
+    }
+    let mut reports = Vec::new();
+    for scn in scns {
+        let (name, make) = controller_factory(&a.controller, scn)?;
+        bar.set_prefix(scn.name.clone());
+        let opts = RunOptions {
+            trials: a.trials,
+            seed: a.seed,
+            threads,
+            traced: if a.plot.is_some() { a.plot_trials } else { 0 },
+        };
+        let flights = run_row(scn, &opts, make.as_ref(), &|| bar.inc(1));
+        let rep = report(&scn.name, &name, a.seed, &flights, !a.no_timing);
+        if let Some(d) = &a.plot {
+            let f = d.join(format!("{}.svg", scn.name));
+            std::fs::write(&f, row_svg(scn, &rep, &flights))
+                .map_err(|e| format!("{}: {e}", f.display()))?;
+        }
+        reports.push(rep);
+    }
+    bar.finish_and_clear();
+    if let Some(f) = &a.json {
+        if let Some(dir) = f.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+        let text = serde_json::to_string_pretty(&reports).map_err(|e| e.to_string())?;
+        std::fs::write(f, text + "\n").map_err(|e| format!("{}: {e}", f.display()))?;
+    }
+    Ok(reports)
+}
+
+/// Runs the command.
+pub fn run(a: &Args) -> Result<(), String> {
+    let scns = scenarios(a)?;
+    let reports = fly_rows(a, &scns)?;
+    print!("{}", markdown(&reports));
+    Ok(())
+}

@@ -1,0 +1,146 @@
+//! `p2m bench` and `p2m demo` end to end: the real binary.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn p2m() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_p2m"));
+    c.current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."));
+    c
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("p2m-bench-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn ok(o: Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout).unwrap()
+}
+
+/// `p2m bench --row t1-13d13s --trials 6 --no-timing` with this seed and threads, JSON to
+/// `file`; the table and the JSON bytes.
+fn bench_json(dir: &Path, file: &str, seed: u64, threads: usize) -> (String, Vec<u8>) {
+    let f = dir.join(file);
+    let o = p2m()
+        .args(["bench", "--row", "t1-13d13s", "--trials", "6", "--no-timing", "--quiet"])
+        .args(["--seed", &seed.to_string(), "--threads", &threads.to_string(), "--json"])
+        .arg(&f)
+        .output()
+        .unwrap();
+    (ok(o), std::fs::read(f).unwrap())
+}
+
+#[test]
+fn the_same_row_and_seed_give_identical_json() {
+    let d = tmp("same");
+    let (table, a) = bench_json(&d, "a.json", 5, 2);
+    // Different thread counts too: the trials do not depend on who flies them.
+    let (_, b) = bench_json(&d, "b.json", 5, 1);
+    assert_eq!(a, b, "byte-identical JSON");
+    assert!(table.contains("| t1-13d13s | expert | 6 |"), "{table}");
+    let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
+    let row = &v[0];
+    for k in [
+        "row",
+        "controller",
+        "trials",
+        "success_rate",
+        "avg_speed",
+        "t_p_ms",
+        "path_ratio",
+        "safety_distance",
+        "min_clearance",
+        "trials_detail",
+    ] {
+        assert!(row.get(k).is_some(), "key {k} in {row}");
+    }
+    let detail = row["trials_detail"].as_array().unwrap();
+    assert_eq!(detail.len(), 6);
+    for t in detail {
+        for k in ["seed", "outcome", "duration", "path_length"] {
+            assert!(t.get(k).is_some(), "trial key {k}");
+        }
+    }
+    // Another seed flies other trials.
+    let (_, c) = bench_json(&d, "c.json", 6, 2);
+    assert_ne!(a, c);
+}
+
+#[test]
+fn timing_is_measured_by_default() {
+    let d = tmp("timing");
+    ok(p2m()
+        .args(["bench", "--row", "t1-7d7s", "--trials", "2", "--quiet", "--json"])
+        .arg(d.join("t.json"))
+        .output()
+        .unwrap());
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("t.json")).unwrap()).unwrap();
+    let tp = v[0]["t_p_ms"].as_f64().expect("t_p_ms measured");
+    assert!(tp > 0.0 && tp < 100.0, "{tp}");
+}
+
+#[test]
+fn a_bad_scenario_file_is_refused_naming_file_and_key() {
+    let d = tmp("bad");
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim/scenarios/t1-7d7s.toml"),
+    )
+    .unwrap();
+    let f = d.join("typo.toml");
+    std::fs::write(&f, text.replace("radius_m = [0.4", "raduis_m = [0.4")).unwrap();
+    let o = p2m().args(["bench", "--trials", "1", "--scenario"]).arg(&f).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("typo.toml") && e.contains("movers[0]") && e.contains("raduis_m"), "{e}");
+    assert_eq!(e.lines().count(), 1, "one line: {e}");
+    let o = p2m().args(["bench", "--row", "t9-nope"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("t1-7d7s"), "lists the rows");
+}
+
+#[test]
+fn a_policy_model_flies_and_a_broken_one_is_refused() {
+    let d = tmp("policy");
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/policy/policy.p2mm");
+    let out = ok(p2m()
+        .args(["bench", "--row", "t1-7d7s", "--trials", "2", "--quiet", "--controller"])
+        .arg(&model)
+        .args(["--plot"])
+        .arg(&d)
+        .output()
+        .unwrap());
+    assert!(out.contains("| t1-7d7s | policy | 2 |"), "{out}");
+    assert!(d.join("t1-7d7s.svg").is_file());
+    let broken = d.join("broken.p2mm");
+    let bytes = std::fs::read(&model).unwrap();
+    std::fs::write(&broken, &bytes[..bytes.len() / 2]).unwrap();
+    let o = p2m()
+        .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--controller"])
+        .arg(&broken)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("broken.p2mm"));
+}
+
+#[test]
+fn demo_prints_a_table_and_writes_plots() {
+    let d = tmp("demo");
+    let out = ok(p2m().args(["demo", "--trials", "2", "--out"]).arg(&d).output().unwrap());
+    let first = out.lines().next().unwrap();
+    assert!(
+        first.contains("expert") || first.contains("shipped policy"),
+        "says what flies: {first}"
+    );
+    assert!(out.contains("| row | controller |"), "{out}");
+    for row in ["t1-7d7s", "t1-25d19s", "t2-fast"] {
+        let svg = std::fs::read_to_string(d.join(format!("{row}.svg"))).unwrap();
+        assert!(svg.starts_with("<svg") && svg.contains("polyline"), "{row}");
+    }
+    assert!(d.join("demo.json").is_file());
+}

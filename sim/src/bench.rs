@@ -1,0 +1,233 @@
+//! The benchmark: rows of seeded trials flown in parallel, and their metrics.
+//!
+//! Metrics per row (spec section 10, definitions ours where the paper gives none):
+//! - `success_rate`: the fraction of trials that reached the goal radius without collision;
+//! - over the successful trials (as the paper reports them): `avg_speed` = path length /
+//!   flight time, `path_ratio` = path length / start-goal distance, `safety_distance` = the
+//!   mean over the flight of the distance from the drone's centre to the nearest obstacle
+//!   surface (capped at d_max = 10 m), `min_clearance` = the smallest such distance;
+//! - `t_p_ms`: the controller's mean wall-clock time per tick (for a policy: points in to
+//!   command out through the whole core pipeline), over every trial; the one number that is
+//!   not deterministic, left out (null) with `timing = false`.
+//!
+//! Each trial's seed is derived from the row seed and the trial's index, so a row's trials
+//! do not depend on how many threads fly them.
+
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use crate::episode::{fly, Controller, Flight, Outcome};
+use crate::scenario::Scenario;
+
+/// The seed of trial `index` of a row run with `seed` (SplitMix64 of both).
+pub fn trial_seed(seed: u64, index: u64) -> u64 {
+    let mut z = seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(index.wrapping_add(1).wrapping_mul(0xBF58_476D_1CE4_E5B9));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Makes one controller per worker.
+pub type ControllerFactory = dyn Fn() -> Box<dyn Controller> + Sync;
+
+/// How to run a row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunOptions {
+    /// Trials.
+    pub trials: usize,
+    /// The row seed.
+    pub seed: u64,
+    /// Worker threads.
+    pub threads: usize,
+    /// Trace the first this many trials (for plots).
+    pub traced: usize,
+}
+
+/// Flies `opts.trials` trials of `scn`, each with a controller from `make`; `progress` is
+/// called after each. Flights come back in trial order.
+pub fn run_row(
+    scn: &Scenario,
+    opts: &RunOptions,
+    make: &ControllerFactory,
+    progress: &(dyn Fn() + Sync),
+) -> Vec<Flight> {
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<Flight>>> = Mutex::new(vec![None; opts.trials]);
+    std::thread::scope(|s| {
+        for _ in 0..opts.threads.max(1) {
+            // The core pipeline is large: give workers room for it on their stacks.
+            let worker = std::thread::Builder::new().stack_size(64 << 20);
+            let job = || {
+                let mut ctrl = make();
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= opts.trials {
+                        break;
+                    }
+                    let f =
+                        fly(scn, trial_seed(opts.seed, i as u64), ctrl.as_mut(), i < opts.traced);
+                    if let Ok(mut o) = out.lock() {
+                        o[i] = Some(f);
+                    }
+                    progress();
+                }
+            };
+            if let Err(e) = worker.spawn_scoped(s, job) {
+                // Fewer threads; the others pick up the work.
+                eprintln!("p2m-sim: could not start a bench worker: {e}");
+            }
+        }
+    });
+    let flights: Vec<Flight> = out.into_inner().unwrap_or_default().into_iter().flatten().collect();
+    if flights.len() < opts.trials {
+        // No worker could start: fly them here.
+        let mut ctrl = make();
+        return (0..opts.trials)
+            .map(|i| fly(scn, trial_seed(opts.seed, i as u64), ctrl.as_mut(), i < opts.traced))
+            .inspect(|_| progress())
+            .collect();
+    }
+    flights
+}
+
+/// One trial in the JSON report.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrialDetail {
+    /// Its seed (`p2m bench --trial-seed` replays it).
+    pub seed: u64,
+    /// How it ended.
+    pub outcome: Outcome,
+    /// The obstacle hit, for a collision.
+    pub collided_with: Option<u32>,
+    /// Flight time, s.
+    pub duration: f64,
+    /// Path length, m.
+    pub path_length: f64,
+    /// Mean distance to the nearest obstacle surface, m.
+    pub safety_distance: f64,
+    /// Smallest distance to an obstacle surface, m.
+    pub min_clearance: f64,
+}
+
+/// One row of the report.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RowReport {
+    /// The row (scenario name).
+    pub row: String,
+    /// The controller.
+    pub controller: String,
+    /// Trials flown.
+    pub trials: usize,
+    /// The row seed.
+    pub seed: u64,
+    /// Fraction of successful trials.
+    pub success_rate: f64,
+    /// Mean speed over successful trials, m/s.
+    pub avg_speed: Option<f64>,
+    /// Mean controller time per tick, ms (null when timing is off).
+    pub t_p_ms: Option<f64>,
+    /// Mean path length / start-goal distance over successful trials.
+    pub path_ratio: Option<f64>,
+    /// Mean safety distance over successful trials, m.
+    pub safety_distance: Option<f64>,
+    /// Smallest clearance over successful trials, m.
+    pub min_clearance: Option<f64>,
+    /// Outcome counts.
+    pub outcomes: Vec<(Outcome, usize)>,
+    /// Every trial.
+    pub trials_detail: Vec<TrialDetail>,
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    (n > 0).then(|| s / n as f64)
+}
+
+/// The report of a row's flights.
+pub fn report(
+    row: &str,
+    controller: &str,
+    seed: u64,
+    flights: &[Flight],
+    timing: bool,
+) -> RowReport {
+    let ok: Vec<&Flight> = flights.iter().filter(|f| f.outcome == Outcome::Success).collect();
+    let mut outcomes: Vec<(Outcome, usize)> = Vec::new();
+    for f in flights {
+        match outcomes.iter_mut().find(|(o, _)| *o == f.outcome) {
+            Some((_, n)) => *n += 1,
+            None => outcomes.push((f.outcome, 1)),
+        }
+    }
+    RowReport {
+        row: row.to_string(),
+        controller: controller.to_string(),
+        trials: flights.len(),
+        seed,
+        success_rate: if flights.is_empty() { 0.0 } else { ok.len() as f64 / flights.len() as f64 },
+        avg_speed: mean(ok.iter().map(|f| f.path_length_m / f.duration_s.max(1e-9))),
+        t_p_ms: if timing { mean(flights.iter().map(|f| f.latency_ms)) } else { None },
+        path_ratio: mean(ok.iter().map(|f| f.path_length_m / f.direct_m.max(1e-9))),
+        safety_distance: mean(ok.iter().map(|f| f.safety_distance_m)),
+        min_clearance: ok.iter().map(|f| f.min_clearance_m).reduce(f64::min),
+        outcomes,
+        trials_detail: flights
+            .iter()
+            .map(|f| TrialDetail {
+                seed: f.seed,
+                outcome: f.outcome,
+                collided_with: f.collided_with,
+                duration: f.duration_s,
+                path_length: f.path_length_m,
+                safety_distance: f.safety_distance_m,
+                min_clearance: f.min_clearance_m,
+            })
+            .collect(),
+    }
+}
+
+fn cell(v: Option<f64>, digits: usize) -> String {
+    v.map_or_else(|| "-".to_string(), |x| format!("{x:.digits$}"))
+}
+
+/// The rows as a Markdown table (the paper's columns).
+pub fn markdown(rows: &[RowReport]) -> String {
+    let mut s = String::new();
+    s.push_str("| row | controller | trials | eta % | v_a m/s | t_p ms | R_l | d_s m | min clearance m | failures |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let fails: Vec<String> = r
+            .outcomes
+            .iter()
+            .filter(|(o, _)| *o != Outcome::Success)
+            .map(|(o, n)| {
+                format!(
+                    "{n} {}",
+                    serde_json::to_value(o)
+                        .ok()
+                        .and_then(|v| v.as_str().map(String::from))
+                        .unwrap_or_default()
+                )
+            })
+            .collect();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.0} | {} | {} | {} | {} | {} | {} |",
+            r.row,
+            r.controller,
+            r.trials,
+            100.0 * r.success_rate,
+            cell(r.avg_speed, 2),
+            cell(r.t_p_ms, 3),
+            cell(r.path_ratio, 2),
+            cell(r.safety_distance, 2),
+            cell(r.min_clearance, 2),
+            if fails.is_empty() { "-".to_string() } else { fails.join(", ") },
+        );
+    }
+    s
+}

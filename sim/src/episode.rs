@@ -1,0 +1,288 @@
+//! One flight: the 50 Hz loop of sensor, controller, vehicle and world, and what it measured.
+//!
+//! Each tick at time `t`: the controller sees the state estimate, the goal, the Mid-360
+//! packets of the last tick (when it asks for them) and, privileged, the world; its command
+//! drives the vehicle over `[t, t + dt]` while the sensor scans the world as it is at `t`
+//! (obstacles extrapolated at their velocity within the tick) from the vehicle's interpolated
+//! pose. The flight ends on reaching the goal, on a termination or at the step limit.
+//!
+//! Collision is judged on the true geometry: the drone is a sphere of radius
+//! [`crate::reward::R_D`] (0.3 m) and collides when an obstacle surface comes nearer.
+
+use p2m_core::frame::{Pose, Quat};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::time::Instant;
+
+use crate::lidar::{quat_matrix, Mid360, Packet, Scene, SensorPose};
+use crate::reward::{termination, Termination};
+use crate::scenario::{Instance, Scenario};
+use crate::vehicle::{Vehicle, VehicleParams};
+use crate::world::{World, NO_OBJECT};
+
+/// Control period, s.
+pub const DT_S: f64 = 0.02;
+/// Control period, ns.
+pub const DT_NS: u64 = 20_000_000;
+
+/// What a controller sees at a tick.
+#[derive(Debug)]
+pub struct Observation<'a> {
+    /// Simulated time, s.
+    pub time_s: f64,
+    /// Estimated position, m.
+    pub position: [f64; 3],
+    /// Estimated velocity, m/s.
+    pub velocity: [f64; 3],
+    /// Body-to-world attitude (w, x, y, z).
+    pub attitude: [f64; 4],
+    /// The goal, m.
+    pub goal: [f64; 3],
+    /// Privileged: the true world (the expert plans on it; policies must not look).
+    pub world: &'a World,
+    /// The vehicle's parameters.
+    pub vehicle: &'a VehicleParams,
+    /// The Mid-360 packets of the last tick, with the vehicle pose at each packet's time
+    /// (empty unless [`Controller::needs_lidar`]).
+    pub packets: &'a [(Packet, Pose)],
+}
+
+/// A controller: expert or policy.
+pub trait Controller {
+    /// Its name in reports.
+    fn name(&self) -> String;
+    /// Whether it needs the emulated Mid-360 (the expert does not).
+    fn needs_lidar(&self) -> bool;
+    /// A new flight begins.
+    fn reset(&mut self);
+    /// The acceleration command, m/s^2, world frame, net of gravity.
+    fn act(&mut self, obs: &Observation<'_>) -> [f64; 3];
+}
+
+/// How a flight ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Outcome {
+    /// Within the goal radius without collision.
+    Success,
+    /// An obstacle came nearer than 0.3 m.
+    Collision,
+    /// The step limit.
+    Timeout,
+    /// Below 0.5 m.
+    TooLow,
+    /// Above 3.5 m.
+    TooHigh,
+    /// More than 8 m off the start-goal line.
+    Lateral,
+    /// A NaN in the state or the command.
+    NotANumber,
+}
+
+/// Obstacle positions every few ticks (for plots).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Trace {
+    /// Drone positions, every tick, m.
+    pub drone: Vec<[f64; 3]>,
+    /// Obstacle centres every [`TRACE_EVERY`] ticks: `obstacles[k][id]`.
+    pub obstacles: Vec<Vec<[f64; 2]>>,
+}
+
+/// Obstacle positions are traced every this many ticks.
+pub const TRACE_EVERY: usize = 10;
+
+/// One flight's result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Flight {
+    /// The trial's seed.
+    pub seed: u64,
+    /// How it ended.
+    pub outcome: Outcome,
+    /// The obstacle hit, for a collision.
+    pub collided_with: Option<u32>,
+    /// Flight time, s.
+    pub duration_s: f64,
+    /// Path length, m.
+    pub path_length_m: f64,
+    /// Start-goal distance, m.
+    pub direct_m: f64,
+    /// Mean over ticks of the distance to the nearest obstacle surface, capped at 10 m.
+    pub safety_distance_m: f64,
+    /// Smallest distance to an obstacle surface, m.
+    pub min_clearance_m: f64,
+    /// Mean controller latency per tick, ms (wall clock; not deterministic).
+    #[serde(skip)]
+    pub latency_ms: f64,
+    /// Where it went (when traced).
+    #[serde(skip)]
+    pub trace: Option<Trace>,
+    /// Where the collision happened.
+    pub collision_at: Option<[f64; 3]>,
+}
+
+/// Nlerp between two unit quaternions.
+fn nlerp(a: [f64; 4], b: [f64; 4], s: f64) -> [f64; 4] {
+    let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+    let sign = if dot < 0.0 { -1.0 } else { 1.0 };
+    let q: [f64; 4] = core::array::from_fn(|i| a[i] * (1.0 - s) + sign * b[i] * s);
+    let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+    q.map(|x| x / n)
+}
+
+/// Flies one trial of `scn` with `seed`; `trace` records the paths.
+pub fn fly(scn: &Scenario, seed: u64, ctrl: &mut dyn Controller, trace: bool) -> Flight {
+    let Instance { mut world, start, goal, initial_accel } = scn.instantiate(seed);
+    fly_instance(scn, seed, &mut world, start, goal, initial_accel, ctrl, trace)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fly_instance(
+    scn: &Scenario,
+    seed: u64,
+    world: &mut World,
+    start: [f64; 3],
+    goal: [f64; 3],
+    initial_accel: [f64; 3],
+    ctrl: &mut dyn Controller,
+    trace: bool,
+) -> Flight {
+    let prm = scn.vehicle;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0ff1_1947);
+    let mut veh = Vehicle::at(start);
+    veh.a = initial_accel;
+    let lidar = ctrl.needs_lidar();
+    let mut mid = Mid360::new(scn.lidar);
+    let mut scene = Scene::new();
+    let mut packets: Vec<Packet> = Vec::new();
+    let mut batch: Vec<(Packet, Pose)> = Vec::new();
+    let mut tr = trace.then(Trace::default);
+    ctrl.reset();
+    let direct = ((goal[0] - start[0]).powi(2)
+        + (goal[1] - start[1]).powi(2)
+        + (goal[2] - start[2]).powi(2))
+    .sqrt();
+    let (mut path, mut safety_sum, mut min_c, mut latency) = (0.0, 0.0, f64::INFINITY, 0.0);
+    let mut last_cmd = [0.0; 3];
+    let mut ticks = 0u32;
+    let mut outcome = Outcome::Timeout;
+    let mut collided_with = None;
+    let mut collision_at = None;
+    for step in 0..scn.max_steps as u64 {
+        let t = step as f64 * DT_S;
+        let (c, id) = world.clearance(veh.p);
+        min_c = f64::min(min_c, c);
+        safety_sum += c.min(10.0);
+        ticks += 1;
+        if let Some(tr) = tr.as_mut() {
+            tr.drone.push(veh.p);
+            if step as usize % TRACE_EVERY == 0 {
+                tr.obstacles.push(world.obstacles.iter().map(|o| o.pos).collect());
+            }
+        }
+        if let Some(term) = termination(veh.p, veh.v, last_cmd, start, goal, c, false) {
+            outcome = match term {
+                Termination::Collision => {
+                    collided_with = (id != NO_OBJECT).then_some(id);
+                    collision_at = Some(veh.p);
+                    Outcome::Collision
+                }
+                Termination::TooLow => Outcome::TooLow,
+                Termination::TooHigh => Outcome::TooHigh,
+                Termination::Lateral => Outcome::Lateral,
+                Termination::NotANumber | Termination::TooFast | Termination::TooHard => {
+                    Outcome::NotANumber
+                }
+            };
+            break;
+        }
+        let dg = ((goal[0] - veh.p[0]).powi(2)
+            + (goal[1] - veh.p[1]).powi(2)
+            + (goal[2] - veh.p[2]).powi(2))
+        .sqrt();
+        if dg < scn.flight.goal_radius_m {
+            outcome = Outcome::Success;
+            break;
+        }
+        let (p_est, v_est) = veh.estimate(&prm, &mut rng);
+        let att = veh.attitude(&prm);
+        let obs = Observation {
+            time_s: t,
+            position: p_est,
+            velocity: v_est,
+            attitude: att,
+            goal,
+            world,
+            vehicle: &prm,
+            packets: &batch,
+        };
+        let t0 = Instant::now();
+        let cmd = ctrl.act(&obs);
+        latency += t0.elapsed().as_secs_f64() * 1e3;
+        last_cmd = cmd;
+        let before = veh;
+        veh.step(&prm, cmd, DT_S, &mut rng);
+        path += ((veh.p[0] - before.p[0]).powi(2)
+            + (veh.p[1] - before.p[1]).powi(2)
+            + (veh.p[2] - before.p[2]).powi(2))
+        .sqrt();
+        batch.clear();
+        if lidar {
+            let (q0, q1) = (att, veh.attitude(&prm));
+            let t_ns = step * DT_NS;
+            let slack = 0.2 + DT_S * before.v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            scene.gather(world, [before.p[0], before.p[1]], scn.lidar.max_range_m, slack, DT_S);
+            let pose_at = |ns: u64| {
+                let s = ((ns.saturating_sub(t_ns)) as f64 / DT_NS as f64).clamp(0.0, 1.0);
+                let p: [f64; 3] =
+                    core::array::from_fn(|i| before.p[i] + s * (veh.p[i] - before.p[i]));
+                SensorPose { position_m: p, rotation: quat_matrix(nlerp(q0, q1, s)) }
+            };
+            packets.clear();
+            mid.scan_until(t_ns + DT_NS, &scene, pose_at, &mut rng, &mut packets);
+            for pk in packets.drain(..) {
+                let s = ((pk.time_ns.saturating_sub(t_ns)) as f64 / DT_NS as f64).clamp(0.0, 1.0);
+                let p: [f32; 3] =
+                    core::array::from_fn(|i| (before.p[i] + s * (veh.p[i] - before.p[i])) as f32);
+                let q = nlerp(q0, q1, s).map(|x| x as f32);
+                batch.push((pk, Pose { position_m: p, attitude: Quat::from_wxyz(q) }));
+            }
+        }
+        world.step(DT_S, [veh.p[0], veh.p[1]]);
+    }
+    let duration = f64::from(ticks.saturating_sub(1)) * DT_S;
+    Flight {
+        seed,
+        outcome,
+        collided_with,
+        duration_s: duration,
+        path_length_m: path,
+        direct_m: direct,
+        safety_distance_m: safety_sum / f64::from(ticks.max(1)),
+        min_clearance_m: min_c,
+        latency_ms: latency / f64::from(ticks.max(1)),
+        trace: tr,
+        collision_at,
+    }
+}
+
+/// A controller that only hovers (commands zero acceleration): a baseline row, and the
+/// stand-in where a controller could not be built.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Hover;
+
+impl Controller for Hover {
+    fn name(&self) -> String {
+        "hover".into()
+    }
+
+    fn needs_lidar(&self) -> bool {
+        false
+    }
+
+    fn reset(&mut self) {}
+
+    fn act(&mut self, _obs: &Observation<'_>) -> [f64; 3] {
+        [0.0; 3]
+    }
+}

@@ -1,0 +1,220 @@
+//! The privileged expert: a sampling planner that sees the true obstacle states.
+//!
+//! Every [`ExpertParams::replan_ticks`] ticks it scores a fan of desired velocities (headings
+//! all round, a few speeds, plus "keep going" and "stop") by rolling the vehicle model out
+//! over a short horizon against constant-velocity predictions of every obstacle near enough
+//! to matter. A rollout that comes within the drone radius of a predicted surface is ruled
+//! out (the earlier the worse); one that comes within the safety margin, which grows with
+//! the prediction time because the prediction does, pays for it; otherwise progress towards
+//! the goal and continuity with the last choice decide. Between replans it tracks the chosen
+//! velocity with a proportional law, holding the fly height.
+//!
+//! It is a benchmark row and the teacher of the student policy, so it uses nothing a policy
+//! could not be taught to infer from LiDAR and flow: positions and velocities now, no
+//! knowledge of how obstacles will turn.
+
+use serde::Serialize;
+
+use crate::episode::{Controller, Observation};
+use crate::reward::R_D;
+use crate::vehicle::{Vehicle, VehicleParams};
+use crate::world::Footprint;
+
+/// Tuning of the expert.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ExpertParams {
+    /// Preferred speed, m/s.
+    pub cruise_m_s: f64,
+    /// Headings in the fan.
+    pub headings: usize,
+    /// Speeds, as fractions of the cruise speed.
+    pub speed_fractions: [f64; 3],
+    /// Rollout horizon, s.
+    pub horizon_s: f64,
+    /// Rollout step, s.
+    pub step_s: f64,
+    /// Velocity tracking gain, 1/s.
+    pub gain_per_s: f64,
+    /// Largest horizontal command, m/s^2.
+    pub accel_max_m_s2: f64,
+    /// Clearance wanted beyond the drone radius, m.
+    pub margin_m: f64,
+    /// How fast the wanted clearance grows with prediction time, m/s.
+    pub margin_growth_m_s: f64,
+    /// Fly height, m.
+    pub height_m: f64,
+    /// Replan every this many ticks.
+    pub replan_ticks: u32,
+}
+
+impl Default for ExpertParams {
+    fn default() -> Self {
+        ExpertParams {
+            cruise_m_s: 3.5,
+            headings: 32,
+            speed_fractions: [0.3, 0.65, 1.0],
+            horizon_s: 2.0,
+            step_s: 0.1,
+            gain_per_s: 2.5,
+            accel_max_m_s2: 8.0,
+            margin_m: 0.45,
+            margin_growth_m_s: 0.3,
+            height_m: 2.0,
+            replan_ticks: 2,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Near {
+    fp: Footprint,
+    pos: [f64; 2],
+    vel: [f64; 2],
+    z: [f64; 2],
+}
+
+impl Near {
+    fn clearance(&self, p: [f64; 3], t: f64) -> f64 {
+        let d = [p[0] - self.pos[0] - self.vel[0] * t, p[1] - self.pos[1] - self.vel[1] * t];
+        let h = self.fp.signed_distance(d);
+        let v = (self.z[0] - p[2]).max(p[2] - self.z[1]);
+        if v <= 0.0 {
+            h
+        } else if h <= 0.0 {
+            v
+        } else {
+            crate::world::len2(h, v)
+        }
+    }
+}
+
+/// The expert controller.
+#[derive(Debug, Clone)]
+pub struct Expert {
+    prm: ExpertParams,
+    choice: Option<[f64; 2]>,
+    tick: u32,
+    near: Vec<Near>,
+}
+
+impl Expert {
+    /// An expert with these parameters.
+    pub fn new(prm: ExpertParams) -> Self {
+        Expert { prm, choice: None, tick: 0, near: Vec::new() }
+    }
+
+    /// The command that tracks `v_des` (horizontal) from `v` at height `z`.
+    fn track(&self, v_des: [f64; 2], v: [f64; 3], z: f64) -> [f64; 3] {
+        let mut a =
+            [self.prm.gain_per_s * (v_des[0] - v[0]), self.prm.gain_per_s * (v_des[1] - v[1])];
+        let n = a[0].hypot(a[1]);
+        if n > self.prm.accel_max_m_s2 {
+            a = a.map(|x| x * self.prm.accel_max_m_s2 / n);
+        }
+        let az = (4.0 * (self.prm.height_m - z) - 3.0 * v[2]).clamp(-4.0, 4.0);
+        [a[0], a[1], az]
+    }
+
+    /// The cost of flying towards `v_des` from the present state.
+    fn score(&self, obs: &Observation<'_>, prm: &VehicleParams, v_des: [f64; 2], d0: f64) -> f64 {
+        let p = &self.prm;
+        let mut veh = Vehicle { p: obs.position, v: obs.velocity, a: [0.0; 3], w: [0.0; 3] };
+        let steps = (p.horizon_s / p.step_s).round() as usize;
+        let a_tau = [1.0 - (-p.step_s / prm.tau_xy).exp(), 1.0 - (-p.step_s / prm.tau_z).exp()];
+        let mut cost = 0.0;
+        for k in 1..=steps {
+            let t = k as f64 * p.step_s;
+            let cmd = prm.saturate(self.track(v_des, veh.v, veh.p[2]));
+            for i in 0..3 {
+                let alpha = if i == 2 { a_tau[1] } else { a_tau[0] };
+                veh.a[i] += alpha * (cmd[i] - veh.a[i]);
+                veh.v[i] += p.step_s * (veh.a[i] - prm.drag * veh.v[i]);
+                veh.p[i] += p.step_s * veh.v[i];
+            }
+            let mut c = f64::INFINITY;
+            for o in &self.near {
+                c = c.min(o.clearance(veh.p, t));
+            }
+            if c < R_D + 0.05 {
+                // Ruled out; among ruled-out rollouts the later collision is better.
+                return 1e6 + 1e4 * (p.horizon_s - t);
+            }
+            let want = R_D + p.margin_m + p.margin_growth_m_s * t;
+            if c < want {
+                let x = (want - c) / want;
+                cost += 400.0 * x * x / (1.0 + t);
+            }
+        }
+        let g = obs.goal;
+        let d1 = ((g[0] - veh.p[0]).powi(2) + (g[1] - veh.p[1]).powi(2)).sqrt();
+        cost -= 10.0 * (d0 - d1);
+        if let Some(c) = self.choice {
+            cost += 0.8 * (c[0] - v_des[0]).hypot(c[1] - v_des[1]);
+        }
+        cost
+    }
+}
+
+impl Default for Expert {
+    fn default() -> Self {
+        Self::new(ExpertParams::default())
+    }
+}
+
+impl Controller for Expert {
+    fn name(&self) -> String {
+        "expert".into()
+    }
+
+    fn needs_lidar(&self) -> bool {
+        false
+    }
+
+    fn reset(&mut self) {
+        self.choice = None;
+        self.tick = 0;
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
+        let p = self.prm;
+        let pos = obs.position;
+        let g = obs.goal;
+        let to_goal = [g[0] - pos[0], g[1] - pos[1]];
+        let d0 = to_goal[0].hypot(to_goal[1]);
+        if self.tick % p.replan_ticks == 0 || self.choice.is_none() {
+            // Obstacles that could matter within the horizon.
+            let reach = p.horizon_s * (p.cruise_m_s + 1.0);
+            self.near.clear();
+            for o in &obs.world.obstacles {
+                let s = o.vel[0].hypot(o.vel[1]);
+                if o.clearance(pos) < reach + s * p.horizon_s {
+                    self.near.push(Near { fp: o.footprint, pos: o.pos, vel: o.vel, z: o.z });
+                }
+            }
+            let heading0 = to_goal[1].atan2(to_goal[0]);
+            // Near the goal, slow down enough to stop on it.
+            let speed = p.cruise_m_s.min((2.0 * 3.0 * d0).sqrt());
+            let mut best = ([0.0; 2], f64::INFINITY);
+            let mut consider = |v: [f64; 2], this: &Self| {
+                let c = this.score(obs, obs.vehicle, v, d0);
+                if c < best.1 {
+                    best = (v, c);
+                }
+            };
+            consider([0.0, 0.0], self);
+            if let Some(c) = self.choice {
+                consider(c, self);
+            }
+            for k in 0..p.headings {
+                let h = heading0 + std::f64::consts::TAU * k as f64 / p.headings as f64;
+                for f in p.speed_fractions {
+                    consider([speed * f * h.cos(), speed * f * h.sin()], self);
+                }
+            }
+            self.choice = Some(best.0);
+        }
+        self.tick = self.tick.wrapping_add(1);
+        let v_des = self.choice.unwrap_or([0.0; 2]);
+        self.track(v_des, obs.velocity, pos[2])
+    }
+}
