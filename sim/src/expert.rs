@@ -4,10 +4,12 @@
 //! all round, a few speeds, plus "keep going" and "stop") by rolling the vehicle model out
 //! over a short horizon against constant-velocity predictions of every obstacle near enough
 //! to matter. A rollout that comes within the drone radius of a predicted surface is ruled
-//! out (the earlier the worse); one that comes within the safety margin, which grows with
-//! the prediction time because the prediction does, pays for it; otherwise progress towards
-//! the goal and continuity with the last choice decide. Between replans it tracks the chosen
-//! velocity with a proportional law, holding the fly height.
+//! out (the earlier the worse); one that comes within the safety margin pays for it (the
+//! margin from moving obstacles grows with the prediction time, because the prediction's
+//! error does; static ones are known exactly); otherwise progress towards the goal,
+//! continuity with the last choice and a small cost for ending where it was more than 2 s
+//! ago (so it backs out of pockets between columns) decide. Between replans it tracks the
+//! chosen velocity with a proportional law, holding the fly height.
 //!
 //! It is a benchmark row and the teacher of the student policy, so it uses nothing a policy
 //! could not be taught to infer from LiDAR and flow: positions and velocities now, no
@@ -37,9 +39,12 @@ pub struct ExpertParams {
     pub gain_per_s: f64,
     /// Largest horizontal command, m/s^2.
     pub accel_max_m_s2: f64,
-    /// Clearance wanted beyond the drone radius, m.
+    /// Clearance wanted from static obstacles beyond the drone radius, m.
     pub margin_m: f64,
-    /// How fast the wanted clearance grows with prediction time, m/s.
+    /// Clearance wanted from moving obstacles beyond the drone radius, m.
+    pub moving_margin_m: f64,
+    /// How fast the clearance wanted from moving obstacles grows with prediction time
+    /// (their prediction is what grows uncertain), m/s.
     pub margin_growth_m_s: f64,
     /// Fly height, m.
     pub height_m: f64,
@@ -57,7 +62,8 @@ impl Default for ExpertParams {
             step_s: 0.1,
             gain_per_s: 2.5,
             accel_max_m_s2: 8.0,
-            margin_m: 0.45,
+            margin_m: 0.25,
+            moving_margin_m: 0.45,
             margin_growth_m_s: 0.3,
             height_m: 2.0,
             replan_ticks: 2,
@@ -71,6 +77,7 @@ struct Near {
     pos: [f64; 2],
     vel: [f64; 2],
     z: [f64; 2],
+    moving: bool,
 }
 
 impl Near {
@@ -88,6 +95,9 @@ impl Near {
     }
 }
 
+/// Ticks between remembered positions.
+pub const VISIT_EVERY: u32 = 25;
+
 /// The expert controller.
 #[derive(Debug, Clone)]
 pub struct Expert {
@@ -95,12 +105,15 @@ pub struct Expert {
     choice: Option<[f64; 2]>,
     tick: u32,
     near: Vec<Near>,
+    /// Where it has been, every [`VISIT_EVERY`] ticks: rollouts ending there again pay, so
+    /// it backs out of pockets a short-horizon planner would otherwise sit in.
+    visited: Vec<[f64; 2]>,
 }
 
 impl Expert {
     /// An expert with these parameters.
     pub fn new(prm: ExpertParams) -> Self {
-        Expert { prm, choice: None, tick: 0, near: Vec::new() }
+        Expert { prm, choice: None, tick: 0, near: Vec::new(), visited: Vec::new() }
     }
 
     /// The command that tracks `v_des` (horizontal) from `v` at height `z`.
@@ -131,23 +144,31 @@ impl Expert {
                 veh.v[i] += p.step_s * (veh.a[i] - prm.drag * veh.v[i]);
                 veh.p[i] += p.step_s * veh.v[i];
             }
-            let mut c = f64::INFINITY;
+            let want_moving = R_D + p.moving_margin_m + p.margin_growth_m_s * t;
+            let want_static = R_D + p.margin_m;
             for o in &self.near {
-                c = c.min(o.clearance(veh.p, t));
-            }
-            if c < R_D + 0.05 {
-                // Ruled out; among ruled-out rollouts the later collision is better.
-                return 1e6 + 1e4 * (p.horizon_s - t);
-            }
-            let want = R_D + p.margin_m + p.margin_growth_m_s * t;
-            if c < want {
-                let x = (want - c) / want;
-                cost += 400.0 * x * x / (1.0 + t);
+                let c = o.clearance(veh.p, t);
+                if c < R_D + 0.05 {
+                    // Ruled out; among ruled-out rollouts the later collision is better.
+                    return 1e6 + 1e4 * (p.horizon_s - t);
+                }
+                let want = if o.moving { want_moving } else { want_static };
+                if c < want {
+                    let x = (want - c) / want;
+                    cost += 400.0 * x * x / (1.0 + t);
+                }
             }
         }
         let g = obs.goal;
         let d1 = ((g[0] - veh.p[0]).powi(2) + (g[1] - veh.p[1]).powi(2)).sqrt();
         cost -= 10.0 * (d0 - d1);
+        // Places visited more than 2 s ago (the recent ones are where it is now).
+        let recent = (2.0 / (VISIT_EVERY as f64 * crate::episode::DT_S)) as usize;
+        let old = self.visited.len().saturating_sub(recent);
+        for h in &self.visited[..old] {
+            let d2 = (veh.p[0] - h[0]).powi(2) + (veh.p[1] - h[1]).powi(2);
+            cost += 8.0 * (-d2).exp();
+        }
         if let Some(c) = self.choice {
             cost += 0.8 * (c[0] - v_des[0]).hypot(c[1] - v_des[1]);
         }
@@ -173,6 +194,7 @@ impl Controller for Expert {
     fn reset(&mut self) {
         self.choice = None;
         self.tick = 0;
+        self.visited.clear();
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
@@ -188,7 +210,13 @@ impl Controller for Expert {
             for o in &obs.world.obstacles {
                 let s = o.vel[0].hypot(o.vel[1]);
                 if o.clearance(pos) < reach + s * p.horizon_s {
-                    self.near.push(Near { fp: o.footprint, pos: o.pos, vel: o.vel, z: o.z });
+                    self.near.push(Near {
+                        fp: o.footprint,
+                        pos: o.pos,
+                        vel: o.vel,
+                        z: o.z,
+                        moving: o.is_dynamic(),
+                    });
                 }
             }
             let heading0 = to_goal[1].atan2(to_goal[0]);
@@ -212,6 +240,9 @@ impl Controller for Expert {
                 }
             }
             self.choice = Some(best.0);
+        }
+        if self.tick % VISIT_EVERY == 0 {
+            self.visited.push([pos[0], pos[1]]);
         }
         self.tick = self.tick.wrapping_add(1);
         let v_des = self.choice.unwrap_or([0.0; 2]);
