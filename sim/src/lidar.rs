@@ -190,6 +190,27 @@ pub fn cell_azimuth(h: usize) -> f64 {
     (h as f64 + 0.5) * COL_RAD
 }
 
+/// Trigonometry of the cell centres, computed once.
+struct CellTrig {
+    az_sin_cos: [[f64; 2]; FINE_W],
+    el_sin: [f64; FINE_H],
+    el_tan: [f64; FINE_H],
+    el_sec: [f64; FINE_H],
+}
+
+fn cell_trig() -> &'static CellTrig {
+    static T: std::sync::OnceLock<CellTrig> = std::sync::OnceLock::new();
+    T.get_or_init(|| CellTrig {
+        az_sin_cos: core::array::from_fn(|h| {
+            let (s, c) = cell_azimuth(h).sin_cos();
+            [s, c]
+        }),
+        el_sin: core::array::from_fn(|v| cell_elevation(v).sin()),
+        el_tan: core::array::from_fn(|v| cell_elevation(v).tan()),
+        el_sec: core::array::from_fn(|v| 1.0 / cell_elevation(v).cos()),
+    })
+}
+
 /// One grid-caster scan: range and object per fine cell, before the height filter.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GridScan {
@@ -213,7 +234,7 @@ impl GridScan {
     /// whose hit lies in the height band, the rest at `D_MAX_M`.
     pub fn fine_grid(&self) -> FineGrid {
         let mut g = FineGrid::EMPTY;
-        let sin_el: [f64; FINE_H] = core::array::from_fn(|v| cell_elevation(v).sin());
+        let sin_el = &cell_trig().el_sin;
         for h in 0..FINE_W {
             for v in 0..FINE_H {
                 let r = self.range_m[h][v];
@@ -260,14 +281,14 @@ impl GridCaster {
             range_m: [[D_MAX_M; FINE_H]; FINE_W],
             object: [[NO_OBJECT; FINE_H]; FINE_W],
         };
-        let tans: [f64; FINE_H] = core::array::from_fn(|v| cell_elevation(v).tan());
-        let secs: [f64; FINE_H] = core::array::from_fn(|v| 1.0 / cell_elevation(v).cos());
+        let trig = cell_trig();
+        let (tans, secs) = (&trig.el_tan, &trig.el_sec);
         let d_max = f64::from(D_MAX_M);
         // Per column: the horizontal interval of every candidate along the ray, sorted by
         // entry so each elevation stops at the first entry beyond its best hit.
         let mut spans = [Span { t0: 0.0, t1: 0.0, z: [0.0; 2], id: 0 }; MAX_SPANS];
         for h in 0..FINE_W {
-            let (sa, ca) = cell_azimuth(h).sin_cos();
+            let [sa, ca] = trig.az_sin_cos[h];
             let u = [ca, sa];
             let mut n = 0;
             for &i in &scene.columns[h] {

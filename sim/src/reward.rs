@@ -3,6 +3,7 @@
 //! Distances here are metres; `pooled` is the 36 x 6 min-pooled LiDAR distance map in metres
 //! (not the policy's normalised channel).
 
+use crate::world::len2;
 use p2m_core::dims::{D_MAX_M, MAP_H, MAP_W};
 use serde::Serialize;
 use std::f64::consts::FRAC_PI_2;
@@ -108,12 +109,12 @@ pub struct MovingDisc {
 /// `[0, pi/2)`, else 1 (also 1 when the relative velocity is zero).
 pub fn dobs_k(p: [f64; 2], v: [f64; 2], o: &MovingDisc, conv: DobsConvention) -> f64 {
     let rel_v = [o.vel[0] - v[0], o.vel[1] - v[1]];
-    let kv = rel_v[0].hypot(rel_v[1]);
+    let kv = len2(rel_v[0], rel_v[1]);
     let line = match conv {
         DobsConvention::Paper => [p[0] - o.pos[0], p[1] - o.pos[1]],
         DobsConvention::Release => [o.pos[0] - p[0], o.pos[1] - p[1]],
     };
-    let ln = line[0].hypot(line[1]);
+    let ln = len2(line[0], line[1]);
     if kv < 1e-12 || ln < 1e-12 {
         return 1.0;
     }
@@ -158,7 +159,7 @@ impl Dobs {
     ) -> f64 {
         let (mut sum, mut m) = (0.0, 0u32);
         for o in obstacles {
-            let d = (p[0] - o.pos[0]).hypot(p[1] - o.pos[1]) - o.radius;
+            let d = len2(p[0] - o.pos[0], p[1] - o.pos[1]) - o.radius;
             if d > DOBS_RADIUS {
                 continue;
             }

@@ -304,7 +304,7 @@ fn outward(p: f64, v: f64, lo: f64, hi: f64) -> bool {
 
 fn aim(from: [f64; 2], to: [f64; 2], speed: f64) -> Option<[f64; 2]> {
     let d = [to[0] - from[0], to[1] - from[1]];
-    let n = d[0].hypot(d[1]);
+    let n = len2(d[0], d[1]);
     (n > 1e-9).then(|| [d[0] / n * speed, d[1] / n * speed])
 }
 
@@ -319,7 +319,7 @@ fn step_motion(o: &mut Obstacle, t: f64, dt: f64, drone: [f64; 2], rng: &mut Cha
             let out = outward(p[0], o.vel[0], bounds.x[0], bounds.x[1])
                 || outward(p[1], o.vel[1], bounds.y[0], bounds.y[1]);
             if out {
-                let speed = o.vel[0].hypot(o.vel[1]);
+                let speed = len2(o.vel[0], o.vel[1]);
                 let re_aim = target.contains(drone) && rng.gen_bool(*retarget_p);
                 o.vel = match re_aim.then(|| aim(p, drone, speed)).flatten() {
                     Some(v) => v,
@@ -396,7 +396,7 @@ fn step_motion(o: &mut Obstacle, t: f64, dt: f64, drone: [f64; 2], rng: &mut Cha
             }
         }
     }
-    let s = o.vel[0].hypot(o.vel[1]);
+    let s = len2(o.vel[0], o.vel[1]);
     if s > o.max_speed {
         o.vel = o.vel.map(|c| c * o.max_speed / s);
     }
