@@ -25,6 +25,8 @@ enum Command {
     /// Run the paper's benchmark rows: seeded trials in parallel, a Markdown table, JSON and
     /// top-down plots.
     Bench(cmd::bench::Args),
+    /// Score the flow estimators against the simulator's exact flow on held-out worlds.
+    FlowEval(cmd::flow_eval::Args),
     /// Run the geometry stages on one point cloud and write each stage's output as .npy.
     Inspect(cmd::inspect::Args),
     /// Import, export and run policy models (core model files and ONNX).
@@ -51,6 +53,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo(a) => cmd::demo::run(&a),
         Command::Bench(a) => cmd::bench::run(&a),
+        Command::FlowEval(a) => cmd::flow_eval::run(&a),
         Command::Inspect(a) => cmd::inspect::run(&a),
         Command::Model(c) => cmd::model::run(&c),
     };

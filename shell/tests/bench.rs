@@ -144,3 +144,34 @@ fn demo_prints_a_table_and_writes_plots() {
     }
     assert!(d.join("demo.json").is_file());
 }
+
+#[test]
+fn flow_eval_scores_the_estimators_against_the_truth() {
+    let d = tmp("flow");
+    let run = |f: &str| {
+        let out = ok(p2m()
+            .args(["flow-eval", "--row", "t2-fast", "--trials", "2", "--quiet", "--json"])
+            .arg(d.join(f))
+            .output()
+            .unwrap());
+        (out, std::fs::read(d.join(f)).unwrap())
+    };
+    let (table, a) = run("a.json");
+    assert!(table.contains("| t2-fast |"), "{table}");
+    let (_, b) = run("b.json");
+    assert_eq!(a, b, "deterministic");
+    let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
+    let row = &v[0];
+    assert!(row["ticks"].as_u64().unwrap() > 100);
+    let est = row["estimators"].as_array().unwrap();
+    assert_eq!(est[0]["estimator"], "zero");
+    assert_eq!(est[1]["estimator"], "block_matching");
+    // t2-fast is all movers: both kinds of cells are seen, and the truth moves.
+    let t = &row["truth"];
+    assert!(
+        t["cells_moving"].as_u64().unwrap() > 1000 && t["cells_static"].as_u64().unwrap() > 1000
+    );
+    assert!(t["p99_az_moving"].as_f64().unwrap() > 1.0);
+    // Zero flow's error is the truth's size: positive.
+    assert!(est[0]["epe_moving"].as_f64().unwrap() > 0.5);
+}

@@ -132,21 +132,21 @@ fn nlerp(a: [f64; 4], b: [f64; 4], s: f64) -> [f64; 4] {
 
 /// Flies one trial of `scn` with `seed`; `trace` records the paths.
 pub fn fly(scn: &Scenario, seed: u64, ctrl: &mut dyn Controller, trace: bool) -> Flight {
-    let Instance { mut world, start, goal, initial_accel } = scn.instantiate(seed);
-    fly_instance(scn, seed, &mut world, start, goal, initial_accel, ctrl, trace)
+    fly_observed(scn, seed, ctrl, trace, &mut |_, _| {})
 }
 
-#[allow(clippy::too_many_arguments)]
-fn fly_instance(
+/// As [`fly`], calling `observe(world, vehicle)` at every tick before the controller acts
+/// (the flow ground truth records the world this way).
+pub fn fly_observed(
     scn: &Scenario,
     seed: u64,
-    world: &mut World,
-    start: [f64; 3],
-    goal: [f64; 3],
-    initial_accel: [f64; 3],
     ctrl: &mut dyn Controller,
     trace: bool,
+    observe: &mut dyn FnMut(&World, &Vehicle),
 ) -> Flight {
+    let Instance { world, start, goal, initial_accel } = scn.instantiate(seed);
+    let mut world = world;
+    let world = &mut world;
     let prm = scn.vehicle;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0ff1_1947);
     let mut veh = Vehicle::at(start);
@@ -204,6 +204,7 @@ fn fly_instance(
             outcome = Outcome::Success;
             break;
         }
+        observe(world, &veh);
         let (p_est, v_est) = veh.estimate(&prm, &mut rng);
         let att = veh.attitude(&prm);
         let obs = Observation {

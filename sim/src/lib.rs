@@ -7,6 +7,7 @@
 //! - [`lidar`]: the grid caster (one ray per fine cell) and the Mid-360 emulation (packets).
 //! - [`reward`]: the reward terms and terminations of the spec, as plain functions.
 //! - [`expert`]: the sampling planner on true obstacle states.
+//! - [`flowgt`]: exact ground-truth point flow and the flow evaluation.
 //! - [`policy`]: a policy flown through the real core `Pipeline` on the emulated Mid-360.
 //! - [`env`](mod@env): the training step (grid caster, rewards, terminations).
 //! - [`episode`]: one flight; [`bench`](mod@bench): rows of seeded trials and their metrics; [`plot`]:
@@ -20,6 +21,7 @@ pub mod bench;
 pub mod env;
 pub mod episode;
 pub mod expert;
+pub mod flowgt;
 pub mod lidar;
 pub mod plot;
 pub mod policy;

@@ -2,5 +2,6 @@
 
 pub mod bench;
 pub mod demo;
+pub mod flow_eval;
 pub mod inspect;
 pub mod model;

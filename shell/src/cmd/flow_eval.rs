@@ -1,0 +1,207 @@
+//! `p2m flow-eval`: end-point error of the flow estimators against the simulator's exact
+//! flow on held-out worlds, split into static-world and moving-obstacle cells.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use p2m_core::flow::{BlockMatcher, FlowEstimator};
+use p2m_sim::bench::trial_seed;
+use p2m_sim::flowgt::{evaluate_trial, quantile, EpeSplit, TruthStats};
+use p2m_sim::scenario::{self, Scenario};
+use serde::Serialize;
+
+/// Score the flow estimators (zero flow, core block matching) against exact ground-truth
+/// flow: the expert flies held-out worlds, the grid caster images them, and each tick's raw
+/// 36 x 6 flow (96 x 16-pixel displacements over 0.5 s) is compared with the truth (see the
+/// p2m-sim crate's `flowgt` module for its definition).
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Rows (scenarios) to evaluate on; repeatable. Default: worlds and motions the flow
+    /// network never trains on.
+    #[arg(long, value_name = "NAME")]
+    pub row: Vec<String>,
+    /// Trials per row.
+    #[arg(long, default_value_t = 10)]
+    pub trials: usize,
+    /// Row seed.
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Write the results as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Worker threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// The rows flow-eval uses by default: benchmark motion and the held-out motions.
+pub const EVAL_ROWS: [&str; 5] = ["t1-13d13s", "t2-fast", "held-walk", "held-stop", "held-thrown"];
+
+/// Estimator names, in the order of the JSON.
+const ESTIMATORS: [&str; 2] = ["zero", "block_matching"];
+
+#[derive(Serialize)]
+struct EstimatorRow {
+    estimator: String,
+    epe_static: f64,
+    epe_moving: f64,
+}
+
+#[derive(Serialize)]
+struct TruthRow {
+    cells_static: usize,
+    cells_moving: usize,
+    p50_el_static: f64,
+    p50_az_static: f64,
+    p99_el_static: f64,
+    p99_az_static: f64,
+    p50_el_moving: f64,
+    p50_az_moving: f64,
+    p99_el_moving: f64,
+    p99_az_moving: f64,
+    max_az_moving: f64,
+}
+
+#[derive(Serialize)]
+struct Row {
+    row: String,
+    trials: usize,
+    seed: u64,
+    ticks: u64,
+    estimators: Vec<EstimatorRow>,
+    truth: TruthRow,
+}
+
+fn truth_row(s: &TruthStats) -> TruthRow {
+    TruthRow {
+        cells_static: s.static_world.0.len(),
+        cells_moving: s.moving.0.len(),
+        p50_el_static: quantile(&s.static_world.0, 0.5),
+        p50_az_static: quantile(&s.static_world.1, 0.5),
+        p99_el_static: quantile(&s.static_world.0, 0.99),
+        p99_az_static: quantile(&s.static_world.1, 0.99),
+        p50_el_moving: quantile(&s.moving.0, 0.5),
+        p50_az_moving: quantile(&s.moving.1, 0.5),
+        p99_el_moving: quantile(&s.moving.0, 0.99),
+        p99_az_moving: quantile(&s.moving.1, 0.99),
+        max_az_moving: quantile(&s.moving.1, 1.0),
+    }
+}
+
+struct Acc {
+    epe: Vec<EpeSplit>,
+    stats: TruthStats,
+    ticks: u64,
+}
+
+fn evaluate_row(scn: &Scenario, a: &Args, threads: usize, bar: &ProgressBar) -> Row {
+    let next = AtomicUsize::new(0);
+    let acc = Mutex::new(Acc {
+        epe: vec![EpeSplit::default(); ESTIMATORS.len()],
+        stats: TruthStats::default(),
+        ticks: 0,
+    });
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| {
+                let mut bm = BlockMatcher::new();
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= a.trials {
+                        break;
+                    }
+                    let mut ests: [&mut dyn FlowEstimator; 1] = [&mut bm];
+                    let t = evaluate_trial(scn, trial_seed(a.seed, i as u64), &mut ests);
+                    if let Ok(mut g) = acc.lock() {
+                        g.epe[0].merge(&t.zero);
+                        g.epe[1].merge(&t.epe[0]);
+                        g.stats.merge(t.stats);
+                        g.ticks += t.ticks;
+                    }
+                    bar.inc(1);
+                }
+            });
+        }
+    });
+    let acc = acc.into_inner().unwrap_or_else(|e| e.into_inner());
+    Row {
+        row: scn.name.clone(),
+        trials: a.trials,
+        seed: a.seed,
+        ticks: acc.ticks,
+        estimators: ESTIMATORS
+            .iter()
+            .zip(&acc.epe)
+            .map(|(n, e)| EstimatorRow {
+                estimator: n.to_string(),
+                epe_static: e.static_world.mean(),
+                epe_moving: e.moving.mean(),
+            })
+            .collect(),
+        truth: truth_row(&acc.stats),
+    }
+}
+
+/// Runs the command.
+pub fn run(a: &Args) -> Result<(), String> {
+    if a.trials == 0 {
+        return Err("--trials must be at least 1".into());
+    }
+    let names: Vec<String> = if a.row.is_empty() {
+        EVAL_ROWS.iter().map(|s| s.to_string()).collect()
+    } else {
+        a.row.clone()
+    };
+    let scns: Vec<Scenario> = names
+        .iter()
+        .map(|n| scenario::builtin(n).map_err(|e| e.to_string()))
+        .collect::<Result<_, _>>()?;
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .max(1);
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new((a.trials * scns.len()) as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "flow-eval [{bar:40}] {pos}/{len} trials {elapsed} (eta {eta})",
+        )
+        .map_err(|e| e.to_string())?
+        .progress_chars("=> "),
+    );
+    let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, threads, &bar)).collect();
+    bar.finish_and_clear();
+    println!("| row | ticks | cells static / moving | EPE px static: zero, block matching | EPE px moving: zero, block matching | truth p99 px static el, az | truth p99 px moving el, az |");
+    println!("|---|---|---|---|---|---|---|");
+    for r in &rows {
+        let e = &r.estimators;
+        println!(
+            "| {} | {} | {} / {} | {:.3}, {:.3} | {:.3}, {:.3} | {:.2}, {:.2} | {:.2}, {:.2} |",
+            r.row,
+            r.ticks,
+            r.truth.cells_static,
+            r.truth.cells_moving,
+            e[0].epe_static,
+            e[1].epe_static,
+            e[0].epe_moving,
+            e[1].epe_moving,
+            r.truth.p99_el_static,
+            r.truth.p99_az_static,
+            r.truth.p99_el_moving,
+            r.truth.p99_az_moving,
+        );
+    }
+    if let Some(f) = &a.json {
+        let text = serde_json::to_string_pretty(&rows).map_err(|e| e.to_string())?;
+        std::fs::write(f, text + "\n").map_err(|e| format!("{}: {e}", f.display()))?;
+    }
+    Ok(())
+}

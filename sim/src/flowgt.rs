@@ -1,0 +1,422 @@
+//! Exact ground-truth point flow, and the flow evaluation.
+//!
+//! The flow stage (p2m-reference.md section 4) sees `image0` = queue frames [0, 1, 2] and
+//! `image1` = frames [25, 26, 27]; its estimator returns the displacement from `image0` to
+//! `image1` in 96 x 16-frame pixels, resampled to 36 x 6, channel 0 along elevation and
+//! channel 1 along azimuth. The truth for a 36 x 6 cell is the displacement of the point the
+//! distance map shows there (the nearest in-band hit of its 3 x 3 fine cells) from the middle
+//! frame of `image0` (queue index 1, 26 ticks ago) to the middle frame of `image1` (index
+//! 26, one tick ago), 25 ticks = 0.5 s: the hit point moves with its object (exactly as the
+//! simulator moved it), the drone moves as it flew, and the point's azimuth and elevation
+//! seen from the drone at each instant give the displacement, azimuth wrapped to
+//! (-48, 48] pixels. Cells with no in-band hit at the older instant are `Empty`; a cell is
+//! `Moving` when its point lies on a moving obstacle, else `Static` (ego motion only).
+
+use p2m_core::dims::{
+    D_MAX_M, FINE_H, FINE_W, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, FRAME_QUEUE_LEN, FRAME_W,
+    MAP_H, MAP_W, POOL,
+};
+use p2m_core::flow::{FlowEstimator, FlowStage, RawFlow};
+use p2m_core::image::{FineGrid, FlowFrame};
+use serde::Serialize;
+use std::collections::VecDeque;
+
+use crate::episode::{fly_observed, Controller};
+use crate::expert::Expert;
+use crate::lidar::{GridCaster, GridScan, Scene};
+use crate::scenario::Scenario;
+use crate::vehicle::Vehicle;
+use crate::world::{World, GROUND_ID, NO_OBJECT};
+
+/// What a 36 x 6 cell shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CellClass {
+    /// No in-band hit.
+    Empty,
+    /// Ground or a static obstacle: only the drone's motion moves it.
+    Static,
+    /// A moving obstacle.
+    Moving,
+}
+
+/// The truth for one tick's pair.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlowTruth {
+    /// Displacement per cell, 96 x 16-frame pixels, channel 0 elevation, 1 azimuth.
+    pub flow: RawFlow,
+    /// What each cell shows.
+    pub class: [[CellClass; MAP_H]; MAP_W],
+}
+
+/// Pixels per radian of the 96 x 16 frame, (elevation, azimuth).
+fn px_per_rad() -> (f64, f64) {
+    let el = FRAME_H as f64 / (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG).to_radians();
+    let az = FRAME_W as f64 / std::f64::consts::TAU;
+    (el, az)
+}
+
+/// Displacement (elevation, azimuth) in frame pixels of a point seen along `old` and then
+/// along `new` (vectors from the drone), azimuth wrapped to (-48, 48].
+pub fn displacement_px(old: [f64; 3], new: [f64; 3]) -> [f64; 2] {
+    let el = |v: [f64; 3]| v[2].atan2((v[0] * v[0] + v[1] * v[1]).sqrt());
+    let az = |v: [f64; 3]| v[1].atan2(v[0]);
+    let (k_el, k_az) = px_per_rad();
+    let mut d_az = (az(new) - az(old)) * k_az;
+    let w = FRAME_W as f64;
+    d_az = d_az.rem_euclid(w);
+    if d_az > 0.5 * w {
+        d_az -= w;
+    }
+    [(el(new) - el(old)) * k_el, d_az]
+}
+
+struct Snapshot {
+    scan: GridScan,
+    fine: FineGrid,
+    obstacles: Vec<[f64; 2]>,
+}
+
+/// Records the world every tick and yields the truth for the stage's current pair.
+pub struct FlowRecorder {
+    hist: VecDeque<Snapshot>,
+    moving: Vec<bool>,
+    scene: Scene,
+}
+
+impl Default for FlowRecorder {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl FlowRecorder {
+    /// Nothing recorded yet.
+    pub fn new() -> Self {
+        FlowRecorder {
+            hist: VecDeque::with_capacity(FRAME_QUEUE_LEN + 1),
+            moving: Vec::new(),
+            scene: Scene::new(),
+        }
+    }
+
+    /// Records this tick (the grid caster from the drone at `drone`); returns the fine grid
+    /// the stage's frame is made of.
+    pub fn record(&mut self, world: &World, drone: [f64; 3]) -> &FineGrid {
+        if self.moving.len() != world.obstacles.len() {
+            self.moving = world.obstacles.iter().map(|o| o.is_dynamic()).collect();
+        }
+        self.scene.gather(world, [drone[0], drone[1]], f64::from(D_MAX_M), 0.0, 0.0);
+        let scan = GridCaster::scan(&self.scene, drone);
+        let fine = scan.fine_grid();
+        let mut snap = if self.hist.len() == FRAME_QUEUE_LEN {
+            self.hist.pop_front().map(|mut s| {
+                s.obstacles.clear();
+                s
+            })
+        } else {
+            None
+        }
+        .unwrap_or(Snapshot { scan: scan.clone(), fine, obstacles: Vec::new() });
+        snap.scan = scan;
+        snap.fine = fine;
+        snap.obstacles.extend(world.obstacles.iter().map(|o| o.pos));
+        self.hist.push_back(snap);
+        &self.hist[self.hist.len() - 1].fine
+    }
+
+    /// The truth for the pair of the last recorded tick, once a whole queue is recorded.
+    pub fn truth(&self) -> Option<FlowTruth> {
+        if self.hist.len() < FRAME_QUEUE_LEN {
+            return None;
+        }
+        let old = &self.hist[1];
+        let new = &self.hist[FRAME_QUEUE_LEN - 2];
+        let mut t = FlowTruth { flow: RawFlow::ZERO, class: [[CellClass::Empty; MAP_H]; MAP_W] };
+        for i in 0..MAP_W {
+            for j in 0..MAP_H {
+                // The hit the distance map shows: the nearest in-band one of the block.
+                let mut best: Option<(f32, usize, usize)> = None;
+                for h in POOL * i..POOL * i + POOL {
+                    for v in POOL * j..POOL * j + POOL {
+                        let d = old.fine.0[h][v];
+                        if d < D_MAX_M && best.is_none_or(|b| d < b.0) {
+                            best = Some((d, h, v));
+                        }
+                    }
+                }
+                let Some((_, h, v)) = best else { continue };
+                let id = old.scan.object[h][v];
+                let p = old.scan.point(h, v);
+                let mut q = p;
+                let moving = id != NO_OBJECT
+                    && id != GROUND_ID
+                    && self.moving.get(id as usize).copied().unwrap_or(false);
+                if moving {
+                    let (a, b) = (old.obstacles[id as usize], new.obstacles[id as usize]);
+                    q = [p[0] + b[0] - a[0], p[1] + b[1] - a[1], p[2]];
+                }
+                let o0 = old.scan.origin;
+                let o1 = new.scan.origin;
+                let d = displacement_px(
+                    [p[0] - o0[0], p[1] - o0[1], p[2] - o0[2]],
+                    [q[0] - o1[0], q[1] - o1[1], q[2] - o1[2]],
+                );
+                t.flow.0[0][i][j] = d[0] as f32;
+                t.flow.0[1][i][j] = d[1] as f32;
+                t.class[i][j] = if moving { CellClass::Moving } else { CellClass::Static };
+            }
+        }
+        Some(t)
+    }
+}
+
+/// Sum and count of end-point errors.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Epe {
+    /// Sum of errors, pixels.
+    pub sum: f64,
+    /// Cells.
+    pub n: u64,
+}
+
+impl Epe {
+    /// Adds one error.
+    pub fn add(&mut self, e: f64) {
+        self.sum += e;
+        self.n += 1;
+    }
+    /// The mean (0 with no cells).
+    pub fn mean(&self) -> f64 {
+        if self.n == 0 {
+            0.0
+        } else {
+            self.sum / self.n as f64
+        }
+    }
+    /// Merges another.
+    pub fn merge(&mut self, o: &Epe) {
+        self.sum += o.sum;
+        self.n += o.n;
+    }
+}
+
+/// End-point errors of one estimator, split by what the cells show.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct EpeSplit {
+    /// Static-world cells (ego motion only).
+    pub static_world: Epe,
+    /// Moving-obstacle cells.
+    pub moving: Epe,
+}
+
+impl EpeSplit {
+    /// Adds the errors of `est` against `truth`.
+    pub fn add(&mut self, est: &RawFlow, truth: &FlowTruth) {
+        for i in 0..MAP_W {
+            for j in 0..MAP_H {
+                let e = f64::from(est.0[0][i][j] - truth.flow.0[0][i][j])
+                    .hypot(f64::from(est.0[1][i][j] - truth.flow.0[1][i][j]));
+                match truth.class[i][j] {
+                    CellClass::Empty => {}
+                    CellClass::Static => self.static_world.add(e),
+                    CellClass::Moving => self.moving.add(e),
+                }
+            }
+        }
+    }
+    /// Merges another.
+    pub fn merge(&mut self, o: &EpeSplit) {
+        self.static_world.merge(&o.static_world);
+        self.moving.merge(&o.moving);
+    }
+}
+
+/// Magnitudes of true displacements, for the statistics.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TruthStats {
+    /// |elevation| and |azimuth| displacement of static cells, pixels.
+    pub static_world: (Vec<f32>, Vec<f32>),
+    /// The same for moving cells.
+    pub moving: (Vec<f32>, Vec<f32>),
+}
+
+impl TruthStats {
+    /// Adds a tick's truth.
+    pub fn add(&mut self, t: &FlowTruth) {
+        for i in 0..MAP_W {
+            for j in 0..MAP_H {
+                let (el, az) = (t.flow.0[0][i][j].abs(), t.flow.0[1][i][j].abs());
+                let dst = match t.class[i][j] {
+                    CellClass::Empty => continue,
+                    CellClass::Static => &mut self.static_world,
+                    CellClass::Moving => &mut self.moving,
+                };
+                dst.0.push(el);
+                dst.1.push(az);
+            }
+        }
+    }
+
+    /// Merges another.
+    pub fn merge(&mut self, o: TruthStats) {
+        self.static_world.0.extend(o.static_world.0);
+        self.static_world.1.extend(o.static_world.1);
+        self.moving.0.extend(o.moving.0);
+        self.moving.1.extend(o.moving.1);
+    }
+}
+
+/// The `q` quantile (0..=1) of `v` (nearest rank; 0 when empty).
+pub fn quantile(v: &[f32], q: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f32::total_cmp);
+    let k = ((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1;
+    f64::from(s[k])
+}
+
+/// One trial's flow evaluation: the expert flies it; at every tick with a full queue each
+/// estimator's raw flow is scored against the truth.
+pub struct TrialFlow {
+    /// Per estimator (in the order given), the errors.
+    pub epe: Vec<EpeSplit>,
+    /// Zero flow's errors (the magnitude of the truth).
+    pub zero: EpeSplit,
+    /// The truth's statistics.
+    pub stats: TruthStats,
+    /// Ticks scored.
+    pub ticks: u64,
+}
+
+/// Flies one trial of `scn` with the expert and scores `estimators` on it.
+pub fn evaluate_trial(
+    scn: &Scenario,
+    seed: u64,
+    estimators: &mut [&mut dyn FlowEstimator],
+) -> TrialFlow {
+    let mut rec = FlowRecorder::new();
+    let mut stages: Vec<FlowStage<EstimatorRef<'_, '_>>> =
+        estimators.iter_mut().map(|e| FlowStage::new(EstimatorRef(&mut **e))).collect();
+    let mut out = TrialFlow {
+        epe: vec![EpeSplit::default(); stages.len()],
+        zero: EpeSplit::default(),
+        stats: TruthStats::default(),
+        ticks: 0,
+    };
+    let mut observe = |world: &World, veh: &Vehicle| {
+        let fine = *rec.record(world, veh.p);
+        let frame = FlowFrame::from_fine(&fine);
+        for s in stages.iter_mut() {
+            s.tick(&frame);
+        }
+        if let Some(t) = rec.truth() {
+            for (k, s) in stages.iter().enumerate() {
+                out.epe[k].add(s.raw(), &t);
+            }
+            out.zero.add(&RawFlow::ZERO, &t);
+            out.stats.add(&t);
+            out.ticks += 1;
+        }
+    };
+    let mut expert: Box<dyn Controller> = Box::new(Expert::default());
+    fly_observed(scn, seed, expert.as_mut(), false, &mut observe);
+    out
+}
+
+/// Borrows an estimator into a stage.
+struct EstimatorRef<'a, 'b>(&'a mut (dyn FlowEstimator + 'b));
+
+impl FlowEstimator for EstimatorRef<'_, '_> {
+    fn estimate(
+        &mut self,
+        image0: &p2m_core::flow::FrameStack<'_>,
+        image1: &p2m_core::flow::FrameStack<'_>,
+        out: &mut RawFlow,
+    ) {
+        self.0.estimate(image0, image1, out);
+    }
+}
+
+const _: () = assert!(FINE_W == MAP_W * POOL && FINE_H == MAP_H * POOL);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::{Footprint, Motion, Obstacle};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn displacement_units_and_wrap() {
+        // A point straight ahead moving 3.75 degrees left: one azimuth pixel.
+        let a = 3.75f64.to_radians();
+        let d = displacement_px([1.0, 0.0, 0.0], [a.cos(), a.sin(), 0.0]);
+        assert!((d[1] - 1.0).abs() < 1e-9 && d[0].abs() < 1e-12, "{d:?}");
+        // Across the 0/360 seam: from 359 to 1 degree is +2 degrees.
+        let (b0, b1) = ((-1.0f64).to_radians(), 1.0f64.to_radians());
+        let d = displacement_px([b0.cos(), b0.sin(), 0.0], [b1.cos(), b1.sin(), 0.0]);
+        assert!((d[1] - 2.0 / 3.75).abs() < 1e-9, "{d:?}");
+        // Up by 59/16 degrees: one elevation pixel.
+        let e = (59.0f64 / 16.0).to_radians();
+        let d = displacement_px([1.0, 0.0, 0.0], [e.cos(), 0.0, e.sin()]);
+        assert!((d[0] - 1.0).abs() < 1e-9, "{d:?}");
+    }
+
+    #[test]
+    fn a_column_crossing_in_front_has_the_flow_of_its_motion() {
+        // A column 5 m ahead (+x) moving +y at 1 m/s; the drone hovers at the origin.
+        let mut c = Obstacle::new(
+            Footprint::Cylinder { radius: 0.3 },
+            [0.0, 4.0],
+            [5.0, -0.25],
+            Motion::Static,
+        );
+        c.motion = Motion::SuddenStop {
+            velocity: [0.0, 1.0],
+            stop_rate: 0.0,
+            stopped_for: 0.0,
+            bounds: crate::world::Rect { x: [-50.0, 50.0], y: [-50.0, 50.0] },
+        };
+        let mut w = World::new(vec![c], ChaCha8Rng::seed_from_u64(0));
+        let mut rec = FlowRecorder::new();
+        for _ in 0..FRAME_QUEUE_LEN {
+            rec.record(&w, [0.0, 0.0, 2.0]);
+            w.step(0.02, [0.0, 0.0]);
+        }
+        let t = rec.truth().unwrap();
+        // It moved 0.5 m in 0.5 s at about 5 m: atan(0.5 / 5) = 5.7 degrees, 1.5 pixels.
+        let cell = (0..MAP_W).find(|&i| t.class[i][1] == CellClass::Moving).expect("a moving cell");
+        let az = t.flow.0[1][cell][1];
+        assert!(az > 1.2 && az < 1.8, "azimuth flow {az}");
+        assert!(t.flow.0[0][cell][1].abs() < 0.2);
+        // Everything else at that height is empty: the ground is below the band.
+        let moving = t.class.iter().flatten().filter(|&&c| c == CellClass::Moving).count();
+        assert!(moving >= 1 && moving <= 6, "{moving}");
+    }
+
+    #[test]
+    fn ego_motion_moves_static_points() {
+        // A static wall 4 m ahead; the drone flies towards it at 2 m/s: points off-axis
+        // move outwards in azimuth, static class.
+        let wall = Obstacle::new(
+            Footprint::rect([0.1, 20.0], 0.0),
+            [0.0, 4.0],
+            [4.0, 0.0],
+            Motion::Static,
+        );
+        let w = World::new(vec![wall], ChaCha8Rng::seed_from_u64(0));
+        let mut rec = FlowRecorder::new();
+        for k in 0..FRAME_QUEUE_LEN {
+            rec.record(&w, [0.04 * k as f64, 0.0, 2.0]);
+        }
+        let t = rec.truth().unwrap();
+        // The cell at 45 degrees (azimuth cell 4 covers 30-40 degrees) moves to larger azimuth.
+        assert_eq!(t.class[4][1], CellClass::Static);
+        assert!(t.flow.0[1][4][1] > 0.3, "{}", t.flow.0[1][4][1]);
+        // And its mirror image to smaller azimuth.
+        assert!(t.flow.0[1][MAP_W - 5][1] < -0.3);
+    }
+}
