@@ -48,6 +48,8 @@ pub mod image;
 pub mod model;
 pub mod nn;
 pub mod pipeline;
+pub mod qflow;
+pub mod qnn;
 pub mod queue;
 pub mod raycast;
 

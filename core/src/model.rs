@@ -7,7 +7,7 @@
 //! header, 64 bytes
 //!    0  magic       b"P2MMODEL"
 //!    8  version     u16 = 1
-//!   10  kind        u16 (1 = policy)
+//!   10  kind        u16 (1 = policy, 2 = int8 point-flow network)
 //!   12  n_tensors   u32 (<= MAX_TENSORS)
 //!   16  table_off   u32 = 64
 //!   20  data_off    u32 (64-aligned, = 64 + 64 n_tensors rounded up)
@@ -17,7 +17,7 @@
 //!   40  reserved    24 bytes = 0
 //! tensor table, 64 bytes per tensor
 //!    0  name        40 bytes, ASCII, NUL-padded
-//!   40  dtype       u8 (1 = f32)
+//!   40  dtype       u8 (1 = f32, 2 = i8, 3 = i32)
 //!   41  rank        u8 (1..=4)
 //!   42  reserved    u16 = 0
 //!   44  shape       4 x u32 (unused dimensions 1)
@@ -56,6 +56,8 @@ const CRC: crc::Crc<u64> = crc::Crc::<u64>::new(&crc::CRC_64_XZ);
 pub enum ModelKind {
     /// The P2M policy network (f32).
     Policy,
+    /// The int8 point-flow network.
+    Flow,
 }
 
 impl ModelKind {
@@ -63,6 +65,7 @@ impl ModelKind {
     pub const fn code(self) -> u16 {
         match self {
             ModelKind::Policy => 1,
+            ModelKind::Flow => 2,
         }
     }
 }
@@ -73,23 +76,32 @@ impl ModelKind {
 pub enum Dtype {
     /// IEEE-754 binary32, little-endian.
     F32,
+    /// Signed 8-bit integer.
+    I8,
+    /// Signed 32-bit integer, little-endian.
+    I32,
 }
 
 impl Dtype {
     /// Bytes per element.
     pub const fn size(self) -> usize {
         match self {
-            Dtype::F32 => 4,
+            Dtype::F32 | Dtype::I32 => 4,
+            Dtype::I8 => 1,
         }
     }
     const fn code(self) -> u8 {
         match self {
             Dtype::F32 => 1,
+            Dtype::I8 => 2,
+            Dtype::I32 => 3,
         }
     }
     const fn from_code(c: u8) -> Option<Dtype> {
         match c {
             1 => Some(Dtype::F32),
+            2 => Some(Dtype::I8),
+            3 => Some(Dtype::I32),
             _ => None,
         }
     }
@@ -161,6 +173,14 @@ pub enum ModelError {
         /// Element index.
         index: usize,
     },
+    /// An integer parameter (a requantisation multiplier or shift, a scale) is outside
+    /// the range the kernels accept.
+    OutOfRange {
+        /// The tensor.
+        name: &'static str,
+        /// Element index.
+        index: usize,
+    },
 }
 
 impl fmt::Display for ModelError {
@@ -194,6 +214,9 @@ impl fmt::Display for ModelError {
             ModelError::WrongDtype(n) => write!(f, "tensor '{n}' has the wrong element type"),
             ModelError::NonFinite { name, index } => {
                 write!(f, "tensor '{name}' element {index} is not finite")
+            }
+            ModelError::OutOfRange { name, index } => {
+                write!(f, "tensor '{name}' element {index} is out of the kernels' range")
             }
         }
     }
@@ -245,6 +268,16 @@ impl<'a> TensorView<'a> {
     /// The f32 values, decoded from little-endian in place.
     pub fn f32s(&self) -> impl Iterator<Item = f32> + 'a {
         self.data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+    }
+
+    /// The i8 values.
+    pub fn i8s(&self) -> impl Iterator<Item = i8> + 'a {
+        self.data.iter().map(|&b| b as i8)
+    }
+
+    /// The i32 values, decoded from little-endian in place.
+    pub fn i32s(&self) -> impl Iterator<Item = i32> + 'a {
+        self.data.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
     }
 }
 
@@ -399,6 +432,26 @@ impl<'a> ModelView<'a> {
         }
         Ok(t)
     }
+
+    /// The tensor `name` of type `dtype` with exactly `shape` (any values).
+    ///
+    /// # Errors
+    /// Missing, wrong type or wrong shape.
+    pub fn typed_tensor(
+        &self,
+        name: &'static str,
+        dtype: Dtype,
+        shape: [u32; 4],
+    ) -> Result<TensorView<'a>, ModelError> {
+        let t = self.find(name).ok_or(ModelError::MissingTensor(name))?;
+        if t.dtype != dtype {
+            return Err(ModelError::WrongDtype(name));
+        }
+        if t.shape != shape {
+            return Err(ModelError::WrongShape { name, expected: shape, got: t.shape });
+        }
+        Ok(t)
+    }
 }
 
 const fn round_up(v: usize, a: usize) -> usize {
@@ -409,7 +462,73 @@ const fn data_offset(n: usize) -> usize {
     round_up(HEADER_LEN + n * ENTRY_LEN, DATA_ALIGN)
 }
 
-/// A tensor to write: name, shape (rank 1..=4) and f32 values.
+/// The values of a tensor to write.
+#[derive(Debug, Clone, Copy)]
+pub enum TensorData<'a> {
+    /// f32 values.
+    F32(&'a [f32]),
+    /// i8 values.
+    I8(&'a [i8]),
+    /// i32 values.
+    I32(&'a [i32]),
+}
+
+impl TensorData<'_> {
+    /// Elements.
+    pub fn len(&self) -> usize {
+        match self {
+            TensorData::F32(d) => d.len(),
+            TensorData::I8(d) => d.len(),
+            TensorData::I32(d) => d.len(),
+        }
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn dtype(&self) -> Dtype {
+        match self {
+            TensorData::F32(_) => Dtype::F32,
+            TensorData::I8(_) => Dtype::I8,
+            TensorData::I32(_) => Dtype::I32,
+        }
+    }
+
+    fn bytes(&self) -> usize {
+        self.len() * self.dtype().size()
+    }
+
+    /// Writes the little-endian bytes into `out` (exactly [`Self::bytes`] long).
+    fn write(&self, out: &mut [u8]) {
+        match self {
+            TensorData::F32(d) => {
+                for (o, v) in out.chunks_exact_mut(4).zip(d.iter()) {
+                    o.copy_from_slice(&v.to_le_bytes());
+                }
+            }
+            TensorData::I8(d) => {
+                for (o, v) in out.iter_mut().zip(d.iter()) {
+                    *o = *v as u8;
+                }
+            }
+            TensorData::I32(d) => {
+                for (o, v) in out.chunks_exact_mut(4).zip(d.iter()) {
+                    o.copy_from_slice(&v.to_le_bytes());
+                }
+            }
+        }
+    }
+}
+
+impl<'a> From<&'a [f32]> for TensorData<'a> {
+    fn from(d: &'a [f32]) -> Self {
+        TensorData::F32(d)
+    }
+}
+
+/// A tensor to write: name, shape (rank 1..=4) and values.
 #[derive(Debug, Clone, Copy)]
 pub struct TensorOut<'a> {
     /// Name, ASCII, at most [`NAME_LEN`] bytes.
@@ -417,7 +536,7 @@ pub struct TensorOut<'a> {
     /// Shape.
     pub shape: &'a [u32],
     /// Values (`shape`'s product of them).
-    pub data: &'a [f32],
+    pub data: TensorData<'a>,
 }
 
 /// Why [`encode`] could not write a file.
@@ -458,7 +577,7 @@ impl core::error::Error for EncodeError {}
 pub fn encoded_len(tensors: &[TensorOut<'_>]) -> usize {
     let mut len = 0;
     for t in tensors {
-        len = round_up(len, TENSOR_ALIGN) + t.data.len() * 4;
+        len = round_up(len, TENSOR_ALIGN) + t.data.bytes();
     }
     data_offset(tensors.len()) + round_up(len, TENSOR_ALIGN)
 }
@@ -500,18 +619,16 @@ pub fn encode(
         at = round_up(at, TENSOR_ALIGN);
         let e = &mut out[HEADER_LEN + i * ENTRY_LEN..HEADER_LEN + (i + 1) * ENTRY_LEN];
         e[..t.name.len()].copy_from_slice(t.name.as_bytes());
-        e[40] = Dtype::F32.code();
+        e[40] = t.data.dtype().code();
         e[41] = t.shape.len() as u8;
         for d in 0..4 {
             let s = t.shape.get(d).copied().unwrap_or(1);
             e[44 + 4 * d..48 + 4 * d].copy_from_slice(&s.to_le_bytes());
         }
         e[60..64].copy_from_slice(&(at as u32).to_le_bytes());
-        for (k, v) in t.data.iter().enumerate() {
-            let o = data_off + at + 4 * k;
-            out[o..o + 4].copy_from_slice(&v.to_le_bytes());
-        }
-        at += t.data.len() * 4;
+        let o = data_off + at;
+        t.data.write(&mut out[o..o + t.data.bytes()]);
+        at += t.data.bytes();
     }
     out[..8].copy_from_slice(&MAGIC);
     out[8..10].copy_from_slice(&VERSION.to_le_bytes());

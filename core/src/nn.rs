@@ -491,7 +491,7 @@ impl PolicyWeights {
             core::array::from_fn(|i| crate::model::TensorOut {
                 name: Self::SHAPES[i].0,
                 shape: Self::SHAPES[i].1,
-                data: t[i].1,
+                data: t[i].1.into(),
             });
         crate::model::encode(ModelKind::Policy, &list, out)
     }
@@ -800,7 +800,7 @@ mod tests {
         let mut list: std::vec::Vec<TensorOut<'_>> = PolicyWeights::SHAPES
             .iter()
             .zip(w.tensors())
-            .map(|((name, shape), (_, data))| TensorOut { name, shape, data })
+            .map(|((name, shape), (_, data))| TensorOut { name, shape, data: data.into() })
             .collect();
         list.extend_from_slice(extra);
         let mut buf = std::vec![0u8; encoded_len(&list)];
@@ -816,7 +816,7 @@ mod tests {
         let extra = [crate::model::TensorOut {
             name: "critic.weight",
             shape: &[1, HIDDEN as u32],
-            data: &critic,
+            data: (&critic[..]).into(),
         }];
         let bytes = encode_policy(&w, &extra);
         let view = ModelView::parse(&bytes).unwrap();
@@ -862,7 +862,7 @@ mod tests {
         }
         let list: std::vec::Vec<_> = wrong
             .iter()
-            .map(|(n, s, d)| crate::model::TensorOut { name: n, shape: s, data: d })
+            .map(|(n, s, d)| crate::model::TensorOut { name: n, shape: s, data: (*d).into() })
             .collect();
         let mut buf = std::vec![0u8; crate::model::encoded_len(&list)];
         crate::model::encode(ModelKind::Policy, &list, &mut buf).unwrap();
@@ -882,14 +882,19 @@ mod tests {
             .iter()
             .zip(w.tensors())
             .filter(|((n, _), _)| *n != "ln2.bias")
-            .map(|((name, shape), (_, data))| crate::model::TensorOut { name, shape, data })
+            .map(|((name, shape), (_, data))| crate::model::TensorOut {
+                name,
+                shape,
+                data: data.into(),
+            })
             .collect();
         let mut buf = std::vec![0u8; crate::model::encoded_len(&list)];
         crate::model::encode(ModelKind::Policy, &list, &mut buf).unwrap();
         assert_eq!(load(&buf, &mut out), Err(E::MissingTensor("ln2.bias")));
         // A carried tensor of the wrong shape.
         let bad_std = [0.0f32; 4];
-        let extra = [crate::model::TensorOut { name: "log_std", shape: &[4], data: &bad_std }];
+        let extra =
+            [crate::model::TensorOut { name: "log_std", shape: &[4], data: (&bad_std[..]).into() }];
         assert!(matches!(
             load(&encode_policy(&w, &extra), &mut out),
             Err(E::WrongShape { name: "log_std", .. })

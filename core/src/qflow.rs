@@ -1,0 +1,636 @@
+//! The int8 point-flow network ("range-flow-q"), a [`FlowEstimator`] for the flow stage.
+//!
+//! ```text
+//! stack (3 grey frames, 96 x 16, u8)
+//!   -> e1: 3x3 conv stride 2, 3 -> 12, ReLU          (48 x 8)
+//!   -> e2: 3x3 conv, 12 -> 12, ReLU
+//!   -> e3: 3x3 conv, 12 -> 12, linear: the features
+//! features(image0), features(image1)
+//!   -> correlation over azimuth -16..=16 (circular) x elevation -1..=1: 99 channels
+//!   -> d1: 1x1 conv over [correlation, features(image0)] (111) -> 16, ReLU
+//!   -> d2: 3x3 conv, 16 -> 16, ReLU
+//!   -> d3: 3x3 conv, 16 -> 2, int32, times the per-channel output scale: flow in 96 x 16
+//!      pixels at 48 x 8, channel 0 elevation, 1 azimuth
+//!   -> bilinear 48 x 8 -> 36 x 6 (align_corners = False): the stage's RawFlow
+//! ```
+//!
+//! The azimuth search of +-16 cells at 48 x 8 is +-32 pixels of the 96 x 16 frame: the
+//! simulator's exact flow has its 99th percentile near 25-28 pixels over the stage's 0.5 s
+//! (`p2m flow-eval`), far beyond block matching's +-6.
+//!
+//! The features of `image1` are kept for 26 ticks: 25 ticks later the same three frames are
+//! the stage's `image0` and their features are reused (checked by comparing the frames, so a
+//! reset or the start-up copies are recomputed, never wrong). Per tick that is one encoder
+//! (1.12 M multiply-accumulates), the correlation (0.46 M) and the decoder (1.6 M).
+
+use crate::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
+use crate::flow::{FlowEstimator, FrameStack, RawFlow};
+use crate::image::{GreyFrame, Resize};
+use crate::model::{Dtype, ModelError, ModelKind, ModelView};
+use crate::qnn::{conv1x1_cat, conv3x3, conv3x3_raw, correlate, valid_multiplier, Requant};
+
+/// Feature map width (azimuth).
+pub const QW: usize = FRAME_W / 2;
+/// Feature map height (elevation).
+pub const QH: usize = FRAME_H / 2;
+/// Encoder channels.
+pub const ENC: usize = 12;
+/// Correlation radius along azimuth, feature cells.
+pub const R_AZ: usize = 16;
+/// Correlation radius along elevation, feature cells.
+pub const R_EL: usize = 1;
+/// Correlation channels.
+pub const CORR: usize = (2 * R_AZ + 1) * (2 * R_EL + 1);
+/// Decoder channels.
+pub const DEC: usize = 16;
+/// Output channels (elevation, azimuth).
+pub const OUT: usize = 2;
+/// Ticks between the stage's two stacks plus one: how many encoded stacks are kept.
+pub const CACHE: usize = crate::dims::FLOW_GAP + 1;
+
+const _: () = {
+    assert!(FRAME_W % 2 == 0 && FRAME_H % 2 == 0);
+    assert!(2 * R_AZ < QW && R_EL < QH);
+};
+
+type Feat<const C: usize> = [[[i8; QH]; QW]; C];
+type Stack = [[[u8; FRAME_H]; FRAME_W]; STACK];
+
+/// The network's parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QFlowWeights {
+    /// e1 weights `[out][in][k_az][k_el]`.
+    pub e1_w: [[[[i8; 3]; 3]; STACK]; ENC],
+    /// e1 requantisation.
+    pub e1: Requant<ENC>,
+    /// e2 weights.
+    pub e2_w: [[[[i8; 3]; 3]; ENC]; ENC],
+    /// e2 requantisation.
+    pub e2: Requant<ENC>,
+    /// e3 weights.
+    pub e3_w: [[[[i8; 3]; 3]; ENC]; ENC],
+    /// e3 requantisation.
+    pub e3: Requant<ENC>,
+    /// Correlation multiplier mantissa.
+    pub corr_m0: i32,
+    /// Correlation right shift.
+    pub corr_shift: u8,
+    /// d1 weights on the correlation channels.
+    pub d1_wc: [[i8; CORR]; DEC],
+    /// d1 weights on the features.
+    pub d1_wf: [[i8; ENC]; DEC],
+    /// d1 requantisation.
+    pub d1: Requant<DEC>,
+    /// d2 weights.
+    pub d2_w: [[[[i8; 3]; 3]; DEC]; DEC],
+    /// d2 requantisation.
+    pub d2: Requant<DEC>,
+    /// d3 weights.
+    pub d3_w: [[[[i8; 3]; 3]; DEC]; OUT],
+    /// d3 bias.
+    pub d3_b: [i32; OUT],
+    /// Pixels per unit of d3's accumulator, per output channel.
+    pub out_scale: [f32; OUT],
+}
+
+/// `(name, dtype, shape)` of every tensor of a flow model file, in file order. A layer's
+/// `.rq` tensor holds its int32 biases, multiplier mantissas and right shifts as rows;
+/// `corr.rq` the correlation's mantissa and shift.
+pub const QFLOW_TENSORS: [(&str, Dtype, [u32; 4]); 14] = {
+    const E: u32 = ENC as u32;
+    const D: u32 = DEC as u32;
+    [
+        ("e1.w", Dtype::I8, [E, STACK as u32, 3, 3]),
+        ("e1.rq", Dtype::I32, [3, E, 1, 1]),
+        ("e2.w", Dtype::I8, [E, E, 3, 3]),
+        ("e2.rq", Dtype::I32, [3, E, 1, 1]),
+        ("e3.w", Dtype::I8, [E, E, 3, 3]),
+        ("e3.rq", Dtype::I32, [3, E, 1, 1]),
+        ("corr.rq", Dtype::I32, [2, 1, 1, 1]),
+        ("d1.w", Dtype::I8, [D, (CORR + ENC) as u32, 1, 1]),
+        ("d1.rq", Dtype::I32, [3, D, 1, 1]),
+        ("d2.w", Dtype::I8, [D, D, 3, 3]),
+        ("d2.rq", Dtype::I32, [3, D, 1, 1]),
+        ("d3.w", Dtype::I8, [OUT as u32, D, 3, 3]),
+        ("d3.b", Dtype::I32, [OUT as u32, 1, 1, 1]),
+        ("out.scale", Dtype::F32, [OUT as u32, 1, 1, 1]),
+    ]
+};
+
+fn fill<T: Copy + 'static>(dst: &mut [T], src: impl Iterator<Item = T>) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = s;
+    }
+}
+
+fn tensor<'a>(view: &ModelView<'a>, i: usize) -> Result<crate::model::TensorView<'a>, ModelError> {
+    let (n, d, s) = QFLOW_TENSORS[i];
+    view.typed_tensor(n, d, s)
+}
+
+/// A `[3, C]` requantisation tensor: biases, mantissas, shifts; each multiplier checked.
+fn requant<const C: usize>(view: &ModelView<'_>, i: usize) -> Result<Requant<C>, ModelError> {
+    let t = tensor(view, i)?;
+    let mut v = [[0i32; C]; 3];
+    fill(v.as_flattened_mut(), t.i32s());
+    let mut rq = Requant::<C>::ZERO;
+    for c in 0..C {
+        let (m0, sh) = (v[1][c], v[2][c]);
+        if !valid_multiplier(m0, sh) {
+            let index = if valid_multiplier(m0, 0) { 2 * C + c } else { C + c };
+            return Err(ModelError::OutOfRange { name: QFLOW_TENSORS[i].0, index });
+        }
+        rq.bias[c] = v[0][c];
+        rq.m0[c] = m0;
+        rq.shift[c] = sh as u8;
+    }
+    Ok(rq)
+}
+
+impl QFlowWeights {
+    /// All zero.
+    pub const ZERO: QFlowWeights = QFlowWeights {
+        e1_w: [[[[0; 3]; 3]; STACK]; ENC],
+        e1: Requant::ZERO,
+        e2_w: [[[[0; 3]; 3]; ENC]; ENC],
+        e2: Requant::ZERO,
+        e3_w: [[[[0; 3]; 3]; ENC]; ENC],
+        e3: Requant::ZERO,
+        corr_m0: 0,
+        corr_shift: 0,
+        d1_wc: [[0; CORR]; DEC],
+        d1_wf: [[0; ENC]; DEC],
+        d1: Requant::ZERO,
+        d2_w: [[[[0; 3]; 3]; DEC]; DEC],
+        d2: Requant::ZERO,
+        d3_w: [[[[0; 3]; 3]; DEC]; OUT],
+        d3_b: [0; OUT],
+        out_scale: [0.0; OUT],
+    };
+
+    /// Loads a flow model file, checking every name, type, shape and range.
+    ///
+    /// # Errors
+    /// The first problem, typed.
+    pub fn load(&mut self, view: &ModelView<'_>) -> Result<(), ModelError> {
+        if view.kind() != ModelKind::Flow.code() {
+            return Err(ModelError::WrongKind {
+                expected: ModelKind::Flow.code(),
+                got: view.kind(),
+            });
+        }
+        fill(
+            self.e1_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(),
+            tensor(view, 0)?.i8s(),
+        );
+        self.e1 = requant(view, 1)?;
+        fill(
+            self.e2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(),
+            tensor(view, 2)?.i8s(),
+        );
+        self.e2 = requant(view, 3)?;
+        fill(
+            self.e3_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(),
+            tensor(view, 4)?.i8s(),
+        );
+        self.e3 = requant(view, 5)?;
+        let mut ms = [0i32; 2];
+        fill(&mut ms, tensor(view, 6)?.i32s());
+        if !valid_multiplier(ms[0], ms[1]) {
+            let index = usize::from(valid_multiplier(ms[0], 0));
+            return Err(ModelError::OutOfRange { name: "corr.rq", index });
+        }
+        self.corr_m0 = ms[0];
+        self.corr_shift = ms[1] as u8;
+        // d1's rows are [correlation channels, feature channels].
+        let mut vals = tensor(view, 7)?.i8s();
+        for co in 0..DEC {
+            fill(&mut self.d1_wc[co], vals.by_ref().take(CORR));
+            fill(&mut self.d1_wf[co], vals.by_ref().take(ENC));
+        }
+        self.d1 = requant(view, 8)?;
+        fill(
+            self.d2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(),
+            tensor(view, 9)?.i8s(),
+        );
+        self.d2 = requant(view, 10)?;
+        fill(
+            self.d3_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(),
+            tensor(view, 11)?.i8s(),
+        );
+        fill(&mut self.d3_b, tensor(view, 12)?.i32s());
+        let mut scale = [0f32; OUT];
+        fill(&mut scale, tensor(view, 13)?.f32s());
+        if let Some(i) = scale.iter().position(|x| !(x.is_finite() && *x > 0.0 && *x < 1.0)) {
+            return Err(ModelError::OutOfRange { name: "out.scale", index: i });
+        }
+        self.out_scale = scale;
+        Ok(())
+    }
+}
+
+impl QFlowWeights {
+    /// Bytes [`QFlowWeights::encode`] writes.
+    pub const FILE_LEN: usize = {
+        let mut len: usize = 0;
+        let mut i = 0;
+        while i < QFLOW_TENSORS.len() {
+            let (_, d, s) = QFLOW_TENSORS[i];
+            let n = (s[0] * s[1] * s[2] * s[3]) as usize * d.size();
+            len = len.div_ceil(crate::model::TENSOR_ALIGN) * crate::model::TENSOR_ALIGN + n;
+            i += 1;
+        }
+        let table = crate::model::HEADER_LEN + QFLOW_TENSORS.len() * crate::model::ENTRY_LEN;
+        table.div_ceil(crate::model::DATA_ALIGN) * crate::model::DATA_ALIGN
+            + len.div_ceil(crate::model::TENSOR_ALIGN) * crate::model::TENSOR_ALIGN
+    };
+
+    /// Writes the weights as a flow model file into `out` (at least
+    /// [`QFlowWeights::FILE_LEN`] bytes); returns its length.
+    ///
+    /// # Errors
+    /// The buffer is too small.
+    pub fn encode(&self, out: &mut [u8]) -> Result<usize, crate::model::EncodeError> {
+        use crate::model::{TensorData as D, TensorOut};
+        fn rq<const C: usize>(r: &Requant<C>) -> [[i32; C]; 3] {
+            [r.bias, r.m0, r.shift.map(i32::from)]
+        }
+        let (e1, e2, e3, d1, d2) =
+            (rq(&self.e1), rq(&self.e2), rq(&self.e3), rq(&self.d1), rq(&self.d2));
+        let corr = [self.corr_m0, i32::from(self.corr_shift)];
+        let mut d1w = [[0i8; CORR + ENC]; DEC];
+        for co in 0..DEC {
+            d1w[co][..CORR].copy_from_slice(&self.d1_wc[co]);
+            d1w[co][CORR..].copy_from_slice(&self.d1_wf[co]);
+        }
+        let data: [D<'_>; 14] = [
+            D::I8(self.e1_w.as_flattened().as_flattened().as_flattened()),
+            D::I32(e1.as_flattened()),
+            D::I8(self.e2_w.as_flattened().as_flattened().as_flattened()),
+            D::I32(e2.as_flattened()),
+            D::I8(self.e3_w.as_flattened().as_flattened().as_flattened()),
+            D::I32(e3.as_flattened()),
+            D::I32(&corr),
+            D::I8(d1w.as_flattened()),
+            D::I32(d1.as_flattened()),
+            D::I8(self.d2_w.as_flattened().as_flattened().as_flattened()),
+            D::I32(d2.as_flattened()),
+            D::I8(self.d3_w.as_flattened().as_flattened().as_flattened()),
+            D::I32(&self.d3_b),
+            D::F32(&self.out_scale),
+        ];
+        let list: [TensorOut<'_>; 14] = core::array::from_fn(|i| TensorOut {
+            name: QFLOW_TENSORS[i].0,
+            shape: &QFLOW_TENSORS[i].2,
+            data: data[i],
+        });
+        crate::model::encode(ModelKind::Flow, &list, out)
+    }
+}
+
+/// The encoder's intermediate maps.
+#[derive(Clone)]
+struct Scratch {
+    e1: Feat<ENC>,
+    e2: Feat<ENC>,
+    corr: Feat<CORR>,
+    d1: Feat<DEC>,
+    d2: Feat<DEC>,
+    acc: [[[i32; QH]; QW]; OUT],
+    flow: [[[f32; QH]; QW]; OUT],
+}
+
+/// One cached encoding: the stack it was computed from and its features.
+#[derive(Clone)]
+struct Cached {
+    valid: bool,
+    stack: Stack,
+    feat: Feat<ENC>,
+}
+
+/// The int8 flow network as an estimator: weights, the feature cache and scratch. About
+/// 290 KB: keep it in a `static` or a `Box`.
+#[derive(Clone)]
+pub struct QFlow {
+    w: QFlowWeights,
+    cache: [Cached; CACHE],
+    tick: usize,
+    s: Scratch,
+    /// Encodings computed, and reused from the cache.
+    pub encodes: u32,
+    /// Encodings found in the cache.
+    pub reused: u32,
+}
+
+static TO_MAP: Resize<QW, QH, MAP_W, MAP_H> = Resize::new();
+
+fn stack_of(s: &FrameStack<'_>) -> Stack {
+    let f = |g: &GreyFrame| g.0;
+    [f(s[0]), f(s[1]), f(s[2])]
+}
+
+fn encode(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut Feat<ENC>) {
+    conv3x3::<u8, STACK, FRAME_W, FRAME_H, ENC, QW, QH, 2>(stack, &w.e1_w, &w.e1, true, &mut s.e1);
+    conv3x3::<i8, ENC, QW, QH, ENC, QW, QH, 1>(&s.e1, &w.e2_w, &w.e2, true, &mut s.e2);
+    conv3x3::<i8, ENC, QW, QH, ENC, QW, QH, 1>(&s.e2, &w.e3_w, &w.e3, false, out);
+}
+
+impl QFlow {
+    /// A network with zero weights (outputs zero flow) until [`QFlow::load`].
+    pub const ZERO: QFlow = QFlow {
+        w: QFlowWeights::ZERO,
+        cache: [const {
+            Cached {
+                valid: false,
+                stack: [[[0; FRAME_H]; FRAME_W]; STACK],
+                feat: [[[0; QH]; QW]; ENC],
+            }
+        }; CACHE],
+        tick: 0,
+        s: Scratch {
+            e1: [[[0; QH]; QW]; ENC],
+            e2: [[[0; QH]; QW]; ENC],
+            corr: [[[0; QH]; QW]; CORR],
+            d1: [[[0; QH]; QW]; DEC],
+            d2: [[[0; QH]; QW]; DEC],
+            acc: [[[0; QH]; QW]; OUT],
+            flow: [[[0.0; QH]; QW]; OUT],
+        },
+        encodes: 0,
+        reused: 0,
+    };
+
+    /// Loads a flow model file (see [`QFlowWeights::load`]) and empties the cache.
+    ///
+    /// # Errors
+    /// The first problem, typed; the network is then unchanged.
+    pub fn load(&mut self, bytes: &[u8]) -> Result<(), ModelError> {
+        let view = ModelView::parse(bytes)?;
+        let mut w = QFlowWeights::ZERO;
+        w.load(&view)?;
+        self.w = w;
+        for c in &mut self.cache {
+            c.valid = false;
+        }
+        Ok(())
+    }
+
+    /// The weights.
+    pub fn weights(&self) -> &QFlowWeights {
+        &self.w
+    }
+
+    /// The last d3 accumulators (for bit-exact comparisons with the trainer).
+    pub fn last_accumulators(&self) -> &[[[i32; QH]; QW]; OUT] {
+        &self.s.acc
+    }
+
+    /// The last flow at 48 x 8, pixels.
+    pub fn last_flow(&self) -> &[[[f32; QH]; QW]; OUT] {
+        &self.s.flow
+    }
+
+    /// The decoder on two encodings: d3's accumulators into the scratch.
+    fn decode(w: &QFlowWeights, s: &mut Scratch, f0: &Feat<ENC>, f1: &Feat<ENC>) {
+        correlate::<ENC, QW, QH, R_AZ, R_EL, CORR>(f0, f1, w.corr_m0, w.corr_shift, &mut s.corr);
+        conv1x1_cat::<CORR, ENC, QW, QH, DEC>(
+            &s.corr, f0, &w.d1_wc, &w.d1_wf, &w.d1, true, &mut s.d1,
+        );
+        conv3x3::<i8, DEC, QW, QH, DEC, QW, QH, 1>(&s.d1, &w.d2_w, &w.d2, true, &mut s.d2);
+        conv3x3_raw::<DEC, QW, QH, OUT>(&s.d2, &w.d3_w, &w.d3_b, &mut s.acc);
+    }
+
+    /// Runs the whole network on two stacks without the cache; the accumulators are then in
+    /// [`QFlow::last_accumulators`].
+    pub fn run_uncached(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
+        let (s0, s1) = (stack_of(image0), stack_of(image1));
+        let mut f0 = [[[0; QH]; QW]; ENC];
+        let mut f1 = [[[0; QH]; QW]; ENC];
+        encode(&self.w, &mut self.s, &s0, &mut f0);
+        encode(&self.w, &mut self.s, &s1, &mut f1);
+        Self::decode(&self.w, &mut self.s, &f0, &f1);
+    }
+}
+
+impl FlowEstimator for QFlow {
+    fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow) {
+        let now = self.tick % CACHE;
+        let then = (self.tick + 1) % CACHE; // written CACHE - 1 = 25 ticks ago
+        self.tick = self.tick.wrapping_add(1);
+        let s0 = stack_of(image0);
+        let s1 = stack_of(image1);
+        // image1's features, cached for when these frames are image0.
+        let mut slot = core::mem::replace(
+            &mut self.cache[now],
+            Cached {
+                valid: false,
+                stack: [[[0; FRAME_H]; FRAME_W]; STACK],
+                feat: [[[0; QH]; QW]; ENC],
+            },
+        );
+        encode(&self.w, &mut self.s, &s1, &mut slot.feat);
+        slot.stack = s1;
+        slot.valid = true;
+        self.encodes = self.encodes.saturating_add(1);
+        let old = &self.cache[then];
+        let f0 = if old.valid && old.stack == s0 {
+            self.reused = self.reused.saturating_add(1);
+            old.feat
+        } else if s0 == s1 {
+            slot.feat
+        } else {
+            let mut f = [[[0; QH]; QW]; ENC];
+            encode(&self.w, &mut self.s, &s0, &mut f);
+            self.encodes = self.encodes.saturating_add(1);
+            f
+        };
+        Self::decode(&self.w, &mut self.s, &f0, &slot.feat);
+        self.cache[now] = slot;
+        for c in 0..OUT {
+            for a in 0..QW {
+                for e in 0..QH {
+                    self.s.flow[c][a][e] = self.s.acc[c][a][e] as f32 * self.w.out_scale[c];
+                }
+            }
+        }
+        for c in 0..OUT {
+            TO_MAP.apply(&self.s.flow[c], &mut out.0[c]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use std::boxed::Box;
+    use std::vec;
+
+    fn rng(seed: u32) -> impl FnMut() -> u32 {
+        let mut x = seed.wrapping_mul(2_654_435_761) | 1;
+        move || {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            x
+        }
+    }
+
+    /// Random weights with plausible multipliers (outputs neither all zero nor saturated).
+    fn random_weights(seed: u32) -> Box<QFlowWeights> {
+        let mut r = rng(seed);
+        let mut w = Box::new(QFlowWeights::ZERO);
+        let mut small = || ((r() % 61) as i32 - 30) as i8;
+        for v in w.e1_w.as_flattened_mut().as_flattened_mut().as_flattened_mut() {
+            *v = small();
+        }
+        for v in w.e2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut() {
+            *v = small();
+        }
+        for v in w.e3_w.as_flattened_mut().as_flattened_mut().as_flattened_mut() {
+            *v = small();
+        }
+        for v in w.d1_wc.as_flattened_mut() {
+            *v = small();
+        }
+        for v in w.d1_wf.as_flattened_mut() {
+            *v = small();
+        }
+        for v in w.d2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut() {
+            *v = small();
+        }
+        for v in w.d3_w.as_flattened_mut().as_flattened_mut().as_flattened_mut() {
+            *v = small();
+        }
+        let mut r = rng(seed ^ 77);
+        fn set<const C: usize>(q: &mut Requant<C>, r: &mut impl FnMut() -> u32, shift: u8) {
+            for c in 0..C {
+                q.bias[c] = (r() % 2001) as i32 - 1000;
+                q.m0[c] = (1 << 30) + (r() >> 2) as i32;
+                q.shift[c] = shift;
+            }
+        }
+        set(&mut w.e1, &mut r, 9);
+        set(&mut w.e2, &mut r, 9);
+        set(&mut w.e3, &mut r, 9);
+        set(&mut w.d1, &mut r, 10);
+        set(&mut w.d2, &mut r, 9);
+        w.corr_m0 = 1 << 30;
+        w.corr_shift = 6;
+        w.d3_b = [100, -100];
+        w.out_scale = [1e-3, 2e-3];
+        w
+    }
+
+    fn frames(seed: u32) -> [GreyFrame; 3] {
+        let mut r = rng(seed);
+        core::array::from_fn(|_| {
+            let mut g = GreyFrame::EMPTY;
+            for v in g.0.as_flattened_mut() {
+                *v = (r() & 0xff) as u8;
+            }
+            g
+        })
+    }
+
+    fn file(w: &QFlowWeights) -> std::vec::Vec<u8> {
+        let mut buf = vec![0u8; QFlowWeights::FILE_LEN];
+        let n = w.encode(&mut buf).unwrap();
+        assert_eq!(n, QFlowWeights::FILE_LEN);
+        buf
+    }
+
+    #[test]
+    fn model_file_round_trips() {
+        let w = random_weights(3);
+        let mut q = Box::new(QFlow::ZERO);
+        q.load(&file(&w)).unwrap();
+        assert_eq!(q.weights(), &*w);
+    }
+
+    #[test]
+    fn bad_files_get_typed_errors() {
+        let w = random_weights(4);
+        let mut q = Box::new(QFlow::ZERO);
+        let mut bad = w.clone();
+        bad.d2.m0[5] = 12;
+        assert_eq!(
+            q.load(&file(&bad)),
+            Err(ModelError::OutOfRange { name: "d2.rq", index: DEC + 5 })
+        );
+        let mut bad = w.clone();
+        bad.e1.shift[2] = 40;
+        assert_eq!(
+            q.load(&file(&bad)),
+            Err(ModelError::OutOfRange { name: "e1.rq", index: 2 * ENC + 2 })
+        );
+        let mut bad = w.clone();
+        bad.corr_shift = 32;
+        assert_eq!(q.load(&file(&bad)), Err(ModelError::OutOfRange { name: "corr.rq", index: 1 }));
+        let mut bad = w.clone();
+        bad.out_scale[1] = f32::NAN;
+        assert_eq!(
+            q.load(&file(&bad)),
+            Err(ModelError::OutOfRange { name: "out.scale", index: 1 })
+        );
+        // A policy file is the wrong kind; a truncated file is refused; a wrong shape is named.
+        let f = file(&w);
+        assert!(matches!(q.load(&f[..f.len() - 9]), Err(ModelError::Truncated { .. })));
+        let mut kind = f.clone();
+        kind[10] = 1;
+        assert!(matches!(
+            q.load(&kind),
+            Err(ModelError::ChecksumMismatch { .. }) | Err(ModelError::WrongKind { .. })
+        ));
+        let e1 = [0i8; 4 * 3 * 3 * 3];
+        let list = [crate::model::TensorOut {
+            name: "e1.w",
+            shape: &[4, 3, 3, 3],
+            data: crate::model::TensorData::I8(&e1),
+        }];
+        let mut buf = vec![0u8; crate::model::encoded_len(&list)];
+        crate::model::encode(ModelKind::Flow, &list, &mut buf).unwrap();
+        assert_eq!(
+            q.load(&buf),
+            Err(ModelError::WrongShape {
+                name: "e1.w",
+                expected: [ENC as u32, 3, 3, 3],
+                got: [4, 3, 3, 3]
+            })
+        );
+        // After every refusal the loaded network is unchanged (still zero).
+        assert_eq!(q.weights(), &QFlowWeights::ZERO);
+    }
+
+    #[test]
+    fn the_cache_gives_the_same_integers_as_encoding_both_stacks() {
+        let w = random_weights(5);
+        let f = file(&w);
+        let mut cached = Box::new(QFlow::ZERO);
+        cached.load(&f).unwrap();
+        let mut plain = Box::new(QFlow::ZERO);
+        plain.load(&f).unwrap();
+        // A queue of 28 distinct frames sliding by one each tick, as the stage does.
+        let seq: std::vec::Vec<GreyFrame> = (0..20).flat_map(frames).collect();
+        let mut out = RawFlow::ZERO;
+        let mut nonzero = 0;
+        for t in 0..30 {
+            let q = &seq[t..t + 28];
+            let (i0, i1) = ([&q[0], &q[1], &q[2]], [&q[25], &q[26], &q[27]]);
+            cached.estimate(&i0, &i1, &mut out);
+            plain.run_uncached(&i0, &i1);
+            assert_eq!(cached.last_accumulators(), plain.last_accumulators(), "tick {t}");
+            nonzero += cached
+                .last_accumulators()
+                .as_flattened()
+                .as_flattened()
+                .iter()
+                .filter(|&&v| v != 0)
+                .count();
+        }
+        assert!(nonzero > 1000, "the random network computes something: {nonzero}");
+        // From tick 25 on image0 was image1 25 ticks earlier: reused, not re-encoded.
+        assert_eq!(cached.reused, 5);
+        assert!(out.0.iter().flatten().flatten().all(|v| v.is_finite()));
+    }
+}
