@@ -27,7 +27,10 @@ use crate::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
 use crate::flow::{FlowEstimator, FrameStack, RawFlow};
 use crate::image::{GreyFrame, Resize};
 use crate::model::{Dtype, ModelError, ModelKind, ModelView};
-use crate::qnn::{conv1x1_cat, conv3x3, conv3x3_raw, correlate, valid_multiplier, Requant};
+use crate::qnn::{
+    conv1x1_cat, conv1x1_cat_fast, conv3x3, conv3x3_fast, conv3x3_raw, conv3x3_raw_fast, correlate,
+    correlate_fast, pad1, valid_multiplier, Requant,
+};
 
 /// Feature map width (azimuth).
 pub const QW: usize = FRAME_W / 2;
@@ -45,6 +48,11 @@ pub const CORR: usize = (2 * R_AZ + 1) * (2 * R_EL + 1);
 pub const DEC: usize = 16;
 /// Output channels (elevation, azimuth).
 pub const OUT: usize = 2;
+/// Largest bias magnitude a file may hold: with every accumulator below 2^22 in magnitude
+/// (at most 144 products of 128 x 128, or 27 of 255 x 128), bias plus sum cannot overflow
+/// i32.
+pub const BIAS_MAX: i32 = 1 << 30;
+
 /// Ticks between the stage's two stacks plus one: how many encoded stacks are kept.
 pub const CACHE: usize = crate::dims::FLOW_GAP + 1;
 
@@ -135,6 +143,9 @@ fn requant<const C: usize>(view: &ModelView<'_>, i: usize) -> Result<Requant<C>,
     fill(v.as_flattened_mut(), t.i32s());
     let mut rq = Requant::<C>::ZERO;
     for c in 0..C {
+        if !(-BIAS_MAX..=BIAS_MAX).contains(&v[0][c]) {
+            return Err(ModelError::OutOfRange { name: QFLOW_TENSORS[i].0, index: c });
+        }
         let (m0, sh) = (v[1][c], v[2][c]);
         if !valid_multiplier(m0, sh) {
             let index = if valid_multiplier(m0, 0) { 2 * C + c } else { C + c };
@@ -219,6 +230,9 @@ impl QFlowWeights {
             tensor(view, 11)?.i8s(),
         );
         fill(&mut self.d3_b, tensor(view, 12)?.i32s());
+        if let Some(i) = self.d3_b.iter().position(|b| !(-BIAS_MAX..=BIAS_MAX).contains(b)) {
+            return Err(ModelError::OutOfRange { name: "d3.b", index: i });
+        }
         let mut scale = [0f32; OUT];
         fill(&mut scale, tensor(view, 13)?.f32s());
         if let Some(i) = scale.iter().position(|x| !(x.is_finite() && *x > 0.0 && *x < 1.0)) {
@@ -288,14 +302,22 @@ impl QFlowWeights {
     }
 }
 
-/// The encoder's intermediate maps.
+/// Padded feature maps (one cell each side: azimuth circular, elevation zero).
+type Padded<const C: usize> = [[[i8; QH + 2]; QW + 2]; C];
+
+/// The intermediate maps.
 #[derive(Clone)]
 struct Scratch {
+    stack: [[[u8; FRAME_H + 2]; FRAME_W + 2]; STACK],
     e1: Feat<ENC>,
     e2: Feat<ENC>,
+    padded_e: Padded<ENC>,
+    padded_d: Padded<DEC>,
+    f1p: [[[i8; QH + 2 * R_EL]; QW + 2 * R_AZ]; ENC],
     corr: Feat<CORR>,
     d1: Feat<DEC>,
     d2: Feat<DEC>,
+    plane: [[i32; QH]; QW],
     acc: [[[i32; QH]; QW]; OUT],
     flow: [[[f32; QH]; QW]; OUT],
 }
@@ -308,8 +330,9 @@ struct Cached {
     feat: Feat<ENC>,
 }
 
-/// The int8 flow network as an estimator: weights, the feature cache and scratch. About
-/// 290 KB: keep it in a `static` or a `Box`.
+/// The int8 flow network as an estimator: weights, the feature cache (26 stacks and their
+/// features, 240 KB) and scratch; under 360 KB in all (a test holds it there): keep it in a
+/// `static` or a `Box`.
 #[derive(Clone)]
 pub struct QFlow {
     w: QFlowWeights,
@@ -329,10 +352,44 @@ fn stack_of(s: &FrameStack<'_>) -> Stack {
     [f(s[0]), f(s[1]), f(s[2])]
 }
 
-fn encode(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut Feat<ENC>) {
+/// The encoder with the reference kernels.
+fn encode_reference(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut Feat<ENC>) {
     conv3x3::<u8, STACK, FRAME_W, FRAME_H, ENC, QW, QH, 2>(stack, &w.e1_w, &w.e1, true, &mut s.e1);
     conv3x3::<i8, ENC, QW, QH, ENC, QW, QH, 1>(&s.e1, &w.e2_w, &w.e2, true, &mut s.e2);
     conv3x3::<i8, ENC, QW, QH, ENC, QW, QH, 1>(&s.e2, &w.e3_w, &w.e3, false, out);
+}
+
+/// The encoder with the fast kernels (the same bits).
+fn encode(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut Feat<ENC>) {
+    const PW: usize = QW + 2;
+    const PH: usize = QH + 2;
+    pad1(stack, &mut s.stack);
+    conv3x3_fast::<u8, STACK, { FRAME_W + 2 }, { FRAME_H + 2 }, ENC, QW, QH, 2>(
+        &s.stack,
+        &w.e1_w,
+        &w.e1,
+        true,
+        &mut s.plane,
+        &mut s.e1,
+    );
+    pad1(&s.e1, &mut s.padded_e);
+    conv3x3_fast::<i8, ENC, PW, PH, ENC, QW, QH, 1>(
+        &s.padded_e,
+        &w.e2_w,
+        &w.e2,
+        true,
+        &mut s.plane,
+        &mut s.e2,
+    );
+    pad1(&s.e2, &mut s.padded_e);
+    conv3x3_fast::<i8, ENC, PW, PH, ENC, QW, QH, 1>(
+        &s.padded_e,
+        &w.e3_w,
+        &w.e3,
+        false,
+        &mut s.plane,
+        out,
+    );
 }
 
 impl QFlow {
@@ -348,11 +405,16 @@ impl QFlow {
         }; CACHE],
         tick: 0,
         s: Scratch {
+            stack: [[[0; FRAME_H + 2]; FRAME_W + 2]; STACK],
             e1: [[[0; QH]; QW]; ENC],
             e2: [[[0; QH]; QW]; ENC],
+            padded_e: [[[0; QH + 2]; QW + 2]; ENC],
+            padded_d: [[[0; QH + 2]; QW + 2]; DEC],
+            f1p: [[[0; QH + 2 * R_EL]; QW + 2 * R_AZ]; ENC],
             corr: [[[0; QH]; QW]; CORR],
             d1: [[[0; QH]; QW]; DEC],
             d2: [[[0; QH]; QW]; DEC],
+            plane: [[0; QH]; QW],
             acc: [[[0; QH]; QW]; OUT],
             flow: [[[0.0; QH]; QW]; OUT],
         },
@@ -390,14 +452,64 @@ impl QFlow {
         &self.s.flow
     }
 
-    /// The decoder on two encodings: d3's accumulators into the scratch.
-    fn decode(w: &QFlowWeights, s: &mut Scratch, f0: &Feat<ENC>, f1: &Feat<ENC>) {
+    /// The decoder on two encodings with the reference kernels.
+    fn decode_reference(w: &QFlowWeights, s: &mut Scratch, f0: &Feat<ENC>, f1: &Feat<ENC>) {
         correlate::<ENC, QW, QH, R_AZ, R_EL, CORR>(f0, f1, w.corr_m0, w.corr_shift, &mut s.corr);
         conv1x1_cat::<CORR, ENC, QW, QH, DEC>(
             &s.corr, f0, &w.d1_wc, &w.d1_wf, &w.d1, true, &mut s.d1,
         );
         conv3x3::<i8, DEC, QW, QH, DEC, QW, QH, 1>(&s.d1, &w.d2_w, &w.d2, true, &mut s.d2);
         conv3x3_raw::<DEC, QW, QH, OUT>(&s.d2, &w.d3_w, &w.d3_b, &mut s.acc);
+    }
+
+    /// The decoder on two encodings (fast kernels): d3's accumulators into the scratch.
+    fn decode(w: &QFlowWeights, s: &mut Scratch, f0: &Feat<ENC>, f1: &Feat<ENC>) {
+        correlate_fast::<ENC, QW, QH, { QW + 2 * R_AZ }, { QH + 2 * R_EL }, R_AZ, R_EL, CORR>(
+            f0,
+            f1,
+            &mut s.f1p,
+            w.corr_m0,
+            w.corr_shift,
+            &mut s.plane,
+            &mut s.corr,
+        );
+        conv1x1_cat_fast::<CORR, ENC, QW, QH, DEC>(
+            &s.corr,
+            f0,
+            &w.d1_wc,
+            &w.d1_wf,
+            &w.d1,
+            true,
+            &mut s.plane,
+            &mut s.d1,
+        );
+        pad1(&s.d1, &mut s.padded_d);
+        conv3x3_fast::<i8, DEC, { QW + 2 }, { QH + 2 }, DEC, QW, QH, 1>(
+            &s.padded_d,
+            &w.d2_w,
+            &w.d2,
+            true,
+            &mut s.plane,
+            &mut s.d2,
+        );
+        pad1(&s.d2, &mut s.padded_d);
+        conv3x3_raw_fast::<DEC, { QW + 2 }, { QH + 2 }, OUT, QW, QH>(
+            &s.padded_d,
+            &w.d3_w,
+            &w.d3_b,
+            &mut s.acc,
+        );
+    }
+
+    /// The whole network on two stacks with the reference kernels, no cache; the
+    /// accumulators are then in [`QFlow::last_accumulators`] (tests hold the fast path to it).
+    pub fn run_reference(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
+        let (s0, s1) = (stack_of(image0), stack_of(image1));
+        let mut f0 = [[[0; QH]; QW]; ENC];
+        let mut f1 = [[[0; QH]; QW]; ENC];
+        encode_reference(&self.w, &mut self.s, &s0, &mut f0);
+        encode_reference(&self.w, &mut self.s, &s1, &mut f1);
+        Self::decode_reference(&self.w, &mut self.s, &f0, &f1);
     }
 
     /// Runs the whole network on two stacks without the cache; the accumulators are then in
@@ -541,6 +653,12 @@ mod tests {
     }
 
     #[test]
+    fn the_estimator_stays_small() {
+        let n = core::mem::size_of::<QFlow>();
+        assert!(n < 360 * 1024, "{n} bytes");
+    }
+
+    #[test]
     fn model_file_round_trips() {
         let w = random_weights(3);
         let mut q = Box::new(QFlow::ZERO);
@@ -564,6 +682,9 @@ mod tests {
             q.load(&file(&bad)),
             Err(ModelError::OutOfRange { name: "e1.rq", index: 2 * ENC + 2 })
         );
+        let mut bad = w.clone();
+        bad.d1.bias[3] = i32::MIN;
+        assert_eq!(q.load(&file(&bad)), Err(ModelError::OutOfRange { name: "d1.rq", index: 3 }));
         let mut bad = w.clone();
         bad.corr_shift = 32;
         assert_eq!(q.load(&file(&bad)), Err(ModelError::OutOfRange { name: "corr.rq", index: 1 }));
@@ -600,6 +721,21 @@ mod tests {
         );
         // After every refusal the loaded network is unchanged (still zero).
         assert_eq!(q.weights(), &QFlowWeights::ZERO);
+    }
+
+    #[test]
+    fn fast_kernels_give_the_reference_integers() {
+        for seed in 0..4 {
+            let w = random_weights(10 + seed);
+            let f = file(&w);
+            let mut q = Box::new(QFlow::ZERO);
+            q.load(&f).unwrap();
+            let (a, b) = (frames(seed * 2), frames(seed * 2 + 1));
+            q.run_reference(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
+            let want = *q.last_accumulators();
+            q.run_uncached(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
+            assert_eq!(q.last_accumulators(), &want, "seed {seed}");
+        }
     }
 
     #[test]

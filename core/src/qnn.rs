@@ -227,6 +227,219 @@ pub fn correlate<
     }
 }
 
+/// Copies `x` into `out` with one cell of padding on each side: azimuth circular,
+/// elevation zero (`PW = W + 2`, `PH = H + 2`).
+pub fn pad1<
+    T: Copy + Default,
+    const C: usize,
+    const W: usize,
+    const H: usize,
+    const PW: usize,
+    const PH: usize,
+>(
+    x: &[[[T; H]; W]; C],
+    out: &mut [[[T; PH]; PW]; C],
+) {
+    const { assert!(PW == W + 2 && PH == H + 2) };
+    for c in 0..C {
+        for pa in 0..PW {
+            let a = (pa + W - 1) % W;
+            out[c][pa][0] = T::default();
+            out[c][pa][PH - 1] = T::default();
+            out[c][pa][1..=H].copy_from_slice(&x[c][a]);
+        }
+    }
+}
+
+/// The accumulators of a 3 x 3 convolution (stride `S`) of the padded input
+/// ([`pad1`]) for one output channel, bias included: the same sums as the reference kernel,
+/// organised so the innermost loop runs along elevation over contiguous memory with one
+/// weight (it vectorises).
+#[inline(always)]
+fn conv3x3_channel<
+    T: Copy + Into<i16>,
+    const CI: usize,
+    const PW: usize,
+    const PH: usize,
+    const OW: usize,
+    const OH: usize,
+    const S: usize,
+>(
+    padded: &[[[T; PH]; PW]; CI],
+    w: &[[[i8; 3]; 3]; CI],
+    bias: i32,
+    acc: &mut [[i32; OH]; OW],
+) {
+    for row in acc.iter_mut() {
+        row.fill(bias);
+    }
+    for ci in 0..CI {
+        for ka in 0..3 {
+            for ke in 0..3 {
+                // Products of an int8 weight and an 8-bit input fit i16 (|255 x 128| < 2^15):
+                // multiplying in i16 and widening the product keeps the sums exact.
+                let wv = i16::from(w[ci][ka][ke]);
+                for a in 0..OW {
+                    let src = &padded[ci][S * a + ka];
+                    let dst = &mut acc[a];
+                    for e in 0..OH {
+                        dst[e] += i32::from(src[S * e + ke].into() * wv);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Requantises one output channel's accumulators into `out`.
+#[inline(always)]
+fn store<const W: usize, const H: usize>(
+    acc: &[[i32; H]; W],
+    m0: i32,
+    shift: u8,
+    relu: bool,
+    out: &mut [[i8; H]; W],
+) {
+    for a in 0..W {
+        for e in 0..H {
+            out[a][e] = to_i8(requantize(acc[a][e], m0, shift), relu);
+        }
+    }
+}
+
+/// [`conv3x3`] on a padded input ([`pad1`]); the same bits, faster.
+pub fn conv3x3_fast<
+    T: Copy + Into<i16>,
+    const CI: usize,
+    const PW: usize,
+    const PH: usize,
+    const CO: usize,
+    const OW: usize,
+    const OH: usize,
+    const S: usize,
+>(
+    padded: &[[[T; PH]; PW]; CI],
+    w: &[[[[i8; 3]; 3]; CI]; CO],
+    rq: &Requant<CO>,
+    relu: bool,
+    acc: &mut [[i32; OH]; OW],
+    out: &mut [[[i8; OH]; OW]; CO],
+) {
+    for co in 0..CO {
+        conv3x3_channel::<T, CI, PW, PH, OW, OH, S>(padded, &w[co], rq.bias[co], acc);
+        store(acc, rq.m0[co], rq.shift[co], relu, &mut out[co]);
+    }
+}
+
+/// [`conv3x3_raw`] on a padded input; the same bits, faster.
+pub fn conv3x3_raw_fast<
+    const CI: usize,
+    const PW: usize,
+    const PH: usize,
+    const CO: usize,
+    const W: usize,
+    const H: usize,
+>(
+    padded: &[[[i8; PH]; PW]; CI],
+    w: &[[[[i8; 3]; 3]; CI]; CO],
+    bias: &[i32; CO],
+    out: &mut [[[i32; H]; W]; CO],
+) {
+    for co in 0..CO {
+        conv3x3_channel::<i8, CI, PW, PH, W, H, 1>(padded, &w[co], bias[co], &mut out[co]);
+    }
+}
+
+/// [`conv1x1_cat`], the same bits, faster (one weight against a whole channel at a time).
+// Two inputs, their two weight blocks, the requantisation, a scratch plane and the output:
+// grouping them would only hide what the kernel reads.
+#[allow(clippy::too_many_arguments)]
+pub fn conv1x1_cat_fast<
+    const CX: usize,
+    const CY: usize,
+    const W: usize,
+    const H: usize,
+    const CO: usize,
+>(
+    x: &[[[i8; H]; W]; CX],
+    y: &[[[i8; H]; W]; CY],
+    wx: &[[i8; CX]; CO],
+    wy: &[[i8; CY]; CO],
+    rq: &Requant<CO>,
+    relu: bool,
+    acc: &mut [[i32; H]; W],
+    out: &mut [[[i8; H]; W]; CO],
+) {
+    for co in 0..CO {
+        for row in acc.iter_mut() {
+            row.fill(rq.bias[co]);
+        }
+        let mut add = |m: &[[i8; H]; W], wv: i16| {
+            for a in 0..W {
+                for e in 0..H {
+                    acc[a][e] += i32::from(i16::from(m[a][e]) * wv);
+                }
+            }
+        };
+        for c in 0..CX {
+            add(&x[c], i16::from(wx[co][c]));
+        }
+        for c in 0..CY {
+            add(&y[c], i16::from(wy[co][c]));
+        }
+        store(acc, rq.m0[co], rq.shift[co], relu, &mut out[co]);
+    }
+}
+
+/// [`correlate`] with `f1` padded by `RA` cells of azimuth (circular) and `RE` of elevation
+/// (zero) on each side (`PW = W + 2 RA`, `PH = H + 2 RE`); the same bits, faster.
+pub fn correlate_fast<
+    const C: usize,
+    const W: usize,
+    const H: usize,
+    const PW: usize,
+    const PH: usize,
+    const RA: usize,
+    const RE: usize,
+    const K: usize,
+>(
+    f0: &[[[i8; H]; W]; C],
+    f1: &[[[i8; H]; W]; C],
+    f1p: &mut [[[i8; PH]; PW]; C],
+    m0: i32,
+    shift: u8,
+    acc: &mut [[i32; H]; W],
+    out: &mut [[[i8; H]; W]; K],
+) {
+    const { assert!(PW == W + 2 * RA && PH == H + 2 * RE && K == (2 * RA + 1) * (2 * RE + 1)) };
+    for c in 0..C {
+        for pa in 0..PW {
+            let a = (pa + W * (RA / W + 1) - RA) % W;
+            f1p[c][pa] = [0; PH];
+            f1p[c][pa][RE..RE + H].copy_from_slice(&f1[c][a]);
+        }
+    }
+    let ne = 2 * RE + 1;
+    for da in 0..2 * RA + 1 {
+        for de in 0..ne {
+            for row in acc.iter_mut() {
+                row.fill(0);
+            }
+            for c in 0..C {
+                for a in 0..W {
+                    let src = &f1p[c][a + da];
+                    let f = &f0[c][a];
+                    let dst = &mut acc[a];
+                    for e in 0..H {
+                        dst[e] += i32::from(i16::from(f[e]) * i16::from(src[e + de]));
+                    }
+                }
+            }
+            store(acc, m0, shift, false, &mut out[da * ne + de]);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -310,6 +523,90 @@ mod tests {
             (7, 7),
             "azimuth 5 is in windows 0 (wrapped) and 2"
         );
+    }
+
+    fn fill(v: &mut [i8], seed: u32) {
+        let mut x = seed | 1;
+        for b in v.iter_mut() {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            *b = (x >> 24) as i8;
+        }
+    }
+
+    #[test]
+    fn fast_kernels_match_the_reference_bit_for_bit() {
+        extern crate std;
+        use std::boxed::Box;
+        // Random inputs and weights, including the extremes; 16 x 8 maps, 5 channels.
+        for seed in 1..6u32 {
+            let mut x = Box::new([[[0i8; 8]; 16]; 5]);
+            fill(x.as_flattened_mut().as_flattened_mut(), seed);
+            x[0][0][0] = -128;
+            x[1][3][7] = 127;
+            let mut w = [[[[0i8; 3]; 3]; 5]; 4];
+            fill(w.as_flattened_mut().as_flattened_mut().as_flattened_mut(), seed * 7);
+            let rq = Requant {
+                bias: [5, -300, 0, 77],
+                m0: [M0_MIN, i32::MAX, 1_500_000_000, M0_MIN + 3],
+                shift: [7, 9, 0, 12],
+            };
+            let mut p = Box::new([[[0i8; 10]; 18]; 5]);
+            pad1(&x, &mut p);
+            let mut acc = [[0i32; 8]; 16];
+            for relu in [false, true] {
+                let (mut a, mut b) = ([[[0i8; 8]; 16]; 4], [[[0i8; 8]; 16]; 4]);
+                conv3x3::<i8, 5, 16, 8, 4, 16, 8, 1>(&x, &w, &rq, relu, &mut a);
+                conv3x3_fast::<i8, 5, 18, 10, 4, 16, 8, 1>(&p, &w, &rq, relu, &mut acc, &mut b);
+                assert_eq!(a, b, "stride 1, seed {seed}");
+                let (mut a, mut b) = ([[[0i8; 4]; 8]; 4], [[[0i8; 4]; 8]; 4]);
+                let mut acc2 = [[0i32; 4]; 8];
+                conv3x3::<i8, 5, 16, 8, 4, 8, 4, 2>(&x, &w, &rq, relu, &mut a);
+                conv3x3_fast::<i8, 5, 18, 10, 4, 8, 4, 2>(&p, &w, &rq, relu, &mut acc2, &mut b);
+                assert_eq!(a, b, "stride 2, seed {seed}");
+            }
+            let (mut a, mut b) = ([[[0i32; 8]; 16]; 4], [[[0i32; 8]; 16]; 4]);
+            conv3x3_raw::<5, 16, 8, 4>(&x, &w, &rq.bias, &mut a);
+            conv3x3_raw_fast::<5, 18, 10, 4, 16, 8>(&p, &w, &rq.bias, &mut b);
+            assert_eq!(a, b, "raw, seed {seed}");
+            // u8 input.
+            let xu = x.map(|c| c.map(|r| r.map(|v| v as u8)));
+            let mut pu = Box::new([[[0u8; 10]; 18]; 5]);
+            pad1(&xu, &mut pu);
+            let (mut a, mut b) = ([[[0i8; 4]; 8]; 4], [[[0i8; 4]; 8]; 4]);
+            let mut acc2 = [[0i32; 4]; 8];
+            conv3x3::<u8, 5, 16, 8, 4, 8, 4, 2>(&xu, &w, &rq, true, &mut a);
+            conv3x3_fast::<u8, 5, 18, 10, 4, 8, 4, 2>(&pu, &w, &rq, true, &mut acc2, &mut b);
+            assert_eq!(a, b, "u8 stride 2, seed {seed}");
+            // 1 x 1 over a concatenation.
+            let mut y = [[[0i8; 8]; 16]; 3];
+            fill(y.as_flattened_mut().as_flattened_mut(), seed * 13);
+            let mut wx = [[0i8; 5]; 4];
+            let mut wy = [[0i8; 3]; 4];
+            fill(wx.as_flattened_mut(), seed * 17);
+            fill(wy.as_flattened_mut(), seed * 19);
+            let (mut a, mut b) = ([[[0i8; 8]; 16]; 4], [[[0i8; 8]; 16]; 4]);
+            conv1x1_cat::<5, 3, 16, 8, 4>(&x, &y, &wx, &wy, &rq, true, &mut a);
+            conv1x1_cat_fast::<5, 3, 16, 8, 4>(&x, &y, &wx, &wy, &rq, true, &mut acc, &mut b);
+            assert_eq!(a, b, "1x1, seed {seed}");
+            // Correlation, radius 3 x 1 on 16 x 8, wrapping.
+            let mut f1 = Box::new([[[0i8; 8]; 16]; 5]);
+            fill(f1.as_flattened_mut().as_flattened_mut(), seed * 23);
+            let mut f1p = Box::new([[[0i8; 10]; 22]; 5]);
+            let (mut a, mut b) = (Box::new([[[0i8; 8]; 16]; 21]), Box::new([[[0i8; 8]; 16]; 21]));
+            correlate::<5, 16, 8, 3, 1, 21>(&x, &f1, 1 << 30, 5, &mut a);
+            correlate_fast::<5, 16, 8, 22, 10, 3, 1, 21>(
+                &x,
+                &f1,
+                &mut f1p,
+                1 << 30,
+                5,
+                &mut acc,
+                &mut b,
+            );
+            assert_eq!(a, b, "correlation, seed {seed}");
+        }
     }
 
     #[test]

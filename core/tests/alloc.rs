@@ -43,6 +43,7 @@ fn ticks_do_not_allocate() {
         .spawn(|| {
             geometry_and_flow();
             whole_pipeline();
+            int8_flow_stage();
         })
         .unwrap()
         .join()
@@ -84,6 +85,27 @@ fn whole_pipeline() {
     let during = ALLOCS.load(Ordering::SeqCst) - before;
     assert_eq!(during, 0, "{during} allocations in 1 000 pipeline ticks");
     assert!(policy_ticks > 900, "{policy_ticks}");
+}
+
+fn int8_flow_stage() {
+    let model =
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/flow/model.p2mm")).unwrap();
+    let mut net = Box::new(p2m_core::qflow::QFlow::ZERO);
+    net.load(&model).unwrap();
+    let mut stage = Box::new(FlowStage::new(*net));
+    let mut frame = p2m_core::FlowFrame::EMPTY;
+    let before = ALLOCS.load(Ordering::SeqCst);
+    for k in 0..200usize {
+        for (a, col) in frame.0.iter_mut().enumerate() {
+            for (e, v) in col.iter_mut().enumerate() {
+                *v = (((a + k) * 7 + e * 13) % 251) as f32;
+            }
+        }
+        stage.tick(&frame);
+    }
+    let during = ALLOCS.load(Ordering::SeqCst) - before;
+    assert_eq!(during, 0, "{during} allocations in 200 int8 flow-stage ticks");
+    assert!(stage.estimator().reused > 150, "the cache works: {}", stage.estimator().reused);
 }
 
 fn geometry_and_flow() {

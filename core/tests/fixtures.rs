@@ -116,8 +116,19 @@ fn policy_matches_the_reference_and_the_recorded_core() {
     bits("policy", "policy", &got, &f32s(&dir, "core_action"));
 }
 
+fn flow_network_matches_the_recorded_core() {
+    let dir = flow_dir();
+    let (acc, raw) = run_flow(&dir);
+    let pairs = bytes_len(&dir, "stacks") / (2 * FLOW_STACK);
+    assert!(pairs >= 16, "at least 16 pairs: {pairs}");
+    assert_eq!(acc, i32s(&dir, "core_acc"), "d3 accumulators, bit for bit");
+    bits("flow", "flow", &raw, &f32s(&dir, "core_raw"));
+    assert!(acc.iter().filter(|&&a| a != 0).count() > acc.len() / 2, "the network is not idle");
+}
+
 fn main() {
-    let checks: [(&str, fn()); 3] = [
+    let checks: [(&str, fn()); 4] = [
+        ("flow_network_matches_the_recorded_core", flow_network_matches_the_recorded_core),
         (
             "policy_matches_the_reference_and_the_recorded_core",
             policy_matches_the_reference_and_the_recorded_core,

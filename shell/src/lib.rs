@@ -6,5 +6,6 @@ pub mod args;
 pub mod cmd;
 pub mod npy;
 pub mod onnx;
+pub mod onnx_flow;
 pub mod pcd;
 pub mod picture;

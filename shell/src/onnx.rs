@@ -17,9 +17,9 @@ use tract_onnx::pb;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::{bail, format_err};
 
-const OPSET: i64 = 17;
+pub(crate) const OPSET: i64 = 17;
 
-fn tensor(name: &str, dims: &[i64], data: &[f32]) -> pb::TensorProto {
+pub(crate) fn tensor(name: &str, dims: &[i64], data: &[f32]) -> pb::TensorProto {
     pb::TensorProto {
         name: name.into(),
         dims: dims.to_vec(),
@@ -29,7 +29,7 @@ fn tensor(name: &str, dims: &[i64], data: &[f32]) -> pb::TensorProto {
     }
 }
 
-fn value_info(name: &str, dims: &[Option<i64>]) -> pb::ValueInfoProto {
+pub(crate) fn value_info(name: &str, dims: &[Option<i64>]) -> pb::ValueInfoProto {
     use pb::tensor_shape_proto::{dimension::Value, Dimension};
     let dim = dims
         .iter()
@@ -54,7 +54,7 @@ fn value_info(name: &str, dims: &[Option<i64>]) -> pb::ValueInfoProto {
     }
 }
 
-fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+pub(crate) fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
     pb::AttributeProto {
         name: name.into(),
         r#type: pb::attribute_proto::AttributeType::Ints as i32,
@@ -62,7 +62,7 @@ fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
         ..Default::default()
     }
 }
-fn attr_int(name: &str, v: i64) -> pb::AttributeProto {
+pub(crate) fn attr_int(name: &str, v: i64) -> pb::AttributeProto {
     pb::AttributeProto {
         name: name.into(),
         r#type: pb::attribute_proto::AttributeType::Int as i32,
@@ -79,7 +79,7 @@ fn attr_float(name: &str, v: f32) -> pb::AttributeProto {
     }
 }
 
-fn node(
+pub(crate) fn node(
     op: &str,
     name: &str,
     inputs: &[&str],
@@ -170,6 +170,11 @@ pub fn export(w: &PolicyWeights) -> Vec<u8> {
         output: vec![value_info("action", &[None, Some(ACTION_LEN as i64)])],
         ..Default::default()
     };
+    model_bytes(graph)
+}
+
+/// An opset-17 model around `graph`, encoded.
+pub(crate) fn model_bytes(graph: pb::GraphProto) -> Vec<u8> {
     let model = pb::ModelProto {
         ir_version: 8,
         producer_name: "p2m".into(),

@@ -174,4 +174,10 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     assert!(t["p99_az_moving"].as_f64().unwrap() > 1.0);
     // Zero flow's error is the truth's size: positive.
     assert!(est[0]["epe_moving"].as_f64().unwrap() > 0.5);
+    // The shipped int8 network beats block matching clearly on moving obstacles here
+    // (about 0.44 of its error over 10 trials; the model card has the table).
+    assert_eq!(est[2]["estimator"], "int8_network");
+    let (net, bm) =
+        (est[2]["epe_moving"].as_f64().unwrap(), est[1]["epe_moving"].as_f64().unwrap());
+    assert!(net < 0.6 * bm, "int8 {net} vs block matching {bm}");
 }

@@ -37,6 +37,44 @@ pub mod tol {
     pub const POLICY_REL: f64 = 1e-4;
 }
 
+pub fn flow_dir() -> PathBuf {
+    fixtures_dir().join("../flow")
+}
+
+/// Bytes of one 3-frame stack.
+pub const FLOW_STACK: usize = 3 * p2m_core::dims::FRAME_LEN;
+
+/// Runs the int8 flow network of `dir/model.p2mm` on every pair of `dir/stacks.bin`:
+/// d3's accumulators (without the cache) and the raw flow (through the estimator).
+pub fn run_flow(dir: &Path) -> (Vec<i32>, Vec<f32>) {
+    use p2m_core::flow::{FlowEstimator, RawFlow};
+    use p2m_core::image::GreyFrame;
+    use p2m_core::qflow::QFlow;
+    let model = std::fs::read(dir.join("model.p2mm")).unwrap();
+    let stacks = bytes(dir, "stacks");
+    let frame = |k: usize| {
+        let mut g = GreyFrame::EMPTY;
+        g.0.as_flattened_mut().copy_from_slice(
+            &stacks[k * p2m_core::dims::FRAME_LEN..(k + 1) * p2m_core::dims::FRAME_LEN],
+        );
+        g
+    };
+    let (mut acc, mut raw) = (Vec::new(), Vec::new());
+    for pair in 0..stacks.len() / (2 * FLOW_STACK) {
+        let f: Vec<GreyFrame> = (0..6).map(|k| frame(6 * pair + k)).collect();
+        let mut q = Box::new(QFlow::ZERO);
+        q.load(&model).unwrap();
+        q.run_uncached(&[&f[0], &f[1], &f[2]], &[&f[3], &f[4], &f[5]]);
+        acc.extend(q.last_accumulators().as_flattened().as_flattened());
+        let mut q = Box::new(QFlow::ZERO);
+        q.load(&model).unwrap();
+        let mut out = RawFlow::ZERO;
+        q.estimate(&[&f[0], &f[1], &f[2]], &[&f[3], &f[4], &f[5]], &mut out);
+        raw.extend(out.0.iter().flatten().flatten());
+    }
+    (acc, raw)
+}
+
 pub fn policy_dir() -> PathBuf {
     fixtures_dir().join("../policy")
 }
@@ -96,6 +134,10 @@ pub fn case_names() -> Vec<String> {
 fn bytes(dir: &Path, name: &str) -> Vec<u8> {
     let p = dir.join(format!("{name}.bin"));
     std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+pub fn bytes_len(dir: &Path, name: &str) -> usize {
+    bytes(dir, name).len()
 }
 
 pub fn has(dir: &Path, name: &str) -> bool {

@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
+use p2m_core::qflow::QFlow;
 use p2m_sim::bench::{markdown, report, run_row, ControllerFactory, RowReport, RunOptions};
 use p2m_sim::episode::Controller;
 use p2m_sim::expert::Expert;
@@ -56,11 +57,19 @@ pub struct Args {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// The flow stage a policy flies with: an int8 flow network file, or `block` for the
+    /// core's block matching.
+    #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|block")]
+    pub flow: String,
 }
+
+/// The shipped int8 flow network.
+pub const SHIPPED_FLOW: &str = "models/flow.p2mm";
 
 /// Builds controllers of the chosen kind.
 pub fn controller_factory(
     kind: &str,
+    flow: &str,
     scn: &Scenario,
 ) -> Result<(String, Box<ControllerFactory>), String> {
     if kind == "expert" {
@@ -79,15 +88,34 @@ pub fn controller_factory(
     })?;
     let name =
         path.file_stem().map_or_else(|| kind.to_string(), |s| s.to_string_lossy().into_owned());
-    // Check the model once here, so a bad file is one clear error.
+    // Check the models once here, so a bad file is one clear error.
     PolicyController::new(&name, &bytes, &scn.lidar)
         .map_err(|e| format!("{}: {e}", path.display()))?;
+    let flow_model = if flow == "block" {
+        None
+    } else {
+        let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
+        let mut probe = Box::new(QFlow::ZERO);
+        probe.load(&f).map_err(|e| format!("{flow}: {e}"))?;
+        Some(f)
+    };
     let lidar = scn.lidar;
     let n = name.clone();
+    let build = move || -> Result<Box<dyn Controller>, String> {
+        Ok(match &flow_model {
+            None => Box::new(PolicyController::new(&n, &bytes, &lidar).map_err(|e| e.to_string())?),
+            Some(f) => {
+                let mut net = Box::new(QFlow::ZERO);
+                net.load(f).map_err(|e| e.to_string())?;
+                let c = PolicyController::with_estimator(&n, &bytes, &lidar, *net);
+                Box::new(c.map_err(|e| e.to_string())?)
+            }
+        })
+    };
     Ok((
         name,
-        Box::new(move || match PolicyController::new(&n, &bytes, &lidar) {
-            Ok(c) => Box::new(c) as Box<dyn Controller>,
+        Box::new(move || match build() {
+            Ok(c) => c,
             // Checked above, so this does not happen; if it did, the row would show it as
             // a hover controller, not as the policy.
             Err(e) => {
@@ -142,7 +170,7 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
     }
     let mut reports = Vec::new();
     for scn in scns {
-        let (name, make) = controller_factory(&a.controller, scn)?;
+        let (name, make) = controller_factory(&a.controller, &a.flow, scn)?;
         bar.set_prefix(scn.name.clone());
         let opts = RunOptions {
             trials: a.trials,

@@ -52,6 +52,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         threads: a.threads,
         no_timing: false,
         quiet: false,
+        flow: bench::SHIPPED_FLOW.to_string(),
     };
     let scns = bench::scenarios(&args)?;
     let reports = bench::fly_rows(&args, &scns)?;

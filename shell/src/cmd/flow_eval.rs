@@ -7,12 +7,13 @@ use std::sync::Mutex;
 
 use indicatif::{ProgressBar, ProgressStyle};
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
+use p2m_core::qflow::QFlow;
 use p2m_sim::bench::trial_seed;
 use p2m_sim::flowgt::{evaluate_trial, quantile, EpeSplit, TruthStats};
 use p2m_sim::scenario::{self, Scenario};
 use serde::Serialize;
 
-/// Score the flow estimators (zero flow, core block matching) against exact ground-truth
+/// Score the flow estimators (zero flow, core block matching, the int8 network) against exact ground-truth
 /// flow: the expert flies held-out worlds, the grid caster images them, and each tick's raw
 /// 36 x 6 flow (96 x 16-pixel displacements over 0.5 s) is compared with the truth (see the
 /// p2m-sim crate's `flowgt` module for its definition).
@@ -37,13 +38,16 @@ pub struct Args {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// The int8 flow network to score (a P2MMODEL flow file).
+    #[arg(long, value_name = "FILE", default_value = "models/flow.p2mm")]
+    pub flow_model: PathBuf,
 }
 
 /// The rows flow-eval uses by default: benchmark motion and the held-out motions.
 pub const EVAL_ROWS: [&str; 5] = ["t1-13d13s", "t2-fast", "held-walk", "held-stop", "held-thrown"];
 
 /// Estimator names, in the order of the JSON.
-const ESTIMATORS: [&str; 2] = ["zero", "block_matching"];
+const ESTIMATORS: [&str; 3] = ["zero", "block_matching", "int8_network"];
 
 #[derive(Serialize)]
 struct EstimatorRow {
@@ -99,7 +103,7 @@ struct Acc {
     ticks: u64,
 }
 
-fn evaluate_row(scn: &Scenario, a: &Args, threads: usize, bar: &ProgressBar) -> Row {
+fn evaluate_row(scn: &Scenario, a: &Args, model: &[u8], threads: usize, bar: &ProgressBar) -> Row {
     let next = AtomicUsize::new(0);
     let acc = Mutex::new(Acc {
         epe: vec![EpeSplit::default(); ESTIMATORS.len()],
@@ -110,16 +114,20 @@ fn evaluate_row(scn: &Scenario, a: &Args, threads: usize, bar: &ProgressBar) -> 
         for _ in 0..threads {
             s.spawn(|| {
                 let mut bm = BlockMatcher::new();
+                let mut net = Box::new(QFlow::ZERO);
+                // Checked by the caller; a file that fails here scores as zero flow.
+                let _ = net.load(model);
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     if i >= a.trials {
                         break;
                     }
-                    let mut ests: [&mut dyn FlowEstimator; 1] = [&mut bm];
+                    let mut ests: [&mut dyn FlowEstimator; 2] = [&mut bm, net.as_mut()];
                     let t = evaluate_trial(scn, trial_seed(a.seed, i as u64), &mut ests);
                     if let Ok(mut g) = acc.lock() {
                         g.epe[0].merge(&t.zero);
                         g.epe[1].merge(&t.epe[0]);
+                        g.epe[2].merge(&t.epe[1]);
                         g.stats.merge(t.stats);
                         g.ticks += t.ticks;
                     }
@@ -177,22 +185,28 @@ pub fn run(a: &Args) -> Result<(), String> {
         .map_err(|e| e.to_string())?
         .progress_chars("=> "),
     );
-    let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, threads, &bar)).collect();
+    let model =
+        std::fs::read(&a.flow_model).map_err(|e| format!("{}: {e}", a.flow_model.display()))?;
+    let mut probe = Box::new(QFlow::ZERO);
+    probe.load(&model).map_err(|e| format!("{}: {e}", a.flow_model.display()))?;
+    let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, &model, threads, &bar)).collect();
     bar.finish_and_clear();
-    println!("| row | ticks | cells static / moving | EPE px static: zero, block matching | EPE px moving: zero, block matching | truth p99 px static el, az | truth p99 px moving el, az |");
+    println!("| row | ticks | cells static / moving | EPE px static: zero, block matching, int8 net | EPE px moving: zero, block matching, int8 net | truth p99 px static el, az | truth p99 px moving el, az |");
     println!("|---|---|---|---|---|---|---|");
     for r in &rows {
         let e = &r.estimators;
         println!(
-            "| {} | {} | {} / {} | {:.3}, {:.3} | {:.3}, {:.3} | {:.2}, {:.2} | {:.2}, {:.2} |",
+            "| {} | {} | {} / {} | {:.3}, {:.3}, {:.3} | {:.3}, {:.3}, {:.3} | {:.2}, {:.2} | {:.2}, {:.2} |",
             r.row,
             r.ticks,
             r.truth.cells_static,
             r.truth.cells_moving,
             e[0].epe_static,
             e[1].epe_static,
+            e[2].epe_static,
             e[0].epe_moving,
             e[1].epe_moving,
+            e[2].epe_moving,
             r.truth.p99_el_static,
             r.truth.p99_az_static,
             r.truth.p99_el_moving,

@@ -1,0 +1,80 @@
+//! The flow stage's estimators per tick, in the same run: the shipped int8 network
+//! (`models/flow.p2mm`) in its steady state (a sliding queue, so image0's features come from
+//! the cache), the same network without the cache and with the reference kernels, and core
+//! block matching as the peer.
+//!
+//!     cargo bench -p p2m-benches --bench flow
+
+#![allow(missing_docs)] // criterion_group! generates undocumented items
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use p2m_core::dims::FRAME_QUEUE_LEN;
+use p2m_core::flow::{BlockMatcher, FlowEstimator, RawFlow};
+use p2m_core::image::GreyFrame;
+use p2m_core::qflow::QFlow;
+
+/// A sequence of textured frames drifting in azimuth.
+fn frames(n: usize) -> Vec<GreyFrame> {
+    let mut x = 0x9e37_79b9u32;
+    let mut tex = [[0u8; 16]; 96];
+    for v in tex.as_flattened_mut() {
+        x ^= x << 13;
+        x ^= x >> 17;
+        x ^= x << 5;
+        *v = if x.is_multiple_of(4) { 0 } else { (x >> 8) as u8 };
+    }
+    (0..n)
+        .map(|k| {
+            let mut g = GreyFrame::EMPTY;
+            for a in 0..96 {
+                g.0[a] = tex[(a + k / 3) % 96];
+            }
+            g
+        })
+        .collect()
+}
+
+fn bench(c: &mut Criterion) {
+    let model = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/flow.p2mm"))
+        .expect("models/flow.p2mm");
+    let seq = frames(FRAME_QUEUE_LEN + 400);
+    let mut g = c.benchmark_group("flow_stage_tick");
+    let mut net = Box::new(QFlow::ZERO);
+    net.load(&model).expect("a valid model");
+    let mut out = RawFlow::ZERO;
+    let mut t = 0usize;
+    let n = FRAME_QUEUE_LEN;
+    g.bench_function("int8_network_cached", |b| {
+        b.iter(|| {
+            let q = &seq[t % 400..t % 400 + n];
+            t += 1;
+            net.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
+        })
+    });
+    g.bench_function("int8_network_uncached", |b| {
+        b.iter(|| {
+            let q = &seq[t % 400..t % 400 + n];
+            t += 1;
+            net.run_uncached(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]]);
+        })
+    });
+    g.bench_function("int8_network_reference_kernels", |b| {
+        b.iter(|| {
+            let q = &seq[t % 400..t % 400 + n];
+            t += 1;
+            net.run_reference(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]]);
+        })
+    });
+    let mut bm = BlockMatcher::new();
+    g.bench_function("block_matching", |b| {
+        b.iter(|| {
+            let q = &seq[t % 400..t % 400 + n];
+            t += 1;
+            bm.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

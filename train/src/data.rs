@@ -1,0 +1,101 @@
+//! Training data for the flow network, generated on the fly: the expert flies seeded worlds,
+//! the grid caster images them into the flow stage's frame queue, and the simulator's exact
+//! flow (`p2m_sim::flowgt`) labels every tick's pair.
+
+use p2m_core::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
+use p2m_core::flow::{FlowEstimator, FlowStage, FrameStack, RawFlow};
+use p2m_core::image::FlowFrame;
+use p2m_sim::bench::trial_seed;
+use p2m_sim::episode::{fly_observed, Controller};
+use p2m_sim::expert::{Expert, ExpertParams};
+use p2m_sim::flowgt::{CellClass, FlowRecorder};
+use p2m_sim::scenario::Scenario;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Pixels in one stack.
+pub const STACK_LEN: usize = STACK * FRAME_W * FRAME_H;
+/// Cells of the target.
+pub const CELLS: usize = MAP_W * MAP_H;
+/// Loss weight of empty cells (target zero flow).
+pub const EMPTY_WEIGHT: f32 = 0.2;
+
+/// One labelled pair.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// image0, `[frame][azimuth][elevation]` grey values.
+    pub s0: Vec<u8>,
+    /// image1.
+    pub s1: Vec<u8>,
+    /// True flow `[channel][azimuth 36][elevation 6]`, 96 x 16 pixels.
+    pub flow: Vec<f32>,
+    /// What each cell shows (0 empty, 1 static, 2 moving).
+    pub class: Vec<u8>,
+}
+
+struct NoFlow;
+
+impl FlowEstimator for NoFlow {
+    fn estimate(&mut self, _: &FrameStack<'_>, _: &FrameStack<'_>, out: &mut RawFlow) {
+        *out = RawFlow::ZERO;
+    }
+}
+
+fn flatten(s: &FrameStack<'_>) -> Vec<u8> {
+    s.iter().flat_map(|g| g.0.iter().flatten().copied()).collect()
+}
+
+/// Flies trials of `scn` (trial seeds from `seed`, the expert's cruise speed drawn from
+/// 1-5 m/s per trial so the flow covers slow and fast flight) and hands every `every`-th
+/// labelled tick to `sink` until it returns false.
+pub fn generate(scn: &Scenario, seed: u64, every: u64, sink: &mut dyn FnMut(Sample) -> bool) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut more = true;
+    let mut trial = 0u64;
+    while more {
+        let cruise = rng.gen_range(1.0..5.0);
+        let mut expert: Box<dyn Controller> =
+            Box::new(Expert::new(ExpertParams { cruise_m_s: cruise, ..ExpertParams::default() }));
+        let mut rec = FlowRecorder::new();
+        let mut stage = Box::new(FlowStage::new(NoFlow));
+        let mut tick = 0u64;
+        let mut observe = |world: &p2m_sim::world::World, veh: &p2m_sim::vehicle::Vehicle| {
+            if !more {
+                return;
+            }
+            let fine = *rec.record(world, veh.p);
+            stage.tick(&FlowFrame::from_fine(&fine));
+            tick += 1;
+            if tick % every != 0 {
+                return;
+            }
+            if let Some(t) = rec.truth() {
+                let (i0, i1) = stage.pair();
+                let flow: Vec<f32> = t.flow.0.iter().flatten().flatten().copied().collect();
+                let class = t
+                    .class
+                    .iter()
+                    .flatten()
+                    .map(|c| match c {
+                        CellClass::Empty => 0,
+                        CellClass::Static => 1,
+                        CellClass::Moving => 2,
+                    })
+                    .collect();
+                more = sink(Sample { s0: flatten(&i0), s1: flatten(&i1), flow, class });
+            }
+        };
+        fly_observed(scn, trial_seed(seed, trial), expert.as_mut(), false, &mut observe);
+        trial += 1;
+    }
+}
+
+/// `n` samples of `scn` from `seed` (a fixed validation set).
+pub fn collect(scn: &Scenario, seed: u64, every: u64, n: usize) -> Vec<Sample> {
+    let mut out = Vec::with_capacity(n);
+    generate(scn, seed, every, &mut |s| {
+        out.push(s);
+        out.len() < n
+    });
+    out
+}
