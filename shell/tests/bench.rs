@@ -116,6 +116,33 @@ fn a_policy_model_flies_and_a_broken_one_is_refused() {
         .unwrap());
     assert!(out.contains("| t1-7d7s | policy | 2 |"), "{out}");
     assert!(d.join("t1-7d7s.svg").is_file());
+    // The same policy with block matching, and with the float ONNX flow model through
+    // tract, as the flow stage.
+    for flow in ["block", "models/flow.onnx"] {
+        let out = ok(p2m()
+            .args([
+                "bench",
+                "--row",
+                "t1-7d7s",
+                "--trials",
+                "1",
+                "--quiet",
+                "--flow",
+                flow,
+                "--controller",
+            ])
+            .arg(&model)
+            .output()
+            .unwrap());
+        assert!(out.contains("| t1-7d7s | policy | 1 |"), "{flow}: {out}");
+    }
+    let o = p2m()
+        .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--flow", "nope.onnx", "--controller"])
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nope.onnx"));
     let broken = d.join("broken.p2mm");
     let bytes = std::fs::read(&model).unwrap();
     std::fs::write(&broken, &bytes[..bytes.len() / 2]).unwrap();

@@ -57,9 +57,10 @@ pub struct Args {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
-    /// The flow stage a policy flies with: an int8 flow network file, or `block` for the
-    /// core's block matching.
-    #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|block")]
+    /// The flow stage a policy flies with: an int8 flow network file (P2MMODEL), a float
+    /// ONNX flow model (`*.onnx`: two [1, 3, 96, 16] stacks in, [1, 2, 96, 16] as NeuFlow or
+    /// [1, 2, 36, 6] out; run by tract), or `block` for the core's block matching.
+    #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|ONNX|block")]
     pub flow: String,
 }
 
@@ -91,24 +92,38 @@ pub fn controller_factory(
     // Check the models once here, so a bad file is one clear error.
     PolicyController::new(&name, &bytes, &scn.lidar)
         .map_err(|e| format!("{}: {e}", path.display()))?;
+    enum Flow {
+        Block,
+        Int8(Vec<u8>),
+        Onnx(Vec<u8>),
+    }
     let flow_model = if flow == "block" {
-        None
+        Flow::Block
     } else {
         let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
-        let mut probe = Box::new(QFlow::ZERO);
-        probe.load(&f).map_err(|e| format!("{flow}: {e}"))?;
-        Some(f)
+        if flow.ends_with(".onnx") {
+            crate::onnx_flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?;
+            Flow::Onnx(f)
+        } else {
+            let mut probe = Box::new(QFlow::ZERO);
+            probe.load(&f).map_err(|e| format!("{flow}: {e}"))?;
+            Flow::Int8(f)
+        }
     };
     let lidar = scn.lidar;
     let n = name.clone();
     let build = move || -> Result<Box<dyn Controller>, String> {
+        let err = |e: p2m_core::PipelineError| e.to_string();
         Ok(match &flow_model {
-            None => Box::new(PolicyController::new(&n, &bytes, &lidar).map_err(|e| e.to_string())?),
-            Some(f) => {
+            Flow::Block => Box::new(PolicyController::new(&n, &bytes, &lidar).map_err(err)?),
+            Flow::Int8(f) => {
                 let mut net = Box::new(QFlow::ZERO);
                 net.load(f).map_err(|e| e.to_string())?;
-                let c = PolicyController::with_estimator(&n, &bytes, &lidar, *net);
-                Box::new(c.map_err(|e| e.to_string())?)
+                Box::new(PolicyController::with_estimator(&n, &bytes, &lidar, *net).map_err(err)?)
+            }
+            Flow::Onnx(f) => {
+                let t = crate::onnx_flow::TractFlow::load(f).map_err(|e| e.to_string())?;
+                Box::new(PolicyController::with_estimator(&n, &bytes, &lidar, t).map_err(err)?)
             }
         })
     };
