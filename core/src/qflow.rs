@@ -330,6 +330,14 @@ struct Cached {
     feat: Feat<ENC>,
 }
 
+impl Cached {
+    const EMPTY: Cached = Cached {
+        valid: false,
+        stack: [[[0; FRAME_H]; FRAME_W]; STACK],
+        feat: [[[0; QH]; QW]; ENC],
+    };
+}
+
 /// The int8 flow network as an estimator: weights, the feature cache (26 stacks and their
 /// features, 240 KB) and scratch; under 360 KB in all (a test holds it there): keep it in a
 /// `static` or a `Box`.
@@ -396,13 +404,7 @@ impl QFlow {
     /// A network with zero weights (outputs zero flow) until [`QFlow::load`].
     pub const ZERO: QFlow = QFlow {
         w: QFlowWeights::ZERO,
-        cache: [const {
-            Cached {
-                valid: false,
-                stack: [[[0; FRAME_H]; FRAME_W]; STACK],
-                feat: [[[0; QH]; QW]; ENC],
-            }
-        }; CACHE],
+        cache: [Cached::EMPTY; CACHE],
         tick: 0,
         s: Scratch {
             stack: [[[0; FRAME_H + 2]; FRAME_W + 2]; STACK],
@@ -532,14 +534,7 @@ impl FlowEstimator for QFlow {
         let s0 = stack_of(image0);
         let s1 = stack_of(image1);
         // image1's features, cached for when these frames are image0.
-        let mut slot = core::mem::replace(
-            &mut self.cache[now],
-            Cached {
-                valid: false,
-                stack: [[[0; FRAME_H]; FRAME_W]; STACK],
-                feat: [[[0; QH]; QW]; ENC],
-            },
-        );
+        let mut slot = core::mem::replace(&mut self.cache[now], Cached::EMPTY);
         encode(&self.w, &mut self.s, &s1, &mut slot.feat);
         slot.stack = s1;
         slot.valid = true;
@@ -573,7 +568,6 @@ impl FlowEstimator for QFlow {
 
 #[cfg(test)]
 mod tests {
-    extern crate std;
     use super::*;
     use std::boxed::Box;
     use std::vec;

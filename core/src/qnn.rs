@@ -537,7 +537,6 @@ mod tests {
 
     #[test]
     fn fast_kernels_match_the_reference_bit_for_bit() {
-        extern crate std;
         use std::boxed::Box;
         // Random inputs and weights, including the extremes; 16 x 8 maps, 5 channels.
         for seed in 1..6u32 {

@@ -83,15 +83,7 @@ struct Near {
 impl Near {
     fn clearance(&self, p: [f64; 3], t: f64) -> f64 {
         let d = [p[0] - self.pos[0] - self.vel[0] * t, p[1] - self.pos[1] - self.vel[1] * t];
-        let h = self.fp.signed_distance(d);
-        let v = (self.z[0] - p[2]).max(p[2] - self.z[1]);
-        if v <= 0.0 {
-            h
-        } else if h <= 0.0 {
-            v
-        } else {
-            crate::world::len2(h, v)
-        }
+        crate::world::extrusion_clearance(&self.fp, self.z, d, p[2])
     }
 }
 

@@ -162,7 +162,14 @@ fn entry(
     best: f64,
 ) -> Option<f64> {
     let (t0, t1) = fp.ray(rel, u)?;
-    let t0 = t0.max(0.0);
+    face_hit(t0.max(0.0), t1, z, oz, slope, best)
+}
+
+/// Where a ray from height `oz` rising `slope` per horizontal metre, inside a footprint for
+/// horizontal distances `t0..=t1`, first meets the extrusion's height interval `z`: through
+/// a side at `t0`, the bottom or the top; `None` when it misses or not before `best`.
+#[inline(always)]
+fn face_hit(t0: f64, t1: f64, z: [f64; 2], oz: f64, slope: f64, best: f64) -> Option<f64> {
     if t0 >= best {
         return None;
     }
@@ -323,17 +330,7 @@ impl GridCaster {
                     if sp.t0 >= best_t {
                         break;
                     }
-                    let z_in = origin[2] + slope * sp.t0;
-                    let t = if z_in >= sp.z[0] && z_in <= sp.z[1] {
-                        sp.t0
-                    } else if z_in < sp.z[0] && slope > 0.0 {
-                        (sp.z[0] - origin[2]) / slope
-                    } else if z_in > sp.z[1] && slope < 0.0 {
-                        (sp.z[1] - origin[2]) / slope
-                    } else {
-                        continue;
-                    };
-                    if t <= sp.t1 && t < best_t {
+                    if let Some(t) = face_hit(sp.t0, sp.t1, sp.z, origin[2], slope, best_t) {
                         best_t = t;
                         id = sp.id;
                     }

@@ -242,15 +242,22 @@ impl Obstacle {
 
     /// Distance from the point `p` to the obstacle's surface (negative inside), m.
     pub fn clearance(&self, p: [f64; 3]) -> f64 {
-        let h = self.footprint.signed_distance([p[0] - self.pos[0], p[1] - self.pos[1]]);
-        let v = (self.z[0] - p[2]).max(p[2] - self.z[1]);
-        if v <= 0.0 {
-            h
-        } else if h <= 0.0 {
-            v
-        } else {
-            len2(h, v)
-        }
+        extrusion_clearance(&self.footprint, self.z, [p[0] - self.pos[0], p[1] - self.pos[1]], p[2])
+    }
+}
+
+/// Distance from a point to the surface of the extrusion of `fp` over the height interval
+/// `z` (negative inside), m: `d` is the point's horizontal offset from the footprint's
+/// centre, `pz` its height.
+pub fn extrusion_clearance(fp: &Footprint, z: [f64; 2], d: [f64; 2], pz: f64) -> f64 {
+    let h = fp.signed_distance(d);
+    let v = (z[0] - pz).max(pz - z[1]);
+    if v <= 0.0 {
+        h
+    } else if h <= 0.0 {
+        v
+    } else {
+        len2(h, v)
     }
 }
 

@@ -2,9 +2,9 @@
 //! the grid caster images them into the flow stage's frame queue, and the simulator's exact
 //! flow (`p2m_sim::flowgt`) labels every tick's pair.
 
-use p2m_core::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
+use p2m_core::dims::{MAP_H, MAP_W, STACK};
 use p2m_core::flow::{FlowEstimator, FlowStage, FrameStack, RawFlow};
-use p2m_core::image::FlowFrame;
+use p2m_core::image::{FlowFrame, GreyFrame};
 use p2m_sim::bench::trial_seed;
 use p2m_sim::episode::{fly_observed, Controller};
 use p2m_sim::expert::{Expert, ExpertParams};
@@ -13,8 +13,6 @@ use p2m_sim::scenario::Scenario;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Pixels in one stack.
-pub const STACK_LEN: usize = STACK * FRAME_W * FRAME_H;
 /// Cells of the target.
 pub const CELLS: usize = MAP_W * MAP_H;
 /// Loss weight of empty cells (target zero flow).
@@ -31,6 +29,32 @@ pub struct Sample {
     pub flow: Vec<f32>,
     /// What each cell shows (0 empty, 1 static, 2 moving).
     pub class: Vec<u8>,
+}
+
+impl Sample {
+    /// The two stacks as grey frames.
+    pub fn frames(&self) -> ([GreyFrame; STACK], [GreyFrame; STACK]) {
+        let grey = |bytes: &[u8], k: usize| {
+            let mut g = GreyFrame::EMPTY;
+            let n = g.0.as_flattened().len();
+            g.0.as_flattened_mut().copy_from_slice(&bytes[k * n..(k + 1) * n]);
+            g
+        };
+        (core::array::from_fn(|k| grey(&self.s0, k)), core::array::from_fn(|k| grey(&self.s1, k)))
+    }
+}
+
+/// `est`'s raw flow for one sample's pair.
+pub fn estimate(est: &mut dyn FlowEstimator, v: &Sample) -> RawFlow {
+    let (a, b) = v.frames();
+    let mut raw = RawFlow::ZERO;
+    est.estimate(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]], &mut raw);
+    raw
+}
+
+/// `est`'s raw flows for every sample, `[N, 2, 36, 6]` flattened.
+pub fn estimate_all(est: &mut dyn FlowEstimator, val: &[Sample]) -> Vec<f32> {
+    val.iter().flat_map(|v| estimate(est, v).0.into_iter().flatten().flatten()).collect()
 }
 
 struct NoFlow;

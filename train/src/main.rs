@@ -10,11 +10,9 @@ use std::sync::mpsc::sync_channel;
 use std::time::Instant;
 
 use clap::{Parser, Subcommand};
-use p2m_core::flow::{FlowEstimator, RawFlow};
-use p2m_core::image::GreyFrame;
 use p2m_core::qflow::{QFlow, QFlowWeights};
 use p2m_sim::scenario::builtin;
-use p2m_train::data::{collect, generate, Sample, CELLS, EMPTY_WEIGHT, STACK_LEN};
+use p2m_train::data::{collect, estimate_all, generate, Sample, CELLS, EMPTY_WEIGHT};
 use p2m_train::flownet::{stacks, FlowNet};
 use tch::nn::OptimizerConfig;
 use tch::{Kind, Tensor};
@@ -73,14 +71,7 @@ struct FlowArgs {
 /// The float ONNX model's flows on the validation set, through tract.
 fn onnx_flows(bytes: &[u8], val: &[Sample]) -> Result<Vec<f32>, String> {
     let mut t = p2m::onnx_flow::TractFlow::load(bytes).map_err(|e| e.to_string())?;
-    let mut out = Vec::new();
-    for v in val {
-        let a: [GreyFrame; 3] = core::array::from_fn(|k| grey(&v.s0, k));
-        let b: [GreyFrame; 3] = core::array::from_fn(|k| grey(&v.s1, k));
-        let mut raw = RawFlow::ZERO;
-        t.estimate(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]], &mut raw);
-        out.extend(raw.0.iter().flatten().flatten().copied());
-    }
+    let out = estimate_all(&mut t, val);
     if t.failures > 0 {
         return Err(format!("tract failed on {} validation pairs", t.failures));
     }
@@ -154,28 +145,14 @@ fn float_flows(net: &mut FlowNet, val: &[Sample]) -> Vec<f32> {
     out
 }
 
-fn grey(bytes: &[u8], k: usize) -> GreyFrame {
-    let mut g = GreyFrame::EMPTY;
-    let n = g.0.as_flattened().len();
-    g.0.as_flattened_mut().copy_from_slice(&bytes[k * n..(k + 1) * n]);
-    g
-}
-
-/// The int8 network's flows on the validation set, through the core.
+/// The int8 network's flows on the validation set, through the core (its cache reuses
+/// features only for identical frames, so one network serves every sample).
 fn int8_flows(w: &QFlowWeights, val: &[Sample]) -> Result<Vec<f32>, String> {
     let mut buf = vec![0u8; QFlowWeights::FILE_LEN];
     w.encode(&mut buf).map_err(|e| e.to_string())?;
-    let mut out = Vec::new();
-    for v in val {
-        let mut q = Box::new(QFlow::ZERO);
-        q.load(&buf).map_err(|e| e.to_string())?;
-        let a: [GreyFrame; 3] = core::array::from_fn(|k| grey(&v.s0, k));
-        let b: [GreyFrame; 3] = core::array::from_fn(|k| grey(&v.s1, k));
-        let mut raw = RawFlow::ZERO;
-        q.estimate(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]], &mut raw);
-        out.extend(raw.0.iter().flatten().flatten().copied());
-    }
-    Ok(out)
+    let mut q = Box::new(QFlow::ZERO);
+    q.load(&buf).map_err(|e| e.to_string())?;
+    Ok(estimate_all(q.as_mut(), val))
 }
 
 fn train_flow(a: &FlowArgs) -> Result<(), String> {
@@ -313,7 +290,6 @@ fn train_flow(a: &FlowArgs) -> Result<(), String> {
     );
     std::fs::write(&a.card, card).map_err(|e| format!("{}: {e}", a.card.display()))?;
     say(format!("wrote {} ({n} bytes) and {} in {wall:.0} s", a.out.display(), a.card.display()));
-    let _ = STACK_LEN;
     Ok(())
 }
 

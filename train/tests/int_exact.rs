@@ -2,20 +2,11 @@
 //! int8 kernels give identical integers on the same input, and the core's flow agrees with
 //! the fake-quantised float network.
 
-use p2m_core::flow::{FlowEstimator, RawFlow};
-use p2m_core::image::GreyFrame;
 use p2m_core::qflow::{QFlow, QFlowWeights};
 use p2m_sim::scenario::builtin;
-use p2m_train::data::{collect, Sample};
+use p2m_train::data::{collect, estimate, Sample};
 use p2m_train::flownet::{forward_int, stacks, FlowNet};
 use tch::{Kind, Tensor};
-
-fn grey(bytes: &[u8], k: usize) -> GreyFrame {
-    let mut g = GreyFrame::EMPTY;
-    let n = g.0.as_flattened().len();
-    g.0.as_flattened_mut().copy_from_slice(&bytes[k * n..(k + 1) * n]);
-    g
-}
 
 /// A validation set's stacks as float tensors `[N, 3, 96, 16]` of grey / 255.
 fn float_stacks(val: &[Sample]) -> (Tensor, Tensor) {
@@ -25,15 +16,6 @@ fn float_stacks(val: &[Sample]) -> (Tensor, Tensor) {
             / 255.0
     };
     (t(&|s| &s.s0), t(&|s| &s.s1))
-}
-
-/// `est` on one sample's stacks.
-fn estimate(est: &mut dyn FlowEstimator, v: &Sample) -> RawFlow {
-    let a: [GreyFrame; 3] = core::array::from_fn(|i| grey(&v.s0, i));
-    let b: [GreyFrame; 3] = core::array::from_fn(|i| grey(&v.s1, i));
-    let mut raw = RawFlow::ZERO;
-    est.estimate(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]], &mut raw);
-    raw
 }
 
 fn samples() -> Vec<Sample> {
@@ -79,8 +61,7 @@ fn training_side_integers_equal_the_core_kernels() {
     for (k, v) in val.iter().enumerate() {
         let mut core = Box::new(QFlow::ZERO);
         core.load(&buf).unwrap();
-        let a: [GreyFrame; 3] = core::array::from_fn(|i| grey(&v.s0, i));
-        let b: [GreyFrame; 3] = core::array::from_fn(|i| grey(&v.s1, i));
+        let (a, b) = v.frames();
         core.run_uncached(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
         let mine: Vec<i64> = core
             .last_accumulators()
