@@ -290,6 +290,17 @@ impl FlowEstimator for BlockMatcher {
     }
 }
 
+/// No flow at all: the "without flow" ablation (policy input channels 1 and 2 zero in
+/// training and in test).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NoFlow;
+
+impl FlowEstimator for NoFlow {
+    fn estimate(&mut self, _: &FrameStack<'_>, _: &FrameStack<'_>, out: &mut RawFlow) {
+        *out = RawFlow::ZERO;
+    }
+}
+
 /// The oldest three frames and the newest three.
 fn pair_of(f: &PrimedRing<GreyFrame, FRAME_QUEUE_LEN>) -> (FrameStack<'_>, FrameStack<'_>) {
     let n = FRAME_QUEUE_LEN;

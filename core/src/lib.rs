@@ -53,7 +53,7 @@ pub mod qnn;
 pub mod queue;
 pub mod raycast;
 
-pub use flow::{BlockMatcher, FlowEstimator, FlowStage, PointFlow, RawFlow};
+pub use flow::{BlockMatcher, FlowEstimator, FlowStage, NoFlow, PointFlow, RawFlow};
 pub use frame::{Mount, PointBatch, Pose, Quat};
 pub use geometry::{ConfigError, Geometry, GeometryConfig, TickReport};
 pub use image::{DistanceMap, FineGrid, FlowFrame, GreyFrame};

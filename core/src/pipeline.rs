@@ -151,6 +151,7 @@ pub struct Pipeline<E> {
     policy: Policy,
     lidar: Lidar,
     last_action: [f32; ACTION_LEN],
+    state_input: [f32; STATE_LEN],
     last_batch_us: Option<i64>,
     configured: bool,
     counters: PipelineCounters,
@@ -184,6 +185,7 @@ impl<E: FlowEstimator> Pipeline<E> {
             policy: Policy::ZERO,
             lidar: [[[0.0; MAP_H]; MAP_W]; OBS_C],
             last_action: [0.0; ACTION_LEN],
+            state_input: [0.0; STATE_LEN],
             last_batch_us: None,
             configured: false,
             counters: PipelineCounters {
@@ -239,6 +241,21 @@ impl<E: FlowEstimator> Pipeline<E> {
         &self.lidar
     }
 
+    /// The 9 state values of the last tick's policy input (unit vector to the goal,
+    /// velocity / 5, last action / 10), computed even when the tick braked.
+    pub fn state_input(&self) -> &[f32; STATE_LEN] {
+        &self.state_input
+    }
+
+    /// Tells the pipeline that the command actually sent after the last tick was `accel`,
+    /// not the tick's own (a supervisor braked, a geofence held, a teacher flew): the next
+    /// tick's "last action" input is then the truth. Non-finite values are ignored.
+    pub fn commanded(&mut self, accel: [f32; ACTION_LEN]) {
+        if finite3(&accel) {
+            self.last_action = accel;
+        }
+    }
+
     /// Cumulative counters.
     pub fn counters(&self) -> &PipelineCounters {
         &self.counters
@@ -280,9 +297,9 @@ impl<E: FlowEstimator> Pipeline<E> {
         let usable =
             !(st.not_configured || st.state_bad || st.state_stale || st.goal_bad || st.lidar_stale);
         let mut accel = brake(&state.velocity_m_s);
+        self.state_input = self.observation(state, goal_m);
         if usable {
-            let obs = self.observation(state, goal_m);
-            let a = self.policy.forward(&self.lidar, &obs);
+            let a = self.policy.forward(&self.lidar, &self.state_input);
             let n2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2];
             if finite3(&a) && n2 <= ACTION_LIMIT_M_S2 * ACTION_LIMIT_M_S2 {
                 accel = a;

@@ -77,9 +77,17 @@ fn commands_come_from_the_policy_only_when_everything_is_fresh() {
             assert!(c.status.policy_command, "tick {k}: {:?}", c.status);
             let obs =
                 [0.0, 1.0, 0.0, 0.1, 0.2, 0.0, last[0] / 10.0, last[1] / 10.0, last[2] / 10.0];
+            assert_eq!(p.state_input(), &obs);
             let want = check.forward(p.lidar(), &obs);
             assert_eq!(c.accel_m_s2, want);
             last = c.accel_m_s2;
+            // Every fifth tick a supervisor sends something else: the next tick's last
+            // action is what was sent; a NaN override is ignored.
+            if k % 5 == 4 {
+                last = [1.0, -2.0, 0.5];
+                p.commanded(last);
+                p.commanded([f32::NAN, 0.0, 0.0]);
+            }
         }
 
         // Stale state: brake, flagged.

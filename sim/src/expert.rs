@@ -95,6 +95,7 @@ pub const VISIT_EVERY: u32 = 25;
 pub struct Expert {
     prm: ExpertParams,
     choice: Option<[f64; 2]>,
+    replan_now: bool,
     tick: u32,
     near: Vec<Near>,
     /// Where it has been, every [`VISIT_EVERY`] ticks: rollouts ending there again pay, so
@@ -105,7 +106,23 @@ pub struct Expert {
 impl Expert {
     /// An expert with these parameters.
     pub fn new(prm: ExpertParams) -> Self {
-        Expert { prm, choice: None, tick: 0, near: Vec::new(), visited: Vec::new() }
+        Expert {
+            prm,
+            choice: None,
+            replan_now: false,
+            tick: 0,
+            near: Vec::new(),
+            visited: Vec::new(),
+        }
+    }
+
+    /// Another controller flew the last tick (a student being taught): the next tick
+    /// replans in continuity with the velocity actually flown rather than with the
+    /// expert's own last choice, so its command is a function of the state the student is
+    /// in.
+    pub fn continue_from(&mut self, velocity: [f64; 2]) {
+        self.choice = Some(velocity);
+        self.replan_now = true;
     }
 
     /// The command that tracks `v_des` (horizontal) from `v` at height `z`.
@@ -185,6 +202,7 @@ impl Controller for Expert {
 
     fn reset(&mut self) {
         self.choice = None;
+        self.replan_now = false;
         self.tick = 0;
         self.visited.clear();
     }
@@ -195,7 +213,8 @@ impl Controller for Expert {
         let g = obs.goal;
         let to_goal = [g[0] - pos[0], g[1] - pos[1]];
         let d0 = to_goal[0].hypot(to_goal[1]);
-        if self.tick % p.replan_ticks == 0 || self.choice.is_none() {
+        if self.tick % p.replan_ticks == 0 || self.choice.is_none() || self.replan_now {
+            self.replan_now = false;
             // Obstacles that could matter within the horizon.
             let reach = p.horizon_s * (p.cruise_m_s + 1.0);
             self.near.clear();

@@ -63,6 +63,12 @@ impl<E: FlowEstimator> PolicyController<E> {
         self.last_flags
     }
 
+    /// Tells the pipeline the command actually flown after the last tick (a teacher flew
+    /// it, a supervisor braked): see [`Pipeline::commanded`].
+    pub fn commanded(&mut self, accel: [f64; 3]) {
+        self.pipeline.commanded(accel.map(|x| x as f32));
+    }
+
     /// The pipeline (its stages' last outputs).
     pub fn pipeline(&self) -> &Pipeline<E> {
         &self.pipeline

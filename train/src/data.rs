@@ -3,7 +3,7 @@
 //! flow (`p2m_sim::flowgt`) labels every tick's pair.
 
 use p2m_core::dims::{MAP_H, MAP_W, STACK};
-use p2m_core::flow::{FlowEstimator, FlowStage, FrameStack, RawFlow};
+use p2m_core::flow::{FlowEstimator, FlowStage, FrameStack, NoFlow, RawFlow};
 use p2m_core::image::{FlowFrame, GreyFrame};
 use p2m_sim::bench::trial_seed;
 use p2m_sim::episode::{fly_observed, Controller};
@@ -55,14 +55,6 @@ pub fn estimate(est: &mut dyn FlowEstimator, v: &Sample) -> RawFlow {
 /// `est`'s raw flows for every sample, `[N, 2, 36, 6]` flattened.
 pub fn estimate_all(est: &mut dyn FlowEstimator, val: &[Sample]) -> Vec<f32> {
     val.iter().flat_map(|v| estimate(est, v).0.into_iter().flatten().flatten()).collect()
-}
-
-struct NoFlow;
-
-impl FlowEstimator for NoFlow {
-    fn estimate(&mut self, _: &FrameStack<'_>, _: &FrameStack<'_>, out: &mut RawFlow) {
-        *out = RawFlow::ZERO;
-    }
 }
 
 fn flatten(s: &FrameStack<'_>) -> Vec<u8> {
