@@ -3,3 +3,7 @@
 
 pub mod data;
 pub mod flownet;
+pub mod imitation;
+pub mod policy_train;
+pub mod policynet;
+pub mod ppo;

@@ -29,6 +29,50 @@ struct Cli {
 enum Cmd {
     /// Train the int8 point-flow network and export it with its model card.
     Flow(FlowArgs),
+    /// Train the policy (behaviour cloning from the privileged expert, then DAgger) and
+    /// export it (core model file and ONNX) with its model card; resumes a stopped run.
+    Policy(PolicyArgs),
+}
+
+#[derive(clap::Args)]
+struct PolicyArgs {
+    /// The training configuration (TOML), e.g. the shipped policy's `train/policy.toml`.
+    #[arg(long, default_value = "train/policy.toml")]
+    config: PathBuf,
+    /// Start again: delete the run directory's checkpoints first (otherwise a stopped run
+    /// resumes after its last finished stage).
+    #[arg(long)]
+    fresh: bool,
+    /// Check the configuration and its worlds and models, then exit.
+    #[arg(long)]
+    check: bool,
+}
+
+fn train_policy(a: &PolicyArgs) -> Result<(), String> {
+    use p2m_train::policy_train::{train, Config};
+    let cfg = Config::load(&a.config)?;
+    cfg.worlds()?;
+    p2m_train::imitation::StudentFlow::load(cfg.flow_model()?.as_deref())?;
+    if a.check {
+        eprintln!(
+            "{}: valid ({} worlds, {} stages)",
+            a.config.display(),
+            cfg.worlds.len(),
+            cfg.stage.len()
+        );
+        return Ok(());
+    }
+    if a.fresh && cfg.run_dir.exists() {
+        std::fs::remove_dir_all(&cfg.run_dir)
+            .map_err(|e| format!("{}: {e}", cfg.run_dir.display()))?;
+    }
+    let started = Instant::now();
+    let reports = train(&cfg, &a.config)?;
+    let card =
+        p2m_train::policy_train::card(&cfg, &a.config, &reports, started.elapsed().as_secs_f64());
+    std::fs::write(&cfg.card, card).map_err(|e| format!("{}: {e}", cfg.card.display()))?;
+    eprintln!("wrote {}", cfg.card.display());
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -297,6 +341,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let r = match cli.command {
         Cmd::Flow(a) => train_flow(&a),
+        Cmd::Policy(a) => train_policy(&a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,0 +1,325 @@
+//! Imitation data for the policy: the privileged expert teaches the student through the
+//! student's own sensors.
+//!
+//! Every tick of a flight, a [`Teacher`] runs both the expert (true obstacle states) and the
+//! student (the real core pipeline on the emulated Mid-360's packets: distance map, the int8
+//! flow network or no flow, the policy), records the student's policy input with the
+//! expert's command as the label, and flies one of the two: the expert with probability
+//! `beta` (drawn per segment of [`SEGMENT_TICKS`], so each flies stretches long enough to
+//! matter), with optional Ornstein-Uhlenbeck noise on the expert's command so the data
+//! covers recoveries (DART). `beta = 1` is behaviour cloning, `beta < 1` DAgger.
+//!
+//! Labels are the expert's horizontal command and, vertically, the damping of the vertical
+//! velocity ([`vertical_label`]): the student has no altitude input.
+//!
+//! The pipeline is told what was flown ([`PolicyController::commanded`]), so the "last
+//! action" input is always the command the vehicle really received.
+
+use std::io::{Read as _, Write as _};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use p2m_core::dims::{MAP_H, MAP_W};
+use p2m_core::flow::{FlowEstimator, FrameStack, NoFlow, RawFlow};
+use p2m_core::nn::{ACTION_LEN, OBS_C, STATE_LEN};
+use p2m_core::pipeline::FLAG_POLICY_COMMAND;
+use p2m_core::qflow::QFlow;
+use p2m_sim::episode::{fly, Controller, Flight, Observation};
+use p2m_sim::expert::Expert;
+use p2m_sim::policy::PolicyController;
+use p2m_sim::scenario::Scenario;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+/// Values of one policy input's LiDAR tensor.
+pub const LIDAR_LEN: usize = OBS_C * MAP_W * MAP_H;
+/// Ticks per teacher/student segment (0.5 s).
+pub const SEGMENT_TICKS: u32 = 25;
+/// Correlation time of the expert's command noise, s.
+pub const NOISE_TAU_S: f64 = 0.5;
+
+/// Labelled policy inputs, in columns.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Dataset {
+    /// `[N, 3, 36, 6]` policy LiDAR inputs.
+    pub lidar: Vec<f32>,
+    /// `[N, 9]` state inputs.
+    pub state: Vec<f32>,
+    /// `[N, 3]` expert commands, m/s^2.
+    pub action: Vec<f32>,
+}
+
+const MAGIC: &[u8; 8] = b"P2MIMIT1";
+
+impl Dataset {
+    /// Samples held.
+    pub fn len(&self) -> usize {
+        self.action.len() / ACTION_LEN
+    }
+
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.action.is_empty()
+    }
+
+    /// Appends `other`.
+    pub fn extend(&mut self, other: &Dataset) {
+        self.lidar.extend_from_slice(&other.lidar);
+        self.state.extend_from_slice(&other.state);
+        self.action.extend_from_slice(&other.action);
+    }
+
+    /// Writes it (magic, count, then the three columns as little-endian f32).
+    ///
+    /// # Errors
+    /// The file could not be written.
+    pub fn save(&self, path: &Path) -> std::io::Result<()> {
+        let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+        f.write_all(MAGIC)?;
+        f.write_all(&(self.len() as u64).to_le_bytes())?;
+        for col in [&self.lidar, &self.state, &self.action] {
+            for v in col {
+                f.write_all(&v.to_le_bytes())?;
+            }
+        }
+        f.flush()
+    }
+
+    /// Reads what [`Dataset::save`] wrote, checking the magic and the length.
+    ///
+    /// # Errors
+    /// The file could not be read or is not a whole dataset.
+    pub fn load(path: &Path) -> std::io::Result<Dataset> {
+        let bad = |m: &str| std::io::Error::new(std::io::ErrorKind::InvalidData, m.to_string());
+        let mut bytes = Vec::new();
+        std::fs::File::open(path)?.read_to_end(&mut bytes)?;
+        if bytes.len() < 16 || &bytes[..8] != MAGIC {
+            return Err(bad("not a p2m imitation dataset"));
+        }
+        let n =
+            u64::from_le_bytes(bytes[8..16].try_into().map_err(|_| bad("short header"))?) as usize;
+        let per = LIDAR_LEN + STATE_LEN + ACTION_LEN;
+        if bytes.len() != 16 + 4 * n * per {
+            return Err(bad("truncated dataset"));
+        }
+        let mut vals =
+            bytes[16..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
+        let mut take = |k: usize| vals.by_ref().take(k).collect::<Vec<f32>>();
+        Ok(Dataset {
+            lidar: take(n * LIDAR_LEN),
+            state: take(n * STATE_LEN),
+            action: take(n * ACTION_LEN),
+        })
+    }
+}
+
+/// The student's flow stage: the int8 network or none (the "without flow" ablation).
+pub enum StudentFlow {
+    /// The core int8 point-flow network.
+    Int8(Box<QFlow>),
+    /// Flow channels zero.
+    None(NoFlow),
+}
+
+impl FlowEstimator for StudentFlow {
+    fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow) {
+        match self {
+            StudentFlow::Int8(n) => n.estimate(image0, image1, out),
+            StudentFlow::None(n) => n.estimate(image0, image1, out),
+        }
+    }
+}
+
+impl StudentFlow {
+    /// `Some(model bytes)`: the int8 network from that file; `None`: no flow.
+    ///
+    /// # Errors
+    /// The flow model file is bad.
+    pub fn load(model: Option<&[u8]>) -> Result<StudentFlow, String> {
+        Ok(match model {
+            Some(b) => {
+                let mut n = Box::new(QFlow::ZERO);
+                n.load(b).map_err(|e| format!("flow model: {e}"))?;
+                StudentFlow::Int8(n)
+            }
+            None => StudentFlow::None(NoFlow),
+        })
+    }
+}
+
+/// Expert and student flying together, recording the student's inputs with the expert's
+/// labels.
+pub struct Teacher {
+    expert: Expert,
+    student: PolicyController<StudentFlow>,
+    beta: f64,
+    noise_m_s2: f64,
+    rng: ChaCha8Rng,
+    expert_flies: bool,
+    noise: [f64; 3],
+    tick: u32,
+    /// What it recorded.
+    pub data: Dataset,
+}
+
+impl Teacher {
+    /// A teacher flying the expert with probability `beta`, the student (policy model file
+    /// `policy`, flow stage `flow`) otherwise; `noise_m_s2` is the standard deviation of the
+    /// noise on the expert's flown command.
+    ///
+    /// # Errors
+    /// The student's models are bad.
+    pub fn new(
+        policy: &[u8],
+        flow: StudentFlow,
+        scn: &Scenario,
+        beta: f64,
+        noise_m_s2: f64,
+        seed: u64,
+    ) -> Result<Teacher, String> {
+        let student = PolicyController::with_estimator("student", policy, &scn.lidar, flow)
+            .map_err(|e| format!("student: {e}"))?;
+        Ok(Teacher {
+            expert: Expert::default(),
+            student,
+            beta,
+            noise_m_s2,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            expert_flies: true,
+            noise: [0.0; 3],
+            tick: 0,
+            data: Dataset::default(),
+        })
+    }
+}
+
+impl Controller for Teacher {
+    fn name(&self) -> String {
+        "teacher".into()
+    }
+
+    fn needs_lidar(&self) -> bool {
+        true
+    }
+
+    fn reset(&mut self) {
+        self.expert.reset();
+        self.student.reset();
+        self.noise = [0.0; 3];
+        self.tick = 0;
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
+        // Replan every tick in continuity with the velocity flown (not with the expert's
+        // own last choice): the label is then a function of the state the student sees.
+        self.expert.continue_from([obs.velocity[0], obs.velocity[1]]);
+        let a_e = self.expert.act(obs);
+        let a_s = self.student.act(obs);
+        if self.student.last_flags() & FLAG_POLICY_COMMAND != 0 {
+            // The inputs were complete and fresh: a sample.
+            let p = self.student.pipeline();
+            self.data.lidar.extend(p.lidar().iter().flatten().flatten());
+            self.data.state.extend_from_slice(p.state_input());
+            let label = [a_e[0], a_e[1], vertical_label(obs.velocity[2])];
+            self.data.action.extend(label.iter().map(|&x| x as f32));
+        }
+        if self.tick % SEGMENT_TICKS == 0 {
+            self.expert_flies = self.rng.gen_bool(self.beta.clamp(0.0, 1.0));
+        }
+        self.tick = self.tick.wrapping_add(1);
+        let alpha = p2m_sim::episode::DT_S / NOISE_TAU_S;
+        for n in &mut self.noise {
+            let z: f64 = StandardNormal.sample(&mut self.rng);
+            *n += -alpha * *n + self.noise_m_s2 * (2.0 * alpha).sqrt() * z;
+        }
+        let flown = if self.expert_flies {
+            [a_e[0] + self.noise[0], a_e[1] + self.noise[1], a_e[2] + 0.3 * self.noise[2]]
+        } else {
+            a_s
+        };
+        self.student.commanded(flown);
+        flown
+    }
+}
+
+/// Gain of the vertical label on the vertical velocity, 1/s.
+pub const VERTICAL_DAMPING_PER_S: f64 = 3.0;
+/// Largest vertical label, m/s^2.
+pub const VERTICAL_LABEL_MAX_M_S2: f64 = 4.0;
+
+/// The vertical part of a label: the expert holds its height with `4 (h - z) - 3 v_z`, but
+/// the student cannot see its height (the height filter keeps the ground out of the map,
+/// and the state holds no altitude, as in the reference), so it is taught the part it can
+/// see: damping of the vertical velocity.
+pub fn vertical_label(v_z: f64) -> f64 {
+    (-VERTICAL_DAMPING_PER_S * v_z).clamp(-VERTICAL_LABEL_MAX_M_S2, VERTICAL_LABEL_MAX_M_S2)
+}
+
+/// One flight to fly: its world and seed.
+#[derive(Debug, Clone)]
+pub struct Job {
+    /// The world.
+    pub scenario: Scenario,
+    /// The trial seed.
+    pub seed: u64,
+}
+
+/// Flies `jobs` on `threads` workers with teachers from `make`; returns the pooled data
+/// (in job order, so it does not depend on the thread count) and the flights.
+///
+/// # Errors
+/// A teacher could not be made.
+pub fn collect(
+    jobs: &[Job],
+    threads: usize,
+    make: &(dyn Fn(&Job) -> Result<Teacher, String> + Sync),
+    progress: &(dyn Fn() + Sync),
+) -> Result<(Dataset, Vec<Flight>), String> {
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<(Dataset, Flight)>>> = Mutex::new(vec![None; jobs.len()]);
+    let err: Mutex<Option<String>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..threads.max(1) {
+            let job = || loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= jobs.len() {
+                    break;
+                }
+                let j = &jobs[i];
+                match make(j) {
+                    Ok(mut t) => {
+                        let f = fly(&j.scenario, j.seed, &mut t, false);
+                        if let Ok(mut o) = out.lock() {
+                            o[i] = Some((std::mem::take(&mut t.data), f));
+                        }
+                    }
+                    Err(e) => {
+                        if let Ok(mut g) = err.lock() {
+                            *g = Some(e);
+                        }
+                    }
+                }
+                progress();
+            };
+            // The pipeline is large: room for it on the worker's stack.
+            if let Err(e) = std::thread::Builder::new().stack_size(64 << 20).spawn_scoped(s, job) {
+                eprintln!("p2m-train: could not start a collection worker: {e}");
+            }
+        }
+    });
+    if let Some(e) = err.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let mut data = Dataset::default();
+    let mut flights = Vec::new();
+    for (i, r) in
+        out.into_inner().map_err(|_| "a worker panicked".to_string())?.into_iter().enumerate()
+    {
+        let (d, f) = r.ok_or_else(|| format!("flight {i} was not flown"))?;
+        data.extend(&d);
+        flights.push(f);
+    }
+    Ok((data, flights))
+}

@@ -1,0 +1,221 @@
+//! The policy trainer's parts: its configuration, its datasets, the teacher and the export
+//! of the trained network to the core.
+
+use p2m_core::nn::{ACTION_LEN, STATE_LEN};
+use p2m_sim::episode::fly;
+use p2m_sim::scenario::builtin;
+use p2m_train::imitation::{collect, Dataset, Job, StudentFlow, Teacher, LIDAR_LEN};
+use p2m_train::policy_train::{core_agreement, jobs, Config};
+use p2m_train::policynet::{PolicyNet, TCH_VS_CORE_M_S2};
+use std::path::Path;
+
+fn root() -> &'static Path {
+    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+}
+
+fn shipped_config() -> String {
+    std::fs::read_to_string(root().join("train/policy.toml")).unwrap()
+}
+
+#[test]
+fn the_shipped_configurations_parse_and_typos_name_their_key() {
+    let text = shipped_config();
+    let c = Config::parse(&text, "policy.toml").unwrap();
+    assert!(c.stage.len() >= 2 && c.stage[0].beta == 1.0);
+    let nf = std::fs::read_to_string(root().join("train/policy-noflow.toml")).unwrap();
+    let n = Config::parse(&nf, "policy-noflow.toml").unwrap();
+    assert_eq!(n.flow, "none");
+    // The ablation differs from the shipped policy in the flow and the outputs only.
+    assert_eq!((&n.worlds, &n.fit, &n.stage, &n.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
+
+    let e = Config::parse(&text.replacen("noise_m_s2", "noise_ms2", 1), "p.toml").unwrap_err();
+    assert!(e.starts_with("p.toml: key `stage[0]") && e.contains("noise_ms2"), "{e}");
+    let e = Config::parse(&text.replacen("beta = 0.5", "beta = 1.5", 1), "p.toml").unwrap_err();
+    assert!(e.contains("key `stage[1].beta`") && e.contains("1.5"), "{e}");
+    let e = Config::parse(&text.replacen("weight = 2", "weight = 0", 1), "p.toml").unwrap_err();
+    assert!(e.contains("key `worlds[1].weight`"), "{e}");
+    let e = Config::parse(&text.replacen("batch = 256", "batch = \"x\"", 1), "p.toml").unwrap_err();
+    assert!(e.contains("key `fit.batch`"), "{e}");
+}
+
+#[test]
+fn stage_flights_are_seeded_and_follow_the_weights() {
+    let c = Config::parse(&shipped_config(), "p").unwrap();
+    let w: Vec<_> = c
+        .worlds
+        .iter()
+        .map(|w| (p2m_sim::scenario::Scenario::load(&root().join(&w.scenario)).unwrap(), w.weight))
+        .collect();
+    let a = jobs(&w, 0, 1, 40);
+    let b = jobs(&w, 0, 1, 40);
+    let seeds = |j: &[Job]| j.iter().map(|j| j.seed).collect::<Vec<_>>();
+    assert_eq!(seeds(&a), seeds(&b));
+    assert_ne!(seeds(&a), seeds(&jobs(&w, 0, 2, 40)), "each stage flies other worlds");
+    assert_ne!(seeds(&a), seeds(&jobs(&w, 1, 1, 40)), "and each seed");
+    // Every whole cycle of flights holds each world as often as its weight says.
+    let total: usize = w.iter().map(|x| x.1 as usize).sum();
+    let cycle = jobs(&w, 0, 1, 3 * total);
+    for (s, weight) in &w {
+        let n = cycle.iter().filter(|j| j.scenario.name == s.name).count();
+        assert_eq!(n, 3 * *weight as usize, "{}", s.name);
+    }
+}
+
+#[test]
+fn datasets_round_trip_and_truncated_files_are_refused() {
+    let n = 3;
+    let d = Dataset {
+        lidar: (0..n * LIDAR_LEN).map(|i| i as f32 * 0.5).collect(),
+        state: (0..n * STATE_LEN).map(|i| -(i as f32)).collect(),
+        action: (0..n * ACTION_LEN).map(|i| i as f32 + 0.25).collect(),
+    };
+    let dir = std::env::temp_dir().join(format!("p2m-train-ds-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("d.data");
+    d.save(&f).unwrap();
+    assert_eq!(Dataset::load(&f).unwrap(), d);
+    let bytes = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &bytes[..bytes.len() - 4]).unwrap();
+    assert!(Dataset::load(&f).unwrap_err().to_string().contains("truncated"));
+    std::fs::write(&f, b"P2MFLOW1xxxxxxxx").unwrap();
+    assert!(Dataset::load(&f).unwrap_err().to_string().contains("not a p2m imitation dataset"));
+}
+
+/// A teacher with beta 1 and no noise flies the expert (replanning every tick from the
+/// velocity flown, so not bit for bit the expert's own flight, but to the same end), and
+/// records one sample per tick with complete inputs, labelled with what flew.
+#[test]
+fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
+    let scn = builtin("t1-7d7s").unwrap();
+    let flow = std::fs::read(root().join("models/flow.p2mm")).unwrap();
+    let student = PolicyNet::new(3, tch::Device::Cpu).model_file().unwrap();
+    let job = Job { scenario: scn.clone(), seed: 11 };
+    let make =
+        |j: &Job| Teacher::new(&student, StudentFlow::load(Some(&flow))?, &j.scenario, 1.0, 0.0, 5);
+    let (d, flights) = collect(std::slice::from_ref(&job), 1, &make, &|| {}).unwrap();
+    let mut expert = p2m_sim::expert::Expert::default();
+    let alone = fly(&scn, 11, &mut expert, false);
+    assert_eq!(flights[0].outcome, alone.outcome);
+    let ticks = (flights[0].duration_s / 0.02).round() as usize;
+    // Every controller tick but the first (no LiDAR yet) is a sample.
+    assert_eq!(d.len(), ticks - 1, "{} samples, {} ticks", d.len(), ticks);
+    assert_eq!(d.lidar.len(), d.len() * LIDAR_LEN);
+    // The last-action input is the expert's previous command: what really flew; the
+    // labels are its horizontal command and the vertical damping.
+    for i in 1..d.len().min(200) {
+        for k in 0..2 {
+            let last = d.state[i * STATE_LEN + 6 + k];
+            assert!((last - d.action[(i - 1) * ACTION_LEN + k] / 10.0).abs() < 1e-6, "sample {i}");
+        }
+        let vz = f64::from(d.state[i * STATE_LEN + 5]) * 5.0;
+        let want = p2m_train::imitation::vertical_label(vz);
+        assert!((f64::from(d.action[i * ACTION_LEN + 2]) - want).abs() < 1e-4, "sample {i}");
+    }
+    // The distance map is the core's: values in [0, 1], some obstacle in view.
+    let dmap = &d.lidar[..216];
+    assert!(dmap.iter().all(|v| (0.0..=1.0).contains(v)) && dmap.iter().any(|&v| v > 0.0));
+}
+
+#[test]
+fn the_exported_policy_is_the_trained_network_in_the_core() {
+    let net = PolicyNet::new(7, tch::Device::Cpu);
+    // Make the mean head matter (it starts 100x small).
+    tch::no_grad(|| {
+        for (name, mut t) in net.vs.variables() {
+            if name.starts_with("actor") {
+                t.copy_(&(&t * 100.0));
+            }
+        }
+    });
+    let model = net.model_file().unwrap();
+    let n = 64;
+    let mut rng = 1u64;
+    let mut next = || {
+        rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((rng >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    };
+    let d = Dataset {
+        lidar: (0..n * LIDAR_LEN).map(|_| next()).collect(),
+        state: (0..n * STATE_LEN).map(|_| next()).collect(),
+        action: vec![0.0; n * ACTION_LEN],
+    };
+    let worst = core_agreement(&net, &model, &d, n).unwrap();
+    assert!(worst <= TCH_VS_CORE_M_S2, "{worst:e}");
+    // And it is a real comparison: another network's file disagrees.
+    let other = PolicyNet::new(8, tch::Device::Cpu);
+    let mismatch = core_agreement(&other, &model, &d, n).unwrap();
+    assert!(mismatch > 100.0 * TCH_VS_CORE_M_S2, "{mismatch:e}");
+}
+
+/// The mirror augmentation's bin map is the core raycast's: a point and its x -> -x image
+/// land in distance-map bins the mirror maps onto each other, all round.
+#[test]
+fn the_mirror_follows_the_cores_azimuth_bins() {
+    use p2m_core::dims::{FINE_W, MAP_W};
+    use p2m_train::policy_train::mirror_bin;
+    let pool = FINE_W / MAP_W;
+    for k in 0..720 {
+        let a = (k as f64 + 0.37) * std::f64::consts::TAU / 720.0;
+        let (x, y) = (5.0 * a.cos() as f32, 5.0 * a.sin() as f32);
+        let h = p2m_core::raycast::classify([x, y, 0.5]).unwrap().h() / pool;
+        let m = p2m_core::raycast::classify([-x, y, 0.5]).unwrap().h() / pool;
+        assert_eq!(mirror_bin(h), m, "angle {a}");
+        assert_eq!(mirror_bin(m), h);
+    }
+}
+
+/// A few PPO iterations on two environments run, log every reward term, change the
+/// policy and leave a model file the core loads; the configuration's `ppo.dobs` is checked.
+#[test]
+fn ppo_fine_tuning_runs_and_logs_every_term() {
+    use p2m_train::ppo::{finetune, IterLog, Ppo};
+    let ppo = Ppo {
+        frames: 96,
+        envs: 2,
+        horizon: 16,
+        epochs: 2,
+        minibatches: 2,
+        clip: 0.1,
+        entropy: 1e-3,
+        gamma: 0.99,
+        lambda: 0.95,
+        lr: 5e-4,
+        log_std: -1.0,
+        critic_warmup: 1,
+        bc_weight: 0.0,
+        dobs: "paper".into(),
+    };
+    let scn =
+        p2m_sim::scenario::Scenario::load(&root().join("train/scenarios/corridor-light.toml"))
+            .unwrap();
+    let net = PolicyNet::new(1, tch::Device::Cpu);
+    let before = net.model_file().unwrap();
+    let mut logs: Vec<IterLog> = Vec::new();
+    let bar = indicatif::ProgressBar::hidden();
+    finetune(&net, &ppo, &[(scn, 1)], None, 3, None, 2, &bar, &mut |l| logs.push(l.clone()))
+        .unwrap();
+    assert_eq!(logs.len(), 3, "96 frames in iterations of 2 x 16");
+    assert_eq!(logs[2].frames, 96);
+    for l in &logs {
+        assert!(
+            l.reward.is_finite() && l.value_loss.is_finite() && l.policy_loss.is_finite(),
+            "{l:?}"
+        );
+        // r_v, r_a and r_h are bands in (0, ln 2], r_j is in (0, 1].
+        for t in [l.terms[0], l.terms[1], l.terms[3]] {
+            assert!(t > 0.0 && t <= std::f64::consts::LN_2 + 1e-9, "{l:?}");
+        }
+        assert!(l.terms[2] > 0.0 && l.terms[2] <= 1.0, "{l:?}");
+        assert!((l.std - (-1.0f64).exp()).abs() < 0.05, "log-std starts where configured: {l:?}");
+    }
+    let after = net.model_file().unwrap();
+    assert_ne!(before, after, "PPO changed the policy");
+
+    let text = shipped_config() + "\n[ppo]\nframes = 10\nenvs = 2\nhorizon = 4\nepochs = 1\nminibatches = 1\nclip = 0.1\nentropy = 0.001\ngamma = 0.99\nlambda = 0.95\nlr = 1e-4\nlog_std = -1.0\ncritic_warmup = 0\nbc_weight = 0.5\ndobs = \"sideways\"\n";
+    let e = Config::parse(&text, "p.toml").unwrap_err();
+    assert!(e.contains("key `ppo.dobs`") && e.contains("sideways"), "{e}");
+    assert!(Config::parse(&text.replace("\"sideways\"", "\"release\""), "p.toml")
+        .unwrap()
+        .ppo
+        .is_some());
+}
