@@ -27,6 +27,7 @@ fn bench_json(dir: &Path, file: &str, seed: u64, threads: usize) -> (String, Vec
     let f = dir.join(file);
     let o = p2m()
         .args(["bench", "--row", "t1-13d13s", "--trials", "6", "--no-timing", "--quiet"])
+        .args(["--controller", "expert"])
         .args(["--seed", &seed.to_string(), "--threads", &threads.to_string(), "--json"])
         .arg(&f)
         .output()
@@ -68,6 +69,33 @@ fn the_same_row_and_seed_give_identical_json() {
     // Another seed flies other trials.
     let (_, c) = bench_json(&d, "c.json", 6, 2);
     assert_ne!(a, c);
+}
+
+#[test]
+fn the_shipped_policy_flies_by_default_deterministically() {
+    let d = tmp("policy");
+    let run = |threads: &str, f: &str| {
+        let t = ok(p2m()
+            .args(["bench", "--row", "t1-7d7s", "--trials", "3", "--no-timing", "--quiet"])
+            .args(["--threads", threads, "--json"])
+            .arg(d.join(f))
+            .output()
+            .unwrap());
+        (t, std::fs::read(d.join(f)).unwrap())
+    };
+    let (table, a) = run("2", "a.json");
+    assert!(table.contains("| t1-7d7s | policy | 3 |"), "{table}");
+    let (_, b) = run("1", "b.json");
+    assert_eq!(a, b, "the policy's trials are byte-identical across thread counts");
+    // Without flow it is another policy input, so other flights.
+    let t = ok(p2m()
+        .args(["bench", "--row", "t1-7d7s", "--trials", "3", "--no-timing", "--quiet"])
+        .args(["--flow", "none", "--json"])
+        .arg(d.join("c.json"))
+        .output()
+        .unwrap());
+    assert!(t.contains("| t1-7d7s | policy | 3 |"), "{t}");
+    assert_ne!(a, std::fs::read(d.join("c.json")).unwrap());
 }
 
 #[test]
@@ -160,11 +188,8 @@ fn demo_prints_a_table_and_writes_plots() {
     let d = tmp("demo");
     let out = ok(p2m().args(["demo", "--trials", "2", "--out"]).arg(&d).output().unwrap());
     let first = out.lines().next().unwrap();
-    assert!(
-        first.contains("expert") || first.contains("shipped policy"),
-        "says what flies: {first}"
-    );
-    assert!(out.contains("| row | controller |"), "{out}");
+    assert!(first.contains("shipped policy"), "says what flies: {first}");
+    assert!(out.contains("| row | controller |") && out.contains("| t1-7d7s | policy |"), "{out}");
     for row in ["t1-7d7s", "t1-25d19s", "t2-fast"] {
         let svg = std::fs::read_to_string(d.join(format!("{row}.svg"))).unwrap();
         assert!(svg.starts_with("<svg") && svg.contains("polyline"), "{row}");

@@ -66,10 +66,8 @@ fn train_policy(a: &PolicyArgs) -> Result<(), String> {
         std::fs::remove_dir_all(&cfg.run_dir)
             .map_err(|e| format!("{}: {e}", cfg.run_dir.display()))?;
     }
-    let started = Instant::now();
     let reports = train(&cfg, &a.config)?;
-    let card =
-        p2m_train::policy_train::card(&cfg, &a.config, &reports, started.elapsed().as_secs_f64());
+    let card = p2m_train::policy_train::card(&cfg, &a.config, &reports);
     std::fs::write(&cfg.card, card).map_err(|e| format!("{}: {e}", cfg.card.display()))?;
     eprintln!("wrote {}", cfg.card.display());
     Ok(())

@@ -757,7 +757,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
 
 /// The model card's training part: configuration, command, and every stage's frames, wall
 /// times, losses and evaluation.
-pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport], wall_s: f64) -> String {
+pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport]) -> String {
     use std::fmt::Write as _;
     let mut s = String::new();
     let _ = writeln!(
@@ -778,8 +778,8 @@ pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport], wall_s: f
     let _ = writeln!(
         s,
         "Training: `train/policy.sh --config {}` (installs libtorch for tch, then `p2m-train policy`); seed {}; \
-         {:.0} s of compute over the stages (collection, fit and evaluation: the table has each; this run took \
-         {:.0} s) on the 2-core development machine (CPU), {} frames recorded. The privileged expert (`p2m_sim::expert`, \
+         {:.0} s of compute over the stages (collection, fit and evaluation: the table has each) on the \
+         2-core development machine (CPU), {} frames recorded. The privileged expert (`p2m_sim::expert`, \
          true obstacle states) flies and labels; the student sees only what it will see in flight: the emulated \
          Mid-360's packets through the real core pipeline. Stage 1 clones the expert with command noise (DART), \
          later stages are DAgger (the student flies segments of 0.5 s with probability 1 - beta, the expert labels \
@@ -787,7 +787,6 @@ pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport], wall_s: f
         config_path.display(),
         cfg.seed,
         reports.iter().map(|r| r.collect_s + r.fit_s + r.eval_s).sum::<f64>(),
-        wall_s,
         reports.last().map_or(0, |r| r.frames_total)
     );
     let _ = writeln!(

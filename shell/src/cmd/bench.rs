@@ -35,9 +35,10 @@ pub struct Args {
     /// Row seed: trial i flies with a seed derived from it and i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// `expert` (privileged planner), `policy` (the shipped models/policy.p2mm) or a policy
-    /// model file (P2MMODEL), flown through the core pipeline on the emulated Mid-360.
-    #[arg(long, default_value = "expert", value_name = "expert|policy|MODEL")]
+    /// `policy` (the shipped models/policy.p2mm), `expert` (the privileged planner) or a
+    /// policy model file (P2MMODEL); policies fly through the core pipeline on the emulated
+    /// Mid-360.
+    #[arg(long, default_value = "policy", value_name = "policy|expert|MODEL")]
     pub controller: String,
     /// Write every row and trial as JSON.
     #[arg(long, value_name = "FILE")]
@@ -59,8 +60,9 @@ pub struct Args {
     pub quiet: bool,
     /// The flow stage a policy flies with: an int8 flow network file (P2MMODEL), a float
     /// ONNX flow model (`*.onnx`: two [1, 3, 96, 16] stacks in, [1, 2, 96, 16] as NeuFlow or
-    /// [1, 2, 36, 6] out; run by tract), or `block` for the core's block matching.
-    #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|ONNX|block")]
+    /// [1, 2, 36, 6] out; run by tract), `block` for the core's block matching, or `none`
+    /// (flow channels zero: for a policy trained without flow).
+    #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|ONNX|block|none")]
     pub flow: String,
 }
 
@@ -82,7 +84,7 @@ pub fn controller_factory(
     let path = if kind == "policy" { Path::new(SHIPPED_POLICY) } else { Path::new(kind) };
     let bytes = std::fs::read(path).map_err(|e| {
         if kind == "policy" {
-            format!("{SHIPPED_POLICY}: {e}: no policy ships yet; use --controller expert or a model file")
+            format!("{SHIPPED_POLICY}: {e} (run from the repository root, or name a model file or --controller expert)")
         } else {
             format!("{}: {e}", path.display())
         }
@@ -94,11 +96,14 @@ pub fn controller_factory(
         .map_err(|e| format!("{}: {e}", path.display()))?;
     enum Flow {
         Block,
+        None,
         Int8(Vec<u8>),
         Onnx(Vec<u8>),
     }
     let flow_model = if flow == "block" {
         Flow::Block
+    } else if flow == "none" {
+        Flow::None
     } else {
         let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
         if flow.ends_with(".onnx") {
@@ -116,6 +121,10 @@ pub fn controller_factory(
         let err = |e: p2m_core::PipelineError| e.to_string();
         Ok(match &flow_model {
             Flow::Block => Box::new(PolicyController::new(&n, &bytes, &lidar).map_err(err)?),
+            Flow::None => Box::new(
+                PolicyController::with_estimator(&n, &bytes, &lidar, p2m_core::NoFlow)
+                    .map_err(err)?,
+            ),
             Flow::Int8(f) => {
                 let mut net = Box::new(QFlow::ZERO);
                 net.load(f).map_err(|e| e.to_string())?;

@@ -1,12 +1,13 @@
 //! `p2m demo`: the README's main command: a few benchmark trials flown with the shipped
-//! models (until a policy ships, with the privileged expert, and it says so), the table and
+//! models (without them, as when run outside the repository root, with the privileged expert,
+//! and it says so), the table and
 //! a plot per row.
 
 use std::path::{Path, PathBuf};
 
 use crate::cmd::bench::{self, SHIPPED_POLICY};
 
-/// Fly a few benchmark trials with the shipped models (or, until a policy ships, the expert),
+/// Fly a few benchmark trials with the shipped models (or, where they are missing, the expert),
 /// print the metrics table and write a top-down plot per row.
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -35,7 +36,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         "policy".to_string()
     } else {
         println!(
-            "p2m demo: no trained policy ships yet ({SHIPPED_POLICY} is missing), so this flies the privileged expert (true obstacle states)"
+            "p2m demo: {SHIPPED_POLICY} is missing (run from the repository root), so this flies the privileged expert (true obstacle states)"
         );
         "expert".to_string()
     };
