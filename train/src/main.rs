@@ -29,8 +29,9 @@ struct Cli {
 enum Cmd {
     /// Train the int8 point-flow network and export it with its model card.
     Flow(FlowArgs),
-    /// Train the policy (behaviour cloning from the privileged expert, then DAgger) and
-    /// export it (core model file and ONNX) with its model card; resumes a stopped run.
+    /// Train the policy (behaviour cloning from the privileged expert, DAgger, optionally
+    /// PPO with the paper's reward) and export it (core model file and ONNX) with its model
+    /// card; resumes a stopped run.
     Policy(PolicyArgs),
 }
 

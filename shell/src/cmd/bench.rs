@@ -23,7 +23,7 @@ pub struct Args {
     /// t2-fast, or training, held-walk, held-stop, held-thrown); repeatable.
     #[arg(long, value_name = "NAME")]
     pub row: Vec<String>,
-    /// Every Table I and Table II row.
+    /// Every Table I and Table II row (with any `--row` added).
     #[arg(long)]
     pub all: bool,
     /// A scenario file of your own (TOML, as in sim/scenarios/); repeatable.
@@ -155,8 +155,14 @@ pub fn controller_factory(
 /// The scenarios the arguments name, in order.
 pub fn scenarios(a: &Args) -> Result<Vec<Scenario>, String> {
     let mut out = Vec::new();
-    let names: Vec<String> =
-        if a.all { ROWS.iter().map(|s| s.to_string()).collect() } else { a.row.clone() };
+    // `--all` is the Table I and II rows; `--row` adds to them.
+    let mut names: Vec<String> =
+        if a.all { ROWS.iter().map(|s| s.to_string()).collect() } else { Vec::new() };
+    for r in &a.row {
+        if !names.contains(r) {
+            names.push(r.clone());
+        }
+    }
     for n in &names {
         out.push(scenario::builtin(n).map_err(|e| e.to_string())?);
     }
@@ -228,4 +234,31 @@ pub fn run(a: &Args) -> Result<(), String> {
     let reports = fly_rows(a, &scns)?;
     print!("{}", markdown(&reports));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        bench: Args,
+    }
+
+    fn rows(argv: &[&str]) -> Vec<String> {
+        let cli = Cli::parse_from(std::iter::once("bench").chain(argv.iter().copied()));
+        scenarios(&cli.bench).unwrap().into_iter().map(|s| s.name).collect()
+    }
+
+    #[test]
+    fn all_takes_added_rows_once() {
+        let all = rows(&["--all"]);
+        assert_eq!(all, ROWS);
+        let more = rows(&["--all", "--row", "held-walk", "--row", "t1-7d7s"]);
+        assert_eq!(more.len(), ROWS.len() + 1);
+        assert_eq!(more.last().map(String::as_str), Some("held-walk"));
+        assert_eq!(rows(&["--row", "t2-fast"]), ["t2-fast"]);
+    }
 }
