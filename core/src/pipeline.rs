@@ -297,7 +297,8 @@ impl<E: FlowEstimator> Pipeline<E> {
         let usable =
             !(st.not_configured || st.state_bad || st.state_stale || st.goal_bad || st.lidar_stale);
         let mut accel = brake(&state.velocity_m_s);
-        self.state_input = self.observation(state, goal_m);
+        self.state_input =
+            state_input(&state.position_m, &state.velocity_m_s, &self.last_action, &goal_m);
         if usable {
             let a = self.policy.forward(&self.lidar, &self.state_input);
             let n2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2];
@@ -318,18 +319,21 @@ impl<E: FlowEstimator> Pipeline<E> {
         bump(&mut c.output_bad, st.output_bad);
         Command { accel_m_s2: accel, status: st }
     }
+}
 
-    /// The 9 state values: unit vector to the goal, velocity / 5, last action / 10.
-    fn observation(&self, state: &VehicleState, goal_m: [f32; 3]) -> [f32; STATE_LEN] {
-        let d = [
-            goal_m[0] - state.position_m[0],
-            goal_m[1] - state.position_m[1],
-            goal_m[2] - state.position_m[2],
-        ];
-        let n = libm::sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
-        let u = if n > 1e-6 { d.map(|x| x / n) } else { [0.0; 3] };
-        let v = state.velocity_m_s.map(|x| x / V_REF_M_S);
-        let a = self.last_action.map(|x| x / A_REF_M_S2);
-        [u[0], u[1], u[2], v[0], v[1], v[2], a[0], a[1], a[2]]
-    }
+/// The policy's 9 state values: the unit vector to the goal (zero on it), velocity / 5,
+/// last action / 10 (world frame, m, m/s, m/s^2). The tick computes them this way, and so
+/// must anything that trains a policy for it.
+pub fn state_input(
+    position_m: &[f32; 3],
+    velocity_m_s: &[f32; 3],
+    last_action_m_s2: &[f32; ACTION_LEN],
+    goal_m: &[f32; 3],
+) -> [f32; STATE_LEN] {
+    let d = [goal_m[0] - position_m[0], goal_m[1] - position_m[1], goal_m[2] - position_m[2]];
+    let n = libm::sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+    let u = if n > 1e-6 { d.map(|x| x / n) } else { [0.0; 3] };
+    let v = velocity_m_s.map(|x| x / V_REF_M_S);
+    let a = last_action_m_s2.map(|x| x / A_REF_M_S2);
+    [u[0], u[1], u[2], v[0], v[1], v[2], a[0], a[1], a[2]]
 }

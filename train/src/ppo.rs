@@ -22,7 +22,7 @@ use p2m_core::dims::{MAP_H, MAP_W};
 use p2m_core::flow::FlowStage;
 use p2m_core::image::{DistanceMap, FlowFrame};
 use p2m_core::nn::{ACTION_LEN, STATE_LEN};
-use p2m_core::pipeline::{A_REF_M_S2, V_REF_M_S};
+use p2m_core::pipeline::{state_input, A_REF_M_S2};
 use p2m_sim::env::GridEnv;
 use p2m_sim::reward::{DobsConvention, Terms, WEIGHTS};
 use p2m_sim::scenario::Scenario;
@@ -163,14 +163,9 @@ impl Env {
         self.lidar[..n].copy_from_slice(dm.0.as_flattened());
         self.lidar[n..2 * n].copy_from_slice(pf.0[0].as_flattened());
         self.lidar[2 * n..].copy_from_slice(pf.0[1].as_flattened());
-        let p = self.env.vehicle.p;
-        let g = self.env.goal;
-        let d = [g[0] - p[0], g[1] - p[1], g[2] - p[2]];
-        let nd = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        let u = if nd > 1e-6 { d.map(|x| (x / nd) as f32) } else { [0.0; 3] };
-        let v = self.env.vehicle.v.map(|x| x as f32 / V_REF_M_S);
-        let a = self.last.map(|x| x / A_REF_M_S2);
-        self.state = [u[0], u[1], u[2], v[0], v[1], v[2], a[0], a[1], a[2]];
+        let f = |v: [f64; 3]| v.map(|x| x as f32);
+        let (p, v, g) = (f(self.env.vehicle.p), f(self.env.vehicle.v), f(self.env.goal));
+        self.state = state_input(&p, &v, &self.last, &g);
     }
 
     fn step(&mut self, a: [f32; ACTION_LEN], w: &Terms) -> StepOut {
