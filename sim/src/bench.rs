@@ -47,6 +47,49 @@ pub struct RunOptions {
     pub traced: usize,
 }
 
+/// Runs `job(state, i)` for every `i` in `0..n` on `threads` workers, each with its own
+/// `state` from `init` and a stack with room for the core pipeline; the results come back in
+/// index order, so they do not depend on the thread count when each job depends only on
+/// its index. Jobs no worker could run (none started) run here.
+pub fn par_indexed<S, T: Send>(
+    n: usize,
+    threads: usize,
+    init: &(dyn Fn() -> S + Sync),
+    job: &(dyn Fn(&mut S, usize) -> T + Sync),
+) -> Vec<T> {
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<T>>> = Mutex::new((0..n).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..threads.max(1) {
+            // The core pipeline is large: give workers room for it on their stacks.
+            let worker = std::thread::Builder::new().stack_size(64 << 20);
+            let work = || {
+                let mut state = init();
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= n {
+                        break;
+                    }
+                    let r = job(&mut state, i);
+                    if let Ok(mut o) = out.lock() {
+                        o[i] = Some(r);
+                    }
+                }
+            };
+            if let Err(e) = worker.spawn_scoped(s, work) {
+                // Fewer threads; the others pick up the work.
+                eprintln!("p2m-sim: could not start a worker: {e}");
+            }
+        }
+    });
+    let done = out.into_inner().unwrap_or_else(|p| p.into_inner());
+    let mut here: Option<S> = None;
+    done.into_iter()
+        .enumerate()
+        .map(|(i, r)| r.unwrap_or_else(|| job(here.get_or_insert_with(init), i)))
+        .collect()
+}
+
 /// Flies `opts.trials` trials of `scn`, each with a controller from `make`; `progress` is
 /// called after each. Flights come back in trial order.
 pub fn run_row(
@@ -55,43 +98,11 @@ pub fn run_row(
     make: &ControllerFactory,
     progress: &(dyn Fn() + Sync),
 ) -> Vec<Flight> {
-    let next = AtomicUsize::new(0);
-    let out: Mutex<Vec<Option<Flight>>> = Mutex::new(vec![None; opts.trials]);
-    std::thread::scope(|s| {
-        for _ in 0..opts.threads.max(1) {
-            // The core pipeline is large: give workers room for it on their stacks.
-            let worker = std::thread::Builder::new().stack_size(64 << 20);
-            let job = || {
-                let mut ctrl = make();
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= opts.trials {
-                        break;
-                    }
-                    let f =
-                        fly(scn, trial_seed(opts.seed, i as u64), ctrl.as_mut(), i < opts.traced);
-                    if let Ok(mut o) = out.lock() {
-                        o[i] = Some(f);
-                    }
-                    progress();
-                }
-            };
-            if let Err(e) = worker.spawn_scoped(s, job) {
-                // Fewer threads; the others pick up the work.
-                eprintln!("p2m-sim: could not start a bench worker: {e}");
-            }
-        }
-    });
-    let flights: Vec<Flight> = out.into_inner().unwrap_or_default().into_iter().flatten().collect();
-    if flights.len() < opts.trials {
-        // No worker could start: fly them here.
-        let mut ctrl = make();
-        return (0..opts.trials)
-            .map(|i| fly(scn, trial_seed(opts.seed, i as u64), ctrl.as_mut(), i < opts.traced))
-            .inspect(|_| progress())
-            .collect();
-    }
-    flights
+    par_indexed(opts.trials, opts.threads, &|| make(), &|ctrl: &mut Box<dyn Controller>, i| {
+        let f = fly(scn, trial_seed(opts.seed, i as u64), ctrl.as_mut(), i < opts.traced);
+        progress();
+        f
+    })
 }
 
 /// One trial in the JSON report.

@@ -17,14 +17,13 @@
 
 use std::io::{Read as _, Write as _};
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 use p2m_core::dims::{MAP_H, MAP_W};
 use p2m_core::flow::{FlowEstimator, FrameStack, NoFlow, RawFlow};
 use p2m_core::nn::{ACTION_LEN, OBS_C, STATE_LEN};
 use p2m_core::pipeline::FLAG_POLICY_COMMAND;
 use p2m_core::qflow::QFlow;
+use p2m_sim::bench::par_indexed;
 use p2m_sim::episode::{fly, Controller, Flight, Observation};
 use p2m_sim::expert::Expert;
 use p2m_sim::policy::PolicyController;
@@ -277,47 +276,19 @@ pub fn collect(
     make: &(dyn Fn(&Job) -> Result<Teacher, String> + Sync),
     progress: &(dyn Fn() + Sync),
 ) -> Result<(Dataset, Vec<Flight>), String> {
-    let next = AtomicUsize::new(0);
-    let out: Mutex<Vec<Option<(Dataset, Flight)>>> = Mutex::new(vec![None; jobs.len()]);
-    let err: Mutex<Option<String>> = Mutex::new(None);
-    std::thread::scope(|s| {
-        for _ in 0..threads.max(1) {
-            let job = || loop {
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                if i >= jobs.len() {
-                    break;
-                }
-                let j = &jobs[i];
-                match make(j) {
-                    Ok(mut t) => {
-                        let f = fly(&j.scenario, j.seed, &mut t, false);
-                        if let Ok(mut o) = out.lock() {
-                            o[i] = Some((std::mem::take(&mut t.data), f));
-                        }
-                    }
-                    Err(e) => {
-                        if let Ok(mut g) = err.lock() {
-                            *g = Some(e);
-                        }
-                    }
-                }
-                progress();
-            };
-            // The pipeline is large: room for it on the worker's stack.
-            if let Err(e) = std::thread::Builder::new().stack_size(64 << 20).spawn_scoped(s, job) {
-                eprintln!("p2m-train: could not start a collection worker: {e}");
-            }
-        }
+    let out = par_indexed(jobs.len(), threads, &|| (), &|_: &mut (), i| {
+        let j = &jobs[i];
+        let r = make(j).map(|mut t| {
+            let f = fly(&j.scenario, j.seed, &mut t, false);
+            (std::mem::take(&mut t.data), f)
+        });
+        progress();
+        r
     });
-    if let Some(e) = err.into_inner().ok().flatten() {
-        return Err(e);
-    }
     let mut data = Dataset::default();
     let mut flights = Vec::new();
-    for (i, r) in
-        out.into_inner().map_err(|_| "a worker panicked".to_string())?.into_iter().enumerate()
-    {
-        let (d, f) = r.ok_or_else(|| format!("flight {i} was not flown"))?;
+    for r in out {
+        let (d, f) = r?;
         data.extend(&d);
         flights.push(f);
     }
