@@ -144,47 +144,141 @@ pub fn fly_observed(
     trace: bool,
     observe: &mut dyn FnMut(&World, &Vehicle),
 ) -> Flight {
-    let Instance { world, start, goal, initial_accel } = scn.instantiate(seed);
-    let mut world = world;
-    let world = &mut world;
-    let prm = scn.vehicle;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0ff1_1947);
-    let mut veh = Vehicle::at(start);
-    veh.a = initial_accel;
-    let lidar = ctrl.needs_lidar();
-    let mut mid = Mid360::new(scn.lidar);
-    let mut scene = Scene::new();
-    let mut packets: Vec<Packet> = Vec::new();
-    let mut batch: Vec<(Packet, Pose)> = Vec::new();
-    let mut tr = trace.then(Trace::default);
+    let mut ep = Episode::new(scn, seed, ctrl.needs_lidar(), trace);
     ctrl.reset();
-    let direct = ((goal[0] - start[0]).powi(2)
-        + (goal[1] - start[1]).powi(2)
-        + (goal[2] - start[2]).powi(2))
-    .sqrt();
-    let (mut path, mut safety_sum, mut min_c, mut latency) = (0.0, 0.0, f64::INFINITY, 0.0);
-    let mut last_cmd = [0.0; 3];
-    let mut ticks = 0u32;
-    let mut outcome = Outcome::Timeout;
-    let mut collided_with = None;
-    let mut collision_at = None;
-    for step in 0..scn.max_steps as u64 {
-        let t = step as f64 * DT_S;
-        let (c, id) = world.clearance(veh.p);
-        min_c = f64::min(min_c, c);
-        safety_sum += c.min(10.0);
-        ticks += 1;
-        if let Some(tr) = tr.as_mut() {
+    let mut latency = 0.0;
+    while ep.check().is_none() {
+        observe(&ep.world, &ep.veh);
+        let obs = ep.observation();
+        let t0 = Instant::now();
+        let cmd = ctrl.act(&obs);
+        latency += t0.elapsed().as_secs_f64() * 1e3;
+        ep.advance(cmd);
+    }
+    let mut f = ep.finish();
+    f.latency_ms = latency / f64::from(ep.ticks.max(1));
+    f
+}
+
+/// One flight stepped from outside: [`fly`] drives it with a [`Controller`], the SITL with
+/// the commands a real autopilot link delivers. Each tick: [`Episode::check`] (ends the
+/// flight on the goal, a termination or the step limit), [`Episode::observation`] (the
+/// state estimate and the last tick's packets), [`Episode::advance`] (the command flies
+/// one tick and the sensor scans it).
+pub struct Episode {
+    scn: Scenario,
+    world: World,
+    veh: Vehicle,
+    rng: ChaCha8Rng,
+    mid: Mid360,
+    scene: Scene,
+    packets: Vec<Packet>,
+    batch: Vec<(Packet, Pose)>,
+    lidar: bool,
+    start: [f64; 3],
+    goal: [f64; 3],
+    trace: Option<Trace>,
+    step: u64,
+    path: f64,
+    safety_sum: f64,
+    min_c: f64,
+    last_cmd: [f64; 3],
+    ticks: u32,
+    outcome: Option<Outcome>,
+    collided_with: Option<u32>,
+    collision_at: Option<[f64; 3]>,
+    seed: u64,
+}
+
+impl Episode {
+    /// Trial `seed` of `scn`; `lidar` runs the emulated Mid-360, `trace` records the paths.
+    pub fn new(scn: &Scenario, seed: u64, lidar: bool, trace: bool) -> Self {
+        let Instance { world, start, goal, initial_accel } = scn.instantiate(seed);
+        let mut veh = Vehicle::at(start);
+        veh.a = initial_accel;
+        Episode {
+            scn: scn.clone(),
+            world,
+            veh,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0ff1_1947),
+            mid: Mid360::new(scn.lidar),
+            scene: Scene::new(),
+            packets: Vec::new(),
+            batch: Vec::new(),
+            lidar,
+            start,
+            goal,
+            trace: trace.then(Trace::default),
+            step: 0,
+            path: 0.0,
+            safety_sum: 0.0,
+            min_c: f64::INFINITY,
+            last_cmd: [0.0; 3],
+            ticks: 0,
+            outcome: None,
+            collided_with: None,
+            collision_at: None,
+            seed,
+        }
+    }
+
+    /// Simulated time of the current tick, s.
+    pub fn time_s(&self) -> f64 {
+        self.step as f64 * DT_S
+    }
+
+    /// The goal, m.
+    pub fn goal(&self) -> [f64; 3] {
+        self.goal
+    }
+
+    /// The start, m.
+    pub fn start(&self) -> [f64; 3] {
+        self.start
+    }
+
+    /// The world as it is now.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The true vehicle.
+    pub fn vehicle(&self) -> &Vehicle {
+        &self.veh
+    }
+
+    /// The vehicle's parameters.
+    pub fn vehicle_params(&self) -> &VehicleParams {
+        &self.scn.vehicle
+    }
+
+    /// Records this tick's metrics and says whether the flight has ended (then it stays
+    /// ended).
+    pub fn check(&mut self) -> Option<Outcome> {
+        if self.outcome.is_some() {
+            return self.outcome;
+        }
+        if self.step >= self.scn.max_steps as u64 {
+            self.outcome = Some(Outcome::Timeout);
+            return self.outcome;
+        }
+        let veh = &self.veh;
+        let (c, id) = self.world.clearance(veh.p);
+        self.min_c = f64::min(self.min_c, c);
+        self.safety_sum += c.min(10.0);
+        self.ticks += 1;
+        if let Some(tr) = self.trace.as_mut() {
             tr.drone.push(veh.p);
-            if step as usize % TRACE_EVERY == 0 {
-                tr.obstacles.push(world.obstacles.iter().map(|o| o.pos).collect());
+            if self.step as usize % TRACE_EVERY == 0 {
+                tr.obstacles.push(self.world.obstacles.iter().map(|o| o.pos).collect());
             }
         }
-        if let Some(term) = termination(veh.p, veh.v, last_cmd, start, goal, c, false) {
-            outcome = match term {
+        let (start, goal) = (self.start, self.goal);
+        if let Some(term) = termination(veh.p, veh.v, self.last_cmd, start, goal, c, false) {
+            self.outcome = Some(match term {
                 Termination::Collision => {
-                    collided_with = (id != NO_OBJECT).then_some(id);
-                    collision_at = Some(veh.p);
+                    self.collided_with = (id != NO_OBJECT).then_some(id);
+                    self.collision_at = Some(veh.p);
                     Outcome::Collision
                 }
                 Termination::TooLow => Outcome::TooLow,
@@ -193,77 +287,105 @@ pub fn fly_observed(
                 Termination::NotANumber | Termination::TooFast | Termination::TooHard => {
                     Outcome::NotANumber
                 }
-            };
-            break;
+            });
+            return self.outcome;
         }
         let dg = ((goal[0] - veh.p[0]).powi(2)
             + (goal[1] - veh.p[1]).powi(2)
             + (goal[2] - veh.p[2]).powi(2))
         .sqrt();
-        if dg < scn.flight.goal_radius_m {
-            outcome = Outcome::Success;
-            break;
+        if dg < self.scn.flight.goal_radius_m {
+            self.outcome = Some(Outcome::Success);
         }
-        observe(world, &veh);
-        let (p_est, v_est) = veh.estimate(&prm, &mut rng);
-        let att = veh.attitude(&prm);
-        let obs = Observation {
-            time_s: t,
+        self.outcome
+    }
+
+    /// What a controller sees now (draws the estimate's noise: call once per tick).
+    pub fn observation(&mut self) -> Observation<'_> {
+        let (p_est, v_est) = self.veh.estimate(&self.scn.vehicle, &mut self.rng);
+        Observation {
+            time_s: self.time_s(),
             position: p_est,
             velocity: v_est,
-            attitude: att,
-            goal,
-            world,
-            vehicle: &prm,
-            packets: &batch,
-        };
-        let t0 = Instant::now();
-        let cmd = ctrl.act(&obs);
-        latency += t0.elapsed().as_secs_f64() * 1e3;
-        last_cmd = cmd;
-        let before = veh;
-        veh.step(&prm, cmd, DT_S, &mut rng);
-        path += ((veh.p[0] - before.p[0]).powi(2)
+            attitude: self.veh.attitude(&self.scn.vehicle),
+            goal: self.goal,
+            world: &self.world,
+            vehicle: &self.scn.vehicle,
+            packets: &self.batch,
+        }
+    }
+
+    /// Flies `cmd` (m/s^2, world, net of gravity) for one tick; the sensor scans it.
+    pub fn advance(&mut self, cmd: [f64; 3]) {
+        let prm = self.scn.vehicle;
+        let (step, att) = (self.step, self.veh.attitude(&prm));
+        self.last_cmd = cmd;
+        let before = self.veh;
+        self.veh.step(&prm, cmd, DT_S, &mut self.rng);
+        let veh = self.veh;
+        self.path += ((veh.p[0] - before.p[0]).powi(2)
             + (veh.p[1] - before.p[1]).powi(2)
             + (veh.p[2] - before.p[2]).powi(2))
         .sqrt();
-        batch.clear();
-        if lidar {
+        self.batch.clear();
+        if self.lidar {
             let (q0, q1) = (att, veh.attitude(&prm));
             let t_ns = step * DT_NS;
             let slack = 0.2 + DT_S * before.v.iter().map(|x| x * x).sum::<f64>().sqrt();
-            scene.gather(world, [before.p[0], before.p[1]], scn.lidar.max_range_m, slack, DT_S);
+            let max_range = self.scn.lidar.max_range_m;
+            self.scene.gather(&self.world, [before.p[0], before.p[1]], max_range, slack, DT_S);
             let pose_at = |ns: u64| {
                 let s = ((ns.saturating_sub(t_ns)) as f64 / DT_NS as f64).clamp(0.0, 1.0);
                 let p: [f64; 3] =
                     core::array::from_fn(|i| before.p[i] + s * (veh.p[i] - before.p[i]));
                 SensorPose { position_m: p, rotation: quat_matrix(nlerp(q0, q1, s)) }
             };
-            packets.clear();
-            mid.scan_until(t_ns + DT_NS, &scene, pose_at, &mut rng, &mut packets);
-            for pk in packets.drain(..) {
+            self.packets.clear();
+            self.mid.scan_until(
+                t_ns + DT_NS,
+                &self.scene,
+                pose_at,
+                &mut self.rng,
+                &mut self.packets,
+            );
+            for pk in self.packets.drain(..) {
                 let s = ((pk.time_ns.saturating_sub(t_ns)) as f64 / DT_NS as f64).clamp(0.0, 1.0);
                 let p: [f32; 3] =
                     core::array::from_fn(|i| (before.p[i] + s * (veh.p[i] - before.p[i])) as f32);
                 let q = nlerp(q0, q1, s).map(|x| x as f32);
-                batch.push((pk, Pose { position_m: p, attitude: Quat::from_wxyz(q) }));
+                self.batch.push((pk, Pose { position_m: p, attitude: Quat::from_wxyz(q) }));
             }
         }
-        world.step(DT_S, [veh.p[0], veh.p[1]]);
+        self.world.step(DT_S, [veh.p[0], veh.p[1]]);
+        self.step += 1;
     }
-    let duration = f64::from(ticks.saturating_sub(1)) * DT_S;
-    Flight {
-        seed,
-        outcome,
-        collided_with,
-        duration_s: duration,
-        path_length_m: path,
-        direct_m: direct,
-        safety_distance_m: safety_sum / f64::from(ticks.max(1)),
-        min_clearance_m: min_c,
-        latency_ms: latency / f64::from(ticks.max(1)),
-        trace: tr,
-        collision_at,
+
+    /// The packets the last [`Episode::advance`] produced, with the true pose at each.
+    pub fn packets(&self) -> &[(Packet, Pose)] {
+        &self.batch
+    }
+
+    /// The flight's result (`Timeout` if it has not ended).
+    pub fn finish(&self) -> Flight {
+        let duration = f64::from(self.ticks.saturating_sub(1)) * DT_S;
+        let (start, goal) = (self.start, self.goal);
+        let direct = ((goal[0] - start[0]).powi(2)
+            + (goal[1] - start[1]).powi(2)
+            + (goal[2] - start[2]).powi(2))
+        .sqrt();
+        Flight {
+            seed: self.seed,
+            outcome: self.outcome.unwrap_or(Outcome::Timeout),
+            collided_with: self.collided_with,
+            duration_s: duration,
+            path_length_m: self.path,
+            direct_m: direct,
+            safety_distance_m: self.safety_sum / f64::from(self.ticks.max(1)),
+            min_clearance_m: self.min_c,
+            latency_ms: 0.0,
+            trace: self.trace.clone(),
+            collision_at: self.collision_at,
+        }
     }
 }
 
