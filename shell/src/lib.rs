@@ -3,9 +3,12 @@
 //! benches and tests reuse.
 
 pub mod args;
+pub mod clock;
 pub mod cmd;
+pub mod livox;
 pub mod npy;
 pub mod onnx;
 pub mod onnx_flow;
 pub mod pcd;
 pub mod picture;
+pub mod px4;

@@ -211,7 +211,7 @@ fn tensor_f32(t: &pb::TensorProto) -> Result<Vec<f32>, String> {
         return Err(format!("initializer '{}' is not float32", t.name));
     }
     if !t.raw_data.is_empty() {
-        if t.raw_data.len() % 4 != 0 {
+        if !t.raw_data.len().is_multiple_of(4) {
             return Err(format!("initializer '{}' has a truncated raw_data", t.name));
         }
         Ok(t.raw_data
