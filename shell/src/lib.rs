@@ -5,10 +5,13 @@
 pub mod args;
 pub mod clock;
 pub mod cmd;
+pub mod fly;
 pub mod livox;
+pub mod logging;
 pub mod npy;
 pub mod onnx;
 pub mod onnx_flow;
 pub mod pcd;
 pub mod picture;
 pub mod px4;
+pub mod sitl;

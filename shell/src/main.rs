@@ -27,8 +27,13 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Score the flow estimators against the simulator's exact flow on held-out worlds.
     FlowEval(cmd::flow_eval::Args),
+    /// Fly on the vehicle: Mid-360 in, PX4 acceleration setpoints out, 50 Hz, failsafes.
+    Fly(cmd::fly::Args),
     /// Run the geometry stages on one point cloud and write each stage's output as .npy.
     Inspect(cmd::inspect::Args),
+    /// The simulator behind the real protocols (an emulated Mid-360 on UDP, an emulated
+    /// PX4 on a serial port or pty), for `p2m fly` to fly.
+    Sitl(cmd::sitl::Args),
     /// Import, export and run policy models (core model files and ONNX).
     #[command(subcommand)]
     Model(cmd::model::Cmd),
@@ -54,8 +59,10 @@ fn main() -> ExitCode {
         Command::Demo(a) => cmd::demo::run(&a),
         Command::Bench(a) => cmd::bench::run(&a),
         Command::FlowEval(a) => cmd::flow_eval::run(&a),
+        Command::Fly(a) => cmd::fly::run(&a),
         Command::Inspect(a) => cmd::inspect::run(&a),
         Command::Model(c) => cmd::model::run(&c),
+        Command::Sitl(a) => cmd::sitl::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -308,15 +308,21 @@ pub fn obstacle_distances(map: &p2m_core::image::DistanceMap) -> [u16; 72] {
 /// OBSTACLE_DISTANCE's `min_distance`, cm (the Mid-360's blind zone).
 pub const OBSTACLE_MIN_CM: u16 = 10;
 
-/// The sending half of the link; `send` takes `&self`, so the loop and the reader thread
-/// share one connection.
+/// The link: messages to the autopilot go through a bounded queue to a writer thread, so
+/// a stalled port (a serial write timing out) never holds up the loop; the reader thread
+/// shares the connection (`send` and `recv` take `&self`).
 pub struct Link {
     conn: Arc<mavlink::Connection<MavMessage>>,
-    me: MavHeader,
+    tx: std::sync::mpsc::SyncSender<MavMessage>,
     cfg: Px4Config,
-    /// Send errors.
-    pub send_errors: std::sync::atomic::AtomicU64,
+    /// Messages dropped because the writer's queue was full.
+    pub dropped: Arc<std::sync::atomic::AtomicU64>,
+    /// Send errors in the writer.
+    pub send_errors: Arc<std::sync::atomic::AtomicU64>,
 }
+
+/// Messages queued for the writer at most (a second of setpoints and the rest).
+pub const TX_QUEUE: usize = 64;
 
 /// Acceleration + absolute yaw: position, velocity and yaw rate ignored (0x083F).
 pub fn accel_yaw_mask() -> c::PositionTargetTypemask {
@@ -336,24 +342,37 @@ impl Link {
     /// # Errors
     /// The address or the port.
     pub fn open(cfg: &Px4Config) -> Result<Self, String> {
-        let conn = connect(&cfg.connection)?;
-        Ok(Link {
-            conn: Arc::new(conn),
-            me: MavHeader {
-                system_id: u32::from(cfg.system_id),
-                component_id: cfg.component_id,
-                sequence: 0,
-            },
-            cfg: cfg.clone(),
-            send_errors: Default::default(),
-        })
+        use std::sync::atomic::{AtomicU64, Ordering};
+        let conn = Arc::new(connect(&cfg.connection)?);
+        let me = MavHeader {
+            system_id: u32::from(cfg.system_id),
+            component_id: cfg.component_id,
+            sequence: 0,
+        };
+        let (tx, rx) = std::sync::mpsc::sync_channel::<MavMessage>(TX_QUEUE);
+        let send_errors = Arc::new(AtomicU64::new(0));
+        let (c2, e2) = (conn.clone(), send_errors.clone());
+        std::thread::Builder::new()
+            .name("px4-writer".into())
+            .spawn(move || {
+                for m in rx {
+                    if let Err(e) = c2.send(&me, &m) {
+                        let n = e2.fetch_add(1, Ordering::Relaxed) + 1;
+                        if n.is_power_of_two() {
+                            tracing::warn!(target: "p2m::px4", "MAVLink send failed (x{n}): {e}");
+                        }
+                    }
+                }
+            })
+            .map_err(|e| format!("px4 writer: {e}"))?;
+        Ok(Link { conn, tx, cfg: cfg.clone(), dropped: Arc::default(), send_errors })
     }
 
     fn send(&self, m: &MavMessage) {
-        if let Err(e) = self.conn.send(&self.me, m) {
-            let n = self.send_errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if self.tx.try_send(m.clone()).is_err() {
+            let n = self.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             if n.is_power_of_two() {
-                tracing::warn!(target: "p2m::px4", "MAVLink send failed (x{n}): {e}");
+                tracing::warn!(target: "p2m::px4", "MAVLink output queue full, message dropped (x{n}): is the link down?");
             }
         }
     }

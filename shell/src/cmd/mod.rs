@@ -3,5 +3,7 @@
 pub mod bench;
 pub mod demo;
 pub mod flow_eval;
+pub mod fly;
 pub mod inspect;
 pub mod model;
+pub mod sitl;

@@ -1,0 +1,469 @@
+//! `p2m fly`: the flight runtime. A 50 Hz loop on the main thread runs the core tick on the
+//! Mid-360's batches and PX4's state and streams acceleration setpoints; the sensor and
+//! the autopilot are read on their own threads, through a bounded queue and a shared state.
+//!
+//! Every tick: drain the point queue (at most [`MAX_BATCHES_PER_TICK`]), take each batch's
+//! pose from the state history at its capture time, run the core tick, let the
+//! [`supervisor`] brake on any failsafe, tell the core what was sent, send it. Deadlines
+//! are absolute (`epoch + k * 20 ms`): a tick that ends after the next deadline is a miss,
+//! and skipped slots are counted as misses too.
+
+pub mod config;
+pub mod supervisor;
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::common::MavSeverity;
+use p2m_core::flow::{BlockMatcher, FlowEstimator};
+use p2m_core::frame::{Mount, PointBatch, Pose, Quat};
+use p2m_core::geometry::GeometryConfig;
+use p2m_core::pipeline::{Pipeline, VehicleState};
+use p2m_core::qflow::QFlow;
+use serde::Serialize;
+
+use crate::livox::client::{self, LidarBatch, Receivers};
+use crate::px4::{self, Link, Px4Event, Px4State};
+use config::FlyConfig;
+use supervisor::{
+    attitude_at, position_at, Change, History, Limits, Reason, Supervisor, VehicleSide,
+};
+
+/// Tick period.
+pub const TICK: Duration = Duration::from_micros(p2m_core::dims::TICK_US as u64);
+/// Point batches taken per tick at most (about 42 arrive); the rest wait in the queue.
+pub const MAX_BATCHES_PER_TICK: usize = 256;
+/// The distance map goes to PX4 every this many ticks (10 Hz).
+pub const OBSTACLE_EVERY: u64 = 5;
+
+/// What the command line adds to the configuration.
+#[derive(Debug, Clone, Default)]
+pub struct FlyOptions {
+    /// Overrides `flight.goal_m`.
+    pub goal_m: Option<[f32; 3]>,
+    /// Ask PX4 for OFFBOARD after a second of setpoints.
+    pub engage: bool,
+    /// Ask PX4 to arm.
+    pub arm: bool,
+    /// Stop after this long, s.
+    pub duration_s: Option<f64>,
+    /// Stop this long after the goal was reached, s.
+    pub exit_after_goal_s: Option<f64>,
+    /// Write the summary here (JSON).
+    pub summary: Option<PathBuf>,
+}
+
+/// The flow stage chosen by `models.flow`.
+pub enum FlowChoice {
+    /// The int8 flow network.
+    Int8(Box<QFlow>),
+    /// The core's block matcher.
+    Block,
+    /// No flow.
+    None,
+}
+
+/// Loads and checks the models: the policy in a pipeline with this configuration's mount
+/// and window, and the flow stage.
+///
+/// # Errors
+/// The file and what is wrong with it.
+pub fn load_models(cfg: &FlyConfig) -> Result<(Vec<u8>, FlowChoice), String> {
+    let p = &cfg.models.policy;
+    let policy = std::fs::read(p).map_err(|e| format!("models.policy {}: {e}", p.display()))?;
+    let flow = match cfg.models.flow.as_str() {
+        "block" => FlowChoice::Block,
+        "none" => FlowChoice::None,
+        f => {
+            let bytes = std::fs::read(f).map_err(|e| format!("models.flow {f}: {e}"))?;
+            let mut net = Box::new(QFlow::ZERO);
+            net.load(&bytes).map_err(|e| format!("models.flow {f}: {e}"))?;
+            FlowChoice::Int8(net)
+        }
+    };
+    // The policy is checked by configuring a pipeline with it.
+    let mut probe = Box::new(Pipeline::blank(p2m_core::NoFlow));
+    probe
+        .configure(&geometry_config(cfg), &policy)
+        .map_err(|e| format!("models.policy {}: {e}", p.display()))?;
+    Ok((policy, flow))
+}
+
+fn geometry_config(cfg: &FlyConfig) -> GeometryConfig {
+    GeometryConfig {
+        window_ms: cfg.mount.window_ms,
+        mount: Mount {
+            rotation: Quat::from_wxyz(cfg.mount.rotation_wxyz),
+            offset_m: cfg.mount.offset_m,
+        },
+    }
+}
+
+/// The goal: the command line's, else the configuration's.
+///
+/// # Errors
+/// Neither gives one.
+pub fn goal(cfg: &FlyConfig, opt: &FlyOptions) -> Result<[f32; 3], String> {
+    opt.goal_m
+        .or(cfg.flight.goal_m)
+        .ok_or_else(|| "no goal: set key `flight.goal_m` or pass --goal X,Y,Z".to_string())
+}
+
+/// What it would connect to (for `--dry-run` and the first log line).
+pub fn describe(cfg: &FlyConfig, goal: [f32; 3]) -> String {
+    let l = &cfg.lidar;
+    format!(
+        "Mid-360 at {}:{} (discovery {}), streams to {}:{{points {}, IMU {}, push {}}}; PX4 at {} (we are {}/{}, it is {}/{}, state from {:?}); policy {}, flow {}; goal ENU {:?} m within {} m; geofence {:?}..{:?} m",
+        l.sensor_ip,
+        l.sensor_cmd_port,
+        if l.discovery { format!("via {}", l.discovery_addr) } else { "off".into() },
+        l.host_ip,
+        l.host_point_port,
+        l.host_imu_port,
+        l.host_push_port,
+        cfg.px4.connection,
+        cfg.px4.system_id,
+        cfg.px4.component_id,
+        cfg.px4.target_system,
+        cfg.px4.target_component,
+        cfg.px4.state,
+        cfg.models.policy.display(),
+        cfg.models.flow,
+        goal,
+        cfg.flight.goal_radius_m,
+        cfg.flight.geofence_min_m,
+        cfg.flight.geofence_max_m,
+    )
+}
+
+/// Percentiles of a sample, us.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct Spread {
+    /// Median.
+    pub p50_us: u64,
+    /// 99th percentile.
+    pub p99_us: u64,
+    /// Largest.
+    pub max_us: u64,
+}
+
+impl Spread {
+    fn of(v: &mut [u64]) -> Spread {
+        if v.is_empty() {
+            return Spread::default();
+        }
+        v.sort_unstable();
+        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+        Spread { p50_us: at(0.5), p99_us: at(0.99), max_us: v[v.len() - 1] }
+    }
+}
+
+/// What a flight did, written at exit.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Summary {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Deadlines missed (overruns and skipped slots).
+    pub deadline_misses: u64,
+    /// Wake-up lateness.
+    pub jitter: Spread,
+    /// Work per tick.
+    pub tick_cost: Spread,
+    /// Ticks whose command was the policy's.
+    pub policy_ticks: u64,
+    /// Setpoints sent.
+    pub setpoints: u64,
+    /// Brake episodes and ticks by reason.
+    pub failsafes: Vec<(String, u64, u64)>,
+    /// LiDAR receiver counters.
+    pub lidar: Vec<(String, u64)>,
+    /// Point batches the loop took but could not pose (no state yet).
+    pub unposed_batches: u64,
+    /// MAVLink messages used and ignored.
+    pub mavlink_used: u64,
+    /// MAVLink messages ignored.
+    pub mavlink_ignored: u64,
+    /// MAVLink messages dropped because the link's output queue was full.
+    pub mavlink_tx_dropped: u64,
+    /// MAVLink writes that failed.
+    pub mavlink_send_errors: u64,
+    /// Whether the goal was reached.
+    pub goal_reached: bool,
+    /// Last known position, ENU.
+    pub final_position_m: Option<[f32; 3]>,
+    /// Resident memory after the first second and at the end, kB.
+    pub rss_kb: (u64, u64),
+    /// Wall time, s.
+    pub wall_s: f64,
+}
+
+/// Resident memory, kB (Linux; 0 elsewhere).
+pub fn rss_kb() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
+        })
+        .unwrap_or(0)
+}
+
+/// Flies: brings the sensor up, opens the autopilot link and runs the loop until a stop
+/// condition or a signal.
+///
+/// # Errors
+/// What failed before the loop started (models, sensor bring-up, the link).
+pub fn run(cfg: &FlyConfig, opt: &FlyOptions, stop: Arc<AtomicBool>) -> Result<Summary, String> {
+    let goal = goal(cfg, opt)?;
+    let (policy, flow) = load_models(cfg)?;
+    match flow {
+        FlowChoice::Int8(net) => fly_with(cfg, opt, goal, &policy, *net, stop),
+        FlowChoice::Block => fly_with(cfg, opt, goal, &policy, BlockMatcher::new(), stop),
+        FlowChoice::None => fly_with(cfg, opt, goal, &policy, p2m_core::NoFlow, stop),
+    }
+}
+
+fn fly_with<E: FlowEstimator>(
+    cfg: &FlyConfig,
+    opt: &FlyOptions,
+    goal: [f32; 3],
+    policy: &[u8],
+    estimator: E,
+    stop: Arc<AtomicBool>,
+) -> Result<Summary, String> {
+    let mut pipeline = Box::new(Pipeline::blank(estimator));
+    pipeline.configure(&geometry_config(cfg), policy).map_err(|e| format!("models.policy: {e}"))?;
+    tracing::info!(target: "p2m::fly", "{}", describe(cfg, goal));
+
+    let epoch = Instant::now();
+    let now_us = || epoch.elapsed().as_micros() as i64;
+    let link = Link::open(&cfg.px4).map_err(|e| format!("px4.connection {e}"))?;
+    let state = Arc::new(Mutex::new(Px4State::default()));
+    link.start_reader(state.clone(), epoch, |e| match e {
+        Px4Event::Mode { main_mode, armed } => {
+            tracing::info!(target: "p2m::px4", "PX4 main mode {main_mode}, armed {armed}")
+        }
+        Px4Event::Ack(c, r) => tracing::info!(target: "p2m::px4", "PX4 acknowledged {c:?}: {r:?}"),
+        Px4Event::Text(t) => tracing::info!(target: "p2m::px4", "PX4 says: {t}"),
+    })
+    .map_err(|e| format!("px4 reader: {e}"))?;
+    link.send_heartbeat();
+    link.request_state_rates();
+
+    let info = client::bring_up(&cfg.lidar).map_err(|e| format!("lidar: {e}"))?;
+    if info.needs_reboot {
+        tracing::warn!(target: "p2m::livox", "the sensor says a setting takes effect after a reboot");
+    }
+    let (tx, rx) = mpsc::sync_channel::<LidarBatch>(cfg.lidar.queue_packets);
+    let receivers = Receivers::start(&cfg.lidar, epoch, tx).map_err(|e| format!("lidar: {e}"))?;
+
+    let lim = Limits {
+        goal_radius_m: cfg.flight.goal_radius_m,
+        fence_min_m: cfg.flight.geofence_min_m,
+        fence_max_m: cfg.flight.geofence_max_m,
+        lidar_stale_us: i64::from(cfg.flight.lidar_stale_ms) * 1000,
+        state_stale_us: i64::from(cfg.flight.state_stale_ms) * 1000,
+    };
+    let hb_timeout_us = i64::from(cfg.flight.heartbeat_timeout_ms) * 1000;
+    let mut sup = Supervisor::default();
+    let mut pos_hist: History<64, [f32; 3]> = History::default();
+    let mut att_hist: History<64, [f32; 4]> = History::default();
+    let mut pending: Vec<LidarBatch> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
+    let mut poses: Vec<Pose> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
+    let mut jitter = Vec::with_capacity(1 << 16);
+    let mut cost = Vec::with_capacity(1 << 16);
+    let mut sum = Summary::default();
+    let mut last_lidar_us: Option<i64> = None;
+    let mut yaw_ned = cfg.flight.yaw_deg.map(f32::to_radians);
+    let mut goal_at: Option<i64> = None;
+    let mut engage_tries = 0u32;
+    let mut armed_asked = false;
+    let start = Instant::now();
+    let mut k: u64 = 0;
+    let mut v_pred = [f32::NAN; 3];
+    let mut last_sent = [0.0f32; 3];
+    tracing::info!(target: "p2m::fly", "streaming setpoints at 50 Hz; {}", if opt.engage { "will ask for OFFBOARD" } else { "the pilot switches to OFFBOARD" });
+    while !stop.load(Ordering::Relaxed) {
+        let deadline = start + TICK * k as u32;
+        let now = Instant::now();
+        if now < deadline {
+            std::thread::sleep(deadline - now);
+        }
+        let woke = Instant::now();
+        jitter.push(woke.saturating_duration_since(deadline).as_micros() as u64);
+        let t_us = now_us();
+
+        // Inputs.
+        pending.clear();
+        while pending.len() < MAX_BATCHES_PER_TICK {
+            match rx.try_recv() {
+                Ok(b) => pending.push(b),
+                Err(_) => break,
+            }
+        }
+        if !pending.is_empty() {
+            last_lidar_us = Some(t_us);
+        }
+        let s = state.lock().map(|s| s.clone()).unwrap_or_default();
+        if let Some((t, p, _)) = s.position {
+            pos_hist.push(t, p);
+        }
+        if let Some((t, q)) = s.attitude {
+            att_hist.push(t, q);
+        }
+        if yaw_ned.is_none() {
+            yaw_ned = s.yaw_ned;
+        }
+        poses.clear();
+        pending.retain(|b| {
+            match (position_at(&pos_hist, b.time_us), attitude_at(&att_hist, b.time_us)) {
+                (Some(p), Some(q)) => {
+                    poses.push(Pose { position_m: p, attitude: Quat::from_wxyz(q) });
+                    true
+                }
+                _ => {
+                    sum.unposed_batches += 1;
+                    false
+                }
+            }
+        });
+        let batches: Vec<PointBatch<'_>> = pending
+            .iter()
+            .zip(&poses)
+            .map(|(b, pose)| PointBatch {
+                time_us: b.time_us,
+                pose: *pose,
+                points: &b.points[..b.len],
+            })
+            .collect();
+        let vs = match (s.position, s.attitude) {
+            (Some((tp, p, v)), Some((ta, q))) => VehicleState {
+                time_us: tp.min(ta),
+                position_m: p,
+                velocity_m_s: v,
+                attitude: Quat::from_wxyz(q),
+            },
+            _ => VehicleState {
+                time_us: i64::MIN / 2,
+                position_m: [0.0; 3],
+                velocity_m_s: [f32::NAN; 3],
+                attitude: Quat::IDENTITY,
+            },
+        };
+
+        // The tick and the supervisor. While the state is stale, the brake uses the last
+        // fresh velocity advanced by what was commanded since (dead reckoning), so braking
+        // on an old velocity does not turn into flying backwards.
+        let cmd = pipeline.tick(t_us, &batches, &vs, goal);
+        let state_age_us = t_us.saturating_sub(vs.time_us);
+        if state_age_us <= lim.state_stale_us && vs.velocity_m_s.iter().all(|v| v.is_finite()) {
+            v_pred = vs.velocity_m_s;
+        } else {
+            let dt = TICK.as_secs_f32();
+            v_pred = core::array::from_fn(|i| v_pred[i] + last_sent[i] * dt);
+        }
+        let side = VehicleSide {
+            offboard: s.main_mode == px4::PX4_MAIN_OFFBOARD && s.heartbeat_us.is_some(),
+            heartbeat_fresh: s.heartbeat_us.is_some_and(|h| t_us - h <= hb_timeout_us),
+            position_m: vs.position_m,
+            velocity_m_s: v_pred,
+            state_age_us,
+            lidar_age_us: last_lidar_us.map_or(i64::MAX, |l| t_us - l),
+        };
+        let (accel, reason, change) = sup.decide(&cmd, &side, goal, &lim);
+        pipeline.commanded(accel);
+        last_sent = accel;
+        let yaw = yaw_ned.unwrap_or(0.0);
+        link.send_setpoint((t_us / 1000) as u32, accel, yaw);
+        sum.setpoints += 1;
+        if reason.is_none() {
+            sum.policy_ticks += 1;
+        }
+        match change {
+            Some(Change::Braking(r)) => {
+                if r.tells_pilot() {
+                    tracing::warn!(target: "p2m::fly", "failsafe: {}; braking to hover", r.name());
+                    let sev = if r == Reason::GoalReached {
+                        MavSeverity::MAV_SEVERITY_NOTICE
+                    } else {
+                        MavSeverity::MAV_SEVERITY_WARNING
+                    };
+                    link.send_text(sev, &format!("p2m: {}, braking", r.name()));
+                } else {
+                    tracing::info!(target: "p2m::fly", "holding: {}", r.name());
+                }
+                if r == Reason::GoalReached && goal_at.is_none() {
+                    goal_at = Some(t_us);
+                    sum.goal_reached = true;
+                }
+            }
+            Some(Change::Resumed) => {
+                tracing::info!(target: "p2m::fly", "policy flying");
+                link.send_text(MavSeverity::MAV_SEVERITY_INFO, "p2m: policy flying");
+            }
+            None => {}
+        }
+
+        // Housekeeping.
+        if k.is_multiple_of(50) {
+            link.send_heartbeat();
+        }
+        if cfg.px4.obstacle_distance && k.is_multiple_of(OBSTACLE_EVERY) && !cmd.status.state_bad {
+            link.send_obstacles(t_us as u64, pipeline.geometry().distance_map());
+        }
+        if opt.engage && !side.offboard && k >= 50 && k.is_multiple_of(50) && engage_tries < 10 {
+            engage_tries += 1;
+            tracing::info!(target: "p2m::fly", "asking PX4 for OFFBOARD (attempt {engage_tries})");
+            link.request_offboard();
+        }
+        if opt.arm && !armed_asked && k >= 50 && !s.armed {
+            armed_asked = true;
+            tracing::info!(target: "p2m::fly", "asking PX4 to arm");
+            link.request_arm();
+        }
+        if k == 50 {
+            sum.rss_kb.0 = rss_kb();
+        }
+        sum.final_position_m = s.position.map(|p| p.1);
+
+        let done = Instant::now();
+        cost.push(done.saturating_duration_since(woke).as_micros() as u64);
+        k += 1;
+        let next = start + TICK * k as u32;
+        if done > next {
+            let late = done.duration_since(next).as_micros() as u64 / TICK.as_micros() as u64 + 1;
+            sum.deadline_misses += late;
+            k += late - 1;
+        }
+        sum.ticks += 1;
+        let elapsed = start.elapsed().as_secs_f64();
+        if opt.duration_s.is_some_and(|d| elapsed >= d) {
+            break;
+        }
+        if let (Some(g), Some(after)) = (goal_at, opt.exit_after_goal_s) {
+            if (t_us - g) as f64 * 1e-6 >= after {
+                break;
+            }
+        }
+    }
+    receivers_summary(&mut sum, &receivers);
+    receivers.stop();
+    let s = state.lock().map(|s| s.clone()).unwrap_or_default();
+    sum.mavlink_used = s.used;
+    sum.mavlink_ignored = s.ignored;
+    sum.mavlink_tx_dropped = link.dropped.load(Ordering::Relaxed);
+    sum.mavlink_send_errors = link.send_errors.load(Ordering::Relaxed);
+    sum.failsafes = sup.summary().into_iter().map(|(n, e, t)| (n.to_string(), e, t)).collect();
+    sum.jitter = Spread::of(&mut jitter);
+    sum.tick_cost = Spread::of(&mut cost);
+    sum.rss_kb.1 = rss_kb();
+    sum.wall_s = start.elapsed().as_secs_f64();
+    Ok(sum)
+}
+
+fn receivers_summary(sum: &mut Summary, r: &Receivers) {
+    sum.lidar = r.counters.snapshot().into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+}
