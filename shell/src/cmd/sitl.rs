@@ -50,6 +50,10 @@ pub struct Args {
     /// Stop after this many simulated (= real) seconds.
     #[arg(long, default_value_t = 60.0, value_name = "S")]
     pub duration: f64,
+    /// After the flight ends (goal, collision), keep the world going this long, so the
+    /// runtime sees it too.
+    #[arg(long, default_value_t = 1.0, value_name = "S")]
+    pub linger: f64,
     /// Write the result (outcome, and every setpoint and text the autopilot received) as
     /// JSON.
     #[arg(long, value_name = "FILE")]
@@ -109,6 +113,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         stray_ip: a.stray_ip,
         pilot_offboard_after_s: a.pilot_offboard_after,
         duration_s: a.duration,
+        linger_s: a.linger,
         faults: Faults {
             lidar_stop_s: a.fault_lidar_stop,
             state_stop_s: a.fault_state_stop,

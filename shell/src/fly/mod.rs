@@ -149,14 +149,55 @@ pub struct Spread {
     pub max_us: u64,
 }
 
-impl Spread {
-    fn of(v: &mut [u64]) -> Spread {
-        if v.is_empty() {
+/// A fixed-size histogram of durations (10 us buckets up to 200 ms, the rest in the last):
+/// percentiles without memory that grows with the flight.
+pub struct Histogram {
+    counts: Vec<u32>,
+    max_us: u64,
+}
+
+impl Histogram {
+    /// Bucket width, us.
+    pub const BUCKET_US: u64 = 10;
+    /// Buckets.
+    pub const BUCKETS: usize = 20_000;
+
+    /// Empty.
+    pub fn new() -> Self {
+        Histogram { counts: vec![0; Self::BUCKETS], max_us: 0 }
+    }
+
+    /// Adds a sample.
+    pub fn add(&mut self, us: u64) {
+        let b = ((us / Self::BUCKET_US) as usize).min(Self::BUCKETS - 1);
+        self.counts[b] = self.counts[b].saturating_add(1);
+        self.max_us = self.max_us.max(us);
+    }
+
+    /// Median, 99th percentile (bucket upper edges) and the largest sample.
+    pub fn spread(&self) -> Spread {
+        let n: u64 = self.counts.iter().map(|&c| u64::from(c)).sum();
+        if n == 0 {
             return Spread::default();
         }
-        v.sort_unstable();
-        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-        Spread { p50_us: at(0.5), p99_us: at(0.99), max_us: v[v.len() - 1] }
+        let at = |q: f64| {
+            let want = ((n as f64) * q).ceil().max(1.0) as u64;
+            let mut acc = 0u64;
+            for (i, &c) in self.counts.iter().enumerate() {
+                acc += u64::from(c);
+                if acc >= want {
+                    return ((i as u64 + 1) * Self::BUCKET_US).min(self.max_us);
+                }
+            }
+            self.max_us
+        };
+        Spread { p50_us: at(0.5), p99_us: at(0.99), max_us: self.max_us }
+    }
+}
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Self::new()
     }
 }
 
@@ -193,8 +234,8 @@ pub struct Summary {
     pub goal_reached: bool,
     /// Last known position, ENU.
     pub final_position_m: Option<[f32; 3]>,
-    /// Resident memory after the first second and at the end, kB.
-    pub rss_kb: (u64, u64),
+    /// Resident memory after 1 s, after 10 s and at the end, kB.
+    pub rss_kb: (u64, u64, u64),
     /// Wall time, s.
     pub wall_s: f64,
 }
@@ -273,8 +314,8 @@ fn fly_with<E: FlowEstimator>(
     let mut att_hist: History<64, [f32; 4]> = History::default();
     let mut pending: Vec<LidarBatch> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
     let mut poses: Vec<Pose> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
-    let mut jitter = Vec::with_capacity(1 << 16);
-    let mut cost = Vec::with_capacity(1 << 16);
+    let mut jitter = Histogram::new();
+    let mut cost = Histogram::new();
     let mut sum = Summary::default();
     let mut last_lidar_us: Option<i64> = None;
     let mut yaw_ned = cfg.flight.yaw_deg.map(f32::to_radians);
@@ -293,7 +334,7 @@ fn fly_with<E: FlowEstimator>(
             std::thread::sleep(deadline - now);
         }
         let woke = Instant::now();
-        jitter.push(woke.saturating_duration_since(deadline).as_micros() as u64);
+        jitter.add(woke.saturating_duration_since(deadline).as_micros() as u64);
         let t_us = now_us();
 
         // Inputs.
@@ -427,10 +468,13 @@ fn fly_with<E: FlowEstimator>(
         if k == 50 {
             sum.rss_kb.0 = rss_kb();
         }
+        if k == 500 {
+            sum.rss_kb.1 = rss_kb();
+        }
         sum.final_position_m = s.position.map(|p| p.1);
 
         let done = Instant::now();
-        cost.push(done.saturating_duration_since(woke).as_micros() as u64);
+        cost.add(done.saturating_duration_since(woke).as_micros() as u64);
         k += 1;
         let next = start + TICK * k as u32;
         if done > next {
@@ -457,9 +501,9 @@ fn fly_with<E: FlowEstimator>(
     sum.mavlink_tx_dropped = link.dropped.load(Ordering::Relaxed);
     sum.mavlink_send_errors = link.send_errors.load(Ordering::Relaxed);
     sum.failsafes = sup.summary().into_iter().map(|(n, e, t)| (n.to_string(), e, t)).collect();
-    sum.jitter = Spread::of(&mut jitter);
-    sum.tick_cost = Spread::of(&mut cost);
-    sum.rss_kb.1 = rss_kb();
+    sum.jitter = jitter.spread();
+    sum.tick_cost = cost.spread();
+    sum.rss_kb.2 = rss_kb();
     sum.wall_s = start.elapsed().as_secs_f64();
     Ok(sum)
 }

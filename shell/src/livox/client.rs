@@ -220,8 +220,24 @@ pub struct LidarBatch {
     pub len: usize,
 }
 
+/// Asked-for receive buffer of the data sockets (spec 1.3; the kernel clamps it to
+/// `net.core.rmem_max`, so raise that on the vehicle).
+pub const RCVBUF_BYTES: usize = 8 << 20;
+
 fn bind(addr: SocketAddr, what: &str) -> Result<UdpSocket, LivoxError> {
-    let s = UdpSocket::bind(addr).map_err(|e| LivoxError::Io(format!("bind {what} {addr}"), e))?;
+    let io = |e| LivoxError::Io(format!("bind {what} {addr}"), e);
+    let s = socket2::Socket::new(
+        socket2::Domain::IPV4,
+        socket2::Type::DGRAM,
+        Some(socket2::Protocol::UDP),
+    )
+    .map_err(io)?;
+    s.set_reuse_address(true).map_err(io)?;
+    if let Err(e) = s.set_recv_buffer_size(RCVBUF_BYTES) {
+        tracing::warn!(target: "p2m::livox", "{what}: receive buffer not enlarged: {e}");
+    }
+    s.bind(&addr.into()).map_err(io)?;
+    let s: UdpSocket = s.into();
     s.set_read_timeout(Some(Duration::from_millis(50)))
         .map_err(|e| LivoxError::Io(format!("{what} timeout"), e))?;
     Ok(s)
@@ -510,6 +526,10 @@ impl PointStream {
         };
         if p.data_type() == DataType::Imu {
             count(&c.wrong_stream, "IMU packet on the point port", from);
+            return None;
+        }
+        if self.seq.is_duplicate(p.udp_cnt()) {
+            count(&c.duplicates, "duplicate point packet", p.udp_cnt());
             return None;
         }
         match p.crc() {

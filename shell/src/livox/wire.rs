@@ -696,6 +696,12 @@ pub struct SeqTracker {
 pub const SEQ_LOSS_WINDOW: u16 = 1024;
 
 impl SeqTracker {
+    /// Whether `cnt` repeats the last counter seen (checked before the CRC, so a flood of
+    /// duplicates costs no checksum).
+    pub fn is_duplicate(&self, cnt: u16) -> bool {
+        self.prev == Some(cnt)
+    }
+
     /// Classifies the next counter and remembers it (a duplicate leaves the state as is).
     pub fn observe(&mut self, cnt: u16) -> SeqEvent {
         let Some(prev) = self.prev else {

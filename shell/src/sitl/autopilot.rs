@@ -125,7 +125,6 @@ impl Autopilot {
         let vn = ned_from_enu(v.map(|x| x as f32));
         let qn = quat_ned_frd_from_enu_flu(q.map(|x| x as f32));
         if let Ok(mut s) = self.shared.lock() {
-            s.t_s = t_s;
             s.reported_velocity = v.map(|x| x as f32);
         }
         let _ = self.conn.send(
@@ -151,6 +150,13 @@ impl Autopilot {
                 ..c::ATTITUDE_QUATERNION_DATA::DEFAULT
             }),
         );
+    }
+
+    /// The simulation time, for stamping what arrives.
+    pub fn set_time(&self, t_s: f64) {
+        if let Ok(mut s) = self.shared.lock() {
+            s.t_s = t_s;
+        }
     }
 
     /// The 1 Hz heartbeat with the mode and armed state.

@@ -66,6 +66,8 @@ pub struct SitlOptions {
     pub pilot_offboard_after_s: Option<f64>,
     /// Stop after this long, s.
     pub duration_s: f64,
+    /// After the flight ends, keep the world going this long, s.
+    pub linger_s: f64,
     /// Faults.
     pub faults: Faults,
     /// Write the result here (JSON).
@@ -113,7 +115,11 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
         Some(a) => Some(autopilot::Autopilot::start(a)?),
         None => None,
     };
-    let mut ep = Episode::new(&o.scenario, o.seed, true, false);
+    // The SITL's own --duration limits the run, not the scenario's step limit.
+    let mut scn = o.scenario.clone();
+    scn.max_steps =
+        scn.max_steps.max((o.duration_s / DT_S).ceil().min(f64::from(u32::MAX)) as u32 + 1);
+    let mut ep = Episode::new(&scn, o.seed, true, false);
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0xfa17);
     let goal = ep.goal();
     tracing::info!(target: "p2m::sitl", "emulated Mid-360 at {}:{}, PX4 on {:?}; start {:?}, goal {:?}", o.sensor_ip, o.cmd_port, o.px4, ep.start(), goal);
@@ -144,6 +150,7 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
     }
     let t0 = Instant::now();
     let mut step: u64 = 0;
+    let (mut ended_at, mut t_end): (Option<f64>, f64) = (None, 0.0);
     loop {
         let deadline = t0 + Duration::from_secs_f64(step as f64 * DT_S);
         let now = Instant::now();
@@ -156,47 +163,27 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
         if t >= o.duration_s {
             break;
         }
-        // Last tick's packets: their capture times have passed now.
-        if let Some((to, imu_to)) = mid.destination() {
-            let lidar_on = f.lidar_stop_s.is_none_or(|s| t < s);
-            for pk in held.drain(..) {
-                if !lidar_on {
-                    continue;
-                }
-                let corrupt = (f.corrupt > 0.0 && rng.gen_bool(f.corrupt.min(1.0)))
-                    .then(|| rng.gen_range(0..2000));
-                corrupted += u64::from(corrupt.is_some()) * u64::from(f.flood.max(1));
-                let how = Delivery { copies: f.flood.max(1), corrupt, stray: false };
-                mid.send_points(to, &pk, how);
-                packets_sent += u64::from(f.flood.max(1));
-                if f.wrong_source_s.is_some_and(|s| t >= s) {
-                    let forged = OutPacket {
-                        points: [[1.0f32, 0.0, 0.0]; POINTS_PER_PACKET],
-                        reflectivity: [99; POINTS_PER_PACKET],
-                        ..pk
-                    };
-                    mid.send_points(
-                        to,
-                        &forged,
-                        Delivery { copies: 1, corrupt: None, stray: true },
-                    );
-                    forged_sent += 1;
-                }
-            }
-            if let (Some(imu_to), true) = (imu_to, lidar_on) {
-                for (time_ns, s) in imu_held.drain(..) {
-                    mid.send_imu(imu_to, time_ns, &s);
-                }
-            }
-        }
-        held.clear();
-        imu_held.clear();
+        // Last tick's packets are sent during this tick, each 20 ms after its capture
+        // (paced like the sensor, not in one burst), once this tick's state is out.
+        let due = std::mem::take(&mut held);
+        let imu_due = std::mem::take(&mut imu_held);
         if let Some(end) = ep.check() {
-            outcome = format!("{end:?}").to_lowercase();
-            break;
+            // The runtime sees the end a tick later: keep the world going a little so it
+            // can (the goal hold, say), then stop.
+            if ended_at.is_none() {
+                outcome = format!("{end:?}").to_lowercase();
+                t_end = t;
+                ended_at = Some(t);
+            }
+            if ended_at.is_some_and(|e| t - e >= o.linger_s) {
+                break;
+            }
         }
         let obs = ep.observation();
         let (p, v, q) = (obs.position, obs.velocity, obs.attitude);
+        if let Some(ap) = &ap {
+            ap.set_time(t);
+        }
         let cmd = match &ap {
             Some(ap) => {
                 if step.is_multiple_of(50) {
@@ -245,6 +232,43 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
             let acc = [a_now[0] as f32, a_now[1] as f32, a_now[2] as f32 + G_M_S2];
             imu_held.push((time_ns, ImuSample { gyro_rad_s: [0.0; 3], accel_m_s2: acc }));
         }
+        if let Some((to, imu_to)) = mid.destination() {
+            let lidar_on = f.lidar_stop_s.is_none_or(|s| t < s);
+            if let (Some(imu_to), true) = (imu_to, lidar_on) {
+                for (time_ns, s) in &imu_due {
+                    mid.send_imu(imu_to, *time_ns, s);
+                }
+            }
+            let n = due.len().max(1) as u32;
+            for (j, pk) in due.iter().enumerate() {
+                if !lidar_on {
+                    break;
+                }
+                let at = deadline + Duration::from_secs_f64(DT_S) * j as u32 / n;
+                let now = Instant::now();
+                if at > now {
+                    std::thread::sleep(at - now);
+                }
+                let corrupt = (f.corrupt > 0.0 && rng.gen_bool(f.corrupt.min(1.0)))
+                    .then(|| rng.gen_range(0..2000));
+                corrupted += u64::from(corrupt.is_some()) * u64::from(f.flood.max(1));
+                mid.send_points(to, pk, Delivery { copies: f.flood.max(1), corrupt, stray: false });
+                packets_sent += u64::from(f.flood.max(1));
+                if f.wrong_source_s.is_some_and(|s| t >= s) {
+                    let forged = OutPacket {
+                        points: [[1.0f32, 0.0, 0.0]; POINTS_PER_PACKET],
+                        reflectivity: [99; POINTS_PER_PACKET],
+                        ..*pk
+                    };
+                    mid.send_points(
+                        to,
+                        &forged,
+                        Delivery { copies: 1, corrupt: None, stray: true },
+                    );
+                    forged_sent += 1;
+                }
+            }
+        }
         step += 1;
     }
     let flight = ep.finish();
@@ -258,7 +282,7 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
     };
     let res = SitlResult {
         outcome,
-        t_end_s: ep.time_s(),
+        t_end_s: if ended_at.is_some() { t_end } else { ep.time_s() },
         min_clearance_m: flight.min_clearance_m,
         offboard_s: offboard_ticks as f64 * DT_S,
         final_position_m: ep.vehicle().p,

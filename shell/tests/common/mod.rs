@@ -1,0 +1,225 @@
+//! A SITL rig for the tests: a socat pty pair, `p2m sitl` on one end with the emulated
+//! Mid-360 on its own loopback address, and the unchanged `p2m fly` binary on the other.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// The flights share two cores: one at a time, so timing faults are not contention.
+pub static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+/// A benchmark trial the shipped policy flies to the goal in `p2m bench` (t1-7d7s, seed
+/// 0's trial with the largest clearance, 0.95 m; 11.7 s). Retraining the policy may need
+/// another: `p2m bench --row t1-7d7s --trials 60 --json F` lists each trial's seed.
+pub const GOOD_ROW: &str = "t1-7d7s";
+/// Its seed.
+pub const GOOD_SEED: &str = "9869999008271908368";
+
+/// The repository root (models/ is found from there).
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// Children killed when the rig is dropped.
+pub struct Rig {
+    /// Scratch directory.
+    pub dir: PathBuf,
+    kids: Vec<Child>,
+    /// Sensor address.
+    pub sensor_ip: String,
+    /// Where forged packets come from.
+    pub stray_ip: String,
+    /// Host port base.
+    pub port_base: u16,
+}
+
+impl Drop for Rig {
+    fn drop(&mut self) {
+        for k in &mut self.kids {
+            let _ = k.kill();
+            let _ = k.wait();
+        }
+    }
+}
+
+/// What one flight left behind.
+pub struct Outcome {
+    /// `p2m sitl`'s result file.
+    pub sitl: Value,
+    /// `p2m fly`'s summary file.
+    pub fly: Value,
+    /// `p2m fly`'s exit status.
+    pub fly_ok: bool,
+    /// `p2m fly`'s stderr (its log).
+    pub fly_log: String,
+}
+
+/// A rig numbered `n` (its own addresses and ports).
+pub fn rig(name: &str, n: u16) -> Rig {
+    let dir = std::env::temp_dir().join(format!("p2m-sitl-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    Rig {
+        dir,
+        kids: Vec::new(),
+        sensor_ip: format!("127.0.{}.2", 10 + n),
+        stray_ip: format!("127.0.{}.3", 10 + n),
+        port_base: 41000 + 10 * n,
+    }
+}
+
+impl Rig {
+    /// Starts socat and waits for both pty links.
+    pub fn pty(&mut self) -> (PathBuf, PathBuf) {
+        let (a, b) = (self.dir.join("px4"), self.dir.join("fc"));
+        let socat = Command::new("socat")
+            .arg(format!("pty,raw,echo=0,link={}", a.display()))
+            .arg(format!("pty,raw,echo=0,link={}", b.display()))
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("socat (Debian package socat; .ci/test installs it) must be installed");
+        self.kids.push(socat);
+        let t = Instant::now();
+        while !(a.exists() && b.exists()) {
+            assert!(t.elapsed() < Duration::from_secs(5), "socat made no pty pair");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        (a, b)
+    }
+
+    /// Starts `p2m sitl` with `extra` arguments; `px4` is the emulated autopilot's end.
+    pub fn sitl(&mut self, px4: Option<&Path>, fc: &Path, extra: &[&str]) {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_p2m"));
+        c.current_dir(root())
+            .args(["sitl", "--sensor-ip", &self.sensor_ip, "--stray-ip", &self.stray_ip])
+            .arg("--write-config")
+            .arg(self.dir.join("fly.toml"))
+            .arg("--fly-px4")
+            .arg(format!("serial:{}:921600", fc.display()))
+            .arg("--host-port-base")
+            .arg(self.port_base.to_string())
+            .arg("--result")
+            .arg(self.dir.join("sitl.json"))
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(self.dir.join("sitl.log")).expect("log"));
+        if let Some(p) = px4 {
+            c.arg("--px4").arg(format!("serial:{}:921600", p.display()));
+        }
+        self.kids.push(c.spawn().expect("p2m sitl"));
+        let t = Instant::now();
+        while !self.dir.join("fly.toml").exists() {
+            assert!(t.elapsed() < Duration::from_secs(10), "p2m sitl wrote no configuration");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Runs `p2m fly` on the written configuration to the end and collects both results
+    /// (waiting up to `wait_s` for the SITL's).
+    pub fn fly(&mut self, args: &[&str], wait_s: u64) -> Outcome {
+        let out = Command::new(env!("CARGO_BIN_EXE_p2m"))
+            .current_dir(root())
+            .arg("fly")
+            .arg("--config")
+            .arg(self.dir.join("fly.toml"))
+            .arg("--summary")
+            .arg(self.dir.join("fly.json"))
+            .args(args)
+            .output()
+            .expect("p2m fly");
+        let fly_log = String::from_utf8_lossy(&out.stderr).into_owned();
+        let t = Instant::now();
+        let sitl_path = self.dir.join("sitl.json");
+        while !sitl_path.exists() {
+            assert!(
+                t.elapsed() < Duration::from_secs(wait_s),
+                "p2m sitl wrote no result; fly said:\n{fly_log}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        let read = |p: &Path| -> Value {
+            let text = std::fs::read_to_string(p)
+                .unwrap_or_else(|e| panic!("{}: {e}\nfly said:\n{fly_log}", p.display()));
+            serde_json::from_str(&text).expect("json")
+        };
+        Outcome {
+            sitl: read(&sitl_path),
+            fly: read(&self.dir.join("fly.json")),
+            fly_ok: out.status.success(),
+            fly_log,
+        }
+    }
+}
+
+/// A failsafe's (episodes, ticks) in the fly summary, by name.
+pub fn failsafe(fly: &Value, name: &str) -> Option<(u64, u64)> {
+    fly["failsafes"]
+        .as_array()?
+        .iter()
+        .find(|f| f[0] == name)
+        .map(|f| (f[1].as_u64().unwrap_or(0), f[2].as_u64().unwrap_or(0)))
+}
+
+/// A LiDAR counter in the fly summary.
+pub fn lidar(fly: &Value, name: &str) -> u64 {
+    fly["lidar"]
+        .as_array()
+        .and_then(|a| a.iter().find(|c| c[0] == name))
+        .and_then(|c| c[1].as_u64())
+        .unwrap_or(0)
+}
+
+/// The STATUSTEXTs the emulated autopilot received.
+pub fn texts(sitl: &Value) -> Vec<(f64, String)> {
+    sitl["autopilot"]["texts"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|t| (t[0].as_f64().unwrap_or(0.0), t[1].as_str().unwrap_or("").to_string()))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Each received setpoint: (time, accel, reported velocity, valid).
+pub fn setpoints(sitl: &Value) -> Vec<(f64, [f64; 3], [f64; 3], bool)> {
+    let v3 =
+        |v: &Value| -> [f64; 3] { core::array::from_fn(|i| v[i].as_f64().unwrap_or(f64::NAN)) };
+    sitl["autopilot"]["setpoints"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|s| {
+                    (
+                        s["t_s"].as_f64().unwrap_or(0.0),
+                        v3(&s["accel_enu"]),
+                        v3(&s["reported_velocity"]),
+                        s["valid"] == true,
+                    )
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The core's safe brake for a velocity: -2 v, at most 5 m/s^2.
+pub fn brake(v: [f64; 3]) -> [f64; 3] {
+    let a = v.map(|x| -2.0 * x);
+    let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    if n > 5.0 {
+        a.map(|x| x * 5.0 / n)
+    } else {
+        a
+    }
+}
+
+/// Distance between two commands.
+pub fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}

@@ -1,0 +1,100 @@
+//! `p2m fly` refuses to start on a bad configuration or model, naming the key or file, and
+//! `--dry-run` says what it would connect to.
+
+use std::path::Path;
+use std::process::Command;
+
+fn p2m(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_p2m"))
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+        .args(args)
+        .output()
+        .expect("p2m");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).expect("write");
+    p.display().to_string()
+}
+
+#[test]
+fn dry_run_validates_and_names_what_is_wrong() {
+    let dir = std::env::temp_dir().join(format!("p2m-flycfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let good = write(
+        &dir,
+        "good.toml",
+        "[px4]\nconnection = \"serial:/dev/ttyTHS1:921600\"\n[flight]\ngoal_m = [10.0, 0.0, 2.0]\n",
+    );
+    let (rc, out, err) = p2m(&["fly", "--config", &good, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        out.contains("valid")
+            && out.contains("serial:/dev/ttyTHS1:921600")
+            && out.contains("192.168.1.100"),
+        "{out}"
+    );
+
+    let typo =
+        write(&dir, "typo.toml", "[flight]\ngoal_m = [10.0, 0.0, 2.0]\ngoal_raduis_m = 2.0\n");
+    let (rc, _, err) = p2m(&["fly", "--config", &typo, "--dry-run"]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("typo.toml") && err.contains("goal_raduis_m"), "the key is named: {err}");
+
+    let nogoal = write(&dir, "nogoal.toml", "");
+    let (rc, _, err) = p2m(&["fly", "--config", &nogoal, "--dry-run"]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("flight.goal_m"), "{err}");
+    let (rc, _, _) = p2m(&["fly", "--config", &nogoal, "--dry-run", "--goal", "1,2,3"]);
+    assert_eq!(rc, 0, "--goal gives the goal");
+}
+
+#[test]
+fn a_model_that_fails_to_load_refuses_to_start() {
+    let dir = std::env::temp_dir().join(format!("p2m-flymodel-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let policy = std::fs::read(root.join("models/policy.p2mm")).expect("shipped policy");
+    let cut = dir.join("truncated.p2mm");
+    std::fs::write(&cut, &policy[..policy.len() / 2]).unwrap();
+    let flow = std::fs::read(root.join("models/flow.p2mm")).expect("shipped flow");
+    let mut bad_flow = flow.clone();
+    let mid = bad_flow.len() / 2;
+    bad_flow[mid] ^= 0xff;
+    let bf = dir.join("flipped-flow.p2mm");
+    std::fs::write(&bf, &bad_flow).unwrap();
+    // No sensor, no autopilot: a refusal must come before anything is opened.
+    for (key, file, cfg) in [
+        (
+            "models.policy",
+            cut.display().to_string(),
+            format!(
+                "[models]\npolicy = \"{}\"\n[flight]\ngoal_m = [1.0, 0.0, 2.0]\n",
+                cut.display()
+            ),
+        ),
+        (
+            "models.flow",
+            bf.display().to_string(),
+            format!("[models]\nflow = \"{}\"\n[flight]\ngoal_m = [1.0, 0.0, 2.0]\n", bf.display()),
+        ),
+    ] {
+        let c = write(&dir, "m.toml", &cfg);
+        for extra in [&["--dry-run"][..], &["--duration", "1"][..]] {
+            let mut args = vec!["fly", "--config", &c];
+            args.extend_from_slice(extra);
+            let (rc, _, err) = p2m(&args);
+            assert_eq!(rc, 2, "{args:?}: {err}");
+            assert!(
+                err.contains(key) && err.contains(&file),
+                "{args:?} names the key and the file: {err}"
+            );
+        }
+    }
+}

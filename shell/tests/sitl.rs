@@ -1,0 +1,222 @@
+//! The SITL: the unchanged `p2m fly` binary flies the simulator through real protocols (the
+//! emulated Mid-360 on loopback UDP, the emulated PX4 on a socat pty pair), and every fault
+//! of the flight runtime's issue is injected through it. Needs socat (`.ci/test` installs
+//! it). The flights run one at a time (two cores).
+
+mod common;
+
+use common::*;
+
+/// Fault tests inject their fault here, s after the world starts.
+const FAULT_AT_S: f64 = 2.0;
+/// The first setpoint that must be the brake: the fault, the 100 ms staleness limit, the
+/// packets of the last tick (20 ms), one tick to notice and one of slack.
+const BRAKE_BY_S: f64 = FAULT_AT_S + 0.1 + 0.06;
+/// How far a braking setpoint may be from the core's brake law on the velocity last
+/// reported (the runtime's state may be a tick older: 5 m/s^2 over 20 ms, doubled).
+const BRAKE_TOL_M_S2: f64 = 0.5;
+
+fn good_flight(name: &str, n: u16, faults: &[&str]) -> Outcome {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut r = rig(name, n);
+    let (px4, fc) = r.pty();
+    let mut args = vec![
+        "--row",
+        GOOD_ROW,
+        "--seed",
+        GOOD_SEED,
+        "--pilot-offboard-after",
+        "0",
+        "--duration",
+        "30",
+    ];
+    args.extend_from_slice(faults);
+    r.sitl(Some(&px4), &fc, &args);
+    r.fly(&["--exit-after-goal", "0.5", "--duration", "32"], 40)
+}
+
+fn fault_flight(name: &str, n: u16, fault: &[&str]) -> Outcome {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut r = rig(name, n);
+    let (px4, fc) = r.pty();
+    let mut args = vec![
+        "--row",
+        GOOD_ROW,
+        "--seed",
+        GOOD_SEED,
+        "--pilot-offboard-after",
+        "0",
+        "--duration",
+        "4.5",
+    ];
+    args.extend_from_slice(fault);
+    r.sitl(Some(&px4), &fc, &args);
+    r.fly(&["--duration", "5.5"], 20)
+}
+
+fn assert_clean_flight(o: &Outcome) {
+    assert!(o.fly_ok, "p2m fly failed:\n{}", o.fly_log);
+    let sp = setpoints(&o.sitl);
+    assert!(sp.len() > 100, "only {} setpoints", sp.len());
+    assert!(
+        sp.iter().all(|s| s.3),
+        "every setpoint is acceleration-only LOCAL_NED to 1/1 and finite"
+    );
+    let ticks = o.fly["ticks"].as_u64().unwrap_or(0);
+    let misses = o.fly["deadline_misses"].as_u64().unwrap_or(u64::MAX);
+    assert!(misses * 100 <= ticks, "{misses} deadline misses in {ticks} ticks");
+}
+
+/// Asserts every setpoint after `from_s` is the brake on the velocity the autopilot
+/// reported, and that the policy flew (some setpoints were not the brake) before `until_s`.
+fn assert_brakes_after(o: &Outcome, from_s: f64, until_s: f64) {
+    let sp = setpoints(&o.sitl);
+    let after: Vec<_> = sp.iter().filter(|s| s.0 >= from_s).collect();
+    assert!(
+        after.len() > 10,
+        "the runtime kept streaming after the fault ({} setpoints)",
+        after.len()
+    );
+    for s in &after {
+        let d = dist(s.1, brake(s.2));
+        assert!(
+            d <= BRAKE_TOL_M_S2,
+            "at {:.2} s the command {:?} is not the brake {:?} (off by {d:.2})",
+            s.0,
+            s.1,
+            brake(s.2)
+        );
+    }
+    let flew =
+        sp.iter().filter(|s| s.0 > 0.3 && s.0 < until_s && dist(s.1, brake(s.2)) > 1.0).count();
+    assert!(flew > 10, "the policy flew before the fault ({flew} non-brake setpoints)");
+}
+
+fn assert_told(o: &Outcome, what: &str) {
+    let t = texts(&o.sitl);
+    assert!(t.iter().any(|x| x.1.contains(what)), "no STATUSTEXT about {what:?}: {t:?}");
+    assert!(
+        o.fly_log.contains(&format!("failsafe: {what}")),
+        "no log line about {what:?}:\n{}",
+        o.fly_log
+    );
+}
+
+#[test]
+fn sitl_flies_a_benchmark_trial_to_the_goal() {
+    let o = good_flight("goal", 0, &[]);
+    assert_eq!(
+        o.sitl["outcome"], "success",
+        "the flight: {}\nfly said:\n{}",
+        o.sitl["outcome"], o.fly_log
+    );
+    assert_clean_flight(&o);
+    assert_eq!(o.fly["goal_reached"], true);
+    let ap = &o.sitl["autopilot"];
+    assert!(ap["onboard_heartbeats"].as_u64().unwrap_or(0) >= 5, "1 Hz heartbeats");
+    assert!(ap["obstacle_messages"].as_u64().unwrap_or(0) >= 50, "OBSTACLE_DISTANCE at 10 Hz");
+    assert!(texts(&o.sitl).iter().any(|t| t.1.contains("goal reached")), "the pilot is told");
+    assert!(lidar(&o.fly, "points_accepted") > 10 * 2000, "the Mid-360 stream arrived");
+}
+
+#[test]
+fn sitl_fault_lidar_stream_stops() {
+    let o = fault_flight("lidar-stop", 1, &["--fault-lidar-stop", &FAULT_AT_S.to_string()]);
+    assert!(o.fly_ok, "p2m fly kept running and stopped cleanly:\n{}", o.fly_log);
+    assert_brakes_after(&o, BRAKE_BY_S, FAULT_AT_S);
+    assert_told(&o, "LiDAR stale");
+    assert!(
+        failsafe(&o.fly, "LiDAR stale").is_some_and(|f| f.1 > 50),
+        "counted: {}",
+        o.fly["failsafes"]
+    );
+}
+
+#[test]
+fn sitl_fault_state_stream_stops() {
+    let o = fault_flight("state-stop", 2, &["--fault-state-stop", &FAULT_AT_S.to_string()]);
+    assert!(o.fly_ok, "{}", o.fly_log);
+    assert_told(&o, "state stale");
+    assert!(failsafe(&o.fly, "state stale").is_some(), "counted: {}", o.fly["failsafes"]);
+    // The brake runs on the last velocity advanced by what was sent since: it decays, it
+    // never flies the vehicle back on an old velocity.
+    let sp = setpoints(&o.sitl);
+    let after: Vec<_> = sp.iter().filter(|s| s.0 >= BRAKE_BY_S).collect();
+    assert!(after.len() > 10);
+    let first = after[0].1;
+    let n = |a: [f64; 3]| dist(a, [0.0; 3]);
+    assert!(after.iter().all(|s| n(s.1) <= 5.0 + 1e-3), "clamped");
+    assert!(
+        dist(first, brake(after[0].2)) <= BRAKE_TOL_M_S2,
+        "the brake on the last velocity: {first:?}"
+    );
+    let late: Vec<_> = after.iter().filter(|s| s.0 >= FAULT_AT_S + 2.0).collect();
+    assert!(
+        !late.is_empty() && late.iter().all(|s| n(s.1) < 0.1 * n(first).max(1.0)),
+        "decays to hover: {:?}",
+        late.first()
+    );
+}
+
+#[test]
+fn sitl_fault_pilot_leaves_offboard() {
+    let o = fault_flight("leave-offboard", 3, &["--fault-leave-offboard", &FAULT_AT_S.to_string()]);
+    assert!(o.fly_ok, "{}", o.fly_log);
+    assert_brakes_after(&o, FAULT_AT_S + 0.04, FAULT_AT_S);
+    assert_told(&o, "left OFFBOARD");
+}
+
+#[test]
+fn sitl_fault_corrupted_packets_are_dropped() {
+    let o = good_flight("corrupt", 4, &["--fault-corrupt", "0.01"]);
+    assert_clean_flight(&o);
+    let (bad, sent) = (lidar(&o.fly, "crc_mismatch"), o.sitl["corrupted"].as_u64().unwrap_or(0));
+    assert!(sent > 50, "1 % of about 25 000 packets were corrupted ({sent})");
+    assert!(
+        bad <= sent && bad * 10 >= sent * 9,
+        "{bad} CRC mismatches counted of {sent} corrupted"
+    );
+    assert_eq!(o.sitl["outcome"], "success", "flew on: {}", o.fly_log);
+}
+
+#[test]
+fn sitl_fault_forged_packets_from_a_wrong_address_are_ignored() {
+    let o = good_flight("wrong-source", 5, &["--fault-wrong-source", "0"]);
+    assert_clean_flight(&o);
+    let (refused, sent) = (lidar(&o.fly, "wrong_source"), o.sitl["forged"].as_u64().unwrap_or(0));
+    assert!(
+        sent > 1000 && refused * 10 >= sent * 9 && refused <= sent,
+        "{refused} refused of {sent} forged"
+    );
+    // The forged packets put a wall 1 m ahead: had one been used, the flight would differ.
+    assert_eq!(o.sitl["outcome"], "success", "flew on: {}", o.fly_log);
+}
+
+#[test]
+fn sitl_fault_packet_flood_keeps_deadlines_and_memory_flat() {
+    // 10 000 ticks (over 200 s) with every packet sent 10 times; the pilot never engages,
+    // so the vehicle hovers while the whole tick runs on every packet kept.
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut r = rig("flood", 6);
+    let (px4, fc) = r.pty();
+    r.sitl(
+        Some(&px4),
+        &fc,
+        &["--row", GOOD_ROW, "--seed", GOOD_SEED, "--duration", "203", "--fault-flood", "10"],
+    );
+    let o = r.fly(&["--duration", "202"], 30);
+    assert!(o.fly_ok, "{}", o.fly_log);
+    let ticks = o.fly["ticks"].as_u64().unwrap_or(0);
+    let misses = o.fly["deadline_misses"].as_u64().unwrap_or(u64::MAX);
+    assert!(ticks >= 10_000, "{ticks} ticks");
+    assert!(misses * 100 <= ticks, "{misses} deadline misses in {ticks} ticks under the flood");
+    let (dup, ok) = (lidar(&o.fly, "duplicates"), lidar(&o.fly, "points_accepted"));
+    assert!(ok > 190 * 2000 && dup >= 8 * ok, "{dup} duplicates dropped, {ok} accepted");
+    let lost = lidar(&o.fly, "lost");
+    assert!(lost * 100 <= ok, "{lost} packets lost (every copy) of {ok}");
+    // Flat: after the first 10 s (queues, histograms and caches warm) it grows by less
+    // than 1 MB over the remaining 9 500 ticks.
+    let rss = &o.fly["rss_kb"];
+    let (a, b) = (rss[1].as_u64().unwrap_or(0), rss[2].as_u64().unwrap_or(u64::MAX));
+    assert!(a > 0 && b <= a + 1024, "memory after 10 s {a} kB, after {ticks} ticks {b} kB");
+}
