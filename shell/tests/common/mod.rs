@@ -157,6 +157,22 @@ impl Rig {
     }
 }
 
+impl Rig {
+    /// Runs `p2m fly` on the written configuration and returns its log (stderr).
+    pub fn fly_only(&mut self, args: &[&str]) -> String {
+        let out = Command::new(env!("CARGO_BIN_EXE_p2m"))
+            .current_dir(root())
+            .arg("fly")
+            .arg("--config")
+            .arg(self.dir.join("fly.toml"))
+            .args(args)
+            .output()
+            .expect("p2m fly");
+        assert!(out.status.success(), "p2m fly failed:\n{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    }
+}
+
 /// A failsafe's (episodes, ticks) in the fly summary, by name.
 pub fn failsafe(fly: &Value, name: &str) -> Option<(u64, u64)> {
     fly["failsafes"]
