@@ -14,4 +14,6 @@ pub mod onnx_flow;
 pub mod pcd;
 pub mod picture;
 pub mod px4;
+pub mod record;
+pub mod replay;
 pub mod sitl;

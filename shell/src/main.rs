@@ -31,6 +31,8 @@ enum Command {
     Fly(cmd::fly::Args),
     /// Run the geometry stages on one point cloud and write each stage's output as .npy.
     Inspect(cmd::inspect::Args),
+    /// Run the flight pipeline on a capture of Livox traffic: per-stage .npy and MCAP.
+    Replay(cmd::replay::Args),
     /// The simulator behind the real protocols (an emulated Mid-360 on UDP, an emulated
     /// PX4 on a serial port or pty), for `p2m fly` to fly.
     Sitl(cmd::sitl::Args),
@@ -62,6 +64,7 @@ fn main() -> ExitCode {
         Command::Fly(a) => cmd::fly::run(&a),
         Command::Inspect(a) => cmd::inspect::run(&a),
         Command::Model(c) => cmd::model::run(&c),
+        Command::Replay(a) => cmd::replay::run(&a),
         Command::Sitl(a) => cmd::sitl::run(&a),
     };
     match result {

@@ -32,7 +32,10 @@ fn good_flight(name: &str, n: u16, faults: &[&str]) -> Outcome {
     ];
     args.extend_from_slice(faults);
     r.sitl(Some(&px4), &fc, &args);
-    r.fly(&["--exit-after-goal", "0.5", "--duration", "32"], 40)
+    let rec = r.dir.join("flight.mcap").display().to_string();
+    let mut o = r.fly(&["--exit-after-goal", "0.5", "--duration", "32", "--record", &rec], 40);
+    o.mcap = std::fs::read(&rec).ok();
+    o
 }
 
 fn fault_flight(name: &str, n: u16, fault: &[&str]) -> Outcome {
@@ -117,6 +120,16 @@ fn sitl_flies_a_benchmark_trial_to_the_goal() {
     assert!(ap["obstacle_messages"].as_u64().unwrap_or(0) >= 50, "OBSTACLE_DISTANCE at 10 Hz");
     assert!(texts(&o.sitl).iter().any(|t| t.1.contains("goal reached")), "the pilot is told");
     assert!(lidar(&o.fly, "points_accepted") > 10 * 2000, "the Mid-360 stream arrived");
+    // The MCAP recording: a tick record and a distance image for every tick.
+    let mcap = o.mcap.as_deref().expect("--record wrote the file");
+    let ticks = o.fly["ticks"].as_u64().unwrap_or(0);
+    let n = mcap::MessageStream::new(mcap)
+        .expect("readable")
+        .filter(|m| m.as_ref().is_ok_and(|m| m.channel.topic == "/p2m/tick"))
+        .count();
+    let dropped = o.fly["record_dropped"].as_u64().unwrap_or(u64::MAX);
+    assert_eq!(n as u64 + dropped, ticks, "{n} tick records, {dropped} dropped, {ticks} ticks");
+    assert_eq!(dropped, 0);
 }
 
 #[test]

@@ -15,7 +15,7 @@ use crate::fly::{self, config::FlyConfig, FlyOptions};
 /// configuration, model or start-up failure, with the key or file named.
 #[derive(clap::Args, Debug, Clone)]
 pub struct Args {
-    /// The flight configuration (TOML: [lidar], [px4], [models], [mount], [flight]; see
+    /// The flight configuration (TOML: `[lidar]`, `[px4]`, `[models]`, `[mount]`, `[flight]`; see
     /// docs/deployment.md). Unknown keys are errors.
     #[arg(long, value_name = "FILE")]
     pub config: PathBuf,
@@ -40,6 +40,9 @@ pub struct Args {
     /// Stop this many seconds after the goal was reached (the runtime holds until then).
     #[arg(long, value_name = "S")]
     pub exit_after_goal: Option<f64>,
+    /// Record every tick (inputs, stage outputs, command and reason) as MCAP, for Foxglove.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
     /// Write the flight summary (deadlines, jitter, failsafes, counters) as JSON.
     #[arg(long, value_name = "FILE")]
     pub summary: Option<PathBuf>,
@@ -58,6 +61,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         duration_s: a.duration,
         exit_after_goal_s: a.exit_after_goal,
         summary: a.summary.clone(),
+        record: a.record.clone(),
     };
     let goal = fly::goal(&cfg, &opt)?;
     if a.dry_run {

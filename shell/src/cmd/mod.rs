@@ -6,4 +6,5 @@ pub mod flow_eval;
 pub mod fly;
 pub mod inspect;
 pub mod model;
+pub mod replay;
 pub mod sitl;

@@ -101,6 +101,19 @@ impl Default for FlightConfig {
     }
 }
 
+impl FlightConfig {
+    /// The supervisor's limits.
+    pub fn limits(&self) -> crate::fly::supervisor::Limits {
+        crate::fly::supervisor::Limits {
+            goal_radius_m: self.goal_radius_m,
+            fence_min_m: self.geofence_min_m,
+            fence_max_m: self.geofence_max_m,
+            lidar_stale_us: i64::from(self.lidar_stale_ms) * 1000,
+            state_stale_us: i64::from(self.state_stale_ms) * 1000,
+        }
+    }
+}
+
 fn finite(v: &[f32]) -> bool {
     v.iter().all(|x| x.is_finite())
 }

@@ -27,9 +27,7 @@ use serde::Serialize;
 use crate::livox::client::{self, LidarBatch, Receivers};
 use crate::px4::{self, Link, Px4Event, Px4State};
 use config::FlyConfig;
-use supervisor::{
-    attitude_at, position_at, Change, History, Limits, Reason, Supervisor, VehicleSide,
-};
+use supervisor::{attitude_at, position_at, Change, History, Reason, Supervisor, VehicleSide};
 
 /// Tick period.
 pub const TICK: Duration = Duration::from_micros(p2m_core::dims::TICK_US as u64);
@@ -53,6 +51,8 @@ pub struct FlyOptions {
     pub exit_after_goal_s: Option<f64>,
     /// Write the summary here (JSON).
     pub summary: Option<PathBuf>,
+    /// Record every tick here (MCAP).
+    pub record: Option<PathBuf>,
 }
 
 /// The flow stage chosen by `models.flow`.
@@ -91,7 +91,8 @@ pub fn load_models(cfg: &FlyConfig) -> Result<(Vec<u8>, FlowChoice), String> {
     Ok((policy, flow))
 }
 
-fn geometry_config(cfg: &FlyConfig) -> GeometryConfig {
+/// The core geometry configuration of a flight configuration.
+pub fn geometry_config(cfg: &FlyConfig) -> GeometryConfig {
     GeometryConfig {
         window_ms: cfg.mount.window_ms,
         mount: Mount {
@@ -230,6 +231,8 @@ pub struct Summary {
     pub mavlink_tx_dropped: u64,
     /// MAVLink writes that failed.
     pub mavlink_send_errors: u64,
+    /// Ticks the MCAP recording dropped (the disk fell behind).
+    pub record_dropped: u64,
     /// Whether the goal was reached.
     pub goal_reached: bool,
     /// Last known position, ENU.
@@ -238,6 +241,70 @@ pub struct Summary {
     pub rss_kb: (u64, u64, u64),
     /// Wall time, s.
     pub wall_s: f64,
+}
+
+/// Pose histories for deskewing (about a second at 50 Hz).
+pub type PositionHistory = History<64, [f32; 3]>;
+/// Attitude history.
+pub type AttitudeHistory = History<64, [f32; 4]>;
+
+/// The autopilot's state as the core's, its samples added to the deskew histories; with no
+/// state yet, one the core finds stale and invalid (so it brakes, with zero, velocity being
+/// unknown).
+pub fn vehicle_state(
+    s: &Px4State,
+    pos: &mut PositionHistory,
+    att: &mut AttitudeHistory,
+) -> VehicleState {
+    if let Some((t, p, _)) = s.position {
+        pos.push(t, p);
+    }
+    if let Some((t, q)) = s.attitude {
+        att.push(t, q);
+    }
+    match (s.position, s.attitude) {
+        (Some((tp, p, v)), Some((ta, q))) => VehicleState {
+            time_us: tp.min(ta),
+            position_m: p,
+            velocity_m_s: v,
+            attitude: Quat::from_wxyz(q),
+        },
+        _ => VehicleState {
+            time_us: i64::MIN / 2,
+            position_m: [0.0; 3],
+            velocity_m_s: [f32::NAN; 3],
+            attitude: Quat::IDENTITY,
+        },
+    }
+}
+
+/// Gives each pending batch the pose at its capture time; batches that cannot be posed (no
+/// state yet) are removed. Returns how many were removed.
+pub fn pose_batches(
+    pending: &mut Vec<LidarBatch>,
+    poses: &mut Vec<Pose>,
+    pos: &PositionHistory,
+    att: &AttitudeHistory,
+) -> u64 {
+    poses.clear();
+    let before = pending.len();
+    pending.retain(|b| match (position_at(pos, b.time_us), attitude_at(att, b.time_us)) {
+        (Some(p), Some(q)) => {
+            poses.push(Pose { position_m: p, attitude: Quat::from_wxyz(q) });
+            true
+        }
+        _ => false,
+    });
+    (before - pending.len()) as u64
+}
+
+/// The core's view of posed batches.
+pub fn core_batches<'a>(pending: &'a [LidarBatch], poses: &[Pose]) -> Vec<PointBatch<'a>> {
+    pending
+        .iter()
+        .zip(poses)
+        .map(|(b, pose)| PointBatch { time_us: b.time_us, pose: *pose, points: &b.points[..b.len] })
+        .collect()
 }
 
 /// Resident memory, kB (Linux; 0 elsewhere).
@@ -301,17 +368,15 @@ fn fly_with<E: FlowEstimator>(
     let (tx, rx) = mpsc::sync_channel::<LidarBatch>(cfg.lidar.queue_packets);
     let receivers = Receivers::start(&cfg.lidar, epoch, tx).map_err(|e| format!("lidar: {e}"))?;
 
-    let lim = Limits {
-        goal_radius_m: cfg.flight.goal_radius_m,
-        fence_min_m: cfg.flight.geofence_min_m,
-        fence_max_m: cfg.flight.geofence_max_m,
-        lidar_stale_us: i64::from(cfg.flight.lidar_stale_ms) * 1000,
-        state_stale_us: i64::from(cfg.flight.state_stale_ms) * 1000,
-    };
+    let lim = cfg.flight.limits();
     let hb_timeout_us = i64::from(cfg.flight.heartbeat_timeout_ms) * 1000;
+    let rec = match &opt.record {
+        Some(p) => Some(crate::record::Recorder::create(p)?),
+        None => None,
+    };
     let mut sup = Supervisor::default();
-    let mut pos_hist: History<64, [f32; 3]> = History::default();
-    let mut att_hist: History<64, [f32; 4]> = History::default();
+    let mut pos_hist = PositionHistory::default();
+    let mut att_hist = AttitudeHistory::default();
     let mut pending: Vec<LidarBatch> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
     let mut poses: Vec<Pose> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
     let mut jitter = Histogram::new();
@@ -349,51 +414,12 @@ fn fly_with<E: FlowEstimator>(
             last_lidar_us = Some(t_us);
         }
         let s = state.lock().map(|s| s.clone()).unwrap_or_default();
-        if let Some((t, p, _)) = s.position {
-            pos_hist.push(t, p);
-        }
-        if let Some((t, q)) = s.attitude {
-            att_hist.push(t, q);
-        }
         if yaw_ned.is_none() {
             yaw_ned = s.yaw_ned;
         }
-        poses.clear();
-        pending.retain(|b| {
-            match (position_at(&pos_hist, b.time_us), attitude_at(&att_hist, b.time_us)) {
-                (Some(p), Some(q)) => {
-                    poses.push(Pose { position_m: p, attitude: Quat::from_wxyz(q) });
-                    true
-                }
-                _ => {
-                    sum.unposed_batches += 1;
-                    false
-                }
-            }
-        });
-        let batches: Vec<PointBatch<'_>> = pending
-            .iter()
-            .zip(&poses)
-            .map(|(b, pose)| PointBatch {
-                time_us: b.time_us,
-                pose: *pose,
-                points: &b.points[..b.len],
-            })
-            .collect();
-        let vs = match (s.position, s.attitude) {
-            (Some((tp, p, v)), Some((ta, q))) => VehicleState {
-                time_us: tp.min(ta),
-                position_m: p,
-                velocity_m_s: v,
-                attitude: Quat::from_wxyz(q),
-            },
-            _ => VehicleState {
-                time_us: i64::MIN / 2,
-                position_m: [0.0; 3],
-                velocity_m_s: [f32::NAN; 3],
-                attitude: Quat::IDENTITY,
-            },
-        };
+        let vs = vehicle_state(&s, &mut pos_hist, &mut att_hist);
+        sum.unposed_batches += pose_batches(&mut pending, &mut poses, &pos_hist, &att_hist);
+        let batches = core_batches(&pending, &poses);
 
         // The tick and the supervisor. While the state is stale, the brake uses the last
         // fresh velocity advanced by what was commanded since (dead reckoning), so braking
@@ -417,6 +443,20 @@ fn fly_with<E: FlowEstimator>(
         let (accel, reason, change) = sup.decide(&cmd, &side, goal, &lim);
         pipeline.commanded(accel);
         last_sent = accel;
+        if let Some(r) = &rec {
+            let name = reason.map(Reason::name);
+            r.record(crate::record::tick_record(
+                t_us,
+                &pipeline,
+                &vs,
+                state_age_us,
+                goal,
+                &batches,
+                &cmd,
+                accel,
+                name,
+            ));
+        }
         let yaw = yaw_ned.unwrap_or(0.0);
         link.send_setpoint((t_us / 1000) as u32, accel, yaw);
         sum.setpoints += 1;
@@ -491,6 +531,13 @@ fn fly_with<E: FlowEstimator>(
             if (t_us - g) as f64 * 1e-6 >= after {
                 break;
             }
+        }
+    }
+    if let Some(r) = rec {
+        sum.record_dropped = r.dropped.load(Ordering::Relaxed);
+        match r.finish() {
+            Ok(n) => tracing::info!(target: "p2m::fly", "recorded {n} ticks"),
+            Err(e) => tracing::error!(target: "p2m::fly", "recording: {e}"),
         }
     }
     receivers_summary(&mut sum, &receivers);

@@ -57,6 +57,8 @@ pub struct Outcome {
     pub fly_ok: bool,
     /// `p2m fly`'s stderr (its log).
     pub fly_log: String,
+    /// The MCAP recording, when one was asked for.
+    pub mcap: Option<Vec<u8>>,
 }
 
 /// A rig numbered `n` (its own addresses and ports).
@@ -153,6 +155,7 @@ impl Rig {
             fly: read(&self.dir.join("fly.json")),
             fly_ok: out.status.success(),
             fly_log,
+            mcap: None,
         }
     }
 }
