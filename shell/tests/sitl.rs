@@ -227,9 +227,18 @@ fn sitl_fault_packet_flood_keeps_deadlines_and_memory_flat() {
     assert!(ok > 190 * 2000 && dup >= 8 * ok, "{dup} duplicates dropped, {ok} accepted");
     let lost = lidar(&o.fly, "lost");
     assert!(lost * 100 <= ok, "{lost} packets lost (every copy) of {ok}");
-    // Flat: after the first 10 s (queues, histograms and caches warm) it grows by less
-    // than 1 MB over the remaining 9 500 ticks.
+    // Flat: after the first 10 s (queues, histograms and caches warm) no sample, taken
+    // every 10 s and at the last tick, is more than 1 MB above the 10 s one.
     let rss = &o.fly["rss_kb"];
-    let (a, b) = (rss[1].as_u64().unwrap_or(0), rss[2].as_u64().unwrap_or(u64::MAX));
-    assert!(a > 0 && b <= a + 1024, "memory after 10 s {a} kB, after {ticks} ticks {b} kB");
+    let at10 = rss[1].as_u64().unwrap_or(0);
+    let mut later: Vec<u64> = o.fly["rss_trace_kb"]
+        .as_array()
+        .map(|a| a.iter().skip(2).filter_map(|v| v.as_u64()).collect())
+        .unwrap_or_default();
+    later.push(rss[2].as_u64().unwrap_or(u64::MAX));
+    let top = later.iter().copied().max().unwrap_or(u64::MAX);
+    assert!(
+        at10 > 0 && later.len() >= 20 && top <= at10 + 1024,
+        "memory after 10 s {at10} kB, later {later:?} kB"
+    );
 }

@@ -237,8 +237,10 @@ pub struct Summary {
     pub goal_reached: bool,
     /// Last known position, ENU.
     pub final_position_m: Option<[f32; 3]>,
-    /// Resident memory after 1 s, after 10 s and at the end, kB.
+    /// Resident memory after 1 s, after 10 s and at the last tick, kB.
     pub rss_kb: (u64, u64, u64),
+    /// Resident memory every 10 s (the first 4096 samples), kB.
+    pub rss_trace_kb: Vec<u64>,
     /// Wall time, s.
     pub wall_s: f64,
 }
@@ -511,6 +513,9 @@ fn fly_with<E: FlowEstimator>(
         if k == 500 {
             sum.rss_kb.1 = rss_kb();
         }
+        if k.is_multiple_of(500) && sum.rss_trace_kb.len() < 4096 {
+            sum.rss_trace_kb.push(rss_kb());
+        }
         sum.final_position_m = s.position.map(|p| p.1);
 
         let done = Instant::now();
@@ -524,13 +529,15 @@ fn fly_with<E: FlowEstimator>(
         }
         sum.ticks += 1;
         let elapsed = start.elapsed().as_secs_f64();
-        if opt.duration_s.is_some_and(|d| elapsed >= d) {
+        let done = opt.duration_s.is_some_and(|d| elapsed >= d)
+            || goal_at
+                .zip(opt.exit_after_goal_s)
+                .is_some_and(|(g, after)| (t_us - g) as f64 * 1e-6 >= after)
+            || stop.load(Ordering::Relaxed);
+        if done {
+            // Measured in the loop: once it stops draining, the receiver fills its queue.
+            sum.rss_kb.2 = rss_kb();
             break;
-        }
-        if let (Some(g), Some(after)) = (goal_at, opt.exit_after_goal_s) {
-            if (t_us - g) as f64 * 1e-6 >= after {
-                break;
-            }
         }
     }
     if let Some(r) = rec {
@@ -550,7 +557,6 @@ fn fly_with<E: FlowEstimator>(
     sum.failsafes = sup.summary().into_iter().map(|(n, e, t)| (n.to_string(), e, t)).collect();
     sum.jitter = jitter.spread();
     sum.tick_cost = cost.spread();
-    sum.rss_kb.2 = rss_kb();
     sum.wall_s = start.elapsed().as_secs_f64();
     Ok(sum)
 }
