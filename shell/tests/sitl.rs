@@ -39,22 +39,26 @@ fn good_flight(name: &str, n: u16, faults: &[&str]) -> Outcome {
 }
 
 fn fault_flight(name: &str, n: u16, fault: &[&str]) -> Outcome {
+    fault_flight_with(name, n, fault, false)
+}
+
+/// A short flight with a fault; `engage`: `p2m fly --engage` asks for OFFBOARD (after 1 s
+/// of setpoints) instead of the SITL's pilot switching at once.
+fn fault_flight_with(name: &str, n: u16, fault: &[&str], engage: bool) -> Outcome {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let mut r = rig(name, n);
     let (px4, fc) = r.pty();
-    let mut args = vec![
-        "--row",
-        GOOD_ROW,
-        "--seed",
-        GOOD_SEED,
-        "--pilot-offboard-after",
-        "0",
-        "--duration",
-        "4.5",
-    ];
+    let mut args = vec!["--row", GOOD_ROW, "--seed", GOOD_SEED, "--duration", "4.5"];
+    if !engage {
+        args.extend_from_slice(&["--pilot-offboard-after", "0"]);
+    }
     args.extend_from_slice(fault);
     r.sitl(Some(&px4), &fc, &args);
-    r.fly(&["--duration", "5.5"], 20)
+    let mut fly = vec!["--duration", "5.5"];
+    if engage {
+        fly.push("--engage");
+    }
+    r.fly(&fly, 20)
 }
 
 fn assert_clean_flight(o: &Outcome) {
@@ -173,10 +177,21 @@ fn sitl_fault_state_stream_stops() {
 
 #[test]
 fn sitl_fault_pilot_leaves_offboard() {
-    let o = fault_flight("leave-offboard", 3, &["--fault-leave-offboard", &FAULT_AT_S.to_string()]);
+    // p2m itself engaged (--engage); after the pilot leaves it must not ask again.
+    let o = fault_flight_with(
+        "leave-offboard",
+        3,
+        &["--fault-leave-offboard", &FAULT_AT_S.to_string()],
+        true,
+    );
     assert!(o.fly_ok, "{}", o.fly_log);
     assert_brakes_after(&o, FAULT_AT_S + 0.04, FAULT_AT_S);
     assert_told(&o, "left OFFBOARD");
+    let modes: Vec<_> = o.sitl["autopilot"]["commands"]
+        .as_array()
+        .map(|a| a.iter().filter(|c| c[0] == "MAV_CMD_DO_SET_MODE").collect())
+        .unwrap_or_default();
+    assert_eq!(modes.len(), 1, "one OFFBOARD request, none after the pilot left: {modes:?}");
 }
 
 #[test]

@@ -27,8 +27,8 @@ pub struct Args {
     /// (0 when valid, 2 naming the offending key or file).
     #[arg(long)]
     pub dry_run: bool,
-    /// Ask PX4 to switch to OFFBOARD after a second of setpoints (by default the pilot
-    /// switches).
+    /// Ask PX4 to switch to OFFBOARD after a second of setpoints, until it first gets
+    /// there, never after the pilot switched away (by default the pilot switches).
     #[arg(long)]
     pub engage: bool,
     /// Ask PX4 to arm (by default the pilot arms).

@@ -388,6 +388,7 @@ fn fly_with<E: FlowEstimator>(
     let mut yaw_ned = cfg.flight.yaw_deg.map(f32::to_radians);
     let mut goal_at: Option<i64> = None;
     let mut engage_tries = 0u32;
+    let mut engaged_once = false;
     let mut armed_asked = false;
     let start = Instant::now();
     let mut k: u64 = 0;
@@ -497,7 +498,10 @@ fn fly_with<E: FlowEstimator>(
         if cfg.px4.obstacle_distance && k.is_multiple_of(OBSTACLE_EVERY) && !cmd.status.state_bad {
             link.send_obstacles(t_us as u64, pipeline.geometry().distance_map());
         }
-        if opt.engage && !side.offboard && k >= 50 && k.is_multiple_of(50) && engage_tries < 10 {
+        // --engage asks until PX4 first reaches OFFBOARD, never again: once the pilot has
+        // switched away, getting back is the pilot's decision.
+        engaged_once |= side.offboard;
+        if opt.engage && !engaged_once && k >= 50 && k.is_multiple_of(50) && engage_tries < 10 {
             engage_tries += 1;
             tracing::info!(target: "p2m::fly", "asking PX4 for OFFBOARD (attempt {engage_tries})");
             link.request_offboard();

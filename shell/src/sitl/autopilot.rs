@@ -61,6 +61,8 @@ pub struct Shared {
     pub setpoint: Option<(f64, [f32; 3])>,
     /// The record.
     pub log: AutopilotLog,
+    /// A command changed the mode: send a heartbeat now.
+    pub beat_now: bool,
 }
 
 /// The emulated autopilot.
@@ -94,6 +96,7 @@ impl Autopilot {
             reported_velocity: [0.0; 3],
             setpoint: None,
             log: AutopilotLog::default(),
+            beat_now: false,
         }));
         let me = MavHeader { system_id: 1, component_id: 1, sequence: 0 };
         let (c2, s2) = (conn.clone(), shared.clone());
@@ -239,6 +242,7 @@ fn reader(conn: &mavlink::Connection<MavMessage>, shared: &Mutex<Shared>, me: Ma
                             && (cl.param2 as u8 != px4::PX4_MAIN_OFFBOARD || has_signal);
                         if ok {
                             s.main_mode = cl.param2 as u8;
+                            s.beat_now = true;
                         }
                         ok
                     }

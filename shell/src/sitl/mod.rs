@@ -186,7 +186,9 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
         }
         let cmd = match &ap {
             Some(ap) => {
-                if step.is_multiple_of(50) {
+                let beat_now =
+                    ap.shared.lock().map(|mut s| std::mem::take(&mut s.beat_now)).unwrap_or(false);
+                if step.is_multiple_of(50) || beat_now {
                     ap.send_heartbeat();
                 }
                 if f.state_stop_s.is_none_or(|s| t < s) {
