@@ -27,14 +27,13 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Score the flow estimators against the simulator's exact flow on held-out worlds.
     FlowEval(cmd::flow_eval::Args),
-    /// Fly on the vehicle: Mid-360 in, PX4 acceleration setpoints out, 50 Hz, failsafes.
+    // Its --help is the Args' documentation (the failsafes, exit codes, set-up).
     Fly(cmd::fly::Args),
     /// Run the geometry stages on one point cloud and write each stage's output as .npy.
     Inspect(cmd::inspect::Args),
-    /// Run the flight pipeline on a capture of Livox traffic: per-stage .npy and MCAP.
+    // Its --help is the Args' documentation (the failsafes, exit codes, set-up).
     Replay(cmd::replay::Args),
-    /// The simulator behind the real protocols (an emulated Mid-360 on UDP, an emulated
-    /// PX4 on a serial port or pty), for `p2m fly` to fly.
+    // Its --help is the Args' documentation (the failsafes, exit codes, set-up).
     Sitl(cmd::sitl::Args),
     /// Import, export and run policy models (core model files and ONNX).
     #[command(subcommand)]

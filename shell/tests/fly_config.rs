@@ -98,3 +98,54 @@ fn a_model_that_fails_to_load_refuses_to_start() {
         }
     }
 }
+
+#[test]
+fn fly_replay_and_sitl_help_explain_every_flag() {
+    for (cmd, flags, long) in [
+        (
+            "fly",
+            &[
+                "--config",
+                "--goal",
+                "--dry-run",
+                "--engage",
+                "--arm",
+                "--duration",
+                "--exit-after-goal",
+                "--record",
+                "--summary",
+            ][..],
+            "Exit codes",
+        ),
+        ("replay", &["--config", "--mavlink", "--goal", "--out"][..], "deterministically"),
+        (
+            "sitl",
+            &[
+                "--row",
+                "--scenario",
+                "--seed",
+                "--px4",
+                "--sensor-ip",
+                "--pilot-offboard-after",
+                "--write-config",
+                "--fault-lidar-stop",
+                "--fault-flood",
+                "--fault-leave-offboard",
+            ][..],
+            "socat",
+        ),
+    ] {
+        let (rc, out, _) = p2m(&[cmd, "--help"]);
+        assert_eq!(rc, 0);
+        assert!(out.contains(long), "{cmd} --help has the long description: {out}");
+        for f in flags {
+            let line = out
+                .lines()
+                .position(|l| l.trim_start().starts_with(f))
+                .unwrap_or_else(|| panic!("{cmd} --help lists {f}"));
+            // clap puts the explanation on the flag's line or the next ones.
+            let text: String = out.lines().skip(line).take(3).collect::<Vec<_>>().join(" ");
+            assert!(text.split_whitespace().count() > 4, "{cmd} {f} is explained: {text}");
+        }
+    }
+}

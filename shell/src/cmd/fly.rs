@@ -14,6 +14,9 @@ use crate::fly::{self, config::FlyConfig, FlyOptions};
 /// codes: 0 after a clean stop (signal, --duration, --exit-after-goal), 2 for a bad
 /// configuration, model or start-up failure, with the key or file named.
 #[derive(clap::Args, Debug, Clone)]
+#[command(
+    about = "Fly on the vehicle: Mid-360 in, PX4 acceleration setpoints out, 50 Hz, failsafes"
+)]
 pub struct Args {
     /// The flight configuration (TOML: `[lidar]`, `[px4]`, `[models]`, `[mount]`, `[flight]`; see
     /// docs/deployment.md). Unknown keys are errors.

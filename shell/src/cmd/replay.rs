@@ -7,10 +7,13 @@ use crate::replay::{self, ReplayOptions};
 
 /// Run the flight pipeline on a tcpdump capture of Mid-360 traffic (pcap or pcapng, e.g.
 /// `tcpdump -i eth0 -w flight.pcap udp port 56301`), deterministically: the same capture
-/// gives the same files. Writes per-stage arrays (distance_map.npy [N,36,6], flow.npy
+/// gives the same files.
+///
+/// Writes per-stage arrays (distance_map.npy [N,36,6], flow.npy
 /// [N,2,36,6], command.npy [N,3], flags.npy [N], time_us.npy [N]), replay.mcap (open it
 /// in Foxglove) and summary.json.
 #[derive(clap::Args, Debug, Clone)]
+#[command(about = "Run the flight pipeline on a capture of Livox traffic: per-stage .npy and MCAP")]
 pub struct Args {
     /// The capture.
     pub capture: PathBuf,
@@ -25,8 +28,8 @@ pub struct Args {
     /// The goal, ENU m (the policy's input).
     #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::vec3, default_value = "0,10,0")]
     pub goal: [f32; 3],
-    /// Output folder.
-    #[arg(long, default_value = "out/replay")]
+    /// Where the .npy arrays, replay.mcap and summary.json are written (created).
+    #[arg(long, value_name = "DIR", default_value = "out/replay")]
     pub out: PathBuf,
 }
 

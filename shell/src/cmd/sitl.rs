@@ -18,6 +18,10 @@ use crate::sitl::{self, Faults, SitlOptions};
 ///            --fly-px4 serial:/tmp/fc:921600 --pilot-offboard-after 1 &
 ///   p2m fly --config /tmp/fly.toml --exit-after-goal 1
 #[derive(clap::Args, Debug, Clone)]
+#[command(
+    verbatim_doc_comment,
+    about = "The simulator behind the real protocols (an emulated Mid-360 on UDP, an emulated PX4 on a pty), for `p2m fly` to fly"
+)]
 pub struct Args {
     /// A shipped benchmark row (see `p2m bench --help`).
     #[arg(long, value_name = "NAME", conflicts_with = "scenario")]
