@@ -17,7 +17,6 @@ use mavlink::dialects::common::MavMessage;
 use p2m_core::dims::{MAP_H, MAP_W};
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
 use p2m_core::frame::Pose;
-use p2m_core::pipeline::Pipeline;
 use pcap_file::pcap::PcapReader;
 use pcap_file::pcapng::{Block, PcapNgReader};
 use serde::Serialize;
@@ -260,10 +259,7 @@ fn replay_with<E: FlowEstimator>(
         None => Vec::new(),
     };
     std::fs::create_dir_all(&o.out).map_err(|e| format!("{}: {e}", o.out.display()))?;
-    let mut pipeline = Box::new(Pipeline::blank(est));
-    pipeline
-        .configure(&crate::fly::geometry_config(cfg), policy)
-        .map_err(|e| format!("models.policy: {e}"))?;
+    let mut pipeline = crate::fly::configured_pipeline(cfg, policy, est)?;
     let rec = Recorder::create(&o.out.join("replay.mcap"))?;
     let lc = LivoxCounters::default();
     let mut stream = PointStream::default();

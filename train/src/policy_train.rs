@@ -162,10 +162,8 @@ impl Config {
     /// # Errors
     /// The key and what is wrong with it.
     pub fn parse(text: &str, file: &str) -> Result<Config, String> {
-        let de = toml::Deserializer::new(text);
-        let c: Config = serde_path_to_error::deserialize(de)
-            .map_err(|e| format!("{file}: key `{}`: {}", e.path(), e.inner().message()))?;
-        let bad = |k: &str, m: String| Err(format!("{file}: key `{k}`: {m}"));
+        let c: Config = p2m::args::parse_toml(text, file)?;
+        let bad = |k: &str, m: String| Err(p2m::args::bad_key(file, k, m));
         if c.worlds.is_empty() {
             return bad("worlds", "name at least one training world".into());
         }

@@ -68,7 +68,8 @@ pub fn run(a: &Args) -> Result<(), String> {
     };
     let goal = fly::goal(&cfg, &opt)?;
     if a.dry_run {
-        fly::load_models(&cfg)?;
+        let (policy, _) = fly::load_models(&cfg)?;
+        fly::configured_pipeline(&cfg, &policy, p2m_core::NoFlow)?;
         println!("{}: valid; would connect: {}", a.config.display(), fly::describe(&cfg, goal));
         return Ok(());
     }

@@ -133,10 +133,8 @@ impl FlyConfig {
     /// # Errors
     /// The key and what is wrong with it.
     pub fn parse(text: &str, file: &str) -> Result<FlyConfig, String> {
-        let de = toml::Deserializer::new(text);
-        let c: FlyConfig = serde_path_to_error::deserialize(de)
-            .map_err(|e| format!("{file}: key `{}`: {}", e.path(), e.inner().message()))?;
-        let bad = |k: &str, m: String| Err(format!("{file}: key `{k}`: {m}"));
+        let c: FlyConfig = crate::args::parse_toml(text, file)?;
+        let bad = |k: &str, m: String| Err(crate::args::bad_key(file, k, m));
         let f = &c.flight;
         if let Some(g) = f.goal_m {
             if !finite(&g) {

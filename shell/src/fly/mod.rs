@@ -65,8 +65,8 @@ pub enum FlowChoice {
     None,
 }
 
-/// Loads and checks the models: the policy in a pipeline with this configuration's mount
-/// and window, and the flow stage.
+/// Reads the policy model file and loads the flow stage (the policy is checked when a
+/// pipeline is configured with it: [`configured_pipeline`]).
 ///
 /// # Errors
 /// The file and what is wrong with it.
@@ -83,12 +83,23 @@ pub fn load_models(cfg: &FlyConfig) -> Result<(Vec<u8>, FlowChoice), String> {
             FlowChoice::Int8(net)
         }
     };
-    // The policy is checked by configuring a pipeline with it.
-    let mut probe = Box::new(Pipeline::blank(p2m_core::NoFlow));
-    probe
-        .configure(&geometry_config(cfg), &policy)
-        .map_err(|e| format!("models.policy {}: {e}", p.display()))?;
     Ok((policy, flow))
+}
+
+/// A pipeline around `estimator` configured with this configuration's mount and window and
+/// the policy model file; a bad policy is an error naming `models.policy` and the file.
+///
+/// # Errors
+/// What the pipeline refused.
+pub fn configured_pipeline<E: FlowEstimator>(
+    cfg: &FlyConfig,
+    policy: &[u8],
+    estimator: E,
+) -> Result<Box<Pipeline<E>>, String> {
+    let mut p = Box::new(Pipeline::blank(estimator));
+    p.configure(&geometry_config(cfg), policy)
+        .map_err(|e| format!("models.policy {}: {e}", cfg.models.policy.display()))?;
+    Ok(p)
 }
 
 /// The core geometry configuration of a flight configuration.
@@ -344,8 +355,7 @@ fn fly_with<E: FlowEstimator>(
     estimator: E,
     stop: Arc<AtomicBool>,
 ) -> Result<Summary, String> {
-    let mut pipeline = Box::new(Pipeline::blank(estimator));
-    pipeline.configure(&geometry_config(cfg), policy).map_err(|e| format!("models.policy: {e}"))?;
+    let mut pipeline = configured_pipeline(cfg, policy, estimator)?;
     tracing::info!(target: "p2m::fly", "{}", describe(cfg, goal));
 
     let epoch = Instant::now();
@@ -436,7 +446,7 @@ fn fly_with<E: FlowEstimator>(
             v_pred = core::array::from_fn(|i| v_pred[i] + last_sent[i] * dt);
         }
         let side = VehicleSide {
-            offboard: s.main_mode == px4::PX4_MAIN_OFFBOARD && s.heartbeat_us.is_some(),
+            offboard: s.main_mode == px4::PX4_MAIN_OFFBOARD,
             heartbeat_fresh: s.heartbeat_us.is_some_and(|h| t_us - h <= hb_timeout_us),
             position_m: vs.position_m,
             velocity_m_s: v_pred,
@@ -551,7 +561,8 @@ fn fly_with<E: FlowEstimator>(
             Err(e) => tracing::error!(target: "p2m::fly", "recording: {e}"),
         }
     }
-    receivers_summary(&mut sum, &receivers);
+    sum.lidar =
+        receivers.counters.snapshot().into_iter().map(|(k, v)| (k.to_string(), v)).collect();
     receivers.stop();
     let s = state.lock().map(|s| s.clone()).unwrap_or_default();
     sum.mavlink_used = s.used;
@@ -563,8 +574,4 @@ fn fly_with<E: FlowEstimator>(
     sum.tick_cost = cost.spread();
     sum.wall_s = start.elapsed().as_secs_f64();
     Ok(sum)
-}
-
-fn receivers_summary(sum: &mut Summary, r: &Receivers) {
-    sum.lidar = r.counters.snapshot().into_iter().map(|(k, v)| (k.to_string(), v)).collect();
 }

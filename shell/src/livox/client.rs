@@ -543,16 +543,13 @@ impl PointStream {
             }
         }
         match self.seq.observe(p.udp_cnt()) {
-            SeqEvent::Duplicate => {
-                count(&c.duplicates, "duplicate point packet", p.udp_cnt());
-                return None;
-            }
+            // Duplicates were dropped before the CRC.
+            SeqEvent::First | SeqEvent::InOrder | SeqEvent::Duplicate => {}
             SeqEvent::Lost(n) => {
                 let total = c.lost.fetch_add(u64::from(n), Ordering::Relaxed) + u64::from(n);
                 tracing::debug!(target: "p2m::livox", "{n} point packets lost ({total} in all)");
             }
             SeqEvent::Reordered => count(&c.reordered, "point packet counter jumped", p.udp_cnt()),
-            SeqEvent::First | SeqEvent::InOrder => {}
         }
         if self.last_time_type.is_some_and(|t| t != p.time_type()) {
             tracing::warn!(target: "p2m::livox", "time source changed to {}", p.time_type());

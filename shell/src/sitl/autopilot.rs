@@ -73,6 +73,12 @@ pub struct Autopilot {
     me: MavHeader,
 }
 
+/// The emulated PX4's hold when it does not fly setpoints (position mode, or offboard
+/// lost): decelerate, -2 v per axis, at most 5 m/s^2.
+pub fn hold(velocity_enu: [f64; 3]) -> [f64; 3] {
+    velocity_enu.map(|v| (-2.0 * v).clamp(-5.0, 5.0))
+}
+
 fn valid_setpoint(m: &c::SET_POSITION_TARGET_LOCAL_NED_DATA) -> bool {
     m.coordinate_frame == c::MavFrame::MAV_FRAME_LOCAL_NED
         && m.type_mask == px4::accel_yaw_mask()
@@ -109,7 +115,7 @@ impl Autopilot {
 
     /// The command to fly now: the setpoint in OFFBOARD while fresh, else a hover hold.
     pub fn command(&self, velocity_enu: [f64; 3]) -> [f64; 3] {
-        let hold = velocity_enu.map(|v| (-2.0 * v).clamp(-5.0, 5.0));
+        let hold = hold(velocity_enu);
         let Ok(s) = self.shared.lock() else { return hold };
         match s.setpoint {
             Some((t, a))

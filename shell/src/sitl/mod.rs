@@ -126,7 +126,6 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
     let f = &o.faults;
     let (mut packets_sent, mut late, mut offboard_ticks) = (0u64, 0u64, 0u64);
     let (mut corrupted, mut forged_sent) = (0u64, 0u64);
-    let mut first_setpoint: Option<f64> = None;
     let (mut left, mut engaged) = (false, false);
     let mut held: Vec<OutPacket> = Vec::new();
     let mut imu_held: Vec<(u64, ImuSample)> = Vec::new();
@@ -146,7 +145,6 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
             beat += 1;
             std::thread::sleep(Duration::from_millis(20));
         }
-        first_setpoint = Some(0.0);
     }
     let t0 = Instant::now();
     let mut step: u64 = 0;
@@ -195,8 +193,9 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
                     ap.send_state(t, p, v, q);
                 }
                 let mode = ap.shared.lock().map(|s| s.main_mode).unwrap_or(0);
-                if let (Some(after), Some(t1)) = (o.pilot_offboard_after_s, first_setpoint) {
-                    if !engaged && t - t1 >= after && mode != PX4_MAIN_OFFBOARD {
+                // The world started with the first setpoint, so `t` counts from it.
+                if let Some(after) = o.pilot_offboard_after_s {
+                    if !engaged && t >= after && mode != PX4_MAIN_OFFBOARD {
                         engaged = true;
                         tracing::info!(target: "p2m::sitl", "pilot: OFFBOARD at {t:.2} s");
                         ap.set_mode(PX4_MAIN_OFFBOARD);
@@ -216,7 +215,7 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
                 }
                 ap.command(v)
             }
-            None => v.map(|x| -2.0 * x),
+            None => autopilot::hold(v),
         };
         let a_now = ep.vehicle().a;
         ep.advance(cmd);
@@ -274,12 +273,8 @@ pub fn run(o: &SitlOptions) -> Result<SitlResult, String> {
         step += 1;
     }
     let flight = ep.finish();
-    let autopilot = ap.map(|ap| {
-        let mut s = ap.shared.lock().map_err(|e| e.to_string())?;
-        Ok::<_, String>(std::mem::take(&mut s.log))
-    });
-    let autopilot = match autopilot {
-        Some(r) => Some(r?),
+    let autopilot = match ap {
+        Some(ap) => Some(std::mem::take(&mut ap.shared.lock().map_err(|e| e.to_string())?.log)),
         None => None,
     };
     let res = SitlResult {
