@@ -192,4 +192,5 @@ fn replay_is_deterministic_counts_rejections_and_sees_the_obstacles() {
     let s: serde_json::Value =
         serde_json::from_slice(&std::fs::read(c.join("summary.json")).unwrap()).unwrap();
     assert_eq!(s["batches"].as_u64(), Some(genuine as u64));
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -25,7 +25,8 @@ pub fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// Children killed when the rig is dropped.
+/// Children killed when the rig is dropped; its scratch directory is removed then too,
+/// unless the test is failing (the logs and recordings stay for a look).
 pub struct Rig {
     /// Scratch directory.
     pub dir: PathBuf,
@@ -43,6 +44,11 @@ impl Drop for Rig {
         for k in &mut self.kids {
             let _ = k.kill();
             let _ = k.wait();
+        }
+        if std::thread::panicking() {
+            eprintln!("sitl rig: logs and recordings kept in {}", self.dir.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.dir);
         }
     }
 }
