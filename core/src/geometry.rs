@@ -137,11 +137,12 @@ struct Slot {
     time_us: i64,
     anchor: [f32; 3],
     len: u16,
-    hits: [[i16; 3]; FINE_LEN],
+    /// One spare entry: where a dropped point's selects write (see [`Nearest`]).
+    hits: [[i16; 3]; FINE_LEN + 1],
 }
 
 impl Slot {
-    const EMPTY: Slot = Slot { time_us: 0, anchor: [0.0; 3], len: 0, hits: [[0; 3]; FINE_LEN] };
+    const EMPTY: Slot = Slot { time_us: 0, anchor: [0.0; 3], len: 0, hits: [[0; 3]; FINE_LEN + 1] };
 }
 
 /// Rounds metres to the nearest hit quantum (ties to even), saturating at the `i16` range.
@@ -346,10 +347,7 @@ impl Geometry {
             };
             for part in b.points.chunks(CHUNK) {
                 let c = &mut self.chunk;
-                c.n = 0;
-                for p in part {
-                    c.push(*p);
-                }
+                c.fill(part);
                 // Lane-parallel: the sensor-frame verdict, then the transform in place.
                 let mut pre = [0u8; CHUNK];
                 for i in 0..CHUNK {
@@ -357,23 +355,26 @@ impl Geometry {
                 }
                 tf.apply_lanes(&mut c.x, &mut c.y, &mut c.z);
                 classify_chunk(c, &mut self.hits);
+                let h = &mut self.hits;
                 let mut q = [[0i16; 3]; CHUNK];
+                let mut keys = [0.0f64; CHUNK];
                 for i in 0..CHUNK {
                     q[i] = [quantise(c.x[i]), quantise(c.y[i]), quantise(c.z[i])];
-                }
-                for k in 0..c.n {
                     // The sensor-frame verdict comes first; a point it drops lands nowhere.
-                    let dropped = pre[k] != 0;
-                    self.hits.code[k] = if dropped { pre[k] } else { self.hits.code[k] };
-                    let mut hit = self.hits.hit[k];
-                    hit.cell = if dropped { NO_CELL } else { hit.cell };
-                    // Selects, not branches (see `Nearest::offer`).
-                    let better = self.nearest.offer(hit, c.z[k]);
-                    let cell = (hit.cell as usize).min(FINE_LEN - 1);
+                    let dropped = pre[i] != 0;
+                    h.code[i] = if dropped { pre[i] } else { h.code[i] };
+                    h.cell[i] = if dropped { NO_CELL } else { h.cell[i] };
+                    keys[i] = Nearest::key(h.d2[i], c.z[i]);
+                }
+                for k in 0..c.n.min(CHUNK) {
+                    // Selects, not branches (see `Nearest::offer_key`); a dropped point
+                    // writes the spare entry of both, never read.
+                    let cell = (h.cell[k] as usize).min(FINE_LEN);
+                    let better = self.nearest.offer_key(h.cell[k], keys[k]);
                     let old = slot.hits[cell];
                     slot.hits[cell] = if better { q[k] } else { old };
                 }
-                tally_codes(&self.hits.code, c.n, &mut tally);
+                tally_codes(&h.code, c.n, &mut tally);
             }
             rep.points_in = rep.points_in.saturating_add(b.points.len() as u32);
         }
@@ -399,18 +400,22 @@ impl Geometry {
                 s.anchor[1] - position_m[1],
                 s.anchor[2] - position_m[2],
             ];
-            for part in s.hits[..s.len as usize].chunks(CHUNK) {
-                self.chunk.n = 0;
-                for h in part {
-                    self.chunk.push([
-                        h[0] as f32 * HIT_QUANTUM_M + shift[0],
-                        h[1] as f32 * HIT_QUANTUM_M + shift[1],
-                        h[2] as f32 * HIT_QUANTUM_M + shift[2],
-                    ]);
+            let mut keys = [0.0f64; CHUNK];
+            for part in s.hits[..(s.len as usize).min(FINE_LEN)].chunks(CHUNK) {
+                let c = &mut self.chunk;
+                let n = part.len().min(CHUNK);
+                for i in 0..CHUNK {
+                    // Lanes past `n` repeat the last hit: ignored, and no branch per lane.
+                    let h = part[i.min(n - 1)];
+                    c.x[i] = h[0] as f32 * HIT_QUANTUM_M + shift[0];
+                    c.y[i] = h[1] as f32 * HIT_QUANTUM_M + shift[1];
+                    c.z[i] = h[2] as f32 * HIT_QUANTUM_M + shift[2];
                 }
-                classify_chunk(&self.chunk, &mut self.hits);
-                for k in 0..self.chunk.n {
-                    self.nearest.offer(self.hits.hit[k], self.chunk.z[k]);
+                c.n = n;
+                classify_chunk(c, &mut self.hits);
+                Nearest::keys(&self.hits.d2, &c.z, &mut keys);
+                for k in 0..n {
+                    self.nearest.offer_key(self.hits.cell[k], keys[k]);
                 }
             }
             hits_live += s.len as u32;

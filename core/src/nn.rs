@@ -7,8 +7,9 @@
 //! must reproduce them.
 //!
 //! Approximate functions and their error bounds (tested against f64 in `tests`):
-//! - ELU uses `libm::expm1f`: within 1 ulp of `e^x - 1` (libm's documented bound), checked
-//!   against f64 over [-20, 0] (|error| <= 1.2e-7 relative, 6e-8 absolute near 0).
+//! - ELU's negative side uses [`expm1_nonpos`], branch-free so it vectorises: relative error
+//!   at most [`EXPM1_REL_BOUND`] (worst seen 1.4e-7, near -ln2 / 2) against f64 `e^x - 1`, checked on every f32 of
+//!   a dense sweep of [-100, 0], around each switch of its range reduction and in the tail.
 //! - LayerNorm uses `libm::sqrtf`, correctly rounded (IEEE), so exact.
 
 use crate::dims::{MAP_H, MAP_W};
@@ -235,8 +236,11 @@ pub fn dense_t<const I: usize, const O: usize>(
     }
 }
 
-/// Output block of [`dense_blocked`].
-pub const DENSE_BLOCK: usize = 32;
+/// Output block of [`dense_blocked`]: sums kept in registers while the weights stream, as
+/// many as the target's vector registers hold with room for the loads (32 x 512 bits with
+/// AVX-512, 16 x 256 with AVX, 16 or 32 x 128 with SSE or NEON). The block changes the
+/// layout, never the order of any sum.
+pub const DENSE_BLOCK: usize = if cfg!(target_feature = "avx512f") { 128 } else { 32 };
 
 /// `y = W x + b` with the weights in output blocks, `wb[k][i][j] = W[k * 32 + j][i]`: each
 /// block's 32 sums stay in registers while its weights stream contiguously. Each output sums
@@ -289,12 +293,49 @@ pub fn dense_ref<const I: usize, const O: usize>(
     }
 }
 
-/// ELU with alpha = 1, in place.
-pub fn elu<const N: usize>(x: &mut [f32; N]) {
+/// Relative error bound of [`expm1_nonpos`] against the exact `e^x - 1` (tested).
+pub const EXPM1_REL_BOUND: f64 = 2e-7;
+
+/// `e^x - 1` for `x <= 0`, in basic f32 operations without a branch (so a loop of it
+/// vectorises; libm's `expm1f` branches per value and stays scalar).
+///
+/// Range reduction `x = k ln2 + r`, `|r| <= ln2 / 2`, with `k` rounded to nearest and
+/// `ln2` split in two (Cody and Waite: `k * LN2_HI` is exact for `|k| < 2^15`); `e^r - 1`
+/// by its Taylor polynomial to degree 7 (truncation below `6e-9` relative); the result
+/// `2^k (1 + p) - 1`, or `p` itself when `k = 0`, so no cancellation near 0. Inputs below
+/// -88 (and -inf) give -1, the nearest f32; NaN gives an arbitrary value (the caller keeps
+/// NaN). Relative error at most [`EXPM1_REL_BOUND`].
+#[inline(always)]
+pub fn expm1_nonpos(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23: round to nearest integer
+    const INV_LN2: f32 = core::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4; // 0x3f318000: 9 significant bits
+    const LN2_LO: f32 = -2.121_944_4e-4; // ln 2 - LN2_HI
+    let x = x.clamp(-88.0, 0.0);
+    let kr = x * INV_LN2 + MAGIC;
+    let k = kr - MAGIC;
+    let ki = (kr.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    let p = r + r
+        * r
+        * (0.5
+            + r * (1.0 / 6.0
+                + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0))))));
+    // 2^k for k in -127..=0 (2^-127 underflows to 0: the result is then -1, correct).
+    let scale = f32::from_bits((ki.clamp(-127, 0) + 127) as u32 * (1 << 23));
+    let big = scale * (1.0 + p) - 1.0;
+    if ki == 0 {
+        p
+    } else {
+        big
+    }
+}
+
+/// ELU with alpha = 1, in place (NaN stays NaN).
+pub fn elu(x: &mut [f32]) {
     for v in x.iter_mut() {
-        if *v <= 0.0 {
-            *v = libm::expm1f(*v);
-        }
+        let e = expm1_nonpos(*v);
+        *v = if *v <= 0.0 { e } else { *v };
     }
 }
 
@@ -576,11 +617,7 @@ impl PolicyScratch {
 }
 
 fn elu3<const C: usize, const W: usize, const H: usize>(a: &mut [[[f32; H]; W]; C]) {
-    for plane in a.iter_mut() {
-        for col in plane.iter_mut() {
-            elu(col);
-        }
-    }
+    elu(a.as_flattened_mut().as_flattened_mut());
 }
 
 /// The layers after the convolutions, shared by both forward passes: flatten, encoder
@@ -908,21 +945,64 @@ mod tests {
         assert_eq!(PolicyWeights::PARAMS + HIDDEN + 1, 163_868);
     }
 
+    fn expm1_rel_error(x: f32) -> f64 {
+        let got = expm1_nonpos(x) as f64;
+        let want = libm::expm1(x as f64);
+        if want != 0.0 {
+            ((got - want) / want).abs()
+        } else {
+            got.abs()
+        }
+    }
+
     #[test]
     fn elu_error_bound_against_f64() {
-        let mut worst_rel = 0.0f64;
-        for i in 0..200_000 {
-            let x = -20.0 * i as f32 / 200_000.0;
-            let got = libm::expm1f(x) as f64;
-            let want = libm::expm1(x as f64);
-            let rel = if want != 0.0 { ((got - want) / want).abs() } else { got.abs() };
-            worst_rel = worst_rel.max(rel);
+        // A dense sweep of [-100, 0], then every f32 within 64 steps of each switch of the
+        // range reduction ((k + 1/2) ln 2), of 0 (tiny and subnormal values) and of the
+        // clamp at -88.
+        let mut worst = (0.0f64, 0.0f32);
+        let mut check = |x: f32| {
+            let e = expm1_rel_error(x);
+            if e > worst.0 {
+                worst = (e, x);
+            }
+        };
+        for i in 0..=1_000_000 {
+            check(-100.0 * i as f32 / 1_000_000.0);
         }
-        assert!(worst_rel <= 1.2e-7, "expm1f relative error {worst_rel}");
-        // Positive side: identity, exact.
-        let mut v = [0.5f32, 3.0, 1e-30];
+        let mut edges: std::vec::Vec<f32> = (0..130)
+            .map(|k| -((k as f64 + 0.5) * core::f64::consts::LN_2) as f32)
+            .chain([-0.0f32, -88.0, -f32::MIN_POSITIVE, -1e-30])
+            .collect();
+        edges.push(-f32::from_bits(1));
+        for e in edges {
+            let mut x = e;
+            for _ in 0..64 {
+                check(x);
+                x = f32::from_bits(x.to_bits() + 1).max(-1e9); // one step away from 0
+            }
+            let mut x = e;
+            for _ in 0..64 {
+                check(x);
+                x = if x == 0.0 { -f32::from_bits(1) } else { f32::from_bits(x.to_bits() - 1) };
+            }
+        }
+        assert!(
+            worst.0 <= EXPM1_REL_BOUND,
+            "expm1_nonpos relative error {} at {}",
+            worst.0,
+            worst.1
+        );
+        // The tail is -1, the nearest f32 to e^x - 1 there.
+        assert_eq!(expm1_nonpos(-200.0), -1.0);
+        assert_eq!(expm1_nonpos(f32::NEG_INFINITY), -1.0);
+        // Positive side: identity, exact; NaN stays NaN.
+        let mut v = [0.5f32, 3.0, 1e-30, f32::NAN];
         elu(&mut v);
-        assert_eq!(v, [0.5, 3.0, 1e-30]);
+        assert_eq!(v[..3], [0.5, 3.0, 1e-30]);
+        assert!(v[3].is_nan());
+        // The bound is not loose by orders of magnitude: some input comes within 4x of it.
+        assert!(worst.0 > EXPM1_REL_BOUND / 4.0, "bound {EXPM1_REL_BOUND} vs worst {}", worst.0);
     }
 
     #[test]

@@ -583,6 +583,27 @@ pub struct Chunk {
 }
 
 impl Chunk {
+    /// Fills the chunk with up to [`CHUNK`] points (the rest of `part` is ignored); a full
+    /// chunk is de-interleaved in one fixed-length loop, which vectorises.
+    #[inline(always)]
+    pub fn fill(&mut self, part: &[[f32; 3]]) {
+        if let Some(full) = part.first_chunk::<CHUNK>() {
+            for i in 0..CHUNK {
+                self.x[i] = full[i][0];
+                self.y[i] = full[i][1];
+                self.z[i] = full[i][2];
+            }
+            self.n = CHUNK;
+        } else {
+            self.n = 0;
+            for p in part {
+                self.push(*p);
+            }
+        }
+    }
+}
+
+impl Chunk {
     /// An empty chunk.
     pub const EMPTY: Chunk = Chunk { x: [0.0; CHUNK], y: [0.0; CHUNK], z: [0.0; CHUNK], n: 0 };
 
@@ -601,11 +622,13 @@ impl Chunk {
     }
 }
 
-/// Per-lane results of [`classify_chunk`].
+/// Per-lane results of [`classify_chunk`], structure of arrays.
 #[derive(Clone)]
 pub struct ChunkHits {
-    /// The lane's hit ([`NO_CELL`] when dropped).
-    pub hit: [Hit; CHUNK],
+    /// The lane's cell ([`NO_CELL`] when dropped).
+    pub cell: [u16; CHUNK],
+    /// The lane's squared distance, m^2, in f64 from the f32 coordinates.
+    pub d2: [f64; CHUNK],
     /// 0 = kept, else the [`DropReason::code`].
     pub code: [u8; CHUNK],
 }
@@ -613,7 +636,14 @@ pub struct ChunkHits {
 impl ChunkHits {
     /// Empty results.
     pub const EMPTY: ChunkHits =
-        ChunkHits { hit: [Hit { cell: NO_CELL, d2: 0.0 }; CHUNK], code: [0; CHUNK] };
+        ChunkHits { cell: [NO_CELL; CHUNK], d2: [0.0; CHUNK], code: [0; CHUNK] };
+
+    /// Lane `i`'s hit.
+    #[inline(always)]
+    pub fn hit(&self, i: usize) -> Hit {
+        let i = i.min(CHUNK - 1);
+        Hit { cell: self.cell[i], d2: self.d2[i] }
+    }
 }
 
 /// Classifies the chunk's points: the same result as [`classify_coded`] per point.
@@ -660,18 +690,23 @@ pub fn classify_chunk(c: &Chunk, out: &mut ChunkHits) {
         cell[i] = if code[i] == 0 { (h * FINE_H as i32 + vv) as u16 } else { NO_CELL };
         unsure[i] = finite & sane & not_origin & off_axis & (unsure_d | unsure_h | unsure_v);
     }
-    // Phase 2: exact distances, and the exact rule for the few flagged lanes.
-    for i in 0..c.n.min(CHUNK) {
-        let p = [c.x[i], c.y[i], c.z[i]];
-        if unsure[i] {
-            let (hit, k) = classify_coded(p);
-            out.hit[i] = hit;
-            out.code[i] = k;
-        } else {
-            let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
-            out.hit[i] = Hit { cell: cell[i], d2: x * x + y * y + z * z };
-            out.code[i] = code[i];
-        }
+    // Phase 2: exact distances in every lane (lane-parallel too, in f64: the same
+    // expression as `classify_coded`'s), then the exact rule for the few flagged lanes.
+    let mut flagged = 0u32;
+    for i in 0..CHUNK {
+        let (x, y, z) = (c.x[i] as f64, c.y[i] as f64, c.z[i] as f64);
+        out.d2[i] = x * x + y * y + z * z;
+        out.cell[i] = cell[i];
+        out.code[i] = code[i];
+        flagged |= ((unsure[i] & (i < c.n)) as u32) << i;
+    }
+    while flagged != 0 {
+        let i = (flagged.trailing_zeros() as usize).min(CHUNK - 1);
+        flagged &= flagged - 1;
+        let (hit, k) = classify_coded([c.x[i], c.y[i], c.z[i]]);
+        out.cell[i] = hit.cell;
+        out.d2[i] = hit.d2;
+        out.code[i] = k;
     }
 }
 
@@ -698,14 +733,13 @@ pub fn offer_all(points: &[[f32; 3]], nearest: &mut Nearest) -> [u32; 7] {
     let mut tally = [0u32; 7];
     let mut chunk = Chunk::EMPTY;
     let mut hits = ChunkHits::EMPTY;
+    let mut keys = [0.0f64; CHUNK];
     for part in points.chunks(CHUNK) {
-        chunk.n = 0;
-        for p in part {
-            chunk.push(*p);
-        }
+        chunk.fill(part);
         classify_chunk(&chunk, &mut hits);
+        Nearest::keys(&hits.d2, &chunk.z, &mut keys);
         for i in 0..chunk.n {
-            nearest.offer(hits.hit[i], chunk.z[i]);
+            nearest.offer_key(hits.cell[i], keys[i]);
         }
         tally_codes(&hits.code, chunk.n, &mut tally);
     }
@@ -717,6 +751,9 @@ pub fn offer_all(points: &[[f32; 3]], nearest: &mut Nearest) -> [u32; 7] {
 
 /// The nearest point per partition, and whether it passes the height filter.
 ///
+/// One more key than there are partitions: a dropped point's cell ([`NO_CELL`]) is that
+/// spare one, written and never read, so an offer needs no test of the cell.
+///
 /// Fill with [`Nearest::offer`], read with [`Nearest::write_grid`]; [`Nearest::clear`] starts
 /// over. No allocation; about 15 KiB. Each partition holds one key: the nearest squared
 /// distance, negated when that point fails the height filter (kept points are at least
@@ -724,8 +761,10 @@ pub fn offer_all(points: &[[f32; 3]], nearest: &mut Nearest) -> [u32; 7] {
 /// per offer.
 #[derive(Clone)]
 pub struct Nearest {
-    key: [f64; FINE_LEN],
+    key: [f64; FINE_LEN + 1],
 }
+
+const _: () = assert!(NO_CELL as usize == FINE_LEN);
 
 impl Default for Nearest {
     fn default() -> Self {
@@ -736,28 +775,54 @@ impl Default for Nearest {
 impl Nearest {
     /// An empty accumulator.
     pub const fn new() -> Self {
-        Nearest { key: [f64::INFINITY; FINE_LEN] }
+        Nearest { key: [f64::INFINITY; FINE_LEN + 1] }
     }
 
     /// Forgets every point.
     pub fn clear(&mut self) {
-        self.key = [f64::INFINITY; FINE_LEN];
+        self.key = [f64::INFINITY; FINE_LEN + 1];
     }
 
     /// Offers a classified point with its height `z` relative to the drone; returns whether
-    /// it is now its partition's nearest. Ties keep the earlier point.
+    /// it is now its partition's nearest. Ties keep the earlier point. A cell id out of
+    /// range (a dropped point) is ignored.
     #[inline(always)]
     pub fn offer(&mut self, hit: Hit, z: f32) -> bool {
-        // Branch-free: whether a point is nearer than its partition's best is as random as
-        // the point order. A cell id out of range (a dropped point) is ignored.
-        let i = hit.cell as usize;
-        let valid = i < FINE_LEN;
-        let j = if valid { i } else { 0 };
-        let cur = self.key[j];
-        let better = valid & (hit.d2 < cur.abs());
+        let valid = (hit.cell as usize) < FINE_LEN;
+        let cell = if valid { hit.cell } else { NO_CELL };
+        valid & self.offer_key(cell, Self::key(hit.d2, z))
+    }
+
+    /// A point's key: its squared distance, negated when its height `z` fails the filter.
+    #[inline(always)]
+    pub fn key(d2: f64, z: f32) -> f64 {
         let band = (HEIGHT_LO_M <= z) & (z <= HEIGHT_HI_M);
-        let new = if band { hit.d2 } else { -hit.d2 };
-        self.key[j] = if better { new } else { cur };
+        if band {
+            d2
+        } else {
+            -d2
+        }
+    }
+
+    /// [`Nearest::key`] of every lane of a chunk (lane-parallel).
+    #[inline(always)]
+    pub fn keys(d2: &[f64; CHUNK], z: &[f32; CHUNK], out: &mut [f64; CHUNK]) {
+        for i in 0..CHUNK {
+            out[i] = Self::key(d2[i], z[i]);
+        }
+    }
+
+    /// Offers a point by its cell (`<= NO_CELL`; larger ids count as `NO_CELL`) and its
+    /// [`Nearest::key`]; returns whether it is now the cell's nearest (for `NO_CELL`, a
+    /// meaningless answer the caller must mask). Ties keep the earlier point.
+    #[inline(always)]
+    pub fn offer_key(&mut self, cell: u16, key: f64) -> bool {
+        // Branch-free: whether a point is nearer than its partition's best is as random as
+        // the point order.
+        let j = (cell as usize).min(FINE_LEN);
+        let cur = self.key[j];
+        let better = key.abs() < cur.abs();
+        self.key[j] = if better { key } else { cur };
         better
     }
 
@@ -949,9 +1014,9 @@ mod tests {
             for i in 0..CHUNK {
                 let p = [chunk.x[i], chunk.y[i], chunk.z[i]];
                 let (hit, code) = classify_coded(p);
-                assert_eq!((out.hit[i].cell, out.code[i]), (hit.cell, code), "{p:?}");
+                assert_eq!((out.cell[i], out.code[i]), (hit.cell, code), "{p:?}");
                 if code == 0 {
-                    assert_eq!(out.hit[i].d2, hit.d2);
+                    assert_eq!(out.d2[i], hit.d2);
                 }
             }
         }

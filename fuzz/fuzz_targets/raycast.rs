@@ -24,7 +24,7 @@ fuzz_target!(|data: &[u8]| {
         classify_chunk(&chunk, &mut out);
         for (i, p) in part.iter().enumerate() {
             let (hit, code) = classify_coded(*p);
-            assert_eq!((out.hit[i].cell, out.code[i]), (hit.cell, code), "{p:?}");
+            assert_eq!((out.cell[i], out.code[i]), (hit.cell, code), "{p:?}");
         }
     }
     let mut n = Nearest::new();
