@@ -29,7 +29,7 @@ use crate::image::{GreyFrame, Resize};
 use crate::model::{Dtype, ModelError, ModelKind, ModelView};
 use crate::qnn::{
     conv1x1_cat, conv1x1_cat_fast, conv3x3, conv3x3_fast, conv3x3_raw, conv3x3_raw_fast, correlate,
-    correlate_fast, pad1, valid_multiplier, Requant,
+    correlate_fast, pad1, valid_multiplier, Requant, Sweep,
 };
 
 /// Feature map width (azimuth).
@@ -320,6 +320,7 @@ struct Scratch {
     plane: [[i32; QH]; QW],
     acc: [[[i32; QH]; QW]; OUT],
     flow: [[[f32; QH]; QW]; OUT],
+    sweep: Sweep,
 }
 
 /// One cached encoding: the stack it was computed from and its features.
@@ -347,6 +348,10 @@ pub struct QFlow {
     cache: [Cached; CACHE],
     tick: usize,
     s: Scratch,
+    /// image0's frames and features when the cache does not hold them (kept here, not on
+    /// the stack of a tick).
+    stack0: Stack,
+    feat0: Feat<ENC>,
     /// Encodings computed, and reused from the cache.
     pub encodes: u32,
     /// Encodings found in the cache.
@@ -354,6 +359,18 @@ pub struct QFlow {
 }
 
 static TO_MAP: Resize<QW, QH, MAP_W, MAP_H> = Resize::new();
+
+/// Copies a frame stack's frames into `dst`.
+fn copy_stack(dst: &mut Stack, s: &FrameStack<'_>) {
+    for (d, g) in dst.iter_mut().zip(s.iter()) {
+        *d = g.0;
+    }
+}
+
+/// Whether `a` holds the frames of `s`.
+fn same_stack(a: &Stack, s: &FrameStack<'_>) -> bool {
+    a.iter().zip(s.iter()).all(|(x, g)| *x == g.0)
+}
 
 fn stack_of(s: &FrameStack<'_>) -> Stack {
     let f = |g: &GreyFrame| g.0;
@@ -378,6 +395,7 @@ fn encode(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut Feat<ENC>)
         &w.e1,
         true,
         &mut s.plane,
+        &mut s.sweep,
         &mut s.e1,
     );
     pad1(&s.e1, &mut s.padded_e);
@@ -387,6 +405,7 @@ fn encode(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut Feat<ENC>)
         &w.e2,
         true,
         &mut s.plane,
+        &mut s.sweep,
         &mut s.e2,
     );
     pad1(&s.e2, &mut s.padded_e);
@@ -396,6 +415,7 @@ fn encode(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut Feat<ENC>)
         &w.e3,
         false,
         &mut s.plane,
+        &mut s.sweep,
         out,
     );
 }
@@ -419,7 +439,10 @@ impl QFlow {
             plane: [[0; QH]; QW],
             acc: [[[0; QH]; QW]; OUT],
             flow: [[[0.0; QH]; QW]; OUT],
+            sweep: Sweep::ZERO,
         },
+        stack0: [[[0; FRAME_H]; FRAME_W]; STACK],
+        feat0: [[[0; QH]; QW]; ENC],
         encodes: 0,
         reused: 0,
     };
@@ -473,6 +496,7 @@ impl QFlow {
             w.corr_m0,
             w.corr_shift,
             &mut s.plane,
+            &mut s.sweep,
             &mut s.corr,
         );
         conv1x1_cat_fast::<CORR, ENC, QW, QH, DEC>(
@@ -492,6 +516,7 @@ impl QFlow {
             &w.d2,
             true,
             &mut s.plane,
+            &mut s.sweep,
             &mut s.d2,
         );
         pad1(&s.d2, &mut s.padded_d);
@@ -500,6 +525,7 @@ impl QFlow {
             &w.d3_w,
             &w.d3_b,
             &mut s.acc,
+            &mut s.sweep,
         );
     }
 
@@ -531,28 +557,27 @@ impl FlowEstimator for QFlow {
         let now = self.tick % CACHE;
         let then = (self.tick + 1) % CACHE; // written CACHE - 1 = 25 ticks ago
         self.tick = self.tick.wrapping_add(1);
-        let s0 = stack_of(image0);
-        let s1 = stack_of(image1);
+        // In place, field by field: a tick's stack holds no copy of frames or features.
+        let QFlow { w, cache, s, stack0, feat0, encodes, reused, .. } = self;
         // image1's features, cached for when these frames are image0.
-        let mut slot = core::mem::replace(&mut self.cache[now], Cached::EMPTY);
-        encode(&self.w, &mut self.s, &s1, &mut slot.feat);
-        slot.stack = s1;
+        let slot = &mut cache[now];
+        copy_stack(&mut slot.stack, image1);
+        encode(w, s, &slot.stack, &mut slot.feat);
         slot.valid = true;
-        self.encodes = self.encodes.saturating_add(1);
-        let old = &self.cache[then];
-        let f0 = if old.valid && old.stack == s0 {
-            self.reused = self.reused.saturating_add(1);
-            old.feat
-        } else if s0 == s1 {
-            slot.feat
+        *encodes = encodes.saturating_add(1);
+        let (old, new) = (&cache[then], &cache[now]);
+        let f0 = if old.valid && same_stack(&old.stack, image0) {
+            *reused = reused.saturating_add(1);
+            &old.feat
+        } else if same_stack(&new.stack, image0) {
+            &new.feat
         } else {
-            let mut f = [[[0; QH]; QW]; ENC];
-            encode(&self.w, &mut self.s, &s0, &mut f);
-            self.encodes = self.encodes.saturating_add(1);
-            f
+            copy_stack(stack0, image0);
+            encode(w, s, stack0, feat0);
+            *encodes = encodes.saturating_add(1);
+            &*feat0
         };
-        Self::decode(&self.w, &mut self.s, &f0, &slot.feat);
-        self.cache[now] = slot;
+        Self::decode(w, s, f0, &new.feat);
         for c in 0..OUT {
             for a in 0..QW {
                 for e in 0..QH {
@@ -648,8 +673,10 @@ mod tests {
 
     #[test]
     fn the_estimator_stays_small() {
+        // Weights, the encoder cache and every buffer of a tick, the fast kernels' row
+        // sweeps included (about 20 KiB held here rather than on each call's stack).
         let n = core::mem::size_of::<QFlow>();
-        assert!(n < 360 * 1024, "{n} bytes");
+        assert!(n < 384 * 1024, "{n} bytes");
     }
 
     #[test]

@@ -269,7 +269,13 @@ fn conv3x3_channel<
     w: &[[[i8; 3]; 3]; CI],
     bias: i32,
     acc: &mut [[i32; OH]; OW],
+    flat: &mut [i32; FLAT_MAX],
 ) {
+    // Resolved at compile time per instance.
+    if S == 1 && PW == OW + 2 && PH == OH + 2 && OW * PH + OH >= TILE + PH && PW * PH <= FLAT_MAX {
+        conv3x3_channel_s1::<T, CI, PW, PH, OW, OH>(padded, w, bias, acc, flat);
+        return;
+    }
     for row in acc.iter_mut() {
         row.fill(bias);
     }
@@ -288,6 +294,83 @@ fn conv3x3_channel<
                 }
             }
         }
+    }
+}
+
+/// Scratch of the fast kernels' row sweeps (about 20 KiB), kept with the network's other
+/// buffers rather than on the stack of every call.
+#[derive(Clone)]
+pub struct Sweep {
+    flat: [i32; FLAT_MAX],
+    phase: [[[i16; FLAT_MAX]; 4]; S2_CI_MAX],
+    f0s: [[i8; FLAT_MAX]; CORR_C_MAX],
+}
+
+impl Sweep {
+    /// Zeroed scratch.
+    pub const ZERO: Sweep = Sweep {
+        flat: [0; FLAT_MAX],
+        phase: [[[0; FLAT_MAX]; 4]; S2_CI_MAX],
+        f0s: [[0; FLAT_MAX]; CORR_C_MAX],
+    };
+}
+
+/// Outputs per register tile of [`conv3x3_channel_s1`].
+const TILE: usize = 64;
+/// The largest padded plane [`conv3x3_channel_s1`] handles (the flow network's is 50 x 10).
+const FLAT_MAX: usize = 512;
+
+/// [`conv3x3_channel`] at stride 1, by rows of the padded plane: computed at the padded
+/// row stride `PH` (two wasted outputs per row), output `j = a PH + e` reads input
+/// `j + ka PH + ke` for every tap, so each tap is one contiguous sweep. The outputs go in
+/// tiles of [`TILE`] sums held in registers across all `9 CI` taps; integer sums, so the
+/// order does not change the bits.
+#[inline(always)]
+fn conv3x3_channel_s1<
+    T: Copy + Into<i16>,
+    const CI: usize,
+    const PW: usize,
+    const PH: usize,
+    const OW: usize,
+    const OH: usize,
+>(
+    padded: &[[[T; PH]; PW]; CI],
+    w: &[[[i8; 3]; 3]; CI],
+    bias: i32,
+    acc: &mut [[i32; OH]; OW],
+    flat: &mut [i32; FLAT_MAX],
+) {
+    // The caller checked PW = OW + 2, PH = OH + 2, (OW - 1) PH + OH >= TILE and
+    // PW PH <= FLAT_MAX.
+    // The last output read is j = (OW - 1) PH + OH - 1; its last tap is the plane's end.
+    // Every tile is a whole one: the last starts at n - TILE (overlapping the one before,
+    // which writes the same values), so the sums stay in registers.
+    let n = (OW - 1) * PH + OH;
+    let mut next = 0;
+    while next < n {
+        let j0 = next.min(n.saturating_sub(TILE));
+        let mut t = [bias; TILE];
+        for ci in 0..CI {
+            let plane = padded[ci].as_flattened();
+            for ka in 0..3 {
+                for ke in 0..3 {
+                    let wv = i16::from(w[ci][ka][ke]);
+                    let off = (j0 + ka * PH + ke).min(plane.len());
+                    if let Some(src) = plane[off..].first_chunk::<TILE>() {
+                        for l in 0..TILE {
+                            t[l] += i32::from(src[l].into() * wv);
+                        }
+                    }
+                }
+            }
+        }
+        if let Some(dst) = flat[j0.min(FLAT_MAX)..].first_chunk_mut::<TILE>() {
+            *dst = t;
+        }
+        next = j0 + TILE;
+    }
+    for (a, row) in acc.iter_mut().enumerate() {
+        row.copy_from_slice(&flat[a * PH..a * PH + OH]);
     }
 }
 
@@ -323,10 +406,95 @@ pub fn conv3x3_fast<
     rq: &Requant<CO>,
     relu: bool,
     acc: &mut [[i32; OH]; OW],
+    sweep: &mut Sweep,
     out: &mut [[[i8; OH]; OW]; CO],
 ) {
+    // Stride 2 by phases (resolved at compile time per instance).
+    let (qw, qh) = (OW + 1, OH + 1);
+    if S == 2 && PW == 2 * qw && PH == 2 * qh && CI <= S2_CI_MAX && qw * qh <= FLAT_MAX {
+        let n = (qw * qh).saturating_sub(qh + 1);
+        if n >= TILE {
+            conv3x3_s2(padded, w, rq, relu, acc, sweep, out);
+            return;
+        }
+    }
     for co in 0..CO {
-        conv3x3_channel::<T, CI, PW, PH, OW, OH, S>(padded, &w[co], rq.bias[co], acc);
+        conv3x3_channel::<T, CI, PW, PH, OW, OH, S>(
+            padded,
+            &w[co],
+            rq.bias[co],
+            acc,
+            &mut sweep.flat,
+        );
+        store(acc, rq.m0[co], rq.shift[co], relu, &mut out[co]);
+    }
+}
+
+/// Input channels [`conv3x3_s2`] takes (the flow network's first layer has 3; more take
+/// the plain loops).
+const S2_CI_MAX: usize = 3;
+
+/// [`conv3x3_fast`] at stride 2: the padded input split once into its four phases (even
+/// or odd column, even or odd row), each a `(OW + 1) x (OH + 1)` plane in which every tap
+/// `(ka, ke)` reads phase `(ka mod 2, ke mod 2)` at offset `(ka / 2, ke / 2)` with stride
+/// one; then the row sweep of `conv3x3_channel_s1` at the phase planes' row stride.
+/// The caller checked the sizes.
+#[inline(always)]
+fn conv3x3_s2<
+    T: Copy + Into<i16>,
+    const CI: usize,
+    const PW: usize,
+    const PH: usize,
+    const CO: usize,
+    const OW: usize,
+    const OH: usize,
+>(
+    padded: &[[[T; PH]; PW]; CI],
+    w: &[[[[i8; 3]; 3]; CI]; CO],
+    rq: &Requant<CO>,
+    relu: bool,
+    acc: &mut [[i32; OH]; OW],
+    sweep: &mut Sweep,
+    out: &mut [[[i8; OH]; OW]; CO],
+) {
+    let (qw, qh) = (OW + 1, OH + 1);
+    let Sweep { flat, phase, .. } = sweep;
+    for (ci, plane) in padded.iter().enumerate().take(S2_CI_MAX) {
+        for (pa, col) in plane.iter().enumerate() {
+            for (pe, x) in col.iter().enumerate() {
+                let dst = &mut phase[ci][(pa % 2) * 2 + pe % 2];
+                dst[((pa / 2) * qh + pe / 2).min(FLAT_MAX - 1)] = (*x).into();
+            }
+        }
+    }
+    let n = qw * qh - qh - 1;
+    for co in 0..CO {
+        let mut next = 0;
+        while next < n {
+            let j0 = next.min(n - TILE);
+            let mut t = [rq.bias[co]; TILE];
+            for ci in 0..CI.min(S2_CI_MAX) {
+                for ka in 0..3 {
+                    for ke in 0..3 {
+                        let wv = i16::from(w[co][ci][ka][ke]);
+                        let src = &phase[ci][(ka % 2) * 2 + ke % 2];
+                        let off = (j0 + (ka / 2) * qh + ke / 2).min(FLAT_MAX);
+                        if let Some(src) = src[off..].first_chunk::<TILE>() {
+                            for l in 0..TILE {
+                                t[l] += i32::from(src[l] * wv);
+                            }
+                        }
+                    }
+                }
+            }
+            if let Some(dst) = flat[j0..].first_chunk_mut::<TILE>() {
+                *dst = t;
+            }
+            next = j0 + TILE;
+        }
+        for (a, row) in acc.iter_mut().enumerate() {
+            row.copy_from_slice(&flat[a * qh..a * qh + OH]);
+        }
         store(acc, rq.m0[co], rq.shift[co], relu, &mut out[co]);
     }
 }
@@ -344,9 +512,16 @@ pub fn conv3x3_raw_fast<
     w: &[[[[i8; 3]; 3]; CI]; CO],
     bias: &[i32; CO],
     out: &mut [[[i32; H]; W]; CO],
+    sweep: &mut Sweep,
 ) {
     for co in 0..CO {
-        conv3x3_channel::<i8, CI, PW, PH, W, H, 1>(padded, &w[co], bias[co], &mut out[co]);
+        conv3x3_channel::<i8, CI, PW, PH, W, H, 1>(
+            padded,
+            &w[co],
+            bias[co],
+            &mut out[co],
+            &mut sweep.flat,
+        );
     }
 }
 
@@ -374,11 +549,10 @@ pub fn conv1x1_cat_fast<
         for row in acc.iter_mut() {
             row.fill(rq.bias[co]);
         }
+        // Each plane as one contiguous run of W H values (it vectorises whole).
         let mut add = |m: &[[i8; H]; W], wv: i16| {
-            for a in 0..W {
-                for e in 0..H {
-                    acc[a][e] += i32::from(i16::from(m[a][e]) * wv);
-                }
+            for (d, x) in acc.as_flattened_mut().iter_mut().zip(m.as_flattened()) {
+                *d += i32::from(i16::from(*x) * wv);
             }
         };
         for c in 0..CX {
@@ -393,6 +567,9 @@ pub fn conv1x1_cat_fast<
 
 /// [`correlate`] with `f1` padded by `RA` cells of azimuth (circular) and `RE` of elevation
 /// (zero) on each side (`PW = W + 2 RA`, `PH = H + 2 RE`); the same bits, faster.
+// Two feature maps, the padded copy, the requantisation, two scratch buffers and the
+// output: grouping them would only hide what the kernel reads.
+#[allow(clippy::too_many_arguments)]
 pub fn correlate_fast<
     const C: usize,
     const W: usize,
@@ -409,6 +586,7 @@ pub fn correlate_fast<
     m0: i32,
     shift: u8,
     acc: &mut [[i32; H]; W],
+    sweep: &mut Sweep,
     out: &mut [[[i8; H]; W]; K],
 ) {
     const { assert!(PW == W + 2 * RA && PH == H + 2 * RE && K == (2 * RA + 1) * (2 * RE + 1)) };
@@ -420,6 +598,48 @@ pub fn correlate_fast<
         }
     }
     let ne = 2 * RE + 1;
+    // By rows of the padded plane, as `conv3x3_channel_s1`: f0 laid out at f1p's row
+    // stride PH (zeros between rows), output j = a PH + e reads f0 at j and f1p at
+    // j + da PH + de, every displacement a contiguous sweep in register tiles.
+    let n = (W * PH + H).saturating_sub(PH);
+    if C <= CORR_C_MAX && W * PH <= FLAT_MAX && n >= TILE {
+        let Sweep { flat, f0s, .. } = sweep;
+        for (c, plane) in f0s.iter_mut().enumerate().take(C) {
+            for a in 0..W {
+                plane[a * PH..a * PH + H].copy_from_slice(&f0[c][a]);
+            }
+        }
+        for da in 0..2 * RA + 1 {
+            for de in 0..ne {
+                let mut next = 0;
+                while next < n {
+                    let j0 = next.min(n - TILE);
+                    let mut t = [0i32; TILE];
+                    for (c, f0c) in f0s.iter().enumerate().take(C) {
+                        let f1c = f1p[c].as_flattened();
+                        let off = (j0 + da * PH + de).min(f1c.len());
+                        let (Some(x), Some(y)) =
+                            (f0c[j0..].first_chunk::<TILE>(), f1c[off..].first_chunk::<TILE>())
+                        else {
+                            continue;
+                        };
+                        for l in 0..TILE {
+                            t[l] += i32::from(i16::from(x[l]) * i16::from(y[l]));
+                        }
+                    }
+                    if let Some(dst) = flat[j0..].first_chunk_mut::<TILE>() {
+                        *dst = t;
+                    }
+                    next = j0 + TILE;
+                }
+                for (a, row) in acc.iter_mut().enumerate() {
+                    row.copy_from_slice(&flat[a * PH..a * PH + H]);
+                }
+                store(acc, m0, shift, false, &mut out[da * ne + de]);
+            }
+        }
+        return;
+    }
     for da in 0..2 * RA + 1 {
         for de in 0..ne {
             for row in acc.iter_mut() {
@@ -439,6 +659,10 @@ pub fn correlate_fast<
         }
     }
 }
+
+/// The most feature channels [`correlate_fast`]'s row sweep takes (the network has 12;
+/// more take the plain loops).
+const CORR_C_MAX: usize = 12;
 
 #[cfg(test)]
 mod tests {
@@ -536,7 +760,47 @@ mod tests {
     }
 
     #[test]
+    fn row_sweeps_match_the_reference_at_the_network_sizes() {
+        let mut sw = std::boxed::Box::new(Sweep::ZERO);
+        // The sizes where the fast kernels take their row sweeps and stride-2 phases (the
+        // small maps of the test below take the plain loops): 96 x 16 u8 -> 48 x 8, and
+        // 48 x 8 stride 1 with 12 channels, random values with the extremes.
+        use std::boxed::Box;
+        for seed in 1..4u32 {
+            let mut x = Box::new([[[0i8; 16]; 96]; 3]);
+            fill(x.as_flattened_mut().as_flattened_mut(), seed * 3);
+            let xu = x.map(|c| c.map(|r| r.map(|v| v as u8)));
+            let mut w = [[[[0i8; 3]; 3]; 3]; 12];
+            fill(w.as_flattened_mut().as_flattened_mut().as_flattened_mut(), seed * 11);
+            w[0][0][0][0] = -128;
+            let rq = Requant { bias: [-9; 12], m0: [M0_MIN + 17; 12], shift: [6; 12] };
+            let mut pu = Box::new([[[0u8; 18]; 98]; 3]);
+            pad1(&xu, &mut pu);
+            let (mut a, mut b) = (Box::new([[[0i8; 8]; 48]; 12]), Box::new([[[0i8; 8]; 48]; 12]));
+            let mut acc = [[0i32; 8]; 48];
+            conv3x3::<u8, 3, 96, 16, 12, 48, 8, 2>(&xu, &w, &rq, true, &mut a);
+            conv3x3_fast::<u8, 3, 98, 18, 12, 48, 8, 2>(
+                &pu, &w, &rq, true, &mut acc, &mut sw, &mut b,
+            );
+            assert_eq!(a, b, "u8 stride 2 at 96 x 16, seed {seed}");
+
+            let f = Box::new(*a);
+            let mut w12 = Box::new([[[[0i8; 3]; 3]; 12]; 12]);
+            fill(w12.as_flattened_mut().as_flattened_mut().as_flattened_mut(), seed * 5);
+            let mut p = Box::new([[[0i8; 10]; 50]; 12]);
+            pad1(&f, &mut p);
+            let mut c = Box::new([[[0i8; 8]; 48]; 12]);
+            conv3x3::<i8, 12, 48, 8, 12, 48, 8, 1>(&f, &w12, &rq, false, &mut a);
+            conv3x3_fast::<i8, 12, 50, 10, 12, 48, 8, 1>(
+                &p, &w12, &rq, false, &mut acc, &mut sw, &mut c,
+            );
+            assert_eq!(a, c, "stride 1 at 48 x 8, seed {seed}");
+        }
+    }
+
+    #[test]
     fn fast_kernels_match_the_reference_bit_for_bit() {
+        let mut sw = std::boxed::Box::new(Sweep::ZERO);
         use std::boxed::Box;
         // Random inputs and weights, including the extremes; 16 x 8 maps, 5 channels.
         for seed in 1..6u32 {
@@ -557,17 +821,21 @@ mod tests {
             for relu in [false, true] {
                 let (mut a, mut b) = ([[[0i8; 8]; 16]; 4], [[[0i8; 8]; 16]; 4]);
                 conv3x3::<i8, 5, 16, 8, 4, 16, 8, 1>(&x, &w, &rq, relu, &mut a);
-                conv3x3_fast::<i8, 5, 18, 10, 4, 16, 8, 1>(&p, &w, &rq, relu, &mut acc, &mut b);
+                conv3x3_fast::<i8, 5, 18, 10, 4, 16, 8, 1>(
+                    &p, &w, &rq, relu, &mut acc, &mut sw, &mut b,
+                );
                 assert_eq!(a, b, "stride 1, seed {seed}");
                 let (mut a, mut b) = ([[[0i8; 4]; 8]; 4], [[[0i8; 4]; 8]; 4]);
                 let mut acc2 = [[0i32; 4]; 8];
                 conv3x3::<i8, 5, 16, 8, 4, 8, 4, 2>(&x, &w, &rq, relu, &mut a);
-                conv3x3_fast::<i8, 5, 18, 10, 4, 8, 4, 2>(&p, &w, &rq, relu, &mut acc2, &mut b);
+                conv3x3_fast::<i8, 5, 18, 10, 4, 8, 4, 2>(
+                    &p, &w, &rq, relu, &mut acc2, &mut sw, &mut b,
+                );
                 assert_eq!(a, b, "stride 2, seed {seed}");
             }
             let (mut a, mut b) = ([[[0i32; 8]; 16]; 4], [[[0i32; 8]; 16]; 4]);
             conv3x3_raw::<5, 16, 8, 4>(&x, &w, &rq.bias, &mut a);
-            conv3x3_raw_fast::<5, 18, 10, 4, 16, 8>(&p, &w, &rq.bias, &mut b);
+            conv3x3_raw_fast::<5, 18, 10, 4, 16, 8>(&p, &w, &rq.bias, &mut b, &mut sw);
             assert_eq!(a, b, "raw, seed {seed}");
             // u8 input.
             let xu = x.map(|c| c.map(|r| r.map(|v| v as u8)));
@@ -576,7 +844,9 @@ mod tests {
             let (mut a, mut b) = ([[[0i8; 4]; 8]; 4], [[[0i8; 4]; 8]; 4]);
             let mut acc2 = [[0i32; 4]; 8];
             conv3x3::<u8, 5, 16, 8, 4, 8, 4, 2>(&xu, &w, &rq, true, &mut a);
-            conv3x3_fast::<u8, 5, 18, 10, 4, 8, 4, 2>(&pu, &w, &rq, true, &mut acc2, &mut b);
+            conv3x3_fast::<u8, 5, 18, 10, 4, 8, 4, 2>(
+                &pu, &w, &rq, true, &mut acc2, &mut sw, &mut b,
+            );
             assert_eq!(a, b, "u8 stride 2, seed {seed}");
             // 1 x 1 over a concatenation.
             let mut y = [[[0i8; 8]; 16]; 3];
@@ -602,6 +872,7 @@ mod tests {
                 1 << 30,
                 5,
                 &mut acc,
+                &mut sw,
                 &mut b,
             );
             assert_eq!(a, b, "correlation, seed {seed}");

@@ -4,8 +4,10 @@
 mod common;
 
 use p2m_core::dims::TICK_US;
+use p2m_core::flow::FlowEstimator;
 use p2m_core::nn::{Policy, PolicyWeights};
 use p2m_core::pipeline::{brake, BRAKE_LIMIT_M_S2};
+use p2m_core::qflow::QFlow;
 use p2m_core::{BlockMatcher, GeometryConfig, Pipeline, PointBatch, Pose, Quat, VehicleState};
 
 fn model_bytes(w: &PolicyWeights) -> Vec<u8> {
@@ -143,15 +145,14 @@ fn an_out_of_range_output_never_leaves_the_tick() {
 
 /// Stack used by a tick, measured by running ticks on a thread whose whole stack is 32 KiB
 /// (Linux's minimum is 16 KiB): an overflow would abort the test binary. The pipeline itself
-/// lives on the heap.
-#[test]
-fn a_tick_fits_in_a_32_kib_stack() {
+/// lives on the heap. With either flow stage: block matching and the shipped int8 network.
+fn ticks_in_32_kib<E: FlowEstimator + Send + 'static>(make: impl FnOnce() -> E + Send + 'static) {
     let w = common::policy_weights(&common::policy_dir());
     let bytes = model_bytes(&w);
     let mut p = std::thread::Builder::new()
         .stack_size(64 << 20)
         .spawn(move || {
-            let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+            let mut p = Box::new(Pipeline::blank(make()));
             p.configure(&GeometryConfig::DEFAULT, &bytes).unwrap();
             p
         })
@@ -176,4 +177,20 @@ fn a_tick_fits_in_a_32_kib_stack() {
         .join()
         .unwrap();
     assert_eq!(done, 30);
+}
+
+#[test]
+fn a_tick_fits_in_a_32_kib_stack() {
+    ticks_in_32_kib(BlockMatcher::new);
+}
+
+#[test]
+fn a_tick_with_the_int8_flow_network_fits_in_a_32_kib_stack() {
+    let model = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/flow.p2mm"))
+        .expect("models/flow.p2mm");
+    ticks_in_32_kib(move || {
+        let mut net = QFlow::ZERO;
+        net.load(&model).expect("the shipped flow model loads");
+        net
+    });
 }
