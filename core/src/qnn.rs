@@ -320,6 +320,39 @@ const TILE: usize = 64;
 /// The largest padded plane [`conv3x3_channel_s1`] handles (the flow network's is 50 x 10).
 const FLAT_MAX: usize = 512;
 
+/// The row sweep shared by the fast kernels: whole tiles of [`TILE`] outputs covering
+/// `0..n` (the last starts at `n - TILE`, overlapping the one before, which writes the same
+/// values), each started at `init`, filled by `tile(j0, sums)` with the sums in registers,
+/// and stored at `flat[j0..]`.
+#[inline(always)]
+fn sweep_tiles(
+    n: usize,
+    init: i32,
+    flat: &mut [i32; FLAT_MAX],
+    mut tile: impl FnMut(usize, &mut [i32; TILE]),
+) {
+    let mut next = 0;
+    while next < n {
+        let j0 = next.min(n.saturating_sub(TILE));
+        let mut t = [init; TILE];
+        tile(j0, &mut t);
+        if let Some(dst) = flat[j0.min(FLAT_MAX)..].first_chunk_mut::<TILE>() {
+            *dst = t;
+        }
+        next = j0 + TILE;
+    }
+}
+
+/// One tap of a sweep: `t[l] += src[off + l] * wv` (exact: the product fits i16).
+#[inline(always)]
+fn tap<T: Copy + Into<i16>>(t: &mut [i32; TILE], src: &[T], off: usize, wv: i16) {
+    if let Some(x) = src[off.min(src.len())..].first_chunk::<TILE>() {
+        for l in 0..TILE {
+            t[l] += i32::from(x[l].into() * wv);
+        }
+    }
+}
+
 /// [`conv3x3_channel`] at stride 1, by rows of the padded plane: computed at the padded
 /// row stride `PH` (two wasted outputs per row), output `j = a PH + e` reads input
 /// `j + ka PH + ke` for every tap, so each tap is one contiguous sweep. The outputs go in
@@ -341,34 +374,19 @@ fn conv3x3_channel_s1<
     flat: &mut [i32; FLAT_MAX],
 ) {
     // The caller checked PW = OW + 2, PH = OH + 2, (OW - 1) PH + OH >= TILE and
-    // PW PH <= FLAT_MAX.
-    // The last output read is j = (OW - 1) PH + OH - 1; its last tap is the plane's end.
-    // Every tile is a whole one: the last starts at n - TILE (overlapping the one before,
-    // which writes the same values), so the sums stay in registers.
+    // PW PH <= FLAT_MAX. The last output is j = (OW - 1) PH + OH - 1; its last tap reads
+    // the plane's last value.
     let n = (OW - 1) * PH + OH;
-    let mut next = 0;
-    while next < n {
-        let j0 = next.min(n.saturating_sub(TILE));
-        let mut t = [bias; TILE];
+    sweep_tiles(n, bias, flat, |j0, t| {
         for ci in 0..CI {
             let plane = padded[ci].as_flattened();
             for ka in 0..3 {
                 for ke in 0..3 {
-                    let wv = i16::from(w[ci][ka][ke]);
-                    let off = (j0 + ka * PH + ke).min(plane.len());
-                    if let Some(src) = plane[off..].first_chunk::<TILE>() {
-                        for l in 0..TILE {
-                            t[l] += i32::from(src[l].into() * wv);
-                        }
-                    }
+                    tap(t, plane, j0 + ka * PH + ke, i16::from(w[ci][ka][ke]));
                 }
             }
         }
-        if let Some(dst) = flat[j0.min(FLAT_MAX)..].first_chunk_mut::<TILE>() {
-            *dst = t;
-        }
-        next = j0 + TILE;
-    }
+    });
     for (a, row) in acc.iter_mut().enumerate() {
         row.copy_from_slice(&flat[a * PH..a * PH + OH]);
     }
@@ -469,29 +487,16 @@ fn conv3x3_s2<
     }
     let n = qw * qh - qh - 1;
     for co in 0..CO {
-        let mut next = 0;
-        while next < n {
-            let j0 = next.min(n - TILE);
-            let mut t = [rq.bias[co]; TILE];
+        sweep_tiles(n, rq.bias[co], flat, |j0, t| {
             for ci in 0..CI.min(S2_CI_MAX) {
                 for ka in 0..3 {
                     for ke in 0..3 {
-                        let wv = i16::from(w[co][ci][ka][ke]);
                         let src = &phase[ci][(ka % 2) * 2 + ke % 2];
-                        let off = (j0 + (ka / 2) * qh + ke / 2).min(FLAT_MAX);
-                        if let Some(src) = src[off..].first_chunk::<TILE>() {
-                            for l in 0..TILE {
-                                t[l] += i32::from(src[l] * wv);
-                            }
-                        }
+                        tap(t, src, j0 + (ka / 2) * qh + ke / 2, i16::from(w[co][ci][ka][ke]));
                     }
                 }
             }
-            if let Some(dst) = flat[j0..].first_chunk_mut::<TILE>() {
-                *dst = t;
-            }
-            next = j0 + TILE;
-        }
+        });
         for (a, row) in acc.iter_mut().enumerate() {
             row.copy_from_slice(&flat[a * qh..a * qh + OH]);
         }
@@ -611,10 +616,7 @@ pub fn correlate_fast<
         }
         for da in 0..2 * RA + 1 {
             for de in 0..ne {
-                let mut next = 0;
-                while next < n {
-                    let j0 = next.min(n - TILE);
-                    let mut t = [0i32; TILE];
+                sweep_tiles(n, 0, flat, |j0, t| {
                     for (c, f0c) in f0s.iter().enumerate().take(C) {
                         let f1c = f1p[c].as_flattened();
                         let off = (j0 + da * PH + de).min(f1c.len());
@@ -627,11 +629,7 @@ pub fn correlate_fast<
                             t[l] += i32::from(i16::from(x[l]) * i16::from(y[l]));
                         }
                     }
-                    if let Some(dst) = flat[j0..].first_chunk_mut::<TILE>() {
-                        *dst = t;
-                    }
-                    next = j0 + TILE;
-                }
+                });
                 for (a, row) in acc.iter_mut().enumerate() {
                     row.copy_from_slice(&flat[a * PH..a * PH + H]);
                 }
