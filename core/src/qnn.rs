@@ -427,14 +427,8 @@ pub fn conv3x3_fast<
     sweep: &mut Sweep,
     out: &mut [[[i8; OH]; OW]; CO],
 ) {
-    // Stride 2 by phases (resolved at compile time per instance).
-    let (qw, qh) = (OW + 1, OH + 1);
-    if S == 2 && PW == 2 * qw && PH == 2 * qh && CI <= S2_CI_MAX && qw * qh <= FLAT_MAX {
-        let n = (qw * qh).saturating_sub(qh + 1);
-        if n >= TILE {
-            conv3x3_s2(padded, w, rq, relu, acc, sweep, out);
-            return;
-        }
+    if S == 2 && conv3x3_s2(padded, w, rq, relu, acc, sweep, out) {
+        return;
     }
     for co in 0..CO {
         conv3x3_channel::<T, CI, PW, PH, OW, OH, S>(
@@ -456,7 +450,8 @@ const S2_CI_MAX: usize = 3;
 /// or odd column, even or odd row), each a `(OW + 1) x (OH + 1)` plane in which every tap
 /// `(ka, ke)` reads phase `(ka mod 2, ke mod 2)` at offset `(ka / 2, ke / 2)` with stride
 /// one; then the row sweep of `conv3x3_channel_s1` at the phase planes' row stride.
-/// The caller checked the sizes.
+/// Returns `false`, having done nothing, for sizes it does not take (resolved at compile
+/// time per instance).
 #[inline(always)]
 fn conv3x3_s2<
     T: Copy + Into<i16>,
@@ -474,8 +469,12 @@ fn conv3x3_s2<
     acc: &mut [[i32; OH]; OW],
     sweep: &mut Sweep,
     out: &mut [[[i8; OH]; OW]; CO],
-) {
+) -> bool {
     let (qw, qh) = (OW + 1, OH + 1);
+    let n = (qw * qh).saturating_sub(qh + 1);
+    if PW != 2 * qw || PH != 2 * qh || CI > S2_CI_MAX || qw * qh > FLAT_MAX || n < TILE {
+        return false;
+    }
     let Sweep { flat, phase, .. } = sweep;
     for (ci, plane) in padded.iter().enumerate().take(S2_CI_MAX) {
         for (pa, col) in plane.iter().enumerate() {
@@ -485,7 +484,6 @@ fn conv3x3_s2<
             }
         }
     }
-    let n = qw * qh - qh - 1;
     for co in 0..CO {
         sweep_tiles(n, rq.bias[co], flat, |j0, t| {
             for ci in 0..CI.min(S2_CI_MAX) {
@@ -502,6 +500,7 @@ fn conv3x3_s2<
         }
         store(acc, rq.m0[co], rq.shift[co], relu, &mut out[co]);
     }
+    true
 }
 
 /// [`conv3x3_raw`] on a padded input; the same bits, faster.

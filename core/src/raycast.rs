@@ -583,6 +583,9 @@ pub struct Chunk {
 }
 
 impl Chunk {
+    /// An empty chunk.
+    pub const EMPTY: Chunk = Chunk { x: [0.0; CHUNK], y: [0.0; CHUNK], z: [0.0; CHUNK], n: 0 };
+
     /// Fills the chunk with up to [`CHUNK`] points (the rest of `part` is ignored); a full
     /// chunk is de-interleaved in one fixed-length loop, which vectorises.
     #[inline(always)]
@@ -601,11 +604,6 @@ impl Chunk {
             }
         }
     }
-}
-
-impl Chunk {
-    /// An empty chunk.
-    pub const EMPTY: Chunk = Chunk { x: [0.0; CHUNK], y: [0.0; CHUNK], z: [0.0; CHUNK], n: 0 };
 
     /// Appends a point; returns `false` (and drops nothing) when full.
     #[inline(always)]
@@ -637,13 +635,6 @@ impl ChunkHits {
     /// Empty results.
     pub const EMPTY: ChunkHits =
         ChunkHits { cell: [NO_CELL; CHUNK], d2: [0.0; CHUNK], code: [0; CHUNK] };
-
-    /// Lane `i`'s hit.
-    #[inline(always)]
-    pub fn hit(&self, i: usize) -> Hit {
-        let i = i.min(CHUNK - 1);
-        Hit { cell: self.cell[i], d2: self.d2[i] }
-    }
 }
 
 /// Classifies the chunk's points: the same result as [`classify_coded`] per point.
