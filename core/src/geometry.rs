@@ -22,6 +22,8 @@
 //! (about 123 KiB, asserted `<= 128 KiB` in a test) and a tick costs the new points plus at
 //! most `slots x 1944` re-measured hits, independent of how many raw points the window saw.
 
+use core::hint::select_unpredictable;
+
 use nalgebra::{Matrix3, Vector3};
 
 use crate::dims::*;
@@ -132,17 +134,30 @@ pub struct GeometryTotals {
     pub window_truncations: u32,
 }
 
+/// Entries per slot coordinate: every cell, the spare entry dropped points write, rounded
+/// up to whole chunks so that a chunk of lanes can always be read (lanes past a slot's
+/// length hold stale, finite values, classified and never offered).
+const SLOT_CAP: usize = (FINE_LEN + 1).div_ceil(CHUNK) * CHUNK;
+
+/// One tick's hits, structure of arrays (the re-measure reads whole chunks of lanes).
 #[derive(Clone)]
 struct Slot {
     time_us: i64,
     anchor: [f32; 3],
     len: u16,
-    /// One spare entry: where a dropped point's selects write (see [`Nearest`]).
-    hits: [[i16; 3]; FINE_LEN + 1],
+    /// Millimetre offsets from `anchor`, per axis; entries `0..len` are the hits.
+    q: [[i16; SLOT_CAP]; 3],
 }
 
 impl Slot {
-    const EMPTY: Slot = Slot { time_us: 0, anchor: [0.0; 3], len: 0, hits: [[0; 3]; FINE_LEN + 1] };
+    const EMPTY: Slot = Slot { time_us: 0, anchor: [0.0; 3], len: 0, q: [[0; SLOT_CAP]; 3] };
+}
+
+/// Lanes `o..o + CHUNK` of a slot coordinate (`o` is clamped so they exist).
+#[inline(always)]
+fn lanes(a: &[i16; SLOT_CAP], o: usize) -> &[i16; CHUNK] {
+    const ZERO: [i16; CHUNK] = [0; CHUNK];
+    a[o.min(SLOT_CAP - CHUNK)..].first_chunk::<CHUNK>().unwrap_or(&ZERO)
 }
 
 /// Rounds metres to the nearest hit quantum (ties to even), saturating at the `i16` range.
@@ -356,10 +371,12 @@ impl Geometry {
                 tf.apply_lanes(&mut c.x, &mut c.y, &mut c.z);
                 classify_chunk(c, &mut self.hits);
                 let h = &mut self.hits;
-                let mut q = [[0i16; 3]; CHUNK];
+                let mut q = [[0i16; CHUNK]; 3];
                 let mut keys = [0.0f64; CHUNK];
                 for i in 0..CHUNK {
-                    q[i] = [quantise(c.x[i]), quantise(c.y[i]), quantise(c.z[i])];
+                    q[0][i] = quantise(c.x[i]);
+                    q[1][i] = quantise(c.y[i]);
+                    q[2][i] = quantise(c.z[i]);
                     // The sensor-frame verdict comes first; a point it drops lands nowhere.
                     let dropped = pre[i] != 0;
                     h.code[i] = if dropped { pre[i] } else { h.code[i] };
@@ -367,12 +384,14 @@ impl Geometry {
                     keys[i] = Nearest::key(h.d2[i], c.z[i]);
                 }
                 for k in 0..c.n.min(CHUNK) {
-                    // Selects, not branches (see `Nearest::offer_key`); a dropped point
-                    // writes the spare entry of both, never read.
-                    let cell = (h.cell[k] as usize).min(FINE_LEN);
+                    // No branch and no load: a point that is not (or no longer) its cell's
+                    // nearest, and a dropped one, writes the spare entry, never read.
                     let better = self.nearest.offer_key(h.cell[k], keys[k]);
-                    let old = slot.hits[cell];
-                    slot.hits[cell] = if better { q[k] } else { old };
+                    let cell = select_unpredictable(better, h.cell[k] as usize, FINE_LEN);
+                    let cell = cell.min(FINE_LEN);
+                    for (axis, qa) in slot.q.iter_mut().zip(&q) {
+                        axis[cell] = qa[k];
+                    }
                 }
                 tally_codes(&h.code, c.n, &mut tally);
             }
@@ -380,12 +399,13 @@ impl Geometry {
         }
         rep.points_kept = tally[0];
         rep.drops = DropCounts::from_tally(&tally);
+        // Compact the occupied cells to the front, branch-free (`n <= c`: in place).
         let mut n = 0usize;
         for c in 0..FINE_LEN {
-            if self.nearest.occupied(c) {
-                slot.hits[n] = slot.hits[c];
-                n += 1;
+            for axis in slot.q.iter_mut() {
+                axis[n] = axis[c];
             }
+            n += self.nearest.occupied(c) as usize;
         }
         slot.len = n as u16;
 
@@ -401,20 +421,19 @@ impl Geometry {
                 s.anchor[2] - position_m[2],
             ];
             let mut keys = [0.0f64; CHUNK];
-            for part in s.hits[..(s.len as usize).min(FINE_LEN)].chunks(CHUNK) {
+            let len = (s.len as usize).min(FINE_LEN);
+            for o in (0..len).step_by(CHUNK) {
                 let c = &mut self.chunk;
-                let n = part.len().min(CHUNK);
+                let (qx, qy, qz) = (lanes(&s.q[0], o), lanes(&s.q[1], o), lanes(&s.q[2], o));
                 for i in 0..CHUNK {
-                    // Lanes past `n` repeat the last hit: ignored, and no branch per lane.
-                    let h = part[i.min(n - 1)];
-                    c.x[i] = h[0] as f32 * HIT_QUANTUM_M + shift[0];
-                    c.y[i] = h[1] as f32 * HIT_QUANTUM_M + shift[1];
-                    c.z[i] = h[2] as f32 * HIT_QUANTUM_M + shift[2];
+                    c.x[i] = qx[i] as f32 * HIT_QUANTUM_M + shift[0];
+                    c.y[i] = qy[i] as f32 * HIT_QUANTUM_M + shift[1];
+                    c.z[i] = qz[i] as f32 * HIT_QUANTUM_M + shift[2];
                 }
-                c.n = n;
+                c.n = (len - o).min(CHUNK);
                 classify_chunk(c, &mut self.hits);
                 Nearest::keys(&self.hits.d2, &c.z, &mut keys);
-                for k in 0..n {
+                for k in 0..c.n {
                     self.nearest.offer_key(self.hits.cell[k], keys[k]);
                 }
             }

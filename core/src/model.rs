@@ -394,7 +394,7 @@ impl<'a> ModelView<'a> {
             count = count.checked_mul(*s as usize).ok_or(bad("shape"))?;
         }
         let offset = u32_at(e, 60) as usize;
-        if offset % TENSOR_ALIGN != 0 {
+        if !offset.is_multiple_of(TENSOR_ALIGN) {
             return Err(bad("offset alignment"));
         }
         let data = &self.bytes[self.data_off..];

@@ -57,7 +57,7 @@ pub const BIAS_MAX: i32 = 1 << 30;
 pub const CACHE: usize = crate::dims::FLOW_GAP + 1;
 
 const _: () = {
-    assert!(FRAME_W % 2 == 0 && FRAME_H % 2 == 0);
+    assert!(FRAME_W.is_multiple_of(2) && FRAME_H.is_multiple_of(2));
     assert!(2 * R_AZ < QW && R_EL < QH);
 };
 

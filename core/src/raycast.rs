@@ -813,7 +813,7 @@ impl Nearest {
         let j = (cell as usize).min(FINE_LEN);
         let cur = self.key[j];
         let better = key.abs() < cur.abs();
-        self.key[j] = if better { key } else { cur };
+        self.key[j] = core::hint::select_unpredictable(better, key, cur);
         better
     }
 
@@ -824,16 +824,56 @@ impl Nearest {
     }
 
     /// Writes distances: the nearest point's distance where it passes the height filter,
-    /// `d_max` elsewhere. `sqrt` is libm's correctly rounded one, so the bits match on
-    /// every target.
+    /// `d_max` elsewhere. The distance is `libm::sqrt(key) as f32` (correctly rounded, so
+    /// the bits match on every target), computed by [`sqrt_to_f32`] in vector lanes, with
+    /// libm itself for the rare lane it cannot vouch for.
     pub fn write_grid(&self, grid: &mut FineGrid) {
-        for (h, col) in grid.0.iter_mut().enumerate() {
-            for (v, out) in col.iter_mut().enumerate() {
-                let k = self.key[h * FINE_H + v];
-                *out = if k > 0.0 && k < D_MAX2_M2 { libm::sqrt(k) as f32 } else { D_MAX_M };
+        const L: usize = 8;
+        const _: () = assert!(FINE_LEN.is_multiple_of(L));
+        let (keys, _) = self.key[..FINE_LEN].as_chunks::<L>();
+        let (outs, _) = grid.0.as_flattened_mut().as_chunks_mut::<L>();
+        for (k, o) in keys.iter().zip(outs.iter_mut()) {
+            let mut unsure = 0u32;
+            for i in 0..L {
+                let (r, u) = sqrt_to_f32(k[i]);
+                let valid = (k[i] > 0.0) & (k[i] < D_MAX2_M2);
+                o[i] = if valid { r } else { D_MAX_M };
+                unsure |= ((u & valid) as u32) << i;
+            }
+            while unsure != 0 {
+                let i = (unsure.trailing_zeros() as usize).min(L - 1);
+                unsure &= unsure - 1;
+                o[i] = libm::sqrt(k[i]) as f32;
             }
         }
     }
+}
+
+/// `sqrt(k)` rounded to f32 as `libm::sqrt(k) as f32` rounds it (f64 first, then f32), for
+/// positive normal `k` below 2^100, without a square-root instruction (which libm's is, and
+/// which the compiler cannot vectorise through it), and whether that is not certain.
+///
+/// From the f32 inverse square root, two Newton steps in f64 give `s` within about 4 f64
+/// ulps of the square root. Rounding `s` to f32 gives the right answer unless the exact
+/// root, or its f64 rounding, and `s` straddle a midpoint between two f32 values; that
+/// can only be when `s` is within `2^-40 s` of one, which is then reported (about one
+/// lane in 2^15) so that the caller computes it exactly. Tested against libm on sweeps,
+/// random keys and the midpoints themselves.
+#[inline(always)]
+pub fn sqrt_to_f32(k: f64) -> (f32, bool) {
+    let y = rsqrt(k as f32) as f64;
+    let y = y * (1.5 - 0.5 * k * y * y);
+    let y = y * (1.5 - 0.5 * k * y * y);
+    let s = k * y;
+    let r = s as f32;
+    let bits = r.to_bits();
+    let up = f32::from_bits(bits.wrapping_add(1)) as f64;
+    let down = f32::from_bits(bits.wrapping_sub(1)) as f64;
+    let rd = r as f64;
+    // Exact: the sum of two neighbouring f32 values fits an f64.
+    let (mid_hi, mid_lo) = ((rd + up) * 0.5, (rd + down) * 0.5);
+    let tol = s * (1.0 / (1u64 << 40) as f64);
+    (r, (s + tol >= mid_hi) | (s - tol <= mid_lo))
 }
 
 /// Raycasts a point set in one call: classify, keep the nearest per partition, filter.
@@ -1032,6 +1072,65 @@ mod tests {
         // angle by at most r/2) + f32 rounding, against the band.
         let bound_bins = (2e-6 + 2.5e-6 + 1e-6) / EL_BIN.min(AZ_BIN);
         assert!(bound_bins * 10.0 < UNSURE_BINS as f64, "{bound_bins}");
+    }
+
+    /// f64 keys whose square roots sit on (or next to) a midpoint between two f32 values,
+    /// the cases where rounding through f64 and an approximation could disagree.
+    fn midpoint_keys(n: usize) -> impl Iterator<Item = f64> {
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        (0..n).flat_map(move |_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let r = 1e-3 + (x >> 11) as f32 / (1u64 << 53) as f32 * (D_MAX_M - 1e-3);
+            let m = (r as f64 + f32::from_bits(r.to_bits() + 1) as f64) * 0.5;
+            let k = m * m;
+            [k, f64::from_bits(k.to_bits() - 1), f64::from_bits(k.to_bits() + 1)]
+        })
+    }
+
+    #[test]
+    fn sqrt_to_f32_is_libm_rounded_to_f32_or_says_unsure() {
+        // (keys checked, keys flagged unsure)
+        let check = |k: f64, tally: &mut (u32, u32)| {
+            let (r, u) = sqrt_to_f32(k);
+            if !u {
+                assert_eq!(r.to_bits(), (libm::sqrt(k) as f32).to_bits(), "key {k:e}");
+            }
+            tally.0 += 1;
+            tally.1 += u as u32;
+        };
+        let mut swept = (0, 0);
+        let mut k = ORIGIN_D2_M2;
+        while k < D_MAX2_M2 {
+            check(k, &mut swept);
+            k *= 1.0 + 1e-5;
+        }
+        assert!(swept.1 * 1000 < swept.0, "unsure on {} of {} swept keys", swept.1, swept.0);
+        // On the midpoints themselves it must notice: most of them are flagged.
+        let mut hard = (0, 0);
+        midpoint_keys(100_000).for_each(|k| check(k, &mut hard));
+        assert!(hard.1 * 2 > hard.0, "only {} of {} midpoint keys flagged", hard.1, hard.0);
+    }
+
+    #[test]
+    fn write_grid_is_libm_sqrt_bit_for_bit() {
+        let mut n = Nearest::new();
+        let mut keys = midpoint_keys(FINE_LEN).map(|k| k.min(D_MAX2_M2 * 0.999));
+        for c in 0..FINE_LEN {
+            // Every third cell fails the height filter, every fifth stays empty.
+            let k = keys.next().unwrap_or(1.0);
+            if c % 5 != 0 {
+                n.offer_key(c as u16, if c % 3 == 0 { -k } else { k });
+            }
+        }
+        let mut g = FineGrid::EMPTY;
+        n.write_grid(&mut g);
+        for c in 0..FINE_LEN {
+            let k = n.key[c];
+            let want = if k > 0.0 && k < D_MAX2_M2 { libm::sqrt(k) as f32 } else { D_MAX_M };
+            assert_eq!(g.0[c / FINE_H][c % FINE_H].to_bits(), want.to_bits(), "cell {c}");
+        }
     }
 
     #[test]

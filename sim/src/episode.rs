@@ -269,7 +269,7 @@ impl Episode {
         self.ticks += 1;
         if let Some(tr) = self.trace.as_mut() {
             tr.drone.push(veh.p);
-            if self.step as usize % TRACE_EVERY == 0 {
+            if (self.step as usize).is_multiple_of(TRACE_EVERY) {
                 tr.obstacles.push(self.world.obstacles.iter().map(|o| o.pos).collect());
             }
         }

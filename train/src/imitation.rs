@@ -224,7 +224,7 @@ impl Controller for Teacher {
             let label = [a_e[0], a_e[1], vertical_label(obs.velocity[2])];
             self.data.action.extend(label.iter().map(|&x| x as f32));
         }
-        if self.tick % SEGMENT_TICKS == 0 {
+        if self.tick.is_multiple_of(SEGMENT_TICKS) {
             self.expert_flies = self.rng.gen_bool(self.beta.clamp(0.0, 1.0));
         }
         self.tick = self.tick.wrapping_add(1);

@@ -261,7 +261,7 @@ fn train_flow(a: &FlowArgs) -> Result<(), String> {
         let l = loss(&pred, &b);
         opt.backward_step_clip_norm(&l, 5.0);
         running = 0.98 * running + 0.02 * f64::try_from(&l).unwrap_or(f64::NAN);
-        if step > 0 && step % 2000 == 0 {
+        if step > 0 && step.is_multiple_of(2000) {
             // A checkpoint: the weights and the activation maxima beside the log.
             let ck = a.log.with_extension("ckpt.ot");
             if let Err(e) = net.vs.save(&ck) {
@@ -269,7 +269,7 @@ fn train_flow(a: &FlowArgs) -> Result<(), String> {
             }
             let _ = std::fs::write(a.log.with_extension("ckpt.amax"), format!("{:?}\n", net.amax));
         }
-        if step % 250 == 0 || step + 1 == a.steps {
+        if step.is_multiple_of(250) || step + 1 == a.steps {
             let (s, m) = epe(&float_flows(&mut net, &val), &val);
             say(format!(
                 "step {step}: loss {running:.4} lr {lr:.2e} val EPE static {s:.3} moving {m:.3} ({} samples, {:.0} s)",

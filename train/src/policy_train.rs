@@ -701,7 +701,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
                 &b,
                 &mut |l| {
                     let _ = writeln!(iter_log, "{}", serde_json::to_string(l).unwrap_or_default());
-                    if k % 20 == 0 {
+                    if k.is_multiple_of(20) {
                         eprintln!(
                             "ppo: {} frames reward {:.3} terms v {:.3} a {:.3} j {:.3} h {:.3} goal {:.3} safety {:.3} dobs {:.3}; episodes {} success {} terminated {}; losses pi {:.4} v {:.4} bc {:.4}; std {:.3}",
                             l.frames, l.reward, l.terms[0], l.terms[1], l.terms[2], l.terms[3], l.terms[4], l.terms[5], l.terms[6],
