@@ -79,7 +79,10 @@ pub const HIT_QUANTUM_M: f32 = 0.001;
 pub const ABSURD_COORD_M: f32 = 1000.0;
 
 const _: () = {
-    assert!(FINE_W.is_multiple_of(POOL) && FINE_H.is_multiple_of(POOL), "pool factor must divide the fine grid");
+    assert!(
+        FINE_W.is_multiple_of(POOL) && FINE_H.is_multiple_of(POOL),
+        "pool factor must divide the fine grid"
+    );
     assert!(MAP_W == 36 && MAP_H == 6, "policy input is 36 x 6");
     assert!(FINE_W.is_multiple_of(4), "azimuth binning works per quadrant");
     assert!(FINE_LEN <= u16::MAX as usize, "cell ids are stored as u16");

@@ -61,7 +61,6 @@ pub const BM_HALF_AZ: usize = 2;
 /// Block half-height along elevation (block = 3 pixels).
 pub const BM_HALF_EL: usize = 1;
 const BM_CANDIDATES: usize = (2 * BM_RADIUS_AZ + 1) * (2 * BM_RADIUS_EL + 1);
-const PADDED_H: usize = FRAME_H + 2 * BM_RADIUS_EL;
 
 const _: () = {
     // The displacements must fit i8 and stay inside one wrap of the frame.
@@ -103,31 +102,62 @@ const fn candidates() -> [(i8, i8); BM_CANDIDATES] {
 /// target.
 ///
 /// [`block_match_reference`] is the specification: plain loops, obviously right. This
-/// implementation gets the same answer (a test holds it to that) with circularly padded
-/// images, 16-lane `u16` rows and box sums that the compiler vectorises.
+/// implementation gets the same answer (a test holds it to that) from flat, contiguous
+/// passes over the whole frame per candidate, which the compiler vectorises: `image1` is
+/// kept once per elevation shift, circularly padded in azimuth, so a candidate's pixels are
+/// one contiguous run; per-pixel costs, the elevation box (masked at the frame's edges)
+/// and the azimuth box (from wrap columns) follow as whole-frame loops without a
+/// loop-carried dependency, and the best candidate is kept by masks, not branches.
 #[derive(Clone)]
 pub struct BlockMatcher {
-    /// `image1`, padded: azimuth wraps by [`BM_RADIUS_AZ`] columns each side, elevation has
-    /// [`BM_RADIUS_EL`] zero rows each side.
-    padded: [[[u8; PADDED_H]; PADDED_W]; STACK],
-    /// Per-pixel costs of one candidate with a zero row above and below.
-    pix: [[u16; FRAME_H + 2]; FRAME_W],
-    /// Elevation box sums, with azimuth wrap columns for the azimuth box.
-    el: [[u16; FRAME_H]; FRAME_W + 2 * BM_HALF_AZ],
-    best: [[u16; FRAME_H]; FRAME_W],
-    /// Index into [`BM_ORDER`] of each pixel's best candidate so far (16 lanes of u8).
-    best_k: [[u8; FRAME_H]; FRAME_W],
+    /// `image1` per channel and elevation shift `de + BM_RADIUS_EL`: column `hp` holds
+    /// image1's column `(hp - BM_RADIUS_AZ) mod W` moved by `de` rows (zero where that
+    /// leaves the frame), so candidate `(da, de)` reads a frame's worth of contiguous bytes from
+    /// column `BM_RADIUS_AZ + da`.
+    shifted: [[[u8; SHIFTED_LEN]; EL_SHIFTS]; STACK],
+    /// Per-pixel costs of one candidate, `[h * FRAME_H + v]`, plus a guard each end.
+    pix: [u16; PIXELS + 2],
+    /// Elevation box sums with [`BM_HALF_AZ`] azimuth wrap columns each side.
+    el: [u16; (FRAME_W + 2 * BM_HALF_AZ) * FRAME_H],
+    best: [u16; PIXELS],
+    /// Index into [`BM_ORDER`] of each pixel's best candidate so far.
+    best_k: [u8; PIXELS],
     disp: [[(i8, i8); FRAME_H]; FRAME_W],
     field: [[[f32; FRAME_H]; FRAME_W]; 2],
 }
 
 const PADDED_W: usize = FRAME_W + 2 * BM_RADIUS_AZ;
+/// Pixels of a frame.
+const PIXELS: usize = FRAME_W * FRAME_H;
+const SHIFTED_LEN: usize = PADDED_W * FRAME_H;
+const EL_SHIFTS: usize = 2 * BM_RADIUS_EL + 1;
+/// Pixels per block of the elevation box: two columns.
+const BOX_BLOCK: usize = 2 * FRAME_H;
+/// Masks of the elevation box: the row above exists (all ones) or not (zero)...
+const ABOVE: [u16; BOX_BLOCK] = row_masks(0);
+/// ...and the row below.
+const BELOW: [u16; BOX_BLOCK] = row_masks(FRAME_H - 1);
+
+/// All ones except where the row within the column is `edge`.
+const fn row_masks(edge: usize) -> [u16; BOX_BLOCK] {
+    let mut m = [u16::MAX; BOX_BLOCK];
+    let mut j = 0;
+    while j < BOX_BLOCK {
+        if j % FRAME_H == edge {
+            m[j] = 0;
+        }
+        j += 1;
+    }
+    m
+}
 
 const _: () = {
     assert!(BM_CANDIDATES <= 256, "candidate indices are u8");
     // The fast kernel sums in u16: 3 channels x 255 x 15 block pixels.
     assert!(STACK * 255 * (2 * BM_HALF_AZ + 1) * (2 * BM_HALF_EL + 1) < u16::MAX as usize);
     assert!(BM_HALF_EL == 1, "the elevation box is written for 3 rows");
+    assert!(BM_HALF_AZ == 2, "the azimuth box is written for 5 columns");
+    assert!(PIXELS.is_multiple_of(BOX_BLOCK));
 };
 
 /// Search order of the block matcher: `(d_az, d_el)`, zero first, then by squared length.
@@ -143,11 +173,11 @@ impl BlockMatcher {
     /// A matcher with zeroed scratch.
     pub const fn new() -> Self {
         BlockMatcher {
-            padded: [[[0; PADDED_H]; PADDED_W]; STACK],
-            pix: [[0; FRAME_H + 2]; FRAME_W],
-            el: [[0; FRAME_H]; FRAME_W + 2 * BM_HALF_AZ],
-            best: [[0; FRAME_H]; FRAME_W],
-            best_k: [[0; FRAME_H]; FRAME_W],
+            shifted: [[[0; SHIFTED_LEN]; EL_SHIFTS]; STACK],
+            pix: [0; PIXELS + 2],
+            el: [0; (FRAME_W + 2 * BM_HALF_AZ) * FRAME_H],
+            best: [0; PIXELS],
+            best_k: [0; PIXELS],
             disp: [[(0, 0); FRAME_H]; FRAME_W],
             field: [[[0.0; FRAME_H]; FRAME_W]; 2],
         }
@@ -161,73 +191,65 @@ impl BlockMatcher {
 
     /// Integer displacements only (no resample): what [`block_match_reference`] computes.
     pub fn match_pixels(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
-        for c in 0..STACK {
+        // A column is one u128 (little-endian: row 0 in the low byte); moving it by `de`
+        // rows is a shift that brings in zero rows.
+        const _: () = assert!(FRAME_H == 16, "a column is one u128");
+        for (planes, img) in self.shifted.iter_mut().zip(image1.iter()) {
             for hp in 0..PADDED_W {
-                let h = (hp + FRAME_W - BM_RADIUS_AZ) % FRAME_W;
-                let col = &mut self.padded[c][hp];
-                *col = [0; PADDED_H];
-                col[BM_RADIUS_EL..BM_RADIUS_EL + FRAME_H].copy_from_slice(&image1[c].0[h]);
+                let col = u128::from_le_bytes(img.0[(hp + FRAME_W - BM_RADIUS_AZ) % FRAME_W]);
+                for (s, plane) in planes.iter_mut().enumerate() {
+                    let de = s as i32 - BM_RADIUS_EL as i32;
+                    let moved = if de >= 0 { col >> (8 * de) } else { col << (8 * -de) };
+                    plane[hp * FRAME_H..hp * FRAME_H + FRAME_H]
+                        .copy_from_slice(&moved.to_le_bytes());
+                }
             }
         }
-        self.best = [[u16::MAX; FRAME_H]; FRAME_W];
-        self.best_k = [[0; FRAME_H]; FRAME_W];
+        let a = image0.map(|f| f.0.as_flattened());
+        self.best = [u16::MAX; PIXELS];
+        self.best_k = [0; PIXELS];
         for (k, &(da, de)) in BM_ORDER.iter().enumerate() {
-            let col_off = (BM_RADIUS_AZ as isize + da as isize) as usize;
-            let row_off = (BM_RADIUS_EL as isize + de as isize) as usize;
+            let off = (BM_RADIUS_AZ as isize + da as isize) as usize * FRAME_H;
+            let s = (BM_RADIUS_EL as isize + de as isize) as usize;
+            let b = [0, 1, 2].map(|c| &self.shifted[c][s][off..off + PIXELS]);
             // Per-pixel sums of absolute differences over the three channels.
-            for h in 0..FRAME_W {
-                let mut acc = [0u16; FRAME_H];
-                for c in 0..STACK {
-                    let a = &image0[c].0[h];
-                    let b = &self.padded[c][h + col_off][row_off..row_off + FRAME_H];
-                    for v in 0..FRAME_H {
-                        acc[v] += a[v].abs_diff(b[v]) as u16;
-                    }
-                }
-                self.pix[h][1..=FRAME_H].copy_from_slice(&acc);
+            let pix = &mut self.pix[1..=PIXELS];
+            for i in 0..PIXELS {
+                pix[i] = a[0][i].abs_diff(b[0][i]) as u16
+                    + a[1][i].abs_diff(b[1][i]) as u16
+                    + a[2][i].abs_diff(b[2][i]) as u16;
             }
-            // Elevation box: three rows, zero outside (the padding rows stay zero).
-            for h in 0..FRAME_W {
-                let p = &self.pix[h];
-                let mut e = [0u16; FRAME_H];
-                for v in 0..FRAME_H {
-                    e[v] = p[v] + p[v + 1] + p[v + 2];
-                }
-                self.el[h + BM_HALF_AZ] = e;
-            }
-            for j in 0..BM_HALF_AZ {
-                self.el[j] = self.el[FRAME_W + j];
-                self.el[FRAME_W + BM_HALF_AZ + j] = self.el[BM_HALF_AZ + j];
-            }
-            // Azimuth box as a sliding sum (exact: every partial sum fits u16), then keep the
-            // first smallest.
-            let mut sum = [0u16; FRAME_H];
-            for a in 0..2 * BM_HALF_AZ {
-                for v in 0..FRAME_H {
-                    sum[v] += self.el[a][v];
+            // Elevation box: three rows, the ones outside the frame left out.
+            // Two columns per block, the rows outside masked off.
+            let wrap = BM_HALF_AZ * FRAME_H;
+            let (pix, el) = (&self.pix, &mut self.el[wrap..wrap + PIXELS]);
+            for (blk, e) in el.as_chunks_mut::<BOX_BLOCK>().0.iter_mut().enumerate() {
+                let Some(p) = pix[blk * BOX_BLOCK..].first_chunk::<{ BOX_BLOCK + 2 }>() else {
+                    continue; // never: `pix` has the guards
+                };
+                for j in 0..BOX_BLOCK {
+                    e[j] = p[j + 1] + (p[j] & ABOVE[j]) + (p[j + 2] & BELOW[j]);
                 }
             }
+            self.el.copy_within(FRAME_W * FRAME_H..FRAME_W * FRAME_H + wrap, 0);
+            self.el.copy_within(wrap..2 * wrap, FRAME_W * FRAME_H + wrap);
+            // Azimuth box over the wrap columns, then keep the first smallest.
             let kk = k as u8;
-            for h in 0..FRAME_W {
-                let (add, sub) = (&self.el[h + 2 * BM_HALF_AZ], &self.el[h]);
-                let mut next = [0u16; FRAME_H];
-                for v in 0..FRAME_H {
-                    sum[v] += add[v];
-                    next[v] = sum[v] - sub[v];
-                }
-                let best = &mut self.best[h];
-                let bk = &mut self.best_k[h];
-                for v in 0..FRAME_H {
-                    let better = sum[v] < best[v];
-                    best[v] = if better { sum[v] } else { best[v] };
-                    bk[v] = if better { kk } else { bk[v] };
-                }
-                sum = next;
+            let el = &self.el;
+            for i in 0..PIXELS {
+                let sum = el[i]
+                    + el[i + FRAME_H]
+                    + el[i + 2 * FRAME_H]
+                    + el[i + 3 * FRAME_H]
+                    + el[i + 4 * FRAME_H];
+                let better = ((sum < self.best[i]) as u8).wrapping_neg();
+                self.best_k[i] = (kk & better) | (self.best_k[i] & !better);
+                self.best[i] = self.best[i].min(sum);
             }
         }
-        for h in 0..FRAME_W {
-            for v in 0..FRAME_H {
-                self.disp[h][v] = BM_ORDER[self.best_k[h][v] as usize % BM_CANDIDATES];
+        for (h, col) in self.disp.iter_mut().enumerate() {
+            for (v, d) in col.iter_mut().enumerate() {
+                *d = BM_ORDER[self.best_k[h * FRAME_H + v] as usize % BM_CANDIDATES];
             }
         }
     }
