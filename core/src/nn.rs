@@ -150,33 +150,57 @@ pub fn conv2d_co<
     out: &mut [[[f32; OH]; OW]; CO],
 ) {
     const { assert!(OW == conv_out(IW, KW, SW, PW) && OH == conv_out(IH, KH, SH, PH)) };
-    for ow in 0..OW {
-        let kw_lo = PW.saturating_sub(ow * SW);
-        let kw_hi = (IW + PW - ow * SW).min(KW);
-        for oh in 0..OH {
-            let kh_lo = PH.saturating_sub(oh * SH);
-            let kh_hi = (IH + PH - oh * SH).min(KH);
+    // Columns whose taps all fall inside the input along azimuth.
+    let inside = |ow: usize| ow * SW >= PW && ow * SW + KW <= IW + PW;
+    for oh in 0..OH {
+        let kh_lo = PH.saturating_sub(oh * SH);
+        let kh_hi = (IH + PH - oh * SH).min(KH);
+        let mut ow = 0;
+        while ow < OW {
+            if ow + CONV_BLOCK <= OW && inside(ow) && inside(ow + CONV_BLOCK - 1) {
+                // CONV_BLOCK positions at once: their sums are independent chains (one
+                // position's sums alone would wait on the adder's latency at every tap),
+                // each in the reference's order.
+                let block = |kh_lo: usize, kh_hi: usize| {
+                    let mut acc = [*b; CONV_BLOCK];
+                    for ci in 0..CI {
+                        for kw in 0..KW {
+                            let wk = &wt[ci][kw];
+                            for kh in kh_lo..kh_hi {
+                                let ih = oh * SH + kh - PH;
+                                for (p, a) in acc.iter_mut().enumerate() {
+                                    let x = input[ci][(ow + p) * SW + kw - PW][ih];
+                                    for (a, w) in a.iter_mut().zip(wk[kh].iter()) {
+                                        *a += *w * x;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    acc
+                };
+                // Interior rows with a fixed trip count, which unrolls.
+                let acc =
+                    if kh_lo == 0 && kh_hi == KH { block(0, KH) } else { block(kh_lo, kh_hi) };
+                for (p, a) in acc.iter().enumerate() {
+                    for co in 0..CO {
+                        out[co][ow + p][oh] = a[co];
+                    }
+                }
+                ow += CONV_BLOCK;
+                continue;
+            }
+            let kw_lo = PW.saturating_sub(ow * SW);
+            let kw_hi = (IW + PW - ow * SW).min(KW);
             let mut acc = *b;
-            let full_h = kh_lo == 0 && kh_hi == KH;
             for ci in 0..CI {
                 for kw in kw_lo..kw_hi {
                     let xc = &input[ci][ow * SW + kw - PW];
                     let wk = &wt[ci][kw];
-                    if full_h {
-                        // Interior rows: all KH taps, in order, with a fixed trip count.
-                        let base = oh * SH - PH;
-                        for kh in 0..KH {
-                            let x = xc[base + kh];
-                            for (a, w) in acc.iter_mut().zip(wk[kh].iter()) {
-                                *a += *w * x;
-                            }
-                        }
-                    } else {
-                        for kh in kh_lo..kh_hi {
-                            let x = xc[oh * SH + kh - PH];
-                            for (a, w) in acc.iter_mut().zip(wk[kh].iter()) {
-                                *a += *w * x;
-                            }
+                    for kh in kh_lo..kh_hi {
+                        let x = xc[oh * SH + kh - PH];
+                        for (a, w) in acc.iter_mut().zip(wk[kh].iter()) {
+                            *a += *w * x;
                         }
                     }
                 }
@@ -184,9 +208,13 @@ pub fn conv2d_co<
             for co in 0..CO {
                 out[co][ow][oh] = acc[co];
             }
+            ow += 1;
         }
     }
 }
+
+/// Output positions [`conv2d_co`] computes together.
+const CONV_BLOCK: usize = 8;
 
 /// Transposes conv weights `[co][ci][kw][kh]` to `[ci][kw][kh][co]` for [`conv2d_co`].
 pub fn conv_weights_t<const CI: usize, const CO: usize>(
