@@ -115,7 +115,7 @@ pub struct BlockMatcher {
     /// leaves the frame), so candidate `(da, de)` reads a frame's worth of contiguous bytes from
     /// column `BM_RADIUS_AZ + da`.
     shifted: [[[u8; SHIFTED_LEN]; EL_SHIFTS]; STACK],
-    /// Per-pixel costs of one candidate, `[h * FRAME_H + v]`, plus a guard each end.
+    /// Per-pixel costs of one candidate at `[1 + h * FRAME_H + v]`, with a guard each end.
     pix: [u16; PIXELS + 2],
     /// Elevation box sums with [`BM_HALF_AZ`] azimuth wrap columns each side.
     el: [u16; (FRAME_W + 2 * BM_HALF_AZ) * FRAME_H],
@@ -157,6 +157,7 @@ const _: () = {
     assert!(STACK * 255 * (2 * BM_HALF_AZ + 1) * (2 * BM_HALF_EL + 1) < u16::MAX as usize);
     assert!(BM_HALF_EL == 1, "the elevation box is written for 3 rows");
     assert!(BM_HALF_AZ == 2, "the azimuth box is written for 5 columns");
+    assert!(STACK == 3, "the per-pixel costs are written for three channels");
     assert!(PIXELS.is_multiple_of(BOX_BLOCK));
 };
 
@@ -219,8 +220,8 @@ impl BlockMatcher {
                     + a[1][i].abs_diff(b[1][i]) as u16
                     + a[2][i].abs_diff(b[2][i]) as u16;
             }
-            // Elevation box: three rows, the ones outside the frame left out.
-            // Two columns per block, the rows outside masked off.
+            // Elevation box: three rows, those outside the frame masked off; two columns
+            // per block.
             let wrap = BM_HALF_AZ * FRAME_H;
             let (pix, el) = (&self.pix, &mut self.el[wrap..wrap + PIXELS]);
             for (blk, e) in el.as_chunks_mut::<BOX_BLOCK>().0.iter_mut().enumerate() {

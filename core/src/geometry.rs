@@ -138,6 +138,8 @@ pub struct GeometryTotals {
 /// up to whole chunks so that a chunk of lanes can always be read (lanes past a slot's
 /// length hold stale, finite values, classified and never offered).
 const SLOT_CAP: usize = (FINE_LEN + 1).div_ceil(CHUNK) * CHUNK;
+// The last chunk of a full slot starts at a multiple of CHUNK and fits: `lanes` never clamps.
+const _: () = assert!((FINE_LEN - 1) / CHUNK * CHUNK + CHUNK <= SLOT_CAP);
 
 /// One tick's hits, structure of arrays (the re-measure reads whole chunks of lanes).
 #[derive(Clone)]
@@ -153,7 +155,8 @@ impl Slot {
     const EMPTY: Slot = Slot { time_us: 0, anchor: [0.0; 3], len: 0, q: [[0; SLOT_CAP]; 3] };
 }
 
-/// Lanes `o..o + CHUNK` of a slot coordinate (`o` is clamped so they exist).
+/// Lanes `o..o + CHUNK` of a slot coordinate (`o` is clamped so they exist, which for the
+/// chunk starts of a slot never changes it: asserted above).
 #[inline(always)]
 fn lanes(a: &[i16; SLOT_CAP], o: usize) -> &[i16; CHUNK] {
     const ZERO: [i16; CHUNK] = [0; CHUNK];

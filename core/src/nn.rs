@@ -133,7 +133,8 @@ pub fn conv2d_ref<
 /// The same convolution vectorised across output channels: weights transposed to
 /// `[ci][kw][kh][co]`, and for each output position the `CO` sums advance together over the
 /// taps in the reference's order, skipping the same padding taps: identical bits to
-/// [`conv2d_ref`].
+/// [`conv2d_ref`]. Interior positions go in groups of eight, whose sums advance side by
+/// side.
 pub fn conv2d_co<
     const CI: usize,
     const CO: usize,
@@ -168,9 +169,9 @@ pub fn conv2d_co<
                             let wk = &wt[ci][kw];
                             for kh in kh_lo..kh_hi {
                                 let ih = oh * SH + kh - PH;
-                                for (p, a) in acc.iter_mut().enumerate() {
+                                for (p, acc_p) in acc.iter_mut().enumerate() {
                                     let x = input[ci][(ow + p) * SW + kw - PW][ih];
-                                    for (a, w) in a.iter_mut().zip(wk[kh].iter()) {
+                                    for (a, w) in acc_p.iter_mut().zip(wk[kh].iter()) {
                                         *a += *w * x;
                                     }
                                 }

@@ -825,7 +825,7 @@ impl Nearest {
 
     /// Writes distances: the nearest point's distance where it passes the height filter,
     /// `d_max` elsewhere. The distance is `libm::sqrt(key) as f32` (correctly rounded, so
-    /// the bits match on every target), computed by [`sqrt_to_f32`] in vector lanes, with
+    /// the bits match on every target), computed in vector lanes from an inverse square root, with
     /// libm itself for the rare lane it cannot vouch for.
     pub fn write_grid(&self, grid: &mut FineGrid) {
         const L: usize = 8;
@@ -849,18 +849,22 @@ impl Nearest {
     }
 }
 
-/// `sqrt(k)` rounded to f32 as `libm::sqrt(k) as f32` rounds it (f64 first, then f32), for
-/// positive normal `k` below 2^100, without a square-root instruction (which libm's is, and
-/// which the compiler cannot vectorise through it), and whether that is not certain.
+/// `sqrt(k)` rounded to f32 as `libm::sqrt(k) as f32` rounds it (f64 first, then f32),
+/// without a square-root instruction (which libm's is, and which the compiler cannot
+/// vectorise through it), and whether that is not certain: always unsure outside
+/// `2^-126 <= k < 2^100`, where the f32 first guess would be subnormal or overflow.
 ///
 /// From the f32 inverse square root, two Newton steps in f64 give `s` within about 4 f64
 /// ulps of the square root. Rounding `s` to f32 gives the right answer unless the exact
 /// root, or its f64 rounding, and `s` straddle a midpoint between two f32 values; that
 /// can only be when `s` is within `2^-40 s` of one, which is then reported (about one
-/// lane in 2^15) so that the caller computes it exactly. Tested against libm on sweeps,
-/// random keys and the midpoints themselves.
+/// lane in 2^15) so that the caller computes it exactly. Tested against libm on a sweep of
+/// the key range and on the midpoints themselves.
 #[inline(always)]
-pub fn sqrt_to_f32(k: f64) -> (f32, bool) {
+pub(crate) fn sqrt_to_f32(k: f64) -> (f32, bool) {
+    const LO: f64 = f32::MIN_POSITIVE as f64;
+    const HI: f64 = (1u128 << 100) as f64;
+    let in_range = (k >= LO) & (k < HI);
     let y = rsqrt(k as f32) as f64;
     let y = y * (1.5 - 0.5 * k * y * y);
     let y = y * (1.5 - 0.5 * k * y * y);
@@ -873,7 +877,7 @@ pub fn sqrt_to_f32(k: f64) -> (f32, bool) {
     // Exact: the sum of two neighbouring f32 values fits an f64.
     let (mid_hi, mid_lo) = ((rd + up) * 0.5, (rd + down) * 0.5);
     let tol = s * (1.0 / (1u64 << 40) as f64);
-    (r, (s + tol >= mid_hi) | (s - tol <= mid_lo))
+    (r, !in_range | (s + tol >= mid_hi) | (s - tol <= mid_lo))
 }
 
 /// Raycasts a point set in one call: classify, keep the nearest per partition, filter.
@@ -1107,19 +1111,25 @@ mod tests {
             k *= 1.0 + 1e-5;
         }
         assert!(swept.1 * 1000 < swept.0, "unsure on {} of {} swept keys", swept.1, swept.0);
-        // On the midpoints themselves it must notice: most of them are flagged.
+        // On the midpoints themselves, and a step either side, it must notice every time.
         let mut hard = (0, 0);
         midpoint_keys(100_000).for_each(|k| check(k, &mut hard));
-        assert!(hard.1 * 2 > hard.0, "only {} of {} midpoint keys flagged", hard.1, hard.0);
+        assert_eq!(hard.1, hard.0, "midpoint keys not flagged");
+        // Outside its range it defers to libm.
+        for k in [0.0, 1e-39, f64::MIN_POSITIVE, 2e30, f64::INFINITY, f64::NAN] {
+            assert!(sqrt_to_f32(k).1, "{k:e} not flagged");
+        }
     }
 
     #[test]
     fn write_grid_is_libm_sqrt_bit_for_bit() {
         let mut n = Nearest::new();
-        let mut keys = midpoint_keys(FINE_LEN).map(|k| k.min(D_MAX2_M2 * 0.999));
+        // Mostly ordinary keys (the vector lanes), every seventh on a midpoint (the fallback).
+        let mut hard = midpoint_keys(FINE_LEN).map(|k| k.min(D_MAX2_M2 * 0.999));
         for c in 0..FINE_LEN {
             // Every third cell fails the height filter, every fifth stays empty.
-            let k = keys.next().unwrap_or(1.0);
+            let ordinary = 1e-3 + (c as f64 * 0.618_034).fract() * (D_MAX2_M2 - 1e-3);
+            let k = if c % 7 == 0 { hard.next().unwrap_or(1.0) } else { ordinary };
             if c % 5 != 0 {
                 n.offer_key(c as u16, if c % 3 == 0 { -k } else { k });
             }

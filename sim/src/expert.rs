@@ -213,7 +213,10 @@ impl Controller for Expert {
         let g = obs.goal;
         let to_goal = [g[0] - pos[0], g[1] - pos[1]];
         let d0 = to_goal[0].hypot(to_goal[1]);
-        if self.tick.is_multiple_of(p.replan_ticks) || self.choice.is_none() || self.replan_now {
+        if self.tick.is_multiple_of(p.replan_ticks.max(1))
+            || self.choice.is_none()
+            || self.replan_now
+        {
             self.replan_now = false;
             // Obstacles that could matter within the horizon.
             let reach = p.horizon_s * (p.cruise_m_s + 1.0);

@@ -82,7 +82,7 @@ pub fn generate(scn: &Scenario, seed: u64, every: u64, sink: &mut dyn FnMut(Samp
             let fine = *rec.record(world, veh.p);
             stage.tick(&FlowFrame::from_fine(&fine));
             tick += 1;
-            if !tick.is_multiple_of(every) {
+            if !tick.is_multiple_of(every.max(1)) {
                 return;
             }
             if let Some(t) = rec.truth() {
