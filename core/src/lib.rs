@@ -50,6 +50,7 @@ pub mod nn;
 pub mod pipeline;
 pub mod qflow;
 pub mod qnn;
+pub mod qpair;
 pub mod queue;
 pub mod raycast;
 

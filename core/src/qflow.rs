@@ -22,14 +22,20 @@
 //! the stage's `image0` and their features are reused (checked by comparing the frames, so a
 //! reset or the start-up copies are recomputed, never wrong). Per tick that is one encoder
 //! (1.12 M multiply-accumulates), the correlation (0.46 M) and the decoder (1.6 M).
+//!
+//! The estimator runs the fast kernels of [`crate::qpair`] (maps as channel pairs, rows
+//! along elevation, the cached features as int8 pairs); [`QFlow::run_reference`] runs the
+//! reference kernels of [`crate::qnn`] on the core's usual layout, and the tests hold the
+//! two to the same integers.
 
 use crate::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
 use crate::flow::{FlowEstimator, FrameStack, RawFlow};
 use crate::image::{GreyFrame, Resize};
 use crate::model::{Dtype, ModelError, ModelKind, ModelView};
-use crate::qnn::{
-    conv1x1_cat, conv1x1_cat_fast, conv3x3, conv3x3_fast, conv3x3_raw, conv3x3_raw_fast, correlate,
-    correlate_fast, pad1, valid_multiplier, Requant, Sweep,
+use crate::qnn::{conv1x1_cat, conv3x3, conv3x3_raw, correlate, valid_multiplier, Requant};
+use crate::qpair::{
+    block, corr_row, pack3x3, phase_index, put_run, requant_block, row_sums, wrap_columns, Plane,
+    Plane8, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2, V,
 };
 
 /// Feature map width (azimuth).
@@ -302,25 +308,339 @@ impl QFlowWeights {
     }
 }
 
-/// Padded feature maps (one cell each side: azimuth circular, elevation zero).
-type Padded<const C: usize> = [[[i8; QH + 2]; QW + 2]; C];
-
-/// The intermediate maps.
+/// The reference kernels' intermediate maps.
 #[derive(Clone)]
 struct Scratch {
-    stack: [[[u8; FRAME_H + 2]; FRAME_W + 2]; STACK],
     e1: Feat<ENC>,
     e2: Feat<ENC>,
-    padded_e: Padded<ENC>,
-    padded_d: Padded<DEC>,
-    f1p: [[[i8; QH + 2 * R_EL]; QW + 2 * R_AZ]; ENC],
     corr: Feat<CORR>,
     d1: Feat<DEC>,
     d2: Feat<DEC>,
-    plane: [[i32; QH]; QW],
     acc: [[[i32; QH]; QW]; OUT],
     flow: [[[f32; QH]; QW]; OUT],
-    sweep: Sweep,
+}
+
+/// Channel pairs of the encoder's maps.
+const EP: usize = ENC / 2;
+/// Channel pairs of the decoder's maps.
+const DP: usize = DEC / 2;
+/// Channel pairs of the frame stack (the last one's partner is zero).
+const SP: usize = STACK.div_ceil(2);
+/// Channel pairs of the correlation (the last one's partner is zero).
+const CP: usize = CORR.div_ceil(2);
+/// Channel pairs of d1's input: the correlation's, then image0's features.
+const D1P: usize = CP + EP;
+// Tiles of the fast kernels: one output row's `NV V` columns for a block of output
+// channels, every sum in a register across all taps (AVX-512 has 32 vector registers).
+// Chosen by measurement on the Zen 4 machine (`cargo bench -p p2m-benches --bench flow`,
+// cached tick): encoder 6 channels x 3 vectors 69-72 us against 4 x 6 (24 sums, with
+// spills) 80 us; decoder 8 x 3 against 4 x 6, 8 x 2 and 16 x 1 (70-80 us); the correlation
+// 2 x 6 (each displacement's vectors read image1 at their own offset) 68 us against 4 x 3
+// 72-74 us and 10 x 2 106 us.
+/// Output channels per tile of the encoder's layers.
+const ENC_CB: usize = 6;
+/// Output channels per tile of d1 and d2.
+const DEC_CB: usize = 8;
+/// Vectors per tile of the convolutions.
+const NV: usize = 3;
+/// Columns per tile of the convolutions.
+const TW: usize = NV * V;
+/// Channels per tile of the correlation.
+const CORR_CB: usize = 2;
+/// Vectors per tile of the correlation.
+const CORR_NV: usize = 6;
+/// Columns per tile of the correlation.
+const CORR_TW: usize = CORR_NV * V;
+/// Rows and columns of the stride-2 layer's phase planes.
+const PR: usize = (FRAME_H + 2) / 2;
+/// See [`PR`].
+const PC: usize = (FRAME_W + 2) / 2;
+
+const _: () = {
+    assert!(ENC.is_multiple_of(2) && DEC.is_multiple_of(2) && QW.is_multiple_of(TW));
+    assert!(QW.is_multiple_of(CORR_TW) && OUT.is_multiple_of(2));
+    assert!(ENC.is_multiple_of(ENC_CB) && DEC.is_multiple_of(DEC_CB));
+    assert!((2 * CP).is_multiple_of(CORR_CB));
+    // The phase planes hold every padded cell: output (a, e) of the stride-2 layer reads
+    // padded (2a + ka, 2e + ke), phase row e + ke / 2 <= QH, column a + ka / 2 <= QW.
+    assert!(PR == QH + 1 && PC == QW + 1);
+};
+
+/// A map padded by one cell each side, as channel pairs.
+type Padded2 = Plane<{ QH + 2 }, { QW + 2 }>;
+
+/// Encoded features as the cache keeps them: channel pairs, int8, rows along elevation.
+pub type Features = [Plane8<QH, QW>; EP];
+
+/// The weights as the fast kernels read them: channel pairs `[out][pair][tap]`.
+#[derive(Clone)]
+struct Packed {
+    e1: [[[[i16; 2]; 9]; SP]; ENC],
+    e2: [[[[i16; 2]; 9]; EP]; ENC],
+    e3: [[[[i16; 2]; 9]; EP]; ENC],
+    d1: [[[[i16; 2]; 1]; D1P]; DEC],
+    d2: [[[[i16; 2]; 9]; DP]; DEC],
+    d3: [[[[i16; 2]; 9]; DP]; OUT],
+    /// The requantisations of e1, e2, e3, d1, d2 (d1 and d2 have DEC channels, the encoder's
+    /// layers the first ENC), and the correlation's.
+    scales: [[Scale; DEC]; 5],
+    corr: Scale,
+}
+
+impl Packed {
+    const ZERO: Packed = Packed {
+        e1: [[[[0; 2]; 9]; SP]; ENC],
+        e2: [[[[0; 2]; 9]; EP]; ENC],
+        e3: [[[[0; 2]; 9]; EP]; ENC],
+        d1: [[[[0; 2]; 1]; D1P]; DEC],
+        d2: [[[[0; 2]; 9]; DP]; DEC],
+        d3: [[[[0; 2]; 9]; DP]; OUT],
+        scales: [[Scale::new(0, 0); DEC]; 5],
+        corr: Scale::new(0, 0),
+    };
+
+    fn pack(&mut self, w: &QFlowWeights) {
+        pack3x3(&w.e1_w, &mut self.e1);
+        pack3x3(&w.e2_w, &mut self.e2);
+        pack3x3(&w.e3_w, &mut self.e3);
+        pack3x3(&w.d2_w, &mut self.d2);
+        pack3x3(&w.d3_w, &mut self.d3);
+        fn scales<const C: usize>(rq: &Requant<C>) -> [Scale; DEC] {
+            core::array::from_fn(|c| {
+                Scale::new(
+                    rq.m0.get(c).copied().unwrap_or(0),
+                    rq.shift.get(c).copied().unwrap_or(0),
+                )
+            })
+        }
+        self.scales = [scales(&w.e1), scales(&w.e2), scales(&w.e3), scales(&w.d1), scales(&w.d2)];
+        self.corr = Scale::new(w.corr_m0, w.corr_shift);
+        for (co, d1) in self.d1.iter_mut().enumerate() {
+            let (wc, wf) = (&w.d1_wc[co], &w.d1_wf[co]);
+            for (k, p) in d1.iter_mut().enumerate() {
+                let get = |c: usize| {
+                    let v = if k < CP { wc.get(c) } else { wf.get(c - 2 * CP) };
+                    v.map_or(0, |x| i16::from(*x))
+                };
+                p[0] = [get(2 * k), get(2 * k + 1)];
+            }
+        }
+    }
+}
+
+/// The fast kernels' maps, as channel pairs (about 170 KiB).
+#[derive(Clone)]
+struct Pairs {
+    /// The padded frame stack's four phases per pair, pair-major.
+    phases: [Plane<PR, PC>; 4 * SP],
+    e1: [Padded2; EP],
+    e2: [Padded2; EP],
+    /// image1's features padded by the correlation's radii (azimuth circular, elevation
+    /// zero).
+    f1p: [Plane<{ QH + 2 * R_EL }, { QW + 2 * R_AZ }>; EP],
+    /// d1's input: the correlation's pairs, then image0's features.
+    d1in: [Plane<QH, QW>; D1P],
+    d1: [Padded2; DP],
+    d2: [Padded2; DP],
+}
+
+impl Pairs {
+    const ZERO: Pairs = Pairs {
+        phases: [[[[0; 2]; PC]; PR]; 4 * SP],
+        e1: [[[[0; 2]; QW + 2]; QH + 2]; EP],
+        e2: [[[[0; 2]; QW + 2]; QH + 2]; EP],
+        f1p: [[[[0; 2]; QW + 2 * R_AZ]; QH + 2 * R_EL]; EP],
+        d1in: [[[[0; 2]; QW]; QH]; D1P],
+        d1: [[[[0; 2]; QW + 2]; QH + 2]; DP],
+        d2: [[[[0; 2]; QW + 2]; QH + 2]; DP],
+    };
+}
+
+/// A block of `N` output channels' weights, `w[co..co + N]`.
+#[inline(always)]
+fn wblock<T, const N: usize>(w: &[T], co: usize) -> Option<&[T; N]> {
+    w.get(co..).and_then(|s| s.first_chunk::<N>())
+}
+
+/// A 3 x 3 convolution (or a 1 x 1 with [`TAPS_1X1`]) of `x` into the interior of the
+/// padded pair planes `out` (one cell each side, columns circular, rows zero), requantised
+/// by `scales`.
+// The input, its taps, the packed weights, bias and requantisation, ReLU and the output.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn conv_pairs<
+    const R: usize,
+    const C: usize,
+    const NP: usize,
+    const T: usize,
+    const G: usize,
+    const CO: usize,
+    const RO: usize,
+    const CL: usize,
+    const CB: usize,
+>(
+    x: &[Plane<R, C>],
+    taps: &[Tap; T],
+    w: &[[[[i16; 2]; T]; NP]; CO],
+    bias: &[i32; CO],
+    scales: &[Scale],
+    relu: bool,
+    out: &mut [Plane<RO, CL>],
+) {
+    for e in 0..QH {
+        for c0 in (0..QW).step_by(TW) {
+            for co in (0..CO).step_by(CB) {
+                let Some(wb) = wblock::<_, CB>(w, co) else { continue };
+                let acc =
+                    row_sums::<R, C, NP, T, G, CB, NV, TW>(x, taps, wb, &block(bias, co), e, c0);
+                requant_block(&acc, &block(scales, co), relu, |j, v, run| {
+                    if let Some(row) = out.get_mut(co / 2 + j).and_then(|p| p.get_mut(e + 1)) {
+                        put_run(row, 1 + c0 + V * v, &run);
+                    }
+                });
+            }
+        }
+    }
+    out.iter_mut().for_each(wrap_columns);
+}
+
+/// The encoder with the fast kernels (the same integers as [`encode_reference`]).
+fn encode(w: &Packed, q: &QFlowWeights, p: &mut Pairs, stack: &Stack, out: &mut Features) {
+    // The padded stack's phases: padded column pa = a + 1 (circular), row pe = e + 1 (the
+    // zero rows are never written).
+    for (c, frame) in stack.iter().enumerate() {
+        let (k, s) = (c / 2, c % 2);
+        for pa in 0..FRAME_W + 2 {
+            let col = &frame[(pa + FRAME_W - 1) % FRAME_W];
+            for (e, &x) in col.iter().enumerate() {
+                let pe = e + 1;
+                if let Some(ph) = p.phases.get_mut(4 * k + phase_index(pa, pe)) {
+                    ph[pe / 2][pa / 2][s] = i16::from(x);
+                }
+            }
+        }
+    }
+    conv_pairs::<PR, PC, SP, 9, 4, ENC, { QH + 2 }, { QW + 2 }, ENC_CB>(
+        &p.phases,
+        &TAPS_S2,
+        &w.e1,
+        &q.e1.bias,
+        &w.scales[0],
+        true,
+        &mut p.e1,
+    );
+    conv_pairs::<{ QH + 2 }, { QW + 2 }, EP, 9, 1, ENC, { QH + 2 }, { QW + 2 }, ENC_CB>(
+        &p.e1,
+        &TAPS_S1,
+        &w.e2,
+        &q.e2.bias,
+        &w.scales[1],
+        true,
+        &mut p.e2,
+    );
+    for e in 0..QH {
+        for c0 in (0..QW).step_by(TW) {
+            for co in (0..ENC).step_by(ENC_CB) {
+                let Some(wb) = wblock::<_, ENC_CB>(&w.e3, co) else { continue };
+                let acc = row_sums::<{ QH + 2 }, { QW + 2 }, EP, 9, 1, ENC_CB, NV, TW>(
+                    &p.e2,
+                    &TAPS_S1,
+                    wb,
+                    &block(&q.e3.bias, co),
+                    e,
+                    c0,
+                );
+                requant_block(&acc, &block(&w.scales[2], co), false, |j, v, run| {
+                    if let Some(row) = out.get_mut(co / 2 + j).and_then(|p| p.get_mut(e)) {
+                        // Requantised to int8 already: the narrowing is exact.
+                        put_run(row, c0 + V * v, &run.map(|x| x as i8));
+                    }
+                });
+            }
+        }
+    }
+}
+
+/// The decoder with the fast kernels on two encodings: d3's accumulators into `acc`.
+fn decode(
+    w: &Packed,
+    q: &QFlowWeights,
+    p: &mut Pairs,
+    f0: &Features,
+    f1: &Features,
+    acc: &mut [[[i32; QH]; QW]; OUT],
+) {
+    let widen = |d: &mut [[i16; 2]], s: &[[i8; 2]]| {
+        for (d, s) in d.iter_mut().zip(s) {
+            *d = s.map(i16::from);
+        }
+    };
+    let (corr, f0p) = p.d1in.split_at_mut(CP);
+    for k in 0..EP {
+        for e in 0..QH {
+            if let Some(d) = f0p.get_mut(k) {
+                widen(&mut d[e], &f0[k][e]);
+            }
+            // Padded column pa holds azimuth (pa - R_AZ) mod QW, in three runs.
+            let row = &mut p.f1p[k][e + R_EL];
+            let src = &f1[k][e];
+            widen(&mut row[..R_AZ], &src[QW - R_AZ..]);
+            widen(&mut row[R_AZ..R_AZ + QW], src);
+            widen(&mut row[R_AZ + QW..], &src[..R_AZ]);
+        }
+    }
+    let Some(f0p) = f0p.first_chunk::<EP>() else { return };
+    let ne = 2 * R_EL + 1;
+    for e in 0..QH {
+        for c0 in (0..QW).step_by(CORR_TW) {
+            for d0 in (0..2 * CP).step_by(CORR_CB) {
+                let sums = corr_row::<
+                    QH,
+                    QW,
+                    { QH + 2 * R_EL },
+                    { QW + 2 * R_AZ },
+                    EP,
+                    CORR_CB,
+                    CORR_NV,
+                    CORR_TW,
+                >(f0p, &p.f1p, ne, CORR, d0, e, c0);
+                requant_block(&sums, &[w.corr; CORR_CB], false, |j, v, run| {
+                    if let Some(row) = corr.get_mut(d0 / 2 + j).and_then(|p| p.get_mut(e)) {
+                        put_run(row, c0 + V * v, &run);
+                    }
+                });
+            }
+        }
+    }
+    conv_pairs::<QH, QW, D1P, 1, 1, DEC, { QH + 2 }, { QW + 2 }, DEC_CB>(
+        &p.d1in,
+        &TAPS_1X1,
+        &w.d1,
+        &q.d1.bias,
+        &w.scales[3],
+        true,
+        &mut p.d1,
+    );
+    conv_pairs::<{ QH + 2 }, { QW + 2 }, DP, 9, 1, DEC, { QH + 2 }, { QW + 2 }, DEC_CB>(
+        &p.d1,
+        &TAPS_S1,
+        &w.d2,
+        &q.d2.bias,
+        &w.scales[4],
+        true,
+        &mut p.d2,
+    );
+    for e in 0..QH {
+        let sums = row_sums::<{ QH + 2 }, { QW + 2 }, DP, 9, 1, OUT, { QW / V }, QW>(
+            &p.d2, &TAPS_S1, &w.d3, &q.d3_b, e, 0,
+        );
+        for (c, s) in sums.iter().enumerate() {
+            let s: [i32; QW] = bytemuck::cast(*s);
+            for (a, x) in s.iter().enumerate() {
+                acc[c][a][e] = *x;
+            }
+        }
+    }
 }
 
 /// One cached encoding: the stack it was computed from and its features.
@@ -328,30 +648,33 @@ struct Scratch {
 struct Cached {
     valid: bool,
     stack: Stack,
-    feat: Feat<ENC>,
+    feat: Features,
 }
+
+/// Features of nothing.
+const NO_FEATURES: Features = [[[[0; 2]; QW]; QH]; EP];
 
 impl Cached {
-    const EMPTY: Cached = Cached {
-        valid: false,
-        stack: [[[0; FRAME_H]; FRAME_W]; STACK],
-        feat: [[[0; QH]; QW]; ENC],
-    };
+    const EMPTY: Cached =
+        Cached { valid: false, stack: [[[0; FRAME_H]; FRAME_W]; STACK], feat: NO_FEATURES };
 }
 
-/// The int8 flow network as an estimator: weights, the feature cache (26 stacks and their
-/// features, 240 KB) and scratch; under 360 KB in all (a test holds it there): keep it in a
-/// `static` or a `Box`.
+/// The int8 flow network as an estimator: weights (as loaded and as the fast kernels read
+/// them), the feature cache (26 stacks and their features, 240 KB), the fast kernels' maps
+/// and the reference kernels' scratch; under 512 KiB in all (a test holds it there): keep
+/// it in a `static` or a `Box`.
 #[derive(Clone)]
 pub struct QFlow {
     w: QFlowWeights,
+    packed: Packed,
     cache: [Cached; CACHE],
     tick: usize,
     s: Scratch,
+    p: Pairs,
     /// image0's frames and features when the cache does not hold them (kept here, not on
     /// the stack of a tick).
     stack0: Stack,
-    feat0: Feat<ENC>,
+    feat0: Features,
     /// Encodings computed, and reused from the cache.
     pub encodes: u32,
     /// Encodings found in the cache.
@@ -384,65 +707,25 @@ fn encode_reference(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut 
     conv3x3::<i8, ENC, QW, QH, ENC, QW, QH, 1>(&s.e2, &w.e3_w, &w.e3, false, out);
 }
 
-/// The encoder with the fast kernels (the same bits).
-fn encode(w: &QFlowWeights, s: &mut Scratch, stack: &Stack, out: &mut Feat<ENC>) {
-    const PW: usize = QW + 2;
-    const PH: usize = QH + 2;
-    pad1(stack, &mut s.stack);
-    conv3x3_fast::<u8, STACK, { FRAME_W + 2 }, { FRAME_H + 2 }, ENC, QW, QH, 2>(
-        &s.stack,
-        &w.e1_w,
-        &w.e1,
-        true,
-        &mut s.plane,
-        &mut s.sweep,
-        &mut s.e1,
-    );
-    pad1(&s.e1, &mut s.padded_e);
-    conv3x3_fast::<i8, ENC, PW, PH, ENC, QW, QH, 1>(
-        &s.padded_e,
-        &w.e2_w,
-        &w.e2,
-        true,
-        &mut s.plane,
-        &mut s.sweep,
-        &mut s.e2,
-    );
-    pad1(&s.e2, &mut s.padded_e);
-    conv3x3_fast::<i8, ENC, PW, PH, ENC, QW, QH, 1>(
-        &s.padded_e,
-        &w.e3_w,
-        &w.e3,
-        false,
-        &mut s.plane,
-        &mut s.sweep,
-        out,
-    );
-}
-
 impl QFlow {
     /// A network with zero weights (outputs zero flow) until [`QFlow::load`].
     pub const ZERO: QFlow = QFlow {
         w: QFlowWeights::ZERO,
+        packed: Packed::ZERO,
         cache: [Cached::EMPTY; CACHE],
         tick: 0,
         s: Scratch {
-            stack: [[[0; FRAME_H + 2]; FRAME_W + 2]; STACK],
             e1: [[[0; QH]; QW]; ENC],
             e2: [[[0; QH]; QW]; ENC],
-            padded_e: [[[0; QH + 2]; QW + 2]; ENC],
-            padded_d: [[[0; QH + 2]; QW + 2]; DEC],
-            f1p: [[[0; QH + 2 * R_EL]; QW + 2 * R_AZ]; ENC],
             corr: [[[0; QH]; QW]; CORR],
             d1: [[[0; QH]; QW]; DEC],
             d2: [[[0; QH]; QW]; DEC],
-            plane: [[0; QH]; QW],
             acc: [[[0; QH]; QW]; OUT],
             flow: [[[0.0; QH]; QW]; OUT],
-            sweep: Sweep::ZERO,
         },
+        p: Pairs::ZERO,
         stack0: [[[0; FRAME_H]; FRAME_W]; STACK],
-        feat0: [[[0; QH]; QW]; ENC],
+        feat0: NO_FEATURES,
         encodes: 0,
         reused: 0,
     };
@@ -455,6 +738,7 @@ impl QFlow {
         let view = ModelView::parse(bytes)?;
         let mut w = QFlowWeights::ZERO;
         w.load(&view)?;
+        self.packed.pack(&w);
         self.w = w;
         for c in &mut self.cache {
             c.valid = false;
@@ -487,48 +771,6 @@ impl QFlow {
         conv3x3_raw::<DEC, QW, QH, OUT>(&s.d2, &w.d3_w, &w.d3_b, &mut s.acc);
     }
 
-    /// The decoder on two encodings (fast kernels): d3's accumulators into the scratch.
-    fn decode(w: &QFlowWeights, s: &mut Scratch, f0: &Feat<ENC>, f1: &Feat<ENC>) {
-        correlate_fast::<ENC, QW, QH, { QW + 2 * R_AZ }, { QH + 2 * R_EL }, R_AZ, R_EL, CORR>(
-            f0,
-            f1,
-            &mut s.f1p,
-            w.corr_m0,
-            w.corr_shift,
-            &mut s.plane,
-            &mut s.sweep,
-            &mut s.corr,
-        );
-        conv1x1_cat_fast::<CORR, ENC, QW, QH, DEC>(
-            &s.corr,
-            f0,
-            &w.d1_wc,
-            &w.d1_wf,
-            &w.d1,
-            true,
-            &mut s.plane,
-            &mut s.d1,
-        );
-        pad1(&s.d1, &mut s.padded_d);
-        conv3x3_fast::<i8, DEC, { QW + 2 }, { QH + 2 }, DEC, QW, QH, 1>(
-            &s.padded_d,
-            &w.d2_w,
-            &w.d2,
-            true,
-            &mut s.plane,
-            &mut s.sweep,
-            &mut s.d2,
-        );
-        pad1(&s.d2, &mut s.padded_d);
-        conv3x3_raw_fast::<DEC, { QW + 2 }, { QH + 2 }, OUT, QW, QH>(
-            &s.padded_d,
-            &w.d3_w,
-            &w.d3_b,
-            &mut s.acc,
-            &mut s.sweep,
-        );
-    }
-
     /// The whole network on two stacks with the reference kernels, no cache; the
     /// accumulators are then in [`QFlow::last_accumulators`] (tests hold the fast path to it).
     pub fn run_reference(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
@@ -544,11 +786,11 @@ impl QFlow {
     /// [`QFlow::last_accumulators`].
     pub fn run_uncached(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
         let (s0, s1) = (stack_of(image0), stack_of(image1));
-        let mut f0 = [[[0; QH]; QW]; ENC];
-        let mut f1 = [[[0; QH]; QW]; ENC];
-        encode(&self.w, &mut self.s, &s0, &mut f0);
-        encode(&self.w, &mut self.s, &s1, &mut f1);
-        Self::decode(&self.w, &mut self.s, &f0, &f1);
+        let (mut f0, mut f1) = (NO_FEATURES, NO_FEATURES);
+        let QFlow { w, packed, p, s, .. } = self;
+        encode(packed, w, p, &s0, &mut f0);
+        encode(packed, w, p, &s1, &mut f1);
+        decode(packed, w, p, &f0, &f1, &mut s.acc);
     }
 }
 
@@ -558,11 +800,11 @@ impl FlowEstimator for QFlow {
         let then = (self.tick + 1) % CACHE; // written CACHE - 1 = 25 ticks ago
         self.tick = self.tick.wrapping_add(1);
         // In place, field by field: a tick's stack holds no copy of frames or features.
-        let QFlow { w, cache, s, stack0, feat0, encodes, reused, .. } = self;
+        let QFlow { w, packed, cache, s, p, stack0, feat0, encodes, reused, .. } = self;
         // image1's features, cached for when these frames are image0.
         let slot = &mut cache[now];
         copy_stack(&mut slot.stack, image1);
-        encode(w, s, &slot.stack, &mut slot.feat);
+        encode(packed, w, p, &slot.stack, &mut slot.feat);
         slot.valid = true;
         *encodes = encodes.saturating_add(1);
         let (old, new) = (&cache[then], &cache[now]);
@@ -573,11 +815,11 @@ impl FlowEstimator for QFlow {
             &new.feat
         } else {
             copy_stack(stack0, image0);
-            encode(w, s, stack0, feat0);
+            encode(packed, w, p, stack0, feat0);
             *encodes = encodes.saturating_add(1);
             &*feat0
         };
-        Self::decode(w, s, f0, &new.feat);
+        decode(packed, w, p, f0, &new.feat, &mut s.acc);
         for c in 0..OUT {
             for a in 0..QW {
                 for e in 0..QH {
@@ -673,10 +915,11 @@ mod tests {
 
     #[test]
     fn the_estimator_stays_small() {
-        // Weights, the encoder cache and every buffer of a tick, the fast kernels' row
-        // sweeps included (about 20 KiB held here rather than on each call's stack).
+        // Weights (as loaded and packed in pairs), the encoder cache and every buffer of a
+        // tick: the fast kernels' pair planes (about 170 KiB) and the reference kernels'
+        // maps, held here rather than on a tick's stack.
         let n = core::mem::size_of::<QFlow>();
-        assert!(n < 384 * 1024, "{n} bytes");
+        assert!(n < 512 * 1024, "{n} bytes");
     }
 
     #[test]
