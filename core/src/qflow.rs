@@ -796,9 +796,11 @@ impl QFlow {
 
 impl FlowEstimator for QFlow {
     fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow) {
+        // The slot of this tick, and the one written CACHE - 1 = 25 ticks ago (the tick is
+        // kept modulo CACHE: no counter to overflow in a long flight).
         let now = self.tick % CACHE;
-        let then = (self.tick + 1) % CACHE; // written CACHE - 1 = 25 ticks ago
-        self.tick = self.tick.wrapping_add(1);
+        let then = (now + 1) % CACHE;
+        self.tick = then;
         // In place, field by field: a tick's stack holds no copy of frames or features.
         let QFlow { w, packed, cache, s, p, stack0, feat0, encodes, reused, .. } = self;
         // image1's features, cached for when these frames are image0.
@@ -849,7 +851,7 @@ mod tests {
         }
     }
 
-    /// Random weights with plausible multipliers (outputs neither all zero nor saturated).
+    /// Random weights (shifts to be calibrated: [`calibrate`]).
     fn random_weights(seed: u32) -> Box<QFlowWeights> {
         let mut r = rng(seed);
         let mut w = Box::new(QFlowWeights::ZERO);
@@ -886,13 +888,87 @@ mod tests {
         set(&mut w.e1, &mut r, 9);
         set(&mut w.e2, &mut r, 9);
         set(&mut w.e3, &mut r, 9);
-        set(&mut w.d1, &mut r, 10);
+        set(&mut w.d1, &mut r, 9);
         set(&mut w.d2, &mut r, 9);
         w.corr_m0 = 1 << 30;
-        w.corr_shift = 6;
+        w.corr_shift = 9;
         w.d3_b = [100, -100];
         w.out_scale = [1e-3, 2e-3];
         w
+    }
+
+    /// The share of a map's values that are neither zero nor at the int8 clamp.
+    fn informative(m: &[i8]) -> f64 {
+        m.iter().filter(|&&v| v != 0 && v != 127 && v != -128).count() as f64 / m.len() as f64
+    }
+
+    /// Calibrates `w`'s right shifts on two stacks, layer by layer as a quantiser would: the
+    /// shift that leaves the most of the layer's outputs neither zero nor clamped (e3, whose
+    /// map the scratch does not keep, takes e2's).
+    fn calibrate(w: &mut QFlowWeights, a: &FrameStack<'_>, b: &FrameStack<'_>) {
+        let mut q = Box::new(QFlow::ZERO);
+        for layer in 0..5 {
+            let mut best = (-1.0, 0u8);
+            for shift in 0..24u8 {
+                match layer {
+                    0 => w.e1.shift = [shift; ENC],
+                    1 => w.e2.shift = [shift; ENC],
+                    2 => w.corr_shift = shift,
+                    3 => w.d1.shift = [shift; DEC],
+                    _ => w.d2.shift = [shift; DEC],
+                }
+                w.e3.shift = w.e2.shift;
+                q.w = w.clone();
+                q.run_reference(a, b);
+                let m: &[i8] = match layer {
+                    0 => q.s.e1.as_flattened().as_flattened(),
+                    1 => q.s.e2.as_flattened().as_flattened(),
+                    2 => q.s.corr.as_flattened().as_flattened(),
+                    3 => q.s.d1.as_flattened().as_flattened(),
+                    _ => q.s.d2.as_flattened().as_flattened(),
+                };
+                let f = informative(m);
+                if f > best.0 {
+                    best = (f, shift);
+                }
+            }
+            match layer {
+                0 => w.e1.shift = [best.1; ENC],
+                1 => w.e2.shift = [best.1; ENC],
+                2 => w.corr_shift = best.1,
+                3 => w.d1.shift = [best.1; DEC],
+                _ => w.d2.shift = [best.1; DEC],
+            }
+            w.e3.shift = w.e2.shift;
+        }
+    }
+
+    /// Asserts that each requantised map of the last reference run (image1's encoder layers,
+    /// the correlation, d1, d2) is active: at least 30 % nonzero, at most 20 % at the int8
+    /// clamp, and at least 16 distinct values, so that a wrong index in any layer of the fast
+    /// path changes the integers the tests compare.
+    fn assert_active(q: &QFlow, what: &str) {
+        let maps: [(&str, &[i8]); 5] = [
+            ("e1", q.s.e1.as_flattened().as_flattened()),
+            ("e2", q.s.e2.as_flattened().as_flattened()),
+            ("corr", q.s.corr.as_flattened().as_flattened()),
+            ("d1", q.s.d1.as_flattened().as_flattened()),
+            ("d2", q.s.d2.as_flattened().as_flattened()),
+        ];
+        for (name, m) in maps {
+            let n = m.len() as f64;
+            let nonzero = m.iter().filter(|&&v| v != 0).count() as f64 / n;
+            let clamped = m.iter().filter(|&&v| v == 127 || v == -128).count() as f64 / n;
+            let mut seen = [false; 256];
+            m.iter().for_each(|&v| seen[(i16::from(v) + 128) as usize] = true);
+            let distinct = seen.iter().filter(|&&b| b).count();
+            assert!(
+                nonzero >= 0.3 && clamped <= 0.2 && distinct >= 16,
+                "{what}: {name} {:.0} % nonzero, {:.0} % clamped, {distinct} values",
+                100.0 * nonzero,
+                100.0 * clamped
+            );
+        }
     }
 
     fn frames(seed: u32) -> [GreyFrame; 3] {
@@ -990,12 +1066,14 @@ mod tests {
     #[test]
     fn fast_kernels_give_the_reference_integers() {
         for seed in 0..4 {
-            let w = random_weights(10 + seed);
+            let mut w = random_weights(10 + seed);
+            let (a, b) = (frames(seed * 2), frames(seed * 2 + 1));
+            calibrate(&mut w, &[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
             let f = file(&w);
             let mut q = Box::new(QFlow::ZERO);
             q.load(&f).unwrap();
-            let (a, b) = (frames(seed * 2), frames(seed * 2 + 1));
             q.run_reference(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
+            assert_active(&q, &std::format!("seed {seed}"));
             let want = *q.last_accumulators();
             q.run_uncached(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
             assert_eq!(q.last_accumulators(), &want, "seed {seed}");
@@ -1003,32 +1081,26 @@ mod tests {
     }
 
     #[test]
-    fn the_cache_gives_the_same_integers_as_encoding_both_stacks() {
-        let w = random_weights(5);
+    fn the_cache_gives_the_reference_integers() {
+        let mut w = random_weights(5);
+        let seq: std::vec::Vec<GreyFrame> = (0..20).flat_map(frames).collect();
+        calibrate(&mut w, &[&seq[0], &seq[1], &seq[2]], &[&seq[25], &seq[26], &seq[27]]);
         let f = file(&w);
         let mut cached = Box::new(QFlow::ZERO);
         cached.load(&f).unwrap();
-        let mut plain = Box::new(QFlow::ZERO);
-        plain.load(&f).unwrap();
-        // A queue of 28 distinct frames sliding by one each tick, as the stage does.
-        let seq: std::vec::Vec<GreyFrame> = (0..20).flat_map(frames).collect();
+        let mut reference = Box::new(QFlow::ZERO);
+        reference.load(&f).unwrap();
+        // A queue of 28 distinct frames sliding by one each tick, as the stage does; each
+        // tick against the reference kernels, which never touch the fast path's maps.
         let mut out = RawFlow::ZERO;
-        let mut nonzero = 0;
         for t in 0..30 {
             let q = &seq[t..t + 28];
             let (i0, i1) = ([&q[0], &q[1], &q[2]], [&q[25], &q[26], &q[27]]);
             cached.estimate(&i0, &i1, &mut out);
-            plain.run_uncached(&i0, &i1);
-            assert_eq!(cached.last_accumulators(), plain.last_accumulators(), "tick {t}");
-            nonzero += cached
-                .last_accumulators()
-                .as_flattened()
-                .as_flattened()
-                .iter()
-                .filter(|&&v| v != 0)
-                .count();
+            reference.run_reference(&i0, &i1);
+            assert_eq!(cached.last_accumulators(), reference.last_accumulators(), "tick {t}");
         }
-        assert!(nonzero > 1000, "the random network computes something: {nonzero}");
+        assert_active(&reference, "the last tick");
         // From tick 25 on image0 was image1 25 ticks earlier: reused, not re-encoded.
         assert_eq!(cached.reused, 5);
         assert!(out.0.iter().flatten().flatten().all(|v| v.is_finite()));

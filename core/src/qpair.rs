@@ -5,10 +5,10 @@
 //! `[channel][azimuth][elevation]`, so a row of the 48 x 8 feature maps is 48 columns, six
 //! vectors of [`V`] columns). Eight columns of one pair are 16 `i16`, one vector, and
 //! [`wide::i16x16::dot`] against a weight pair repeated eight times gives eight outputs' sums
-//! over both channels at once: one instruction (`vpmaddwd`, and with the add one
-//! `vpdpwssd` where the CPU has AVX-VNNI or AVX-512 VNNI; two `smull` and an `addp` on
-//! NEON), where the reference order costs a multiply, two widenings and two adds per 16
-//! products. A kernel computes one output row for a block of output channels with every
+//! over both channels at once: one instruction with AVX2 (`vpmaddwd`, and with the add one
+//! `vpdpwssd` where the CPU has AVX-VNNI or AVX-512 VNNI), two `pmaddwd` with SSE2 only, two
+//! each of `smull`, `smull2` and `addp` on NEON, where the reference order costs a multiply,
+//! two widenings and two adds per 16 products. A kernel computes one output row for a block of output channels with every
 //! sum in a register across all input pairs and taps; the integer sums are exact, so the
 //! order does not change the bits, and the tests hold every kernel here to the reference
 //! kernels of [`crate::qnn`] bit for bit.
@@ -364,36 +364,59 @@ mod tests {
         acc.iter().map(|c| c.iter().flat_map(|v| v.to_array()).collect()).collect()
     }
 
+    /// Every tile of `row_sums` (`CB` channels x `W` columns) over 12 input channels against
+    /// the reference accumulators `want` of 12 output channels.
+    fn check_tiles<const CB: usize, const NV: usize, const W: usize>(
+        planes: &[Plane<10, 50>],
+        packed: &[[[[i16; 2]; 9]; 6]; 12],
+        bias: &[i32; 12],
+        want: &[[[i32; 8]; 48]; 12],
+    ) {
+        for e in 0..8 {
+            for c0 in (0..48).step_by(W) {
+                for co in (0..12).step_by(CB) {
+                    let (wb, b) =
+                        (packed[co..].first_chunk().unwrap(), bias[co..].first_chunk().unwrap());
+                    let got = lanes(&row_sums::<10, 50, 6, 9, 1, CB, NV, W>(
+                        planes, &TAPS_S1, wb, b, e, c0,
+                    ));
+                    for c in 0..CB {
+                        for i in 0..W {
+                            let (o, a) = (co + c, c0 + i);
+                            assert_eq!(got[c][i], want[o][a][e], "{CB} x {W}: co {o} a {a} e {e}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn stride_one_sums_are_the_reference_accumulators() {
-        // 48 x 8 as the network's maps; 12 channels (6 pairs) and 5 (an odd one padded with
-        // zeros); random inputs and weights with the extremes.
+        // 48 x 8 as the network's maps, 12 channels (6 pairs), in every tile shape the network
+        // uses and a few more; then 5 channels (an odd one padded with zeros). Random inputs
+        // and weights with the extremes.
         for seed in 1..4u32 {
             let mut x = Box::new([[[0i8; 8]; 48]; 12]);
             fill(x.as_flattened_mut().as_flattened_mut(), seed);
             x[0][0][0] = -128;
             x[11][47][7] = -128;
             x[3][20][4] = 127;
-            let mut w = Box::new([[[[0i8; 3]; 3]; 12]; 4]);
+            let mut w = Box::new([[[[0i8; 3]; 3]; 12]; 12]);
             fill(w.as_flattened_mut().as_flattened_mut().as_flattened_mut(), seed * 7);
             w[0][0][0][0] = -128;
             w[3][11][2][2] = -128;
-            let bias = [5, -300_000, 0, 77];
-            let mut want = Box::new([[[0i32; 8]; 48]; 4]);
-            conv3x3_raw::<12, 48, 8, 4>(&x, &w, &bias, &mut want);
+            let bias: [i32; 12] = core::array::from_fn(|c| (c as i32 - 6) * 50_001);
+            let mut want = Box::new([[[0i32; 8]; 48]; 12]);
+            conv3x3_raw::<12, 48, 8, 12>(&x, &w, &bias, &mut want);
             let planes = pairs_of::<i8, 12, 48, 8, 10, 50>(&x, 1);
-            let mut packed = [[[[0i16; 2]; 9]; 6]; 4];
+            let mut packed = Box::new([[[[0i16; 2]; 9]; 6]; 12]);
             pack3x3(&w, &mut packed);
-            for e in 0..8 {
-                let got = lanes(&row_sums::<10, 50, 6, 9, 1, 4, 6, 48>(
-                    &planes, &TAPS_S1, &packed, &bias, e, 0,
-                ));
-                for co in 0..4 {
-                    for a in 0..48 {
-                        assert_eq!(got[co][a], want[co][a][e], "seed {seed} co {co} a {a} e {e}");
-                    }
-                }
-            }
+            check_tiles::<4, 6, 48>(&planes, &packed, &bias, &want);
+            check_tiles::<6, 3, 24>(&planes, &packed, &bias, &want);
+            check_tiles::<2, 6, 48>(&planes, &packed, &bias, &want);
+            check_tiles::<12, 2, 16>(&planes, &packed, &bias, &want);
+            check_tiles::<4, 1, 8>(&planes, &packed, &bias, &want);
             // Five channels: the third pair's partner is zero in both inputs and weights.
             let x5: Box<[[[i8; 8]; 48]; 5]> = Box::new(core::array::from_fn(|c| x[c]));
             let w5: [[[[i8; 3]; 3]; 5]; 2] =
@@ -436,7 +459,8 @@ mod tests {
             let rq = Requant {
                 bias: [-9, 400, 0, 3],
                 m0: [M0_MIN + 17, i32::MAX, 1_500_000_000, M0_MIN],
-                shift: [6, 9, 0, 12],
+                // Sums of 27 products reach about 5e4: these keep most outputs inside int8.
+                shift: [9, 10, 8, 11],
             };
             let mut want = Box::new([[[0i8; 8]; 48]; 4]);
             conv3x3::<u8, 3, 96, 16, 4, 48, 8, 2>(&xu, &w, &rq, true, &mut want);
@@ -476,7 +500,7 @@ mod tests {
 
     #[test]
     fn one_by_one_sums_are_the_reference_accumulators() {
-        // d1's shape: 111 input channels (56 pairs, the last partner zero) at 48 x 8.
+        // d1's fan-in: 111 input channels (56 pairs, the last one's partner zero) at 48 x 8.
         let mut x = Box::new([[[0i8; 8]; 48]; 111]);
         fill(x.as_flattened_mut().as_flattened_mut(), 5);
         x[110][47][7] = -128;
@@ -516,17 +540,47 @@ mod tests {
         }
     }
 
+    /// Every tile of `corr_row` (`CB` displacements x `W` columns) against the reference
+    /// correlation `want`; returns how many outputs are neither zero nor clamped.
+    fn check_corr<const CB: usize, const NV: usize, const W: usize>(
+        p0: &[Plane<8, 48>; 6],
+        p1: &[Plane<10, 80>; 6],
+        s: Scale,
+        want: &[[[i8; 8]; 48]; 99],
+    ) -> usize {
+        let mut informative = 0;
+        for e in 0..8 {
+            for c0 in (0..48).step_by(W) {
+                for d0 in (0..100).step_by(CB) {
+                    let acc = corr_row::<8, 48, 10, 80, 6, CB, NV, W>(p0, p1, 3, 99, d0, e, c0);
+                    requant_block(&acc, &[s; CB], false, |j, v, run| {
+                        for l in 0..V {
+                            for k in 0..2 {
+                                let (d, a) = (d0 + 2 * j + k, c0 + V * v + l);
+                                let w = want.get(d).map_or(0, |m| i16::from(m[a][e]));
+                                assert_eq!(run[2 * l + k], w, "{CB} x {W}: d {d} a {a} e {e}");
+                                informative += usize::from(w != 0 && w != 127 && w != -128);
+                            }
+                        }
+                    });
+                }
+            }
+        }
+        informative
+    }
+
     #[test]
     fn correlation_rows_give_the_reference_correlation() {
         // The network's correlation: 12 channels, azimuth -16..=16 (circular) x elevation
-        // -1..=1 at 48 x 8, 99 channels, requantised.
+        // -1..=1 at 48 x 8, 99 channels, requantised; the network's tile and others.
         for seed in 1..3u32 {
             let (mut f0, mut f1) = (Box::new([[[0i8; 8]; 48]; 12]), Box::new([[[0i8; 8]; 48]; 12]));
             fill(f0.as_flattened_mut().as_flattened_mut(), seed * 13);
             fill(f1.as_flattened_mut().as_flattened_mut(), seed * 17);
             f0[0][0][0] = -128;
             f1[0][47][1] = -128;
-            let (m0, shift) = (M0_MIN + 99, 5);
+            // Sums of 12 products of random int8 reach about 2e4: most outputs stay inside.
+            let (m0, shift) = (M0_MIN + 99, 8);
             let mut want = Box::new([[[0i8; 8]; 48]; 99]);
             correlate::<12, 48, 8, 16, 1, 99>(&f0, &f1, m0, shift, &mut want);
             let p0: Vec<Plane<8, 48>> = pairs_of::<i8, 12, 48, 8, 8, 48>(&f0, 0);
@@ -540,23 +594,11 @@ mod tests {
             }
             let (p0, p1): (&[Plane<8, 48>; 6], &[Plane<10, 80>; 6]) =
                 (p0.first_chunk().unwrap(), p1.first_chunk().unwrap());
-            let mut seen = 0;
-            for e in 0..8 {
-                for d0 in (0..100).step_by(4) {
-                    let acc = corr_row::<8, 48, 10, 80, 6, 4, 6, 48>(p0, p1, 3, 99, d0, e, 0);
-                    requant_block(&acc, &[Scale::new(m0, shift); 4], false, |j, v, run| {
-                        for l in 0..V {
-                            for s in 0..2 {
-                                let (d, a) = (d0 + 2 * j + s, V * v + l);
-                                let w = want.get(d).map_or(0, |m| i16::from(m[a][e]));
-                                assert_eq!(run[2 * l + s], w, "seed {seed} d {d} a {a} e {e}");
-                                seen += usize::from(w != 0);
-                            }
-                        }
-                    });
-                }
-            }
-            assert!(seen > 10_000, "the correlation is mostly nonzero: {seen}");
+            let s = Scale::new(m0, shift);
+            let n = check_corr::<2, 6, 48>(p0, p1, s, &want);
+            assert!(n > 25_000, "most of the 38 016 outputs are informative: {n}");
+            check_corr::<4, 3, 24>(p0, p1, s, &want);
+            check_corr::<10, 2, 16>(p0, p1, s, &want);
         }
     }
 
@@ -579,7 +621,14 @@ mod tests {
             x ^= x << 5;
             accs.push(x as i32 >> (x % 12));
         }
-        for m0 in [M0_MIN, M0_MIN + 1, 1_518_500_250, i32::MAX - 1, i32::MAX] {
+        let mut m0s = vec![M0_MIN, M0_MIN + 1, 1_518_500_250, i32::MAX - 1, i32::MAX];
+        for _ in 0..20 {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            m0s.push(M0_MIN + (x >> 2) as i32);
+        }
+        for m0 in m0s {
             for shift in 0..=31u8 {
                 let s = Scale::new(m0, shift);
                 for &acc in &accs {
