@@ -462,10 +462,44 @@ fn wblock<T, const N: usize>(w: &[T], co: usize) -> Option<&[T; N]> {
     w.get(co..).and_then(|s| s.first_chunk::<N>())
 }
 
-/// A 3 x 3 convolution (or a 1 x 1 with [`TAPS_1X1`]) of `x` into the interior of the
-/// padded pair planes `out` (one cell each side, columns circular, rows zero), requantised
-/// by `scales`.
+/// A 3 x 3 convolution (or a 1 x 1 with [`TAPS_1X1`]) of `x` by row tiles of `CB` output
+/// channels, requantised by `scales`: each run goes to `put(pair, row, column, run)`.
 // The input, its taps, the packed weights, bias and requantisation, ReLU and the output.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn conv_tiles<
+    const R: usize,
+    const C: usize,
+    const NP: usize,
+    const T: usize,
+    const G: usize,
+    const CO: usize,
+    const CB: usize,
+>(
+    x: &[Plane<R, C>],
+    taps: &[Tap; T],
+    w: &[[[[i16; 2]; T]; NP]; CO],
+    bias: &[i32; CO],
+    scales: &[Scale],
+    relu: bool,
+    mut put: impl FnMut(usize, usize, usize, &[i16; 2 * V]),
+) {
+    for e in 0..QH {
+        for c0 in (0..QW).step_by(TW) {
+            for co in (0..CO).step_by(CB) {
+                let Some(wb) = wblock::<_, CB>(w, co) else { continue };
+                let acc =
+                    row_sums::<R, C, NP, T, G, CB, NV, TW>(x, taps, wb, &block(bias, co), e, c0);
+                requant_block(&acc, &block(scales, co), relu, |j, v, run| {
+                    put(co / 2 + j, e, c0 + V * v, &run);
+                });
+            }
+        }
+    }
+}
+
+/// [`conv_tiles`] into the interior of the padded pair planes `out` (one cell each side,
+/// columns circular, rows zero).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn conv_pairs<
@@ -487,20 +521,11 @@ fn conv_pairs<
     relu: bool,
     out: &mut [Plane<RO, CL>],
 ) {
-    for e in 0..QH {
-        for c0 in (0..QW).step_by(TW) {
-            for co in (0..CO).step_by(CB) {
-                let Some(wb) = wblock::<_, CB>(w, co) else { continue };
-                let acc =
-                    row_sums::<R, C, NP, T, G, CB, NV, TW>(x, taps, wb, &block(bias, co), e, c0);
-                requant_block(&acc, &block(scales, co), relu, |j, v, run| {
-                    if let Some(row) = out.get_mut(co / 2 + j).and_then(|p| p.get_mut(e + 1)) {
-                        put_run(row, 1 + c0 + V * v, &run);
-                    }
-                });
-            }
+    conv_tiles::<R, C, NP, T, G, CO, CB>(x, taps, w, bias, scales, relu, |k, e, a, run| {
+        if let Some(row) = out.get_mut(k).and_then(|p| p.get_mut(e + 1)) {
+            put_run(row, a + 1, run);
         }
-    }
+    });
     out.iter_mut().for_each(wrap_columns);
 }
 
@@ -538,27 +563,20 @@ fn encode(w: &Packed, q: &QFlowWeights, p: &mut Pairs, stack: &Stack, out: &mut 
         true,
         &mut p.e2,
     );
-    for e in 0..QH {
-        for c0 in (0..QW).step_by(TW) {
-            for co in (0..ENC).step_by(ENC_CB) {
-                let Some(wb) = wblock::<_, ENC_CB>(&w.e3, co) else { continue };
-                let acc = row_sums::<{ QH + 2 }, { QW + 2 }, EP, 9, 1, ENC_CB, NV, TW>(
-                    &p.e2,
-                    &TAPS_S1,
-                    wb,
-                    &block(&q.e3.bias, co),
-                    e,
-                    c0,
-                );
-                requant_block(&acc, &block(&w.scales[2], co), false, |j, v, run| {
-                    if let Some(row) = out.get_mut(co / 2 + j).and_then(|p| p.get_mut(e)) {
-                        // Requantised to int8 already: the narrowing is exact.
-                        put_run(row, c0 + V * v, &run.map(|x| x as i8));
-                    }
-                });
+    conv_tiles::<{ QH + 2 }, { QW + 2 }, EP, 9, 1, ENC, ENC_CB>(
+        &p.e2,
+        &TAPS_S1,
+        &w.e3,
+        &q.e3.bias,
+        &w.scales[2],
+        false,
+        |k, e, a, run| {
+            if let Some(row) = out.get_mut(k).and_then(|p| p.get_mut(e)) {
+                // Requantised to int8 already: the narrowing is exact.
+                put_run(row, a, &run.map(|x| x as i8));
             }
-        }
-    }
+        },
+    );
 }
 
 /// The decoder with the fast kernels on two encodings: d3's accumulators into `acc`.
