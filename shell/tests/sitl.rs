@@ -1,7 +1,8 @@
 //! The SITL: the unchanged `p2m fly` binary flies the simulator through real protocols (the
 //! emulated Mid-360 on loopback UDP, the emulated PX4 on a socat pty pair), and every fault
 //! of the flight runtime's issue is injected through it. Needs socat (`.ci/test` installs
-//! it). The flights run one at a time (two cores).
+//! it). The flights run one at a time (two cores), except the long packet flood, which
+//! runs beside the others.
 
 mod common;
 
@@ -223,8 +224,9 @@ fn sitl_fault_forged_packets_from_a_wrong_address_are_ignored() {
 #[test]
 fn sitl_fault_packet_flood_keeps_deadlines_and_memory_flat() {
     // 10 000 ticks (over 200 s) with every packet sent 10 times; the pilot never engages,
-    // so the vehicle hovers while the whole tick runs on every packet kept.
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // so the vehicle hovers while the whole tick runs on every packet kept. It does not
+    // take ONE_AT_A_TIME: the other flights (about a minute in all) run one at a time beside
+    // it, two pairs of processes on two cores, and it still holds its deadlines.
     let mut r = rig("flood", 6);
     let (px4, fc) = r.pty();
     r.sitl(
