@@ -159,6 +159,11 @@ pub struct Teacher {
     expert_flies: bool,
     noise: [f64; 3],
     tick: u32,
+    /// The expert replans on every tick in continuity with the velocity flown rather than
+    /// with its own last choice, so that its label is a function of the state the student
+    /// sees (the first policy's recipe). Off (the default), it keeps its own plan whoever
+    /// flies, replanning as when it flies alone (see [`Teacher::act`]).
+    pub relabel_every_tick: bool,
     /// What it recorded.
     pub data: Dataset,
 }
@@ -189,6 +194,7 @@ impl Teacher {
             expert_flies: true,
             noise: [0.0; 3],
             tick: 0,
+            relabel_every_tick: false,
             data: Dataset::default(),
         })
     }
@@ -211,9 +217,14 @@ impl Controller for Teacher {
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
-        // Replan every tick in continuity with the velocity flown (not with the expert's
-        // own last choice): the label is then a function of the state the student sees.
-        self.expert.continue_from([obs.velocity[0], obs.velocity[1]]);
+        // Replanned from the velocity flown on every tick, the expert is held to no choice
+        // where the student flies and its labels jump more from tick to tick (1.3x the mean
+        // change in a DAgger flight of the test; `examples/student_trace` shows the jumps).
+        // By default it keeps its own plan (replanning every `replan_ticks` in continuity
+        // with its last choice), and a teacher that only lets it fly flies its own flight.
+        if self.relabel_every_tick {
+            self.expert.continue_from([obs.velocity[0], obs.velocity[1]]);
+        }
         let a_e = self.expert.act(obs);
         let a_s = self.student.act(obs);
         if self.student.last_flags() & FLAG_POLICY_COMMAND != 0 {

@@ -90,6 +90,57 @@ pub struct Fit {
     /// Add every sample's mirror image (x -> -x: see [`mirror`]) to the training data.
     #[serde(default)]
     pub mirror: bool,
+    /// Rotate every minibatch about the vertical by a random whole number of distance-map
+    /// bins in `-rotate_bins..=rotate_bins` (10 degrees each; see [`rotate`]).
+    #[serde(default)]
+    pub rotate_bins: u32,
+    /// Weight of the ticks where the expert avoids something: each sample's squared error
+    /// counts `1 + avoid_weight * x`, `x` the distance of the label from the expert's
+    /// obstacle-free command (see [`avoidance`]) over 8 m/s^2, at most 1.
+    #[serde(default)]
+    pub avoid_weight: f64,
+}
+
+/// The expert's command with nothing to avoid (its default cruise speed, 3.5 m/s, gain,
+/// 2.5 /s, and horizontal limit, 8 m/s^2) from the state input, and how far the label's
+/// horizontal part is from it, as a fraction of the limit clamped to 1: large where the
+/// expert turns or brakes for an obstacle. Near the goal the expert slows down, which this
+/// counts as avoidance too (a few ticks per flight).
+pub fn avoidance(state: &Tensor, action: &Tensor) -> Tensor {
+    let e = p2m_sim::expert::ExpertParams::default();
+    let (cruise, gain, amax) = (e.cruise_m_s, e.gain_per_s, e.accel_max_m_s2);
+    let goal = state.narrow(1, 0, 2);
+    let vel = state.narrow(1, 3, 2) * f64::from(p2m_core::pipeline::V_REF_M_S);
+    let nominal = (goal * cruise - vel) * gain;
+    let n = nominal.square().sum_dim_intlist(1, true, Kind::Float).sqrt().clamp_min(1e-6);
+    let nominal = &nominal * (n.clamp_max(amax) / &n);
+    let dev = (action.narrow(1, 0, 2) - nominal).square().sum_dim_intlist(1, false, Kind::Float);
+    (dev.sqrt() / amax).clamp_max(1.0)
+}
+
+/// Samples rotated about the vertical by `k` distance-map bins (10 k degrees, counter-
+/// clockwise): the map's azimuth bins roll by `k` (bin `i` to `i + k`), the flow is
+/// unchanged (displacements along azimuth and elevation do not depend on the heading), and
+/// the horizontal parts of the goal direction, velocity, last action and label rotate. The
+/// vehicle, the physics and the expert are symmetric under it; the emulated Mid-360's scan
+/// pattern is not exactly, and bins are 10 degrees, so it holds up to the sensor's detail.
+fn rotate(lidar: &Tensor, state: &Tensor, action: &Tensor, k: i64) -> (Tensor, Tensor, Tensor) {
+    let device = action.device();
+    let w = p2m_core::dims::MAP_W as f64;
+    let (s, c) = (std::f64::consts::TAU * k as f64 / w).sin_cos();
+    // Row-vector form: v' = v R^T, three blocks for the state's three vectors.
+    let mut r = [0.0f32; 81];
+    for b in 0..3 {
+        let o = 3 * b;
+        r[o * 9 + o] = c as f32;
+        r[o * 9 + o + 1] = s as f32;
+        r[(o + 1) * 9 + o] = -s as f32;
+        r[(o + 1) * 9 + o + 1] = c as f32;
+        r[(o + 2) * 9 + o + 2] = 1.0;
+    }
+    let rs = Tensor::from_slice(&r).view([9, 9]).to_device(device);
+    let ra = rs.narrow(0, 0, 3).narrow(1, 0, 3);
+    (lidar.roll([k], [2]), state.matmul(&rs), action.matmul(&ra))
 }
 
 /// Where the mirror sends distance-map azimuth bin `i`.
@@ -133,6 +184,10 @@ pub struct Stage {
     pub noise_m_s2: f64,
     /// Passes over all data recorded so far.
     pub epochs: usize,
+    /// The expert replans from the velocity flown on every tick (see
+    /// [`Teacher::relabel_every_tick`]) instead of keeping its own plan.
+    #[serde(default)]
+    pub relabel_every_tick: bool,
 }
 
 /// Evaluation on benchmark worlds with seeds of its own (never the benchmark's).
@@ -213,6 +268,18 @@ impl Config {
         }
         if c.fit.batch == 0 || !(c.fit.lr > 0.0 && c.fit.lr_final > 0.0) {
             return bad("fit", "batch and learning rates must be positive".into());
+        }
+        if c.fit.rotate_bins > 18 {
+            return bad(
+                "fit.rotate_bins",
+                format!("at most 18 (half a turn), got {}", c.fit.rotate_bins),
+            );
+        }
+        if !(c.fit.avoid_weight >= 0.0 && c.fit.avoid_weight.is_finite()) {
+            return bad(
+                "fit.avoid_weight",
+                format!("must be finite and >= 0, got {}", c.fit.avoid_weight),
+            );
         }
         Ok(c)
     }
@@ -332,6 +399,31 @@ fn loss(net: &PolicyNet, t: &Tensors, idx: &Tensor, zw: &Tensor) -> Tensor {
     (&d * &d * zw).mean(Kind::Float)
 }
 
+/// The training loss of one minibatch: rotated by `k` bins, avoidance ticks weighted.
+fn train_loss(
+    net: &PolicyNet,
+    cfg: &Fit,
+    t: &Tensors,
+    idx: &Tensor,
+    zw: &Tensor,
+    k: i64,
+) -> Tensor {
+    let (mut lidar, mut state, mut action) =
+        (t.lidar.index_select(0, idx), t.state.index_select(0, idx), t.action.index_select(0, idx));
+    if k != 0 {
+        (lidar, state, action) = rotate(&lidar, &state, &action, k);
+    }
+    let pred = net.forward(&lidar, &state);
+    let d = (pred - &action) / f64::from(A_REF_M_S2);
+    let per = (&d * &d * zw).sum_dim_intlist(1, false, Kind::Float) / 3.0;
+    if cfg.avoid_weight > 0.0 {
+        let w = avoidance(&state, &action) * cfg.avoid_weight + 1.0;
+        (per * &w).sum(Kind::Float) / w.sum(Kind::Float)
+    } else {
+        per.mean(Kind::Float)
+    }
+}
+
 fn eval_loss(net: &PolicyNet, t: &Tensors, zw: &Tensor) -> f64 {
     let n = t.action.size()[0];
     if n == 0 {
@@ -376,6 +468,8 @@ fn fit(
     let steps_per = (n / b).max(1);
     let total = steps_per * epochs as i64;
     tch::manual_seed(seed as i64);
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
+    let r = i64::from(cfg.rotate_bins);
     let mut step = 0i64;
     let mut last = (f64::NAN, f64::NAN);
     for epoch in 0..epochs {
@@ -388,7 +482,8 @@ fn fit(
                     * (1.0 + (std::f64::consts::PI * step as f64 / total as f64).cos());
             opt.set_lr(lr);
             let idx = perm.narrow(0, s * b, b.min(n - s * b));
-            let l = loss(net, train, &idx, &zw);
+            let k = if r > 0 { rand::Rng::gen_range(&mut rng, -r..=r) } else { 0 };
+            let l = train_loss(net, cfg, train, &idx, &zw, k);
             opt.backward_step_clip_norm(&l, 5.0);
             sum += f64::try_from(&l).unwrap_or(f64::NAN);
             step += 1;
@@ -585,14 +680,16 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
             b.set_prefix(st.name.clone());
             let flow_ref = flow.as_deref();
             let make = |j: &Job| {
-                Teacher::new(
+                let mut t = Teacher::new(
                     &student,
                     StudentFlow::load(flow_ref)?,
                     &j.scenario,
                     st.beta,
                     st.noise_m_s2,
                     j.seed ^ 0x00da_66e5,
-                )
+                )?;
+                t.relabel_every_tick = st.relabel_every_tick;
+                Ok(t)
             };
             // The last 5 % of the flights are held out for the validation loss.
             let n_val = (js.len() / 20).max(1).min(js.len() - 1);
@@ -839,9 +936,15 @@ pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport]) -> String
     }
     let _ = writeln!(
         s,
-        "\nEvaluation columns: success (mean speed of the successes) over {} trials per row with row seed {} \
-         (the benchmark uses seed 0: these are other worlds of the same rows), on the emulated Mid-360.\n",
-        cfg.eval.trials, cfg.eval.seed
+        "\nLoss: the last epoch's mean over its minibatches as fitted (turned by up to {} bins, avoidance ticks \
+         weighted {}x more at most); val loss: the plain mean squared error on the held-out flights (the last 5 % \
+         of every stage's), both in units of (10 m/s^2)^2. Evaluation columns: success (mean speed of the \
+         successes) over {} trials per row with row seed {} (the benchmark uses seed 0: these are other worlds \
+         of the same rows), on the emulated Mid-360.\n",
+        cfg.fit.rotate_bins,
+        1.0 + cfg.fit.avoid_weight,
+        cfg.eval.trials,
+        cfg.eval.seed
     );
     let _ = writeln!(
         s,
@@ -849,4 +952,73 @@ pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport]) -> String
         std::fs::read_to_string(config_path).unwrap_or_default()
     );
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(bin: usize, angle_deg: f64) -> (Tensor, Tensor, Tensor) {
+        let w = p2m_core::dims::MAP_W;
+        let h = p2m_core::dims::MAP_H;
+        let mut lidar = vec![0.0f32; 3 * w * h];
+        lidar[bin * h + 2] = 0.9; // distance map, elevation row 2
+        lidar[w * h + bin * h + 2] = 0.25; // elevation flow
+        lidar[2 * w * h + bin * h + 2] = -0.5; // azimuth flow
+        let (s, c) = angle_deg.to_radians().sin_cos();
+        let (s, c) = (s as f32, c as f32);
+        let state = [c, s, 0.1, 0.5 * c, 0.5 * s, -0.2, -0.3 * s, 0.3 * c, 0.05];
+        let action = [2.0 * c, 2.0 * s, 0.7];
+        (
+            Tensor::from_slice(&lidar).view([1, 3, w as i64, h as i64]),
+            Tensor::from_slice(&state).view([1, 9]),
+            Tensor::from_slice(&action).view([1, 3]),
+        )
+    }
+
+    fn close(a: &Tensor, b: &Tensor) -> bool {
+        f64::try_from((a - b).abs().max()).unwrap() < 1e-5
+    }
+
+    #[test]
+    fn rotation_turns_the_map_and_every_vector_together() {
+        // An obstacle in bin 3 (30-40 degrees) with the goal, velocity and label towards its
+        // centre (35 degrees): rotated by 5 bins, all of it is towards bin 8's centre.
+        let (l, s, a) = sample(3, 35.0);
+        let (l5, s5, a5) = rotate(&l, &s, &a, 5);
+        let (le, se, ae) = sample(8, 85.0);
+        assert!(close(&l5, &le) && close(&s5, &se) && close(&a5, &ae));
+        // Backwards across bin 0, and a whole turn is the identity.
+        let (lm, sm, am) = rotate(&l, &s, &a, -5);
+        let (le, se, ae) = sample(34, -15.0);
+        assert!(close(&lm, &le) && close(&sm, &se) && close(&am, &ae));
+        let (lw, sw, aw) = rotate(&l, &s, &a, 36);
+        assert!(close(&lw, &l) && close(&sw, &s) && close(&aw, &a));
+        // Heights and vertical components do not turn.
+        assert_eq!(
+            f64::try_from(s5.get(0).get(2)).unwrap(),
+            f64::try_from(s.get(0).get(2)).unwrap()
+        );
+    }
+
+    #[test]
+    fn avoidance_is_the_labels_distance_from_the_obstacle_free_command() {
+        // Goal along +y, flying at 2 m/s along +y: the free command is 2.5 (3.5 - 2) = 3.75
+        // m/s^2 along +y.
+        let state =
+            Tensor::from_slice(&[0.0f32, 1.0, 0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.0]).view([1, 9]);
+        let at = |ax: f32, ay: f32| {
+            let a = Tensor::from_slice(&[ax, ay, 0.0]).view([1, 3]);
+            f64::try_from(avoidance(&state, &a).get(0)).unwrap()
+        };
+        assert!(at(0.0, 3.75).abs() < 1e-5);
+        assert!((at(4.0, 3.75) - 0.5).abs() < 1e-5);
+        assert!((at(0.0, -4.25) - 1.0).abs() < 1e-5);
+        assert!((at(-20.0, 0.0) - 1.0).abs() < 1e-5, "clamped at 1");
+        // Flying at 5 m/s towards -y: the free command saturates at 8 m/s^2 along +y.
+        let state =
+            Tensor::from_slice(&[0.0f32, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0]).view([1, 9]);
+        let a = Tensor::from_slice(&[0.0f32, 8.0, 0.0]).view([1, 3]);
+        assert!(f64::try_from(avoidance(&state, &a).get(0)).unwrap() < 1e-5);
+    }
 }

@@ -36,6 +36,12 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     assert!(e.contains("key `worlds[1].weight`"), "{e}");
     let e = Config::parse(&text.replacen("batch = 256", "batch = \"x\"", 1), "p.toml").unwrap_err();
     assert!(e.contains("key `fit.batch`"), "{e}");
+    let e = Config::parse(&text.replacen("rotate_bins = 3", "rotate_bins = 19", 1), "p.toml")
+        .unwrap_err();
+    assert!(e.contains("key `fit.rotate_bins`") && e.contains("19"), "{e}");
+    let e = Config::parse(&text.replacen("avoid_weight = 4.0", "avoid_weight = -1.0", 1), "p.toml")
+        .unwrap_err();
+    assert!(e.contains("key `fit.avoid_weight`"), "{e}");
 }
 
 #[test]
@@ -81,9 +87,9 @@ fn datasets_round_trip_and_truncated_files_are_refused() {
     assert!(Dataset::load(&f).unwrap_err().to_string().contains("not a p2m imitation dataset"));
 }
 
-/// A teacher with beta 1 and no noise flies the expert (replanning every tick from the
-/// velocity flown, so not bit for bit the expert's own flight, but to the same end), and
-/// records one sample per tick with complete inputs, labelled with what flew.
+/// A teacher with beta 1 and no noise flies the expert's own flight, tick for tick (the
+/// expert keeps its plan on the ticks it flies), and records one sample per tick with
+/// complete inputs, labelled with what flew.
 #[test]
 fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     let scn = builtin("t1-7d7s").unwrap();
@@ -96,6 +102,9 @@ fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     let mut expert = p2m_sim::expert::Expert::default();
     let alone = fly(&scn, 11, &mut expert, false);
     assert_eq!(flights[0].outcome, alone.outcome);
+    assert_eq!(flights[0].duration_s, alone.duration_s);
+    assert_eq!(flights[0].path_length_m, alone.path_length_m, "the same path, to the bit");
+    assert_eq!(flights[0].min_clearance_m, alone.min_clearance_m);
     let ticks = (flights[0].duration_s / 0.02).round() as usize;
     // Every controller tick but the first (no LiDAR yet) is a sample.
     assert_eq!(d.len(), ticks - 1, "{} samples, {} ticks", d.len(), ticks);
@@ -114,6 +123,30 @@ fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     // The distance map is the core's: values in [0, 1], some obstacle in view.
     let dmap = &d.lidar[..216];
     assert!(dmap.iter().all(|v| (0.0..=1.0).contains(v)) && dmap.iter().any(|&v| v > 0.0));
+
+    // In a DAgger flight (beta 0.5, noise), replanned from the velocity flown on every
+    // tick, the expert's labels jump more from one tick to the next than the plan it keeps
+    // (1.29x on this flight).
+    let (flow, student) = (&flow, &student);
+    let dagger = |every: bool| {
+        move |j: &Job| {
+            let flow = StudentFlow::load(Some(flow))?;
+            let mut t = Teacher::new(student, flow, &j.scenario, 0.5, 1.0, 5)?;
+            t.relabel_every_tick = every;
+            Ok(t)
+        }
+    };
+    let (d, _) = collect(std::slice::from_ref(&job), 1, &dagger(false), &|| {}).unwrap();
+    let (r, _) = collect(std::slice::from_ref(&job), 1, &dagger(true), &|| {}).unwrap();
+    let jumps = |d: &Dataset| {
+        let a = &d.action;
+        (1..d.len())
+            .map(|i| f64::from((a[i * 3] - a[i * 3 - 3]).hypot(a[i * 3 + 1] - a[i * 3 - 2])))
+            .sum::<f64>()
+            / d.len() as f64
+    };
+    let (own, every) = (jumps(&d), jumps(&r));
+    assert!(every > 1.15 * own, "mean label jump: own plan {own:.3}, every tick {every:.3} m/s^2");
 }
 
 #[test]

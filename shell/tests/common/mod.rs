@@ -14,11 +14,11 @@ use serde_json::Value;
 pub static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 /// A benchmark trial the shipped policy flies to the goal in `p2m bench` (t1-7d7s, seed
-/// 0's trial with the largest clearance, 0.95 m; 11.7 s). Retraining the policy may need
-/// another: `p2m bench --row t1-7d7s --trials 60 --json F` lists each trial's seed.
+/// 0's trial with the largest clearance, 1.41 m; 12.3 s). Retraining the policy may need
+/// another: `p2m bench --row t1-7d7s --trials 100 --json F` lists each trial's seed.
 pub const GOOD_ROW: &str = "t1-7d7s";
 /// Its seed.
-pub const GOOD_SEED: &str = "9869999008271908368";
+pub const GOOD_SEED: &str = "12505922285544744551";
 
 /// The repository root (models/ is found from there).
 pub fn root() -> PathBuf {
