@@ -392,21 +392,16 @@ fn tensors(d: &Dataset, device: Device) -> Tensors {
     }
 }
 
-fn loss(net: &PolicyNet, t: &Tensors, idx: &Tensor, zw: &Tensor) -> Tensor {
-    let pred = net.forward(&t.lidar.index_select(0, idx), &t.state.index_select(0, idx));
-    // In units of 10 m/s^2 (the state input's scale of actions), so the loss is O(1).
-    let d = (pred - t.action.index_select(0, idx)) / f64::from(A_REF_M_S2);
-    (&d * &d * zw).mean(Kind::Float)
-}
-
-/// The training loss of one minibatch: rotated by `k` bins, avoidance ticks weighted.
-fn train_loss(
+/// The loss of the samples `idx`, turned by `k` bins ([`rotate`]) and with avoidance ticks
+/// weighted by `avoid_weight` ([`avoidance`]); `k = 0` and `avoid_weight = 0` give the plain
+/// mean squared error the held-out loss is.
+fn loss(
     net: &PolicyNet,
-    cfg: &Fit,
     t: &Tensors,
     idx: &Tensor,
     zw: &Tensor,
     k: i64,
+    avoid_weight: f64,
 ) -> Tensor {
     let (mut lidar, mut state, mut action) =
         (t.lidar.index_select(0, idx), t.state.index_select(0, idx), t.action.index_select(0, idx));
@@ -414,10 +409,11 @@ fn train_loss(
         (lidar, state, action) = rotate(&lidar, &state, &action, k);
     }
     let pred = net.forward(&lidar, &state);
+    // In units of 10 m/s^2 (the state input's scale of actions), so the loss is O(1).
     let d = (pred - &action) / f64::from(A_REF_M_S2);
-    let per = (&d * &d * zw).sum_dim_intlist(1, false, Kind::Float) / 3.0;
-    if cfg.avoid_weight > 0.0 {
-        let w = avoidance(&state, &action) * cfg.avoid_weight + 1.0;
+    let per = (&d * &d * zw).mean_dim(1, false, Kind::Float);
+    if avoid_weight > 0.0 {
+        let w = avoidance(&state, &action) * avoid_weight + 1.0;
         (per * &w).sum(Kind::Float) / w.sum(Kind::Float)
     } else {
         per.mean(Kind::Float)
@@ -435,7 +431,7 @@ fn eval_loss(net: &PolicyNet, t: &Tensors, zw: &Tensor) -> f64 {
         while at < n {
             let m = (n - at).min(4096);
             let idx = Tensor::arange_start(at, at + m, (Kind::Int64, t.action.device()));
-            sum += f64::try_from(loss(net, t, &idx, zw)).unwrap_or(f64::NAN) * m as f64;
+            sum += f64::try_from(loss(net, t, &idx, zw, 0, 0.0)).unwrap_or(f64::NAN) * m as f64;
             at += m;
         }
         sum / n as f64
@@ -483,7 +479,7 @@ fn fit(
             opt.set_lr(lr);
             let idx = perm.narrow(0, s * b, b.min(n - s * b));
             let k = if r > 0 { rand::Rng::gen_range(&mut rng, -r..=r) } else { 0 };
-            let l = train_loss(net, cfg, train, &idx, &zw, k);
+            let l = loss(net, train, &idx, &zw, k, cfg.avoid_weight);
             opt.backward_step_clip_norm(&l, 5.0);
             sum += f64::try_from(&l).unwrap_or(f64::NAN);
             step += 1;
