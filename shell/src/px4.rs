@@ -165,6 +165,8 @@ pub struct Px4State {
     pub ignored: u64,
     /// The last command acknowledgement.
     pub last_ack: Option<(c::MavCmd, c::MavResult)>,
+    /// SET_MESSAGE_INTERVAL requests the autopilot accepted.
+    pub intervals_accepted: u32,
     /// STATUSTEXTs received.
     pub texts: u64,
 }
@@ -267,6 +269,11 @@ impl Px4State {
             }
             MavMessage::COMMAND_ACK(a) => {
                 self.last_ack = Some((a.command, a.result));
+                if a.command == c::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL
+                    && a.result == c::MavResult::MAV_RESULT_ACCEPTED
+                {
+                    self.intervals_accepted += 1;
+                }
                 Some(Px4Event::Ack(a.command, a.result))
             }
             MavMessage::STATUSTEXT(s) => {
@@ -652,5 +659,31 @@ mod tests {
         );
         assert_eq!(s.handle(&cfg, &ap, &hb, 8_000), None, "no change, no event");
         assert_eq!(s.ignored, 2);
+    }
+
+    #[test]
+    fn only_accepted_interval_acks_count() {
+        let cfg = Px4Config::default();
+        let mut s = Px4State::default();
+        let ap = MavHeader { system_id: 1, component_id: 1, sequence: 0 };
+        let ack = |command, result| {
+            MavMessage::COMMAND_ACK(c::COMMAND_ACK_DATA {
+                command,
+                result,
+                ..c::COMMAND_ACK_DATA::DEFAULT
+            })
+        };
+        let interval = c::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL;
+        s.handle(&cfg, &ap, &ack(interval, c::MavResult::MAV_RESULT_DENIED), 1_000);
+        s.handle(
+            &cfg,
+            &ap,
+            &ack(c::MavCmd::MAV_CMD_DO_SET_MODE, c::MavResult::MAV_RESULT_ACCEPTED),
+            2_000,
+        );
+        assert_eq!(s.intervals_accepted, 0, "a refusal or another command's ack is no answer");
+        let ev = s.handle(&cfg, &ap, &ack(interval, c::MavResult::MAV_RESULT_ACCEPTED), 3_000);
+        assert_eq!(ev, Some(Px4Event::Ack(interval, c::MavResult::MAV_RESULT_ACCEPTED)));
+        assert_eq!(s.intervals_accepted, 1);
     }
 }

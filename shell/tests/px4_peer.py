@@ -10,7 +10,11 @@ SET_POSITION_TARGET_LOCAL_NED in LOCAL_NED to 1/1 with all three accelerations f
 OBSTACLE_DISTANCE in LOCAL_NED with 10-degree sectors) and prints a JSON report; exit 1 if a
 check fails.
 
-Usage: px4_peer.py PTY START_X,START_Y,START_Z SECONDS   (START in ENU, m)
+Usage: px4_peer.py PTY START_X,START_Y,START_Z SECONDS [READY [DEAF]]   (START in ENU, m)
+
+READY, if given, is a file created once the port is open (opening it discards what was
+buffered, so the test starts `p2m fly` only after that). The first DEAF commands (default 0)
+are decoded and counted but not acknowledged, as if they had been lost on the way.
 """
 import json
 import math
@@ -24,6 +28,9 @@ from pymavlink import mavutil  # noqa: E402
 dev, start, seconds = sys.argv[1], [float(x) for x in sys.argv[2].split(",")], float(sys.argv[3])
 m = mavutil.mavlink_connection(dev, baud=921600, source_system=1, source_component=1, dialect="common")
 mav = m.mav
+if len(sys.argv) > 4:
+    open(sys.argv[4], "w").close()
+deaf = int(sys.argv[5]) if len(sys.argv) > 5 else 0
 C = mavutil.mavlink
 
 north, east, down = start[1], start[0], -start[2]
@@ -100,7 +107,8 @@ while time.monotonic() - t0 < seconds:
     elif kind == "COMMAND_LONG":
         if (msg.target_system, msg.target_component) != (1, 1):
             problem(f"command to {msg.target_system}/{msg.target_component}")
-        mav.command_ack_send(msg.command, C.MAV_RESULT_ACCEPTED)
+        if seen[kind] > deaf:
+            mav.command_ack_send(msg.command, C.MAV_RESULT_ACCEPTED)
 
 if seen.get("HEARTBEAT", 0) < 2:
     problem(f"{seen.get('HEARTBEAT', 0)} heartbeats")

@@ -24,16 +24,25 @@ fn sitl_pymavlink_decodes_what_the_binary_sends() {
     let script = root().join("shell/tests/px4_peer.py");
     // The trial's start: the emulated sensor scans from there and the peer reports it.
     let start = "0,-15,2";
+    let ready = r.dir.join("peer-ready");
     let peer = Command::new(&py)
         .arg(&script)
         .arg(&px4)
         .arg(start)
         .arg("7")
+        .arg(&ready)
+        // The first round of rate requests (two messages) goes unanswered: fly asks again.
+        .arg("2")
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("the pymavlink peer");
-    std::thread::sleep(std::time::Duration::from_millis(500));
+    // pyserial flushes the port's input when it opens it: fly starts after that.
+    let t = std::time::Instant::now();
+    while !ready.exists() {
+        assert!(t.elapsed().as_secs() < 30, "the pymavlink peer did not open {}", px4.display());
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
     let fly = r.fly_only(&["--duration", "6"]);
     let out = peer.wait_with_output().expect("peer");
     let report = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -50,9 +59,11 @@ fn sitl_pymavlink_decodes_what_the_binary_sends() {
     );
     assert!(v["seen"]["HEARTBEAT"].as_u64().unwrap_or(0) >= 4, "{report}");
     assert!(
-        v["seen"]["COMMAND_LONG"].as_u64().unwrap_or(0) >= 2,
-        "message intervals requested: {report}"
+        v["seen"]["COMMAND_LONG"].as_u64().unwrap_or(0) >= 4,
+        "message intervals requested, and again when unanswered: {report}"
     );
+    assert!(fly.contains("asking again (attempt 2)"), "fly said:\n{fly}");
+    assert!(!fly.contains("attempt 3"), "one accepted answer ends the requests:\n{fly}");
     assert!(
         v["texts"].as_array().is_some_and(|t| t.iter().any(|x| x == "p2m: policy flying")),
         "{report}"

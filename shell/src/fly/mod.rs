@@ -400,6 +400,7 @@ fn fly_with<E: FlowEstimator>(
     let mut engage_tries = 0u32;
     let mut engaged_once = false;
     let mut armed_asked = false;
+    let mut rate_tries = 1u32;
     let start = Instant::now();
     let mut k: u64 = 0;
     let mut v_pred = [f32::NAN; 3];
@@ -515,6 +516,18 @@ fn fly_with<E: FlowEstimator>(
             engage_tries += 1;
             tracing::info!(target: "p2m::fly", "asking PX4 for OFFBOARD (attempt {engage_tries})");
             link.request_offboard();
+        }
+        // The state rates are asked for again each second until PX4 accepts one (a link
+        // that came up after p2m, bytes lost while the port opened), at most ten times.
+        if cfg.px4.state_hz > 0.0
+            && s.intervals_accepted == 0
+            && k >= 50
+            && k.is_multiple_of(50)
+            && rate_tries < 10
+        {
+            rate_tries += 1;
+            tracing::info!(target: "p2m::fly", "no acknowledgement of the state rates yet, asking again (attempt {rate_tries})");
+            link.request_state_rates();
         }
         if opt.arm && !armed_asked && k >= 50 && !s.armed {
             armed_asked = true;
