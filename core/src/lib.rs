@@ -1,8 +1,10 @@
 //! # p2m-core: from LiDAR points to motion, with no heap
 //!
-//! `#![no_std]`, no `alloc`, no platform libm, no `unsafe`. Every buffer is a fixed-size
-//! field of a value built once by a validating constructor; after that no call can fail,
-//! panic or allocate, whatever the input (NaN points, garbage poses, time going backwards).
+//! `#![no_std]`, no `alloc`, no platform libm, no `unsafe` but the two calls into the AVX-512
+//! VNNI kernels (`qquad`, compiled only for targets with those instructions). Every buffer
+//! is a fixed-size field of a value built once by a validating constructor; after that no
+//! call can fail, panic or allocate, whatever the input (NaN points, garbage poses, time
+//! going backwards).
 //!
 //! ## Dataflow of one 50 Hz tick
 //!
@@ -34,7 +36,7 @@
 //! thumbv7em; the fixture tests check this under qemu.
 
 #![no_std]
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)]
 #![deny(missing_docs)]
 
 #[cfg(test)]
@@ -50,7 +52,10 @@ pub mod nn;
 pub mod pipeline;
 pub mod qflow;
 pub mod qnn;
+#[cfg_attr(p2m_vnni, allow(dead_code))]
 pub mod qpair;
+#[cfg(p2m_vnni)]
+pub mod qquad;
 pub mod queue;
 pub mod raycast;
 

@@ -23,20 +23,34 @@
 //! reset or the start-up copies are recomputed, never wrong). Per tick that is one encoder
 //! (1.12 M multiply-accumulates), the correlation (0.46 M) and the decoder (1.6 M).
 //!
-//! The estimator runs the fast kernels of [`crate::qpair`] (maps as channel pairs, rows
-//! along elevation, the cached features as int8 pairs); [`QFlow::run_reference`] runs the
-//! reference kernels of [`crate::qnn`] on the core's usual layout, and the tests hold the
-//! two to the same integers.
+//! The estimator runs fast kernels: on x86_64 with AVX-512 VNNI those of `qquad` (maps as
+//! channel quads of bytes, `vpdpbusd`), elsewhere those of [`crate::qpair`] (maps as channel
+//! pairs, rows along elevation, the cached features as int8 pairs; `qflow/pairs.rs`).
+//! [`QFlow::run_reference`] runs the reference kernels of [`crate::qnn`] on the core's
+//! usual layout, and the tests hold each fast path to the same integers.
 
 use crate::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
 use crate::flow::{FlowEstimator, FrameStack, RawFlow};
 use crate::image::{GreyFrame, Resize};
 use crate::model::{Dtype, ModelError, ModelKind, ModelView};
 use crate::qnn::{conv1x1_cat, conv3x3, conv3x3_raw, correlate, valid_multiplier, Requant};
-use crate::qpair::{
-    block, corr_row, pack3x3, phase_index, put_run, requant_block, row_sums, wrap_columns, Plane,
-    Plane8, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2, V,
-};
+use crate::qpair::Scale;
+
+#[cfg(not(p2m_vnni))]
+mod pairs;
+#[cfg(all(test, not(p2m_vnni)))]
+use pairs::features_from;
+#[cfg(not(p2m_vnni))]
+pub use pairs::Features;
+#[cfg(not(p2m_vnni))]
+use pairs::{decode, encode, Packed, Pairs, NO_FEATURES};
+
+#[cfg(all(test, p2m_vnni))]
+use crate::qquad::features_from;
+#[cfg(p2m_vnni)]
+pub use crate::qquad::Features;
+#[cfg(p2m_vnni)]
+use crate::qquad::{decode, encode, Maps as Pairs, Packed, NO_FEATURES};
 
 /// Feature map width (azimuth).
 pub const QW: usize = FRAME_W / 2;
@@ -250,6 +264,24 @@ impl QFlowWeights {
 }
 
 impl QFlowWeights {
+    /// The requantisations as the fast kernels apply them: e1, e2, e3, d1 and d2 (d1 and d2
+    /// have DEC channels, the encoder's layers the first ENC), and the correlation's.
+    pub(crate) fn scales(&self) -> ([[Scale; DEC]; 5], Scale) {
+        fn layer<const C: usize>(rq: &Requant<C>) -> [Scale; DEC] {
+            core::array::from_fn(|c| {
+                Scale::new(
+                    rq.m0.get(c).copied().unwrap_or(0),
+                    rq.shift.get(c).copied().unwrap_or(0),
+                )
+            })
+        }
+        let l =
+            [layer(&self.e1), layer(&self.e2), layer(&self.e3), layer(&self.d1), layer(&self.d2)];
+        (l, Scale::new(self.corr_m0, self.corr_shift))
+    }
+}
+
+impl QFlowWeights {
     /// Bytes [`QFlowWeights::encode`] writes.
     pub const FILE_LEN: usize = {
         let mut len: usize = 0;
@@ -320,347 +352,6 @@ struct Scratch {
     flow: [[[f32; QH]; QW]; OUT],
 }
 
-/// Channel pairs of the encoder's maps.
-const EP: usize = ENC / 2;
-/// Channel pairs of the decoder's maps.
-const DP: usize = DEC / 2;
-/// Channel pairs of the frame stack (the last one's partner is zero).
-const SP: usize = STACK.div_ceil(2);
-/// Channel pairs of the correlation (the last one's partner is zero).
-const CP: usize = CORR.div_ceil(2);
-/// Channel pairs of d1's input: the correlation's, then image0's features.
-const D1P: usize = CP + EP;
-// Tiles of the fast kernels: one output row's `NV V` columns for a block of output
-// channels, every sum in a register across all taps (AVX-512 has 32 vector registers).
-// Chosen by measurement on the Zen 4 machine (`cargo bench -p p2m-benches --bench flow`,
-// cached tick): encoder 6 channels x 3 vectors 69-72 us against 4 x 6 (24 sums, with
-// spills) 80 us; decoder 8 x 3 against 4 x 6, 8 x 2 and 16 x 1 (70-80 us); the correlation
-// 2 x 6 (each displacement's vectors read image1 at their own offset) 68 us against 4 x 3
-// 72-74 us and 10 x 2 106 us.
-/// Output channels per tile of the encoder's layers.
-const ENC_CB: usize = 6;
-/// Output channels per tile of d1 and d2.
-const DEC_CB: usize = 8;
-/// Vectors per tile of the convolutions.
-const NV: usize = 3;
-/// Columns per tile of the convolutions.
-const TW: usize = NV * V;
-/// Channels per tile of the correlation.
-const CORR_CB: usize = 2;
-/// Vectors per tile of the correlation.
-const CORR_NV: usize = 6;
-/// Columns per tile of the correlation.
-const CORR_TW: usize = CORR_NV * V;
-/// Rows and columns of the stride-2 layer's phase planes.
-const PR: usize = (FRAME_H + 2) / 2;
-/// See [`PR`].
-const PC: usize = (FRAME_W + 2) / 2;
-
-const _: () = {
-    assert!(ENC.is_multiple_of(2) && DEC.is_multiple_of(2) && QW.is_multiple_of(TW));
-    assert!(QW.is_multiple_of(CORR_TW) && OUT.is_multiple_of(2));
-    assert!(ENC.is_multiple_of(ENC_CB) && DEC.is_multiple_of(DEC_CB));
-    assert!((2 * CP).is_multiple_of(CORR_CB));
-    // The phase planes hold every padded cell: output (a, e) of the stride-2 layer reads
-    // padded (2a + ka, 2e + ke), phase row e + ke / 2 <= QH, column a + ka / 2 <= QW.
-    assert!(PR == QH + 1 && PC == QW + 1);
-};
-
-/// A map padded by one cell each side, as channel pairs.
-type Padded2 = Plane<{ QH + 2 }, { QW + 2 }>;
-
-/// Encoded features as the cache keeps them: channel pairs, int8, rows along elevation.
-pub type Features = [Plane8<QH, QW>; EP];
-
-/// The weights as the fast kernels read them: channel pairs `[out][pair][tap]`.
-#[derive(Clone)]
-struct Packed {
-    e1: [[[[i16; 2]; 9]; SP]; ENC],
-    e2: [[[[i16; 2]; 9]; EP]; ENC],
-    e3: [[[[i16; 2]; 9]; EP]; ENC],
-    d1: [[[[i16; 2]; 1]; D1P]; DEC],
-    d2: [[[[i16; 2]; 9]; DP]; DEC],
-    d3: [[[[i16; 2]; 9]; DP]; OUT],
-    /// The requantisations of e1, e2, e3, d1, d2 (d1 and d2 have DEC channels, the encoder's
-    /// layers the first ENC), and the correlation's.
-    scales: [[Scale; DEC]; 5],
-    corr: Scale,
-}
-
-impl Packed {
-    const ZERO: Packed = Packed {
-        e1: [[[[0; 2]; 9]; SP]; ENC],
-        e2: [[[[0; 2]; 9]; EP]; ENC],
-        e3: [[[[0; 2]; 9]; EP]; ENC],
-        d1: [[[[0; 2]; 1]; D1P]; DEC],
-        d2: [[[[0; 2]; 9]; DP]; DEC],
-        d3: [[[[0; 2]; 9]; DP]; OUT],
-        scales: [[Scale::new(0, 0); DEC]; 5],
-        corr: Scale::new(0, 0),
-    };
-
-    fn pack(&mut self, w: &QFlowWeights) {
-        pack3x3(&w.e1_w, &mut self.e1);
-        pack3x3(&w.e2_w, &mut self.e2);
-        pack3x3(&w.e3_w, &mut self.e3);
-        pack3x3(&w.d2_w, &mut self.d2);
-        pack3x3(&w.d3_w, &mut self.d3);
-        fn scales<const C: usize>(rq: &Requant<C>) -> [Scale; DEC] {
-            core::array::from_fn(|c| {
-                Scale::new(
-                    rq.m0.get(c).copied().unwrap_or(0),
-                    rq.shift.get(c).copied().unwrap_or(0),
-                )
-            })
-        }
-        self.scales = [scales(&w.e1), scales(&w.e2), scales(&w.e3), scales(&w.d1), scales(&w.d2)];
-        self.corr = Scale::new(w.corr_m0, w.corr_shift);
-        for (co, d1) in self.d1.iter_mut().enumerate() {
-            let (wc, wf) = (&w.d1_wc[co], &w.d1_wf[co]);
-            for (k, p) in d1.iter_mut().enumerate() {
-                let get = |c: usize| {
-                    let v = if k < CP { wc.get(c) } else { wf.get(c - 2 * CP) };
-                    v.map_or(0, |x| i16::from(*x))
-                };
-                p[0] = [get(2 * k), get(2 * k + 1)];
-            }
-        }
-    }
-}
-
-/// The fast kernels' maps, as channel pairs (about 170 KiB).
-#[derive(Clone)]
-struct Pairs {
-    /// The padded frame stack's four phases per pair, pair-major.
-    phases: [Plane<PR, PC>; 4 * SP],
-    e1: [Padded2; EP],
-    e2: [Padded2; EP],
-    /// image1's features padded by the correlation's radii (azimuth circular, elevation
-    /// zero).
-    f1p: [Plane<{ QH + 2 * R_EL }, { QW + 2 * R_AZ }>; EP],
-    /// d1's input: the correlation's pairs, then image0's features.
-    d1in: [Plane<QH, QW>; D1P],
-    d1: [Padded2; DP],
-    d2: [Padded2; DP],
-}
-
-impl Pairs {
-    const ZERO: Pairs = Pairs {
-        phases: [[[[0; 2]; PC]; PR]; 4 * SP],
-        e1: [[[[0; 2]; QW + 2]; QH + 2]; EP],
-        e2: [[[[0; 2]; QW + 2]; QH + 2]; EP],
-        f1p: [[[[0; 2]; QW + 2 * R_AZ]; QH + 2 * R_EL]; EP],
-        d1in: [[[[0; 2]; QW]; QH]; D1P],
-        d1: [[[[0; 2]; QW + 2]; QH + 2]; DP],
-        d2: [[[[0; 2]; QW + 2]; QH + 2]; DP],
-    };
-}
-
-/// A block of `N` output channels' weights, `w[co..co + N]`.
-#[inline(always)]
-fn wblock<T, const N: usize>(w: &[T], co: usize) -> Option<&[T; N]> {
-    w.get(co..).and_then(|s| s.first_chunk::<N>())
-}
-
-/// A 3 x 3 convolution (or a 1 x 1 with [`TAPS_1X1`]) of `x` by row tiles of `CB` output
-/// channels, requantised by `scales`: each run goes to `put(pair, row, column, run)`.
-// The input, its taps, the packed weights, bias and requantisation, ReLU and the output.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn conv_tiles<
-    const R: usize,
-    const C: usize,
-    const NP: usize,
-    const T: usize,
-    const G: usize,
-    const CO: usize,
-    const CB: usize,
->(
-    x: &[Plane<R, C>],
-    taps: &[Tap; T],
-    w: &[[[[i16; 2]; T]; NP]; CO],
-    bias: &[i32; CO],
-    scales: &[Scale],
-    relu: bool,
-    mut put: impl FnMut(usize, usize, usize, &[i16; 2 * V]),
-) {
-    for e in 0..QH {
-        for c0 in (0..QW).step_by(TW) {
-            for co in (0..CO).step_by(CB) {
-                let Some(wb) = wblock::<_, CB>(w, co) else { continue };
-                let acc =
-                    row_sums::<R, C, NP, T, G, CB, NV, TW>(x, taps, wb, &block(bias, co), e, c0);
-                requant_block(&acc, &block(scales, co), relu, |j, v, run| {
-                    put(co / 2 + j, e, c0 + V * v, &run);
-                });
-            }
-        }
-    }
-}
-
-/// [`conv_tiles`] into the interior of the padded pair planes `out` (one cell each side,
-/// columns circular, rows zero).
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn conv_pairs<
-    const R: usize,
-    const C: usize,
-    const NP: usize,
-    const T: usize,
-    const G: usize,
-    const CO: usize,
-    const RO: usize,
-    const CL: usize,
-    const CB: usize,
->(
-    x: &[Plane<R, C>],
-    taps: &[Tap; T],
-    w: &[[[[i16; 2]; T]; NP]; CO],
-    bias: &[i32; CO],
-    scales: &[Scale],
-    relu: bool,
-    out: &mut [Plane<RO, CL>],
-) {
-    conv_tiles::<R, C, NP, T, G, CO, CB>(x, taps, w, bias, scales, relu, |k, e, a, run| {
-        if let Some(row) = out.get_mut(k).and_then(|p| p.get_mut(e + 1)) {
-            put_run(row, a + 1, run);
-        }
-    });
-    out.iter_mut().for_each(wrap_columns);
-}
-
-/// The encoder with the fast kernels (the same integers as [`encode_reference`]).
-fn encode(w: &Packed, q: &QFlowWeights, p: &mut Pairs, stack: &Stack, out: &mut Features) {
-    // The padded stack's phases: padded column pa = a + 1 (circular), row pe = e + 1 (the
-    // zero rows are never written).
-    for (c, frame) in stack.iter().enumerate() {
-        let (k, s) = (c / 2, c % 2);
-        for pa in 0..FRAME_W + 2 {
-            let col = &frame[(pa + FRAME_W - 1) % FRAME_W];
-            for (e, &x) in col.iter().enumerate() {
-                let pe = e + 1;
-                if let Some(ph) = p.phases.get_mut(4 * k + phase_index(pa, pe)) {
-                    ph[pe / 2][pa / 2][s] = i16::from(x);
-                }
-            }
-        }
-    }
-    conv_pairs::<PR, PC, SP, 9, 4, ENC, { QH + 2 }, { QW + 2 }, ENC_CB>(
-        &p.phases,
-        &TAPS_S2,
-        &w.e1,
-        &q.e1.bias,
-        &w.scales[0],
-        true,
-        &mut p.e1,
-    );
-    conv_pairs::<{ QH + 2 }, { QW + 2 }, EP, 9, 1, ENC, { QH + 2 }, { QW + 2 }, ENC_CB>(
-        &p.e1,
-        &TAPS_S1,
-        &w.e2,
-        &q.e2.bias,
-        &w.scales[1],
-        true,
-        &mut p.e2,
-    );
-    conv_tiles::<{ QH + 2 }, { QW + 2 }, EP, 9, 1, ENC, ENC_CB>(
-        &p.e2,
-        &TAPS_S1,
-        &w.e3,
-        &q.e3.bias,
-        &w.scales[2],
-        false,
-        |k, e, a, run| {
-            if let Some(row) = out.get_mut(k).and_then(|p| p.get_mut(e)) {
-                // Requantised to int8 already: the narrowing is exact.
-                put_run(row, a, &run.map(|x| x as i8));
-            }
-        },
-    );
-}
-
-/// The decoder with the fast kernels on two encodings: d3's accumulators into `acc`.
-fn decode(
-    w: &Packed,
-    q: &QFlowWeights,
-    p: &mut Pairs,
-    f0: &Features,
-    f1: &Features,
-    acc: &mut [[[i32; QH]; QW]; OUT],
-) {
-    let widen = |d: &mut [[i16; 2]], s: &[[i8; 2]]| {
-        for (d, s) in d.iter_mut().zip(s) {
-            *d = s.map(i16::from);
-        }
-    };
-    let (corr, f0p) = p.d1in.split_at_mut(CP);
-    for k in 0..EP {
-        for e in 0..QH {
-            if let Some(d) = f0p.get_mut(k) {
-                widen(&mut d[e], &f0[k][e]);
-            }
-            // Padded column pa holds azimuth (pa - R_AZ) mod QW, in three runs.
-            let row = &mut p.f1p[k][e + R_EL];
-            let src = &f1[k][e];
-            widen(&mut row[..R_AZ], &src[QW - R_AZ..]);
-            widen(&mut row[R_AZ..R_AZ + QW], src);
-            widen(&mut row[R_AZ + QW..], &src[..R_AZ]);
-        }
-    }
-    let Some(f0p) = f0p.first_chunk::<EP>() else { return };
-    let ne = 2 * R_EL + 1;
-    for e in 0..QH {
-        for c0 in (0..QW).step_by(CORR_TW) {
-            for d0 in (0..2 * CP).step_by(CORR_CB) {
-                let sums = corr_row::<
-                    QH,
-                    QW,
-                    { QH + 2 * R_EL },
-                    { QW + 2 * R_AZ },
-                    EP,
-                    CORR_CB,
-                    CORR_NV,
-                    CORR_TW,
-                >(f0p, &p.f1p, ne, CORR, d0, e, c0);
-                requant_block(&sums, &[w.corr; CORR_CB], false, |j, v, run| {
-                    if let Some(row) = corr.get_mut(d0 / 2 + j).and_then(|p| p.get_mut(e)) {
-                        put_run(row, c0 + V * v, &run);
-                    }
-                });
-            }
-        }
-    }
-    conv_pairs::<QH, QW, D1P, 1, 1, DEC, { QH + 2 }, { QW + 2 }, DEC_CB>(
-        &p.d1in,
-        &TAPS_1X1,
-        &w.d1,
-        &q.d1.bias,
-        &w.scales[3],
-        true,
-        &mut p.d1,
-    );
-    conv_pairs::<{ QH + 2 }, { QW + 2 }, DP, 9, 1, DEC, { QH + 2 }, { QW + 2 }, DEC_CB>(
-        &p.d1,
-        &TAPS_S1,
-        &w.d2,
-        &q.d2.bias,
-        &w.scales[4],
-        true,
-        &mut p.d2,
-    );
-    for e in 0..QH {
-        let sums = row_sums::<{ QH + 2 }, { QW + 2 }, DP, 9, 1, OUT, { QW / V }, QW>(
-            &p.d2, &TAPS_S1, &w.d3, &q.d3_b, e, 0,
-        );
-        for (c, s) in sums.iter().enumerate() {
-            let s: [i32; QW] = bytemuck::cast(*s);
-            for (a, x) in s.iter().enumerate() {
-                acc[c][a][e] = *x;
-            }
-        }
-    }
-}
-
 /// One cached encoding: the stack it was computed from and its features.
 #[derive(Clone)]
 struct Cached {
@@ -668,9 +359,6 @@ struct Cached {
     stack: Stack,
     feat: Features,
 }
-
-/// Features of nothing.
-const NO_FEATURES: Features = [[[[0; 2]; QW]; QH]; EP];
 
 impl Cached {
     const EMPTY: Cached =
@@ -1095,6 +783,45 @@ mod tests {
             let want = *q.last_accumulators();
             q.run_uncached(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
             assert_eq!(q.last_accumulators(), &want, "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn the_fast_decoder_matches_the_reference_at_the_int8_extremes() {
+        // Features and d1 weights at -128 and 127 (the quad kernels read signed maps offset
+        // by 128 and fold -128 sum w into d1's biases; a saturated correlation channel is
+        // -128 or 127 too): random values, then blocks of each extreme.
+        for seed in 0..3u32 {
+            let mut w = random_weights(40 + seed);
+            let mut r = rng(seed + 90);
+            for (i, v) in w.d1_wc.as_flattened_mut().iter_mut().enumerate() {
+                *v = [-128, 127, (r() >> 24) as i8][i % 3];
+            }
+            for v in w.d1_wf.as_flattened_mut() {
+                *v = if r().is_multiple_of(2) { -128 } else { 127 };
+            }
+            // A small correlation scale: most correlation channels saturate.
+            w.corr_shift = 2;
+            let mut f = Box::new([[[[0i8; QH]; QW]; ENC]; 2]);
+            for (i, v) in
+                f.as_flattened_mut().as_flattened_mut().as_flattened_mut().iter_mut().enumerate()
+            {
+                *v = match (i / 7) % 4 {
+                    0 => -128,
+                    1 => 127,
+                    _ => (r() >> 24) as i8,
+                };
+            }
+            let mut q = Box::new(QFlow::ZERO);
+            q.load(&file(&w)).unwrap();
+            QFlow::decode_reference(&q.w, &mut q.s, &f[0], &f[1]);
+            let want = q.s.acc;
+            let corr = q.s.corr.as_flattened().as_flattened();
+            assert!(corr.contains(&-128) && corr.contains(&127), "the correlation saturates");
+            let (f0, f1) = (features_from(&f[0]), features_from(&f[1]));
+            let QFlow { w: qw, packed, p, s, .. } = &mut *q;
+            decode(packed, qw, p, &f0, &f1, &mut s.acc);
+            assert_eq!(s.acc, want, "seed {seed}");
         }
     }
 

@@ -217,7 +217,9 @@ pub fn corr_row<
 ///   intermediate stays below 2^63 in magnitude.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Scale {
-    m0: i64,
+    /// Kept as `i32`: the compiler then multiplies two sign-extended words (`vpmuldq`), not
+    /// two 64-bit lanes (`vpmullq`, several times slower).
+    m0: i32,
     /// `2^30 + h 2^31` for `x >= 0`.
     c_pos: i64,
     /// `2^30 + h 2^31` for `x < 0`.
@@ -235,7 +237,7 @@ impl Scale {
         let half = (1i64 << shift) >> 1;
         let neg = if shift > 0 { 1 } else { 0 };
         Scale {
-            m0: m0 as i64,
+            m0,
             c_pos: (1 << 30) + (half << 31),
             c_neg: (1 << 30) + ((half - neg) << 31),
             shift: 31 + shift,
@@ -245,7 +247,7 @@ impl Scale {
     /// `acc` requantised and clamped to int8 (to `0..=127` with `relu`).
     #[inline(always)]
     pub fn apply(&self, acc: i32, relu: bool) -> i32 {
-        let p = i64::from(acc) * self.m0;
+        let p = i64::from(acc) * i64::from(self.m0);
         let c = if p < -(1 << 30) { self.c_neg } else { self.c_pos };
         // The rounded quotient fits i32 (|result| <= |srdhm| < 2^31): the narrowing is exact.
         (((p + c) >> self.shift) as i32).clamp(if relu { 0 } else { -128 }, 127)
@@ -254,7 +256,7 @@ impl Scale {
 
 /// `acc` requantised by `s`, lane by lane (one loop over contiguous lanes: it vectorises).
 #[inline(always)]
-fn apply_lanes(acc: &[i32], s: Scale, relu: bool, out: &mut [i32]) {
+pub fn apply_lanes(acc: &[i32], s: Scale, relu: bool, out: &mut [i32]) {
     for (o, a) in out.iter_mut().zip(acc) {
         *o = s.apply(*a, relu);
     }
@@ -302,7 +304,7 @@ pub fn put_run<T: Copy>(row: &mut [[T; 2]], col: usize, run: &[T; 2 * V]) {
 
 /// Fills the circular padding of a plane padded by one column each side: column 0 is the
 /// last interior column, column `C - 1` the first.
-pub fn wrap_columns<const R: usize, const C: usize>(p: &mut Plane<R, C>) {
+pub fn wrap_columns<T: Copy, const R: usize, const C: usize>(p: &mut [[T; C]; R]) {
     const { assert!(C >= 3) };
     for row in p.iter_mut() {
         row[0] = row[C - 2];
