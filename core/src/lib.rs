@@ -52,9 +52,26 @@ pub mod nn;
 pub mod pipeline;
 pub mod qflow;
 pub mod qnn;
-#[cfg_attr(p2m_vnni, allow(dead_code))]
+// The pair kernels serve every target but those with AVX-512 VNNI, which run `qquad`
+// (`P2M_PORTABLE_KERNELS=1` at build time sets `p2m_portable`: the pair kernels everywhere).
+#[cfg_attr(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "avx512bw",
+        target_feature = "avx512vnni",
+        not(p2m_portable)
+    ),
+    allow(dead_code)
+)]
 pub mod qpair;
-#[cfg(p2m_vnni)]
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "avx512bw",
+    target_feature = "avx512vnni",
+    not(p2m_portable)
+))]
 pub mod qquad;
 pub mod queue;
 pub mod raycast;

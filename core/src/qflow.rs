@@ -24,8 +24,9 @@
 //! (1.12 M multiply-accumulates), the correlation (0.46 M) and the decoder (1.6 M).
 //!
 //! The estimator runs fast kernels: on x86_64 with AVX-512 VNNI those of `qquad` (maps as
-//! channel quads of bytes, `vpdpbusd`), elsewhere those of [`crate::qpair`] (maps as channel
-//! pairs, rows along elevation, the cached features as int8 pairs; `qflow/pairs.rs`).
+//! channel quads of bytes, `vpdpbusd`), elsewhere, or with `P2M_PORTABLE_KERNELS=1` at build
+//! time, those of [`crate::qpair`] (maps as channel pairs, rows along elevation, the cached
+//! features as int8 pairs; `qflow/pairs.rs`).
 //! [`QFlow::run_reference`] runs the reference kernels of [`crate::qnn`] on the core's
 //! usual layout, and the tests hold each fast path to the same integers.
 
@@ -36,21 +37,36 @@ use crate::model::{Dtype, ModelError, ModelKind, ModelView};
 use crate::qnn::{conv1x1_cat, conv3x3, conv3x3_raw, correlate, valid_multiplier, Requant};
 use crate::qpair::Scale;
 
-#[cfg(not(p2m_vnni))]
+// The fast path: the quad kernels where the compiler targets AVX-512 VNNI (the same
+// condition as `qquad` in lib.rs), the pair kernels elsewhere.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "avx512bw",
+    target_feature = "avx512vnni",
+    not(p2m_portable)
+))]
+use crate::qquad as fast;
+#[cfg(not(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "avx512bw",
+    target_feature = "avx512vnni",
+    not(p2m_portable)
+)))]
 mod pairs;
-#[cfg(all(test, not(p2m_vnni)))]
-use pairs::features_from;
-#[cfg(not(p2m_vnni))]
-pub use pairs::Features;
-#[cfg(not(p2m_vnni))]
-use pairs::{decode, encode, Packed, Pairs, NO_FEATURES};
-
-#[cfg(all(test, p2m_vnni))]
-use crate::qquad::features_from;
-#[cfg(p2m_vnni)]
-pub use crate::qquad::Features;
-#[cfg(p2m_vnni)]
-use crate::qquad::{decode, encode, Maps as Pairs, Packed, NO_FEATURES};
+#[cfg(test)]
+use fast::features_from;
+pub use fast::Features;
+use fast::{decode, encode, Maps as Pairs, Packed, NO_FEATURES};
+#[cfg(not(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "avx512bw",
+    target_feature = "avx512vnni",
+    not(p2m_portable)
+)))]
+use pairs as fast;
 
 /// Feature map width (azimuth).
 pub const QW: usize = FRAME_W / 2;
@@ -697,9 +713,10 @@ mod tests {
 
     #[test]
     fn the_estimator_stays_small() {
-        // Weights (as loaded and packed in pairs), the encoder cache and every buffer of a
-        // tick: the fast kernels' pair planes (about 170 KiB) and the reference kernels'
-        // maps, held here rather than on a tick's stack.
+        // Weights (as loaded and as the fast kernels read them), the encoder cache and every
+        // buffer of a tick: the fast kernels' maps (pair planes about 170 KiB, quad planes
+        // about 89 KiB) and the reference kernels' maps, held here rather than on a tick's
+        // stack.
         let n = core::mem::size_of::<QFlow>();
         assert!(n < 512 * 1024, "{n} bytes");
     }
@@ -818,6 +835,9 @@ mod tests {
             let want = q.s.acc;
             let corr = q.s.corr.as_flattened().as_flattened();
             assert!(corr.contains(&-128) && corr.contains(&127), "the correlation saturates");
+            let d1 = informative(q.s.d1.as_flattened().as_flattened());
+            // (0.25-0.27 measured: about half of a ReLU map is zero.)
+            assert!(d1 > 0.15, "d1 is active: {d1:.2} of its values informative");
             let (f0, f1) = (features_from(&f[0]), features_from(&f[1]));
             let QFlow { w: qw, packed, p, s, .. } = &mut *q;
             decode(packed, qw, p, &f0, &f1, &mut s.acc);

@@ -1,9 +1,9 @@
 //! The flow network's fast path on CPUs with AVX-512 VNNI: channels in quads, for
 //! `vpdpbusd`.
 //!
-//! Compiled where the target has `avx512f`, `avx512bw` and `avx512vnni` (the x86_64 build's
-//! `-C target-cpu=native` on Ice Lake, Sapphire Rapids or Zen 4; `build.rs` sets `p2m_vnni`,
-//! and `P2M_PORTABLE_KERNELS=1` at build time keeps [`crate::qpair`]'s kernels instead).
+//! Compiled where the compiler targets `avx512f`, `avx512bw` and `avx512vnni` (the x86_64
+//! build's `-C target-cpu=native` on Ice Lake, Sapphire Rapids or Zen 4), unless
+//! `P2M_PORTABLE_KERNELS=1` at build time (then [`crate::qpair`]'s kernels run everywhere).
 //! `vpdpbusd` multiplies 64 unsigned bytes by 64 signed bytes and adds each four adjacent
 //! products to one of 16 int32 lanes, exactly (no saturation): one instruction is 64
 //! multiply-accumulates, four times the pair kernels' `vpdpwssd` on 256 bits.
@@ -13,11 +13,12 @@
 //! frames and ReLU outputs as they are, signed maps (the correlation, image0's features)
 //! offset by 128, with `-128 sum w` folded into the next layer's biases. The signed operand
 //! is the weights, or for the correlation image1's features as they are, with
-//! `-128 sum f1` over the quad's channels (a plane computed per tick) as the sums' start.
+//! `-128 sum f1` over all twelve channels of the displaced cell (a plane computed per tick)
+//! as the sums' start.
 //! The integer sums are the reference kernels' exactly: the tests hold the whole network
 //! to [`crate::qnn`] bit for bit.
 //!
-//! The one `unsafe` of the core is here: [`encode`] and [`decode`] call the
+//! The core's only `unsafe` is here, two calls: [`encode`] and [`decode`] call the
 //! `#[target_feature]` kernels, sound because this module exists only in builds whose
 //! target has those features (the same contract as every instruction the compiler itself
 //! picks for such a build).
@@ -168,7 +169,7 @@ impl Packed {
     }
 }
 
-/// The kernels' maps (about 60 KiB).
+/// The kernels' maps (about 89 KiB).
 #[derive(Clone)]
 pub struct Maps {
     /// The padded frame stack's four phases (one quad: the three frames and a zero).

@@ -108,7 +108,7 @@ impl Packed {
 
 /// The fast kernels' maps, as channel pairs (about 170 KiB).
 #[derive(Clone)]
-pub(super) struct Pairs {
+pub(super) struct Maps {
     /// The padded frame stack's four phases per pair, pair-major.
     phases: [Plane<PR, PC>; 4 * SP],
     e1: [Padded2; EP],
@@ -122,8 +122,8 @@ pub(super) struct Pairs {
     d2: [Padded2; DP],
 }
 
-impl Pairs {
-    pub(super) const ZERO: Pairs = Pairs {
+impl Maps {
+    pub(super) const ZERO: Maps = Maps {
         phases: [[[[0; 2]; PC]; PR]; 4 * SP],
         e1: [[[[0; 2]; QW + 2]; QH + 2]; EP],
         e2: [[[[0; 2]; QW + 2]; QH + 2]; EP],
@@ -211,7 +211,7 @@ fn conv_pairs<
 pub(super) fn encode(
     w: &Packed,
     q: &QFlowWeights,
-    p: &mut Pairs,
+    p: &mut Maps,
     stack: &Stack,
     out: &mut Features,
 ) {
@@ -267,7 +267,7 @@ pub(super) fn encode(
 pub(super) fn decode(
     w: &Packed,
     q: &QFlowWeights,
-    p: &mut Pairs,
+    p: &mut Maps,
     f0: &Features,
     f1: &Features,
     acc: &mut [[[i32; QH]; QW]; OUT],
