@@ -11,16 +11,20 @@
 //! ago (so it backs out of pockets between columns) decide. Between replans it tracks the
 //! chosen velocity with a proportional law, holding the fly height.
 //!
-//! It is a benchmark row and the teacher of the student policy, so it uses nothing a policy
-//! could not be taught to infer from LiDAR and flow: positions and velocities now, no
-//! knowledge of how obstacles will turn.
+//! It is a benchmark row and the teacher of the student policy, so it uses no knowledge of
+//! how obstacles will turn: positions and velocities now. By default it sees every obstacle
+//! within reach, also those the drone's LiDAR cannot see behind nearer ones;
+//! [`ExpertParams::visible_only`] restricts it to the obstacles a scan from the drone has hit
+//! lately (measured: the same success, and a student taught by it no better; see
+//! models/policy.md).
 
 use serde::Serialize;
 
 use crate::episode::{Controller, Observation};
+use crate::lidar::{GridCaster, Scene};
 use crate::reward::R_D;
 use crate::vehicle::{Vehicle, VehicleParams};
-use crate::world::Footprint;
+use crate::world::{Footprint, World, GROUND_ID, NO_OBJECT};
 
 /// Tuning of the expert.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -50,6 +54,13 @@ pub struct ExpertParams {
     pub height_m: f64,
     /// Replan every this many ticks.
     pub replan_ticks: u32,
+    /// Plan only against obstacles the drone's LiDAR has seen in the last
+    /// [`ExpertParams::seen_ticks`] ticks (one ray per fine cell from the drone, any hit
+    /// within `D_MAX`), not against those hidden behind others: an expert whose choice
+    /// depends only on what a student can see.
+    pub visible_only: bool,
+    /// How long an obstacle seen stays known, ticks.
+    pub seen_ticks: u32,
 }
 
 impl Default for ExpertParams {
@@ -67,6 +78,8 @@ impl Default for ExpertParams {
             margin_growth_m_s: 0.3,
             height_m: 2.0,
             replan_ticks: 2,
+            visible_only: false,
+            seen_ticks: 25,
         }
     }
 }
@@ -101,6 +114,10 @@ pub struct Expert {
     /// Where it has been, every [`VISIT_EVERY`] ticks: rollouts ending there again pay, so
     /// it backs out of pockets a short-horizon planner would otherwise sit in.
     visited: Vec<[f64; 2]>,
+    /// With [`ExpertParams::visible_only`]: the scene it scans, and each obstacle seen with
+    /// the tick it was last seen.
+    scene: Scene,
+    seen: Vec<(u32, u32)>,
 }
 
 impl Expert {
@@ -113,7 +130,27 @@ impl Expert {
             tick: 0,
             near: Vec::new(),
             visited: Vec::new(),
+            scene: Scene::new(),
+            seen: Vec::new(),
         }
+    }
+
+    /// Scans from `pos` and remembers every obstacle hit, for [`ExpertParams::seen_ticks`].
+    fn look(&mut self, world: &World, pos: [f64; 3]) {
+        let d_max = f64::from(p2m_core::dims::D_MAX_M);
+        self.scene.gather(world, [pos[0], pos[1]], d_max, 0.0, 0.0);
+        let scan = GridCaster::scan(&self.scene, pos);
+        for &id in scan.object.as_flattened() {
+            if id == NO_OBJECT || id == GROUND_ID {
+                continue;
+            }
+            match self.seen.iter_mut().find(|s| s.0 == id) {
+                Some(s) => s.1 = self.tick,
+                None => self.seen.push((id, self.tick)),
+            }
+        }
+        let (now, keep) = (self.tick, self.prm.seen_ticks);
+        self.seen.retain(|s| now.wrapping_sub(s.1) <= keep);
     }
 
     /// Another controller flew the last tick (a student being taught): the next tick
@@ -205,6 +242,7 @@ impl Controller for Expert {
         self.replan_now = false;
         self.tick = 0;
         self.visited.clear();
+        self.seen.clear();
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
@@ -218,10 +256,16 @@ impl Controller for Expert {
             || self.replan_now
         {
             self.replan_now = false;
+            if p.visible_only {
+                self.look(obs.world, pos);
+            }
             // Obstacles that could matter within the horizon.
             let reach = p.horizon_s * (p.cruise_m_s + 1.0);
             self.near.clear();
             for o in &obs.world.obstacles {
+                if p.visible_only && !self.seen.iter().any(|s| s.0 == o.id) {
+                    continue;
+                }
                 let s = o.vel[0].hypot(o.vel[1]);
                 if o.clearance(pos) < reach + s * p.horizon_s {
                     self.near.push(Near {
@@ -261,5 +305,46 @@ impl Controller for Expert {
         self.tick = self.tick.wrapping_add(1);
         let v_des = self.choice.unwrap_or([0.0; 2]);
         self.track(v_des, obs.velocity, pos[2])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vehicle::VehicleParams;
+    use crate::world::{Motion, Obstacle};
+    use rand::SeedableRng;
+
+    /// One plan from (0, 0, 2) towards (0, 30): the obstacles it planned against.
+    fn planned(visible_only: bool, world: &World) -> Vec<[f64; 2]> {
+        let mut e = Expert::new(ExpertParams { visible_only, ..ExpertParams::default() });
+        let vehicle = VehicleParams::default();
+        let obs = Observation {
+            time_s: 0.0,
+            position: [0.0, 0.0, 2.0],
+            velocity: [0.0; 3],
+            attitude: [1.0, 0.0, 0.0, 0.0],
+            goal: [0.0, 30.0, 2.0],
+            world,
+            vehicle: &vehicle,
+            packets: &[],
+        };
+        e.act(&obs);
+        e.near.iter().map(|n| n.pos).collect()
+    }
+
+    #[test]
+    fn the_visible_expert_ignores_what_is_hidden() {
+        let col = |r, pos| {
+            Obstacle::new(Footprint::Cylinder { radius: r }, [0.0, 6.0], pos, Motion::Static)
+        };
+        // A wide column 3 m ahead hides a thin one 6 m ahead; a third stands in the open.
+        let world = World::new(
+            vec![col(1.0, [0.0, 3.0]), col(0.2, [0.0, 6.0]), col(0.3, [4.0, 4.0])],
+            rand_chacha::ChaCha8Rng::seed_from_u64(1),
+        );
+        assert_eq!(planned(false, &world).len(), 3, "the privileged expert plans on all");
+        let seen = planned(true, &world);
+        assert_eq!(seen, vec![[0.0, 3.0], [4.0, 4.0]], "the hidden column is left out");
     }
 }

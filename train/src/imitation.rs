@@ -151,7 +151,8 @@ impl StudentFlow {
 /// Expert and student flying together, recording the student's inputs with the expert's
 /// labels.
 pub struct Teacher {
-    expert: Expert,
+    /// The expert whose commands are the labels ([`Expert::default`] unless replaced).
+    pub expert: Expert,
     student: PolicyController<StudentFlow>,
     beta: f64,
     noise_m_s2: f64,

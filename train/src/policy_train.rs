@@ -56,6 +56,11 @@ pub struct Config {
     /// PPO fine-tuning with the paper's reward after the imitation stages (optional).
     #[serde(default)]
     pub ppo: Option<crate::ppo::Ppo>,
+    /// The teacher plans only against the obstacles the drone's LiDAR has seen in the last
+    /// 0.5 s ([`p2m_sim::expert::ExpertParams::visible_only`]), so its labels do not depend
+    /// on what the student cannot see.
+    #[serde(default)]
+    pub expert_visible_only: bool,
 }
 
 /// A training world.
@@ -685,6 +690,12 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
                     j.seed ^ 0x00da_66e5,
                 )?;
                 t.relabel_every_tick = st.relabel_every_tick;
+                if cfg.expert_visible_only {
+                    t.expert = p2m_sim::expert::Expert::new(p2m_sim::expert::ExpertParams {
+                        visible_only: true,
+                        ..p2m_sim::expert::ExpertParams::default()
+                    });
+                }
                 Ok(t)
             };
             // The last 5 % of the flights are held out for the validation loss.

@@ -6,7 +6,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use p2m_core::qflow::QFlow;
 use p2m_sim::bench::{markdown, report, run_row, ControllerFactory, RowReport, RunOptions};
 use p2m_sim::episode::Controller;
-use p2m_sim::expert::Expert;
+use p2m_sim::expert::{Expert, ExpertParams};
 use p2m_sim::plot::row_svg;
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario::{self, Scenario, ROWS};
@@ -35,10 +35,11 @@ pub struct Args {
     /// Row seed: trial i flies with a seed derived from it and i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// `policy` (the shipped models/policy.p2mm), `expert` (the privileged planner) or a
-    /// policy model file (P2MMODEL); policies fly through the core pipeline on the emulated
-    /// Mid-360.
-    #[arg(long, default_value = "policy", value_name = "policy|expert|MODEL")]
+    /// `policy` (the shipped models/policy.p2mm), `expert` (the privileged planner),
+    /// `expert-visible` (the planner against only the obstacles the drone's LiDAR has seen
+    /// in the last 0.5 s) or a policy model file (P2MMODEL); policies fly through the core
+    /// pipeline on the emulated Mid-360.
+    #[arg(long, default_value = "policy", value_name = "policy|expert|expert-visible|MODEL")]
     pub controller: String,
     /// Write every row and trial as JSON.
     #[arg(long, value_name = "FILE")]
@@ -79,6 +80,13 @@ pub fn controller_factory(
         return Ok((
             "expert".into(),
             Box::new(|| Box::new(Expert::default()) as Box<dyn Controller>),
+        ));
+    }
+    if kind == "expert-visible" {
+        let prm = ExpertParams { visible_only: true, ..ExpertParams::default() };
+        return Ok((
+            "expert-visible".into(),
+            Box::new(move || Box::new(Expert::new(prm)) as Box<dyn Controller>),
         ));
     }
     let path = if kind == "policy" { Path::new(SHIPPED_POLICY) } else { Path::new(kind) };
