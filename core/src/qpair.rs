@@ -103,7 +103,7 @@ fn load<const W: usize>(seg: &[[i16; 2]; W], v: usize) -> i16x16 {
 
 /// The segment of `W` columns of `row` from column `col`.
 #[inline(always)]
-fn segment<const W: usize>(row: Option<&[[i16; 2]]>, col: usize) -> Option<&[[i16; 2]; W]> {
+pub fn segment<T, const W: usize>(row: Option<&[T]>, col: usize) -> Option<&[T; W]> {
     row?.get(col..)?.first_chunk::<W>()
 }
 
@@ -144,7 +144,7 @@ pub fn row_sums<
     for k in 0..NP {
         for (t, tap) in taps.iter().enumerate() {
             let r = x.get(G * k + tap.plane).and_then(|p| p.get(row + tap.row));
-            let Some(seg) = segment::<W>(r.map(|r| &r[..]), col0 + tap.col) else { continue };
+            let Some(seg) = segment::<_, W>(r.map(|r| &r[..]), col0 + tap.col) else { continue };
             let xs: [i16x16; NV] = core::array::from_fn(|v| load(seg, v));
             for c in 0..CB {
                 let wv = splat_pair(w[c][k][t]);
@@ -187,12 +187,12 @@ pub fn corr_row<
     let ne = ne.max(1);
     let mut acc = [[i32x8::splat(0); NV]; CB];
     for k in 0..NP {
-        let Some(s0) = segment::<W>(f0[k].get(row).map(|r| &r[..]), col0) else { continue };
+        let Some(s0) = segment::<_, W>(f0[k].get(row).map(|r| &r[..]), col0) else { continue };
         let xs: [i16x16; NV] = core::array::from_fn(|v| load(s0, v));
         for (c, a) in acc.iter_mut().enumerate() {
             let d = d0 + c;
             let r1 = f1p[k].get(row + d % ne).map(|r| &r[..]);
-            let (true, Some(s1)) = (d < nd, segment::<W>(r1, col0 + d / ne)) else { continue };
+            let (true, Some(s1)) = (d < nd, segment::<_, W>(r1, col0 + d / ne)) else { continue };
             for v in 0..NV {
                 a[v] += xs[v].dot(load(s1, v));
             }

@@ -28,7 +28,7 @@ use core::arch::x86_64::{__m512i, _mm512_dpbusd_epi32, _mm512_set1_epi32, _mm512
 use crate::dims::{FRAME_H, FRAME_W, STACK};
 use crate::qflow::{QFlowWeights, CORR, DEC, ENC, OUT, QH, QW, R_AZ, R_EL};
 use crate::qpair::{
-    apply_lanes, block, phase_index, wrap_columns, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2,
+    apply_lanes, block, phase_index, segment, wrap_columns, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2,
 };
 
 /// Columns per vector.
@@ -211,12 +211,6 @@ fn load<const W: usize>(seg: &[[u8; 4]; W], v: usize) -> __m512i {
     }
 }
 
-/// The `W` columns of `row` from column `col`.
-#[inline]
-fn segment<const W: usize>(row: Option<&[[u8; 4]]>, col: usize) -> Option<&[[u8; 4]; W]> {
-    row?.get(col..)?.first_chunk::<W>()
-}
-
 /// The sums of one output row (all [`QW`] columns) for the `CB` output channels of `w`
 /// (`[channel][quad][tap]`), each started at its bias: over `NQ` input quads and the taps,
 /// tap `t` of quad `k` reading plane `G k + taps[t].plane` of `x` at row
@@ -241,7 +235,7 @@ fn row_sums<
     for k in 0..NQ {
         for (t, tap) in taps.iter().enumerate() {
             let r = x.get(G * k + tap.plane).and_then(|p| p.get(row + tap.row));
-            let Some(seg) = segment::<QW>(r.map(|r| &r[..]), tap.col) else { continue };
+            let Some(seg) = segment::<_, QW>(r.map(|r| &r[..]), tap.col) else { continue };
             let xs: [__m512i; NV] = core::array::from_fn(|v| load(seg, v));
             for c in 0..CB {
                 let wv = _mm512_set1_epi32(w[c][k][t]);
@@ -282,11 +276,42 @@ fn requant_quads<const CB: usize>(
 }
 
 /// A 3 x 3 convolution (or a 1 x 1 with [`TAPS_1X1`]) of `x` by blocks of `CB` output
-/// channels, requantised by `scales`, into the interior of the padded planes `out` (one
-/// cell each side, columns circular, rows zero).
+/// channels, requantised by `scales` (see [`requant_quads`] for `relu` and `off`): each
+/// quad's output row goes to `put(quad, row, run)`.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 #[allow(clippy::too_many_arguments)]
+fn conv_rows<
+    const R: usize,
+    const C: usize,
+    const NQ: usize,
+    const T: usize,
+    const G: usize,
+    const CO: usize,
+    const CB: usize,
+>(
+    x: &[Quads<R, C>],
+    taps: &[Tap; T],
+    w: &[[[i32; T]; NQ]; CO],
+    bias: &[i32; CO],
+    scales: &[Scale],
+    relu: bool,
+    off: i32,
+    mut put: impl FnMut(usize, usize, &[[u8; 4]; QW]),
+) {
+    for e in 0..QH {
+        for co in (0..CO).step_by(CB) {
+            let Some(wb) = w.get(co..).and_then(|s| s.first_chunk::<CB>()) else { continue };
+            let acc = row_sums::<R, C, NQ, T, G, CB>(x, taps, wb, &block(bias, co), e);
+            requant_quads(&acc, &block(scales, co), relu, off, |j, run| put(co / 4 + j, e, run));
+        }
+    }
+}
+
+/// [`conv_rows`] with ReLU into the interior of the padded planes `out` (one cell each
+/// side, columns circular, rows zero).
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 fn conv_padded<
     const R: usize,
     const C: usize,
@@ -303,19 +328,13 @@ fn conv_padded<
     scales: &[Scale],
     out: &mut [Padded],
 ) {
-    for e in 0..QH {
-        for co in (0..CO).step_by(CB) {
-            let Some(wb) = w.get(co..).and_then(|s| s.first_chunk::<CB>()) else { continue };
-            let acc = row_sums::<R, C, NQ, T, G, CB>(x, taps, wb, &block(bias, co), e);
-            requant_quads(&acc, &block(scales, co), true, 0, |j, run| {
-                if let Some(row) = out.get_mut(co / 4 + j).and_then(|p| p.get_mut(e + 1)) {
-                    if let Some(dst) = row.get_mut(1..).and_then(|r| r.first_chunk_mut()) {
-                        *dst = *run;
-                    }
-                }
-            });
+    conv_rows::<R, C, NQ, T, G, CO, CB>(x, taps, w, bias, scales, true, 0, |k, e, run| {
+        if let Some(row) = out.get_mut(k).and_then(|p| p.get_mut(e + 1)) {
+            if let Some(dst) = row.get_mut(1..).and_then(|r| r.first_chunk_mut()) {
+                *dst = *run;
+            }
         }
-    }
+    });
     out.iter_mut().for_each(wrap_columns);
 }
 
@@ -358,26 +377,21 @@ fn encode_vnni(
         &w.scales[1],
         &mut m.e2,
     );
-    for e in 0..QH {
-        for co in (0..ENC).step_by(ENC_CB) {
-            let Some(wb) = w.e3.get(co..).and_then(|s| s.first_chunk::<ENC_CB>()) else {
-                continue;
-            };
-            let acc = row_sums::<{ QH + 2 }, { QW + 2 }, EQ, 9, 1, ENC_CB>(
-                &m.e2,
-                &TAPS_S1,
-                wb,
-                &block(&q.e3.bias, co),
-                e,
-            );
-            // Linear, kept as int8 bit patterns.
-            requant_quads(&acc, &block(&w.scales[2], co), false, 0, |j, run| {
-                if let Some(row) = out.get_mut(co / 4 + j).and_then(|p| p.get_mut(e)) {
-                    *row = *run;
-                }
-            });
-        }
-    }
+    // Linear, kept as int8 bit patterns.
+    conv_rows::<{ QH + 2 }, { QW + 2 }, EQ, 9, 1, ENC, ENC_CB>(
+        &m.e2,
+        &TAPS_S1,
+        &w.e3,
+        &q.e3.bias,
+        &w.scales[2],
+        false,
+        0,
+        |k, e, run| {
+            if let Some(row) = out.get_mut(k).and_then(|p| p.get_mut(e)) {
+                *row = *run;
+            }
+        },
+    );
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
@@ -447,7 +461,7 @@ fn decode_vnni(
                 for (c, s) in sums.iter_mut().enumerate() {
                     let d = d0 + c;
                     let r1 = m.f1p[k].get(e + d % ne).map(|r| &r[..]);
-                    let (true, Some(s1)) = (d < CORR, segment::<QW>(r1, d / ne)) else {
+                    let (true, Some(s1)) = (d < CORR, segment::<_, QW>(r1, d / ne)) else {
                         continue;
                     };
                     for v in 0..NV {

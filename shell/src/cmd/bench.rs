@@ -76,16 +76,14 @@ pub fn controller_factory(
     flow: &str,
     scn: &Scenario,
 ) -> Result<(String, Box<ControllerFactory>), String> {
-    if kind == "expert" {
+    let expert = match kind {
+        "expert" => Some(ExpertParams::default()),
+        "expert-visible" => Some(ExpertParams { visible_only: true, ..ExpertParams::default() }),
+        _ => None,
+    };
+    if let Some(prm) = expert {
         return Ok((
-            "expert".into(),
-            Box::new(|| Box::new(Expert::default()) as Box<dyn Controller>),
-        ));
-    }
-    if kind == "expert-visible" {
-        let prm = ExpertParams { visible_only: true, ..ExpertParams::default() };
-        return Ok((
-            "expert-visible".into(),
+            kind.into(),
             Box::new(move || Box::new(Expert::new(prm)) as Box<dyn Controller>),
         ));
     }
