@@ -164,55 +164,28 @@ impl Expert {
 
     /// The command that tracks `v_des` (horizontal) from `v` at height `z`.
     fn track(&self, v_des: [f64; 2], v: [f64; 3], z: f64) -> [f64; 3] {
-        let mut a =
-            [self.prm.gain_per_s * (v_des[0] - v[0]), self.prm.gain_per_s * (v_des[1] - v[1])];
-        let n = a[0].hypot(a[1]);
-        if n > self.prm.accel_max_m_s2 {
-            a = a.map(|x| x * self.prm.accel_max_m_s2 / n);
-        }
-        let az = (4.0 * (self.prm.height_m - z) - 3.0 * v[2]).clamp(-4.0, 4.0);
-        [a[0], a[1], az]
+        track(&self.prm, v_des, v, z)
     }
 
     /// The cost of flying towards `v_des` from the present state.
     fn score(&self, obs: &Observation<'_>, prm: &VehicleParams, v_des: [f64; 2], d0: f64) -> f64 {
-        let p = &self.prm;
-        let mut veh = Vehicle { p: obs.position, v: obs.velocity, a: [0.0; 3], w: [0.0; 3] };
-        let steps = (p.horizon_s / p.step_s).round() as usize;
-        let a_tau = [1.0 - (-p.step_s / prm.tau_xy).exp(), 1.0 - (-p.step_s / prm.tau_z).exp()];
-        let mut cost = 0.0;
-        for k in 1..=steps {
-            let t = k as f64 * p.step_s;
-            let cmd = prm.saturate(self.track(v_des, veh.v, veh.p[2]));
-            for i in 0..3 {
-                let alpha = if i == 2 { a_tau[1] } else { a_tau[0] };
-                veh.a[i] += alpha * (cmd[i] - veh.a[i]);
-                veh.v[i] += p.step_s * (veh.a[i] - prm.drag * veh.v[i]);
-                veh.p[i] += p.step_s * veh.v[i];
-            }
-            let want_moving = R_D + p.moving_margin_m + p.margin_growth_m_s * t;
-            let want_static = R_D + p.margin_m;
-            for o in &self.near {
-                let c = o.clearance(veh.p, t);
-                if c < R_D + 0.05 {
-                    // Ruled out; among ruled-out rollouts the later collision is better.
-                    return 1e6 + 1e4 * (p.horizon_s - t);
+        let (mut cost, end) =
+            rollout(&self.prm, prm, obs.position, obs.velocity, v_des, &|p, t, each| {
+                for o in &self.near {
+                    each(o.clearance(p, t), o.moving);
                 }
-                let want = if o.moving { want_moving } else { want_static };
-                if c < want {
-                    let x = (want - c) / want;
-                    cost += 400.0 * x * x / (1.0 + t);
-                }
-            }
+            });
+        if cost >= RULED_OUT {
+            return cost;
         }
         let g = obs.goal;
-        let d1 = ((g[0] - veh.p[0]).powi(2) + (g[1] - veh.p[1]).powi(2)).sqrt();
+        let d1 = ((g[0] - end[0]).powi(2) + (g[1] - end[1]).powi(2)).sqrt();
         cost -= 10.0 * (d0 - d1);
         // Places visited more than 2 s ago (the recent ones are where it is now).
         let recent = (2.0 / (VISIT_EVERY as f64 * crate::episode::DT_S)) as usize;
         let old = self.visited.len().saturating_sub(recent);
         for h in &self.visited[..old] {
-            let d2 = (veh.p[0] - h[0]).powi(2) + (veh.p[1] - h[1]).powi(2);
+            let d2 = (end[0] - h[0]).powi(2) + (end[1] - h[1]).powi(2);
             cost += 8.0 * (-d2).exp();
         }
         if let Some(c) = self.choice {
@@ -220,6 +193,73 @@ impl Expert {
         }
         cost
     }
+}
+
+/// The cost of a rollout that collides: at least this (more the earlier it collides).
+pub const RULED_OUT: f64 = 1e6;
+
+/// The command that tracks `v_des` (horizontal) from `v` at height `z` with `prm`'s gain and
+/// limit, holding `prm.height_m`.
+pub fn track(prm: &ExpertParams, v_des: [f64; 2], v: [f64; 3], z: f64) -> [f64; 3] {
+    let mut a = [prm.gain_per_s * (v_des[0] - v[0]), prm.gain_per_s * (v_des[1] - v[1])];
+    let n = a[0].hypot(a[1]);
+    if n > prm.accel_max_m_s2 {
+        a = a.map(|x| x * prm.accel_max_m_s2 / n);
+    }
+    let az = (4.0 * (prm.height_m - z) - 3.0 * v[2]).clamp(-4.0, 4.0);
+    [a[0], a[1], az]
+}
+
+/// Obstacle clearances at a rollout point: `clearances(p, t, each)` calls `each(clearance,
+/// moving)` for every obstacle predicted at time `t` from now, `p` on the rollout.
+pub type Clearances<'a> = dyn Fn([f64; 3], f64, &mut dyn FnMut(f64, bool)) + 'a;
+
+/// Rolls the vehicle model from position `p0` and velocity `v0` tracking `v_des` over
+/// `prm`'s horizon against the obstacles `clearances` reports; returns the safety cost and
+/// where the rollout ends. A rollout that comes within the drone radius (+5 cm) of an
+/// obstacle costs [`RULED_OUT`] or more (the earlier the worse); one inside the wanted
+/// margin pays quadratically, less the later it is.
+pub fn rollout(
+    prm: &ExpertParams,
+    vehicle: &VehicleParams,
+    p0: [f64; 3],
+    v0: [f64; 3],
+    v_des: [f64; 2],
+    clearances: &Clearances<'_>,
+) -> (f64, [f64; 3]) {
+    let mut veh = Vehicle { p: p0, v: v0, a: [0.0; 3], w: [0.0; 3] };
+    let steps = (prm.horizon_s / prm.step_s).round() as usize;
+    let a_tau =
+        [1.0 - (-prm.step_s / vehicle.tau_xy).exp(), 1.0 - (-prm.step_s / vehicle.tau_z).exp()];
+    let mut cost = 0.0;
+    for k in 1..=steps {
+        let t = k as f64 * prm.step_s;
+        let cmd = vehicle.saturate(track(prm, v_des, veh.v, veh.p[2]));
+        for i in 0..3 {
+            let alpha = if i == 2 { a_tau[1] } else { a_tau[0] };
+            veh.a[i] += alpha * (cmd[i] - veh.a[i]);
+            veh.v[i] += prm.step_s * (veh.a[i] - vehicle.drag * veh.v[i]);
+            veh.p[i] += prm.step_s * veh.v[i];
+        }
+        let want_moving = R_D + prm.moving_margin_m + prm.margin_growth_m_s * t;
+        let want_static = R_D + prm.margin_m;
+        let mut hit = false;
+        clearances(veh.p, t, &mut |c, moving| {
+            if c < R_D + 0.05 {
+                hit = true;
+            }
+            let want = if moving { want_moving } else { want_static };
+            if c < want {
+                let x = (want - c) / want;
+                cost += 400.0 * x * x / (1.0 + t);
+            }
+        });
+        if hit {
+            // Ruled out; among ruled-out rollouts the later collision is better.
+            return (RULED_OUT + 1e4 * (prm.horizon_s - t), veh.p);
+        }
+    }
+    (cost, veh.p)
 }
 
 impl Default for Expert {

@@ -6,7 +6,8 @@
 //! - [`vehicle`]: the point-mass quadrotor and its attitude.
 //! - [`lidar`]: the grid caster (one ray per fine cell) and the Mid-360 emulation (packets).
 //! - [`reward`]: the reward terms and terminations of the spec, as plain functions.
-//! - [`expert`]: the sampling planner on true obstacle states.
+//! - [`expert`]: the sampling planner on true obstacle states; [`mapplan`]: the same planner
+//!   on the policy's own input.
 //! - [`flowgt`]: exact ground-truth point flow and the flow evaluation.
 //! - [`policy`]: a policy flown through the real core `Pipeline` on the emulated Mid-360.
 //! - [`env`](mod@env): the training step (grid caster, rewards, terminations).
@@ -23,6 +24,7 @@ pub mod episode;
 pub mod expert;
 pub mod flowgt;
 pub mod lidar;
+pub mod mapplan;
 pub mod plot;
 pub mod policy;
 pub mod reward;

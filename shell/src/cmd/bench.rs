@@ -4,9 +4,12 @@ use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
 use p2m_core::qflow::QFlow;
+use p2m_core::FlowEstimator;
 use p2m_sim::bench::{markdown, report, run_row, ControllerFactory, RowReport, RunOptions};
 use p2m_sim::episode::Controller;
 use p2m_sim::expert::{Expert, ExpertParams};
+use p2m_sim::lidar::Mid360Params;
+use p2m_sim::mapplan::{MapExpert, MapPlannerParams};
 use p2m_sim::plot::row_svg;
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario::{self, Scenario, ROWS};
@@ -37,9 +40,14 @@ pub struct Args {
     pub seed: u64,
     /// `policy` (the shipped models/policy.p2mm), `expert` (the privileged planner),
     /// `expert-visible` (the planner against only the obstacles the drone's LiDAR has seen
-    /// in the last 0.5 s) or a policy model file (P2MMODEL); policies fly through the core
-    /// pipeline on the emulated Mid-360.
-    #[arg(long, default_value = "policy", value_name = "policy|expert|expert-visible|MODEL")]
+    /// in the last 0.5 s), `map-expert` (the planner on the policy's own input: distance map,
+    /// flow and state, through the core pipeline) or a policy model file (P2MMODEL);
+    /// policies fly through the core pipeline on the emulated Mid-360.
+    #[arg(
+        long,
+        default_value = "policy",
+        value_name = "policy|expert|expert-visible|map-expert|MODEL"
+    )]
     pub controller: String,
     /// Write every row and trial as JSON.
     #[arg(long, value_name = "FILE")]
@@ -87,7 +95,10 @@ pub fn controller_factory(
             Box::new(move || Box::new(Expert::new(prm)) as Box<dyn Controller>),
         ));
     }
-    let path = if kind == "policy" { Path::new(SHIPPED_POLICY) } else { Path::new(kind) };
+    // The map planner sees through a pipeline configured with the shipped policy (whose
+    // own command it does not use).
+    let map = kind == "map-expert";
+    let path = if kind == "policy" || map { Path::new(SHIPPED_POLICY) } else { Path::new(kind) };
     let bytes = std::fs::read(path).map_err(|e| {
         if kind == "policy" {
             format!("{SHIPPED_POLICY}: {e} (run from the repository root, or name a model file or --controller expert)")
@@ -95,8 +106,11 @@ pub fn controller_factory(
             format!("{}: {e}", path.display())
         }
     })?;
-    let name =
-        path.file_stem().map_or_else(|| kind.to_string(), |s| s.to_string_lossy().into_owned());
+    let name = if map {
+        kind.to_string()
+    } else {
+        path.file_stem().map_or_else(|| kind.to_string(), |s| s.to_string_lossy().into_owned())
+    };
     // Check the models once here, so a bad file is one clear error.
     PolicyController::new(&name, &bytes, &scn.lidar)
         .map_err(|e| format!("{}: {e}", path.display()))?;
@@ -124,23 +138,34 @@ pub fn controller_factory(
     let lidar = scn.lidar;
     let n = name.clone();
     let build = move || -> Result<Box<dyn Controller>, String> {
-        let err = |e: p2m_core::PipelineError| e.to_string();
-        Ok(match &flow_model {
-            Flow::Block => Box::new(PolicyController::new(&n, &bytes, &lidar).map_err(err)?),
-            Flow::None => Box::new(
-                PolicyController::with_estimator(&n, &bytes, &lidar, p2m_core::NoFlow)
-                    .map_err(err)?,
-            ),
+        fn with<E: FlowEstimator + 'static>(
+            n: &str,
+            bytes: &[u8],
+            lidar: &Mid360Params,
+            e: E,
+            map: bool,
+        ) -> Result<Box<dyn Controller>, String> {
+            let pc =
+                PolicyController::with_estimator(n, bytes, lidar, e).map_err(|e| e.to_string())?;
+            Ok(if map {
+                Box::new(MapExpert::new(MapPlannerParams::default(), pc))
+            } else {
+                Box::new(pc)
+            })
+        }
+        match &flow_model {
+            Flow::Block => with(&n, &bytes, &lidar, p2m_core::BlockMatcher::new(), map),
+            Flow::None => with(&n, &bytes, &lidar, p2m_core::NoFlow, map),
             Flow::Int8(f) => {
                 let mut net = Box::new(QFlow::ZERO);
                 net.load(f).map_err(|e| e.to_string())?;
-                Box::new(PolicyController::with_estimator(&n, &bytes, &lidar, *net).map_err(err)?)
+                with(&n, &bytes, &lidar, *net, map)
             }
             Flow::Onnx(f) => {
                 let t = crate::onnx_flow::TractFlow::load(f).map_err(|e| e.to_string())?;
-                Box::new(PolicyController::with_estimator(&n, &bytes, &lidar, t).map_err(err)?)
+                with(&n, &bytes, &lidar, t, map)
             }
-        })
+        }
     };
     Ok((
         name,
