@@ -26,6 +26,7 @@ use p2m_core::qflow::QFlow;
 use p2m_sim::bench::par_indexed;
 use p2m_sim::episode::{fly, Controller, Flight, Observation};
 use p2m_sim::expert::Expert;
+use p2m_sim::mapplan::{self, MapPlannerParams};
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario::Scenario;
 use rand::{Rng, SeedableRng};
@@ -165,6 +166,10 @@ pub struct Teacher {
     /// sees (the first policy's recipe). Off (the default), it keeps its own plan whoever
     /// flies, replanning as when it flies alone (see [`Teacher::act`]).
     pub relabel_every_tick: bool,
+    /// Teach with the map planner ([`p2m_sim::mapplan`]: the expert's planner on the
+    /// student's own input, so every label is a function of that tick's input) instead of
+    /// the privileged expert; the expert still flies the ticks without a complete input.
+    pub map: Option<MapPlannerParams>,
     /// What it recorded.
     pub data: Dataset,
 }
@@ -196,6 +201,7 @@ impl Teacher {
             noise: [0.0; 3],
             tick: 0,
             relabel_every_tick: false,
+            map: None,
             data: Dataset::default(),
         })
     }
@@ -228,7 +234,15 @@ impl Controller for Teacher {
         }
         let a_e = self.expert.act(obs);
         let a_s = self.student.act(obs);
-        if self.student.last_flags() & FLAG_POLICY_COMMAND != 0 {
+        let complete = self.student.last_flags() & FLAG_POLICY_COMMAND != 0;
+        let a_e = match (&self.map, complete) {
+            (Some(m), true) => {
+                let p = self.student.pipeline();
+                mapplan::plan(m, obs.vehicle, p.lidar(), p.state_input())
+            }
+            _ => a_e,
+        };
+        if complete {
             // The inputs were complete and fresh: a sample.
             let p = self.student.pipeline();
             self.data.lidar.extend(p.lidar().iter().flatten().flatten());
@@ -255,17 +269,14 @@ impl Controller for Teacher {
     }
 }
 
-/// Gain of the vertical label on the vertical velocity, 1/s.
-pub const VERTICAL_DAMPING_PER_S: f64 = 3.0;
-/// Largest vertical label, m/s^2.
-pub const VERTICAL_LABEL_MAX_M_S2: f64 = 4.0;
+pub use p2m_sim::mapplan::{VERTICAL_DAMPING_PER_S, VERTICAL_LABEL_MAX_M_S2};
 
 /// The vertical part of a label: the expert holds its height with `4 (h - z) - 3 v_z`, but
 /// the student cannot see its height (the height filter keeps the ground out of the map,
 /// and the state holds no altitude, as in the reference), so it is taught the part it can
-/// see: damping of the vertical velocity.
+/// see: damping of the vertical velocity ([`mapplan::vertical_hold`]).
 pub fn vertical_label(v_z: f64) -> f64 {
-    (-VERTICAL_DAMPING_PER_S * v_z).clamp(-VERTICAL_LABEL_MAX_M_S2, VERTICAL_LABEL_MAX_M_S2)
+    mapplan::vertical_hold(v_z)
 }
 
 /// One flight to fly: its world and seed.

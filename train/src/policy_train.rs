@@ -1,4 +1,5 @@
-//! `p2m-train policy`: the student policy, warm-started from the privileged expert.
+//! `p2m-train policy`: the student policy, warm-started by imitation (of the map planner on
+//! the student's own input, or of the privileged expert).
 //!
 //! Stages (each in the configuration): behaviour cloning (the expert flies, with command
 //! noise), then DAgger iterations (the student flies part of the time, the expert labels
@@ -61,6 +62,10 @@ pub struct Config {
     /// on what the student cannot see.
     #[serde(default)]
     pub expert_visible_only: bool,
+    /// The labels come from the map planner on the student's own input
+    /// ([`p2m_sim::mapplan`]) instead of the privileged expert.
+    #[serde(default)]
+    pub map_teacher: bool,
 }
 
 /// A training world.
@@ -696,6 +701,9 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
                         ..p2m_sim::expert::ExpertParams::default()
                     });
                 }
+                if cfg.map_teacher {
+                    t.map = Some(p2m_sim::mapplan::MapPlannerParams::default());
+                }
                 Ok(t)
             };
             // The last 5 % of the flights are held out for the validation loss.
@@ -881,15 +889,24 @@ pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport]) -> String
         s,
         "Training: `train/policy.sh --config {}` (installs libtorch for tch, then `p2m-train policy`); seed {}; \
          {:.0} s of compute over the stages (collection, fit and evaluation: the table has each) on the \
-         2-core development machine (CPU), {} frames recorded. The privileged expert (`p2m_sim::expert`, \
-         true obstacle states) flies and labels; the student sees only what it will see in flight: the emulated \
-         Mid-360's packets through the real core pipeline. Stage 1 clones the expert with command noise (DART), \
-         later stages are DAgger (the student flies segments of 0.5 s with probability 1 - beta, the expert labels \
-         every tick); each stage refits on all data so far (mean squared error, AdamW, cosine decay).\n",
+         2-core development machine (CPU), {} frames recorded. {} flies and labels; the student sees only what \
+         it will see in flight: the emulated Mid-360's packets through the real core pipeline. Stage 1 clones the \
+         teacher with command noise (DART), later stages are DAgger (the student flies segments of 0.5 s with \
+         probability 1 - beta, the teacher labels every tick); each stage refits on all data so far (mean squared \
+         error, AdamW, cosine decay).\n",
         config_path.display(),
         cfg.seed,
         reports.iter().map(|r| r.collect_s + r.fit_s + r.eval_s).sum::<f64>(),
-        reports.last().map_or(0, |r| r.frames_total)
+        reports.last().map_or(0, |r| r.frames_total),
+        if cfg.map_teacher {
+            "The map planner (`p2m_sim::mapplan`: the expert's planner on the student's own input, the distance \
+             map, flow and state of the same tick, so every label is a function of the input it is recorded with; \
+             the privileged expert flies the first tick, before the first scan)"
+        } else if cfg.expert_visible_only {
+            "The expert (`p2m_sim::expert`) on the obstacles its scan has seen in the last 0.5 s"
+        } else {
+            "The privileged expert (`p2m_sim::expert`, true obstacle states)"
+        }
     );
     let _ = writeln!(
         s,

@@ -149,6 +149,46 @@ fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     assert!(every > 1.15 * own, "mean label jump: own plan {own:.3}, every tick {every:.3} m/s^2");
 }
 
+/// Taught by the map planner, every label is the planner's command on the very input
+/// recorded with it (so a network can fit it exactly), and the teacher flies those labels.
+#[test]
+fn the_map_teachers_labels_are_a_function_of_the_recorded_input() {
+    let scn = builtin("t1-7d7s").unwrap();
+    let flow = std::fs::read(root().join("models/flow.p2mm")).unwrap();
+    let student = PolicyNet::new(3, tch::Device::Cpu).model_file().unwrap();
+    let job = Job { scenario: scn.clone(), seed: 11 };
+    let prm = p2m_sim::mapplan::MapPlannerParams::default();
+    let make = |j: &Job| {
+        let flow = StudentFlow::load(Some(&flow))?;
+        let mut t = Teacher::new(&student, flow, &j.scenario, 1.0, 0.0, 5)?;
+        t.map = Some(prm);
+        Ok(t)
+    };
+    let (d, flights) = collect(std::slice::from_ref(&job), 1, &make, &|| {}).unwrap();
+    assert!(d.len() > 100, "{} samples", d.len());
+    let mut moved = 0;
+    for i in 0..d.len() {
+        let mut lidar: p2m_core::nn::Lidar = [[[0.0; 6]; 36]; 3];
+        for (k, v) in lidar.as_flattened_mut().as_flattened_mut().iter_mut().enumerate() {
+            *v = d.lidar[i * LIDAR_LEN + k];
+        }
+        let state: [f32; STATE_LEN] = d.state[i * STATE_LEN..][..STATE_LEN].try_into().unwrap();
+        let want = p2m_sim::mapplan::plan(&prm, &scn.vehicle, &lidar, &state);
+        for k in 0..2 {
+            let got = f64::from(d.action[i * ACTION_LEN + k]);
+            assert!((got - want[k]).abs() < 1e-4, "sample {i}: label {got}, planner {}", want[k]);
+        }
+        // What flew is the label: the next sample's last action.
+        if i + 1 < d.len() {
+            let last = f64::from(d.state[(i + 1) * STATE_LEN + 6]) * 10.0;
+            assert!((last - want[0]).abs() < 1e-3, "sample {i}");
+        }
+        moved += usize::from(want[0].hypot(want[1]) > 1.0);
+    }
+    assert!(moved > 50, "the planner commanded something on {moved} ticks");
+    assert!(flights[0].path_length_m > 5.0, "it flew: {:?}", flights[0].outcome);
+}
+
 #[test]
 fn the_exported_policy_is_the_trained_network_in_the_core() {
     let net = PolicyNet::new(7, tch::Device::Cpu);
