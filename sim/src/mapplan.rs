@@ -1,5 +1,5 @@
 //! A planner on the student's own input: the expert's fan and rollouts
-//! ([`expert::rollout`]) against obstacles read from the policy's input alone, the
+//! ([`crate::expert::rollout`]) against obstacles read from the policy's input alone, the
 //! 3 x 36 x 6 LiDAR tensor (distance map, point flow) and the 9 state values.
 //!
 //! Its command is a function of exactly what the policy network sees on the same tick,

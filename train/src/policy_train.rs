@@ -97,11 +97,11 @@ pub struct Fit {
     /// [`PolicyNet::ignore_last_action`]).
     #[serde(default)]
     pub ignore_last_action: bool,
-    /// Add every sample's mirror image (x -> -x: see [`mirror`]) to the training data.
+    /// Add every sample's mirror image (x -> -x: see `mirror`) to the training data.
     #[serde(default)]
     pub mirror: bool,
     /// Rotate every minibatch about the vertical by a random whole number of distance-map
-    /// bins in `-rotate_bins..=rotate_bins` (10 degrees each; see [`rotate`]).
+    /// bins in `-rotate_bins..=rotate_bins` (10 degrees each; see `rotate`).
     #[serde(default)]
     pub rotate_bins: u32,
     /// Weight of the ticks where the expert avoids something: each sample's squared error
