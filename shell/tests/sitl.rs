@@ -156,8 +156,8 @@ fn sitl_fault_state_stream_stops() {
     assert!(o.fly_ok, "{}", o.fly_log);
     assert_told(&o, "state stale");
     assert!(failsafe(&o.fly, "state stale").is_some(), "counted: {}", o.fly["failsafes"]);
-    // The brake runs on the last velocity advanced by what was sent since: it decays, it
-    // never flies the vehicle back on an old velocity.
+    // The brake runs on the last velocity advanced through the vehicle's response to what
+    // was sent since: it decays, it never flies the vehicle back on an old velocity.
     let sp = setpoints(&o.sitl);
     let after: Vec<_> = sp.iter().filter(|s| s.0 >= BRAKE_BY_S).collect();
     assert!(after.len() > 10);

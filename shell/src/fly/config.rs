@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use crate::fly::supervisor::Response;
 use crate::livox::client::LivoxConfig;
 use crate::px4::Px4Config;
 
@@ -84,6 +85,13 @@ pub struct FlightConfig {
     pub state_stale_ms: u32,
     /// No autopilot heartbeat for this long brakes, ms.
     pub heartbeat_timeout_ms: u32,
+    /// The vehicle's horizontal response lag to an acceleration setpoint, s (dead reckoning
+    /// while the state is stale; default: the simulator's vehicle).
+    pub response_tau_xy_s: f32,
+    /// The vertical response lag, s.
+    pub response_tau_z_s: f32,
+    /// Linear drag, 1/s.
+    pub response_drag_per_s: f32,
 }
 
 impl Default for FlightConfig {
@@ -97,11 +105,23 @@ impl Default for FlightConfig {
             lidar_stale_ms: 100,
             state_stale_ms: 100,
             heartbeat_timeout_ms: 3000,
+            response_tau_xy_s: Response::default().tau_xy_s,
+            response_tau_z_s: Response::default().tau_z_s,
+            response_drag_per_s: Response::default().drag_per_s,
         }
     }
 }
 
 impl FlightConfig {
+    /// The vehicle's response model for dead reckoning.
+    pub fn response(&self) -> Response {
+        Response {
+            tau_xy_s: self.response_tau_xy_s,
+            tau_z_s: self.response_tau_z_s,
+            drag_per_s: self.response_drag_per_s,
+        }
+    }
+
     /// The supervisor's limits.
     pub fn limits(&self) -> crate::fly::supervisor::Limits {
         crate::fly::supervisor::Limits {
@@ -173,6 +193,20 @@ impl FlyConfig {
                 format!("must be at least 1000 (PX4 sends 1 Hz), got {}", f.heartbeat_timeout_ms),
             );
         }
+        for (k, v) in [
+            ("flight.response_tau_xy_s", f.response_tau_xy_s),
+            ("flight.response_tau_z_s", f.response_tau_z_s),
+        ] {
+            if !(v.is_finite() && (0.005..=2.0).contains(&v)) {
+                return bad(k, format!("must be in 0.005..=2 s, got {v}"));
+            }
+        }
+        if !(f.response_drag_per_s.is_finite() && (0.0..=5.0).contains(&f.response_drag_per_s)) {
+            return bad(
+                "flight.response_drag_per_s",
+                format!("must be in 0..=5 per s, got {}", f.response_drag_per_s),
+            );
+        }
         let m = &c.mount;
         let n2: f32 = m.rotation_wxyz.iter().map(|x| x * x).sum();
         if !finite(&m.rotation_wxyz) || !(0.81..=1.21).contains(&n2) {
@@ -234,6 +268,9 @@ mod tests {
             ("[lidar]\ncrc = \"maybe\"", "lidar.crc"),
             ("[flight]\ngoal_radius_m = -1.0", "flight.goal_radius_m"),
             ("[flight]\nlidar_stale_ms = 500", "flight.lidar_stale_ms"),
+            ("[flight]\nresponse_tau_xy_s = 0.0", "flight.response_tau_xy_s"),
+            ("[flight]\nresponse_tau_z_s = nan", "flight.response_tau_z_s"),
+            ("[flight]\nresponse_drag_per_s = -0.1", "flight.response_drag_per_s"),
             ("[flight]\ngeofence_min_m = [0.0, 0.0, 9.0]", "flight.geofence_min_m"),
             ("[mount]\nrotation_wxyz = [0.0, 0.0, 0.0, 0.0]", "mount.rotation_wxyz"),
             ("[px4]\ncomponent_id = 1", "px4.component_id"),

@@ -27,7 +27,9 @@ use serde::Serialize;
 use crate::livox::client::{self, LidarBatch, Receivers};
 use crate::px4::{self, Link, Px4Event, Px4State};
 use config::FlyConfig;
-use supervisor::{attitude_at, position_at, Change, History, Reason, Supervisor, VehicleSide};
+use supervisor::{
+    attitude_at, position_at, Change, DeadReckoning, History, Reason, Supervisor, VehicleSide,
+};
 
 /// Tick period.
 pub const TICK: Duration = Duration::from_micros(p2m_core::dims::TICK_US as u64);
@@ -403,7 +405,7 @@ fn fly_with<E: FlowEstimator>(
     let mut rate_tries = 1u32;
     let start = Instant::now();
     let mut k: u64 = 0;
-    let mut v_pred = [f32::NAN; 3];
+    let mut reckon = DeadReckoning::new(cfg.flight.response());
     let mut last_sent = [0.0f32; 3];
     tracing::info!(target: "p2m::fly", "streaming setpoints at 50 Hz; {}", if opt.engage { "will ask for OFFBOARD" } else { "the pilot switches to OFFBOARD" });
     while !stop.load(Ordering::Relaxed) {
@@ -436,16 +438,15 @@ fn fly_with<E: FlowEstimator>(
         let batches = core_batches(&pending, &poses);
 
         // The tick and the supervisor. While the state is stale, the brake uses the last
-        // fresh velocity advanced by what was commanded since (dead reckoning), so braking
-        // on an old velocity does not turn into flying backwards.
+        // fresh velocity advanced through the vehicle's response to what was commanded
+        // since (dead reckoning), so braking on an old velocity does not turn into flying
+        // backwards.
         let cmd = pipeline.tick(t_us, &batches, &vs, goal);
         let state_age_us = t_us.saturating_sub(vs.time_us);
-        if state_age_us <= lim.state_stale_us && vs.velocity_m_s.iter().all(|v| v.is_finite()) {
-            v_pred = vs.velocity_m_s;
-        } else {
-            let dt = TICK.as_secs_f32();
-            v_pred = core::array::from_fn(|i| v_pred[i] + last_sent[i] * dt);
-        }
+        let fresh = (state_age_us <= lim.state_stale_us
+            && vs.velocity_m_s.iter().all(|v| v.is_finite()))
+        .then_some(vs.velocity_m_s);
+        let v_pred = reckon.tick(last_sent, TICK.as_secs_f32(), fresh);
         let side = VehicleSide {
             offboard: s.main_mode == px4::PX4_MAIN_OFFBOARD,
             heartbeat_fresh: s.heartbeat_us.is_some_and(|h| t_us - h <= hb_timeout_us),

@@ -14,14 +14,14 @@ use serde_json::Value;
 pub static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 /// A benchmark trial the shipped policy flies to the goal in `p2m bench` (t1-7d7s, seed
-/// 0's, clearance 1.04 m; 13.6 s). Retraining the policy may need another: `p2m bench
-/// --row t1-7d7s --trials 100 --json F` lists each trial's seed. With the policy taught by
-/// the map planner, the four trials of larger clearance fail the state-stop test's brake
-/// check (the brake's velocity, advanced by the commands sent, misses the vehicle's by more
-/// than its tolerance while the policy is still accelerating at the fault).
+/// 0's, the successful trial of largest clearance, 1.53 m). Retraining the policy may need
+/// another: `p2m bench --row t1-7d7s --trials 100 --json F` lists each trial's seed. The
+/// state-stop test brakes while the policy is still accelerating hard: its brake check
+/// holds because `p2m fly` dead-reckons the velocity through the vehicle's lag and drag
+/// (with the commands alone it missed by more than the tolerance on this trial).
 pub const GOOD_ROW: &str = "t1-7d7s";
 /// Its seed.
-pub const GOOD_SEED: &str = "9528767218868817956";
+pub const GOOD_SEED: &str = "7856347543464652858";
 
 /// The repository root (models/ is found from there).
 pub fn root() -> PathBuf {
