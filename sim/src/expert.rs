@@ -227,6 +227,19 @@ pub fn rollout(
     v_des: [f64; 2],
     clearances: &Clearances<'_>,
 ) -> (f64, [f64; 3]) {
+    rollout_by(prm, vehicle, p0, v0, &|_| v_des, clearances)
+}
+
+/// [`rollout`] tracking a desired velocity that changes along the rollout: `v_des(t)` at
+/// time `t` from now.
+pub fn rollout_by(
+    prm: &ExpertParams,
+    vehicle: &VehicleParams,
+    p0: [f64; 3],
+    v0: [f64; 3],
+    v_des: &dyn Fn(f64) -> [f64; 2],
+    clearances: &Clearances<'_>,
+) -> (f64, [f64; 3]) {
     let mut veh = Vehicle { p: p0, v: v0, a: [0.0; 3], w: [0.0; 3] };
     let steps = (prm.horizon_s / prm.step_s).round() as usize;
     let a_tau =
@@ -234,7 +247,7 @@ pub fn rollout(
     let mut cost = 0.0;
     for k in 1..=steps {
         let t = k as f64 * prm.step_s;
-        let cmd = vehicle.saturate(track(prm, v_des, veh.v, veh.p[2]));
+        let cmd = vehicle.saturate(track(prm, v_des(t - prm.step_s), veh.v, veh.p[2]));
         for i in 0..3 {
             let alpha = if i == 2 { a_tau[1] } else { a_tau[0] };
             veh.a[i] += alpha * (cmd[i] - veh.a[i]);

@@ -16,6 +16,12 @@
 //! motion along the line of sight is taken as none). Discs moving faster than
 //! [`MapPlannerParams::moving_min_m_s`] get the expert's moving-obstacle margin.
 //!
+//! The fan is the expert's (32 headings x 3 speeds, "keep going" and "stop") plus a creep
+//! at 0.1 of the cruise speed, and a fan member whose 2 s rollout collides is scored again
+//! as flying 0.5 s and stopping: among dense columns every straight 2 s rollout of the
+//! expert's speeds hits something and, with no memory to back out with, the planner would
+//! hover until the timeout ([`MapPlannerParams::stop_after_s`] has the measurements).
+//!
 //! Motion along the line of sight could in principle be read from the elevation flow of
 //! the rows well above the horizon (a point nearing climbs); tried, it made the planner
 //! worse (20 % against 57 % on t1-7d7s, 30 trials): the flow network's elevation flow on a
@@ -32,7 +38,7 @@ use p2m_core::pipeline::FLAG_POLICY_COMMAND;
 use serde::Serialize;
 
 use crate::episode::{Controller, Observation};
-use crate::expert::{rollout, track, ExpertParams, RULED_OUT};
+use crate::expert::{rollout_by, track, ExpertParams, RULED_OUT};
 use crate::policy::PolicyController;
 use crate::vehicle::VehicleParams;
 
@@ -65,6 +71,18 @@ pub struct MapPlannerParams {
     /// where a whole sector is free); the disc shrinks as the drone nears it. 0.5 measured
     /// 57 % / 40 % on t1-7d7s / t1-44s against 53 / 30 for 1.0 (30 trials).
     pub chord_fraction: f64,
+    /// One more speed in the fan, as a fraction of the cruise speed (0: none): a creep
+    /// (0.35 m/s) whose 2 s rollout fits between columns where the expert's slowest
+    /// (1.05 m/s) does not, so the planner edges on where it would hover.
+    pub creep_fraction: f64,
+    /// A fan member whose rollout collides is scored again flying it for this long and then
+    /// stopping, s (0: not): it is safe to start towards a gap the planner could stop short
+    /// of, and the next tick replans anyway.
+    ///
+    /// With both (creep 0.1, stop after 0.5 s) the planner measured 49 / 63 / 25 % on
+    /// t1-44s / t1-7d7s / t1-13d13s against 42 / 57 / 21 % without (100 trials, seed 0);
+    /// each alone gained less (30 trials).
+    pub stop_after_s: f64,
 }
 
 impl Default for MapPlannerParams {
@@ -74,6 +92,8 @@ impl Default for MapPlannerParams {
             moving_min_m_s: 0.6,
             continuity: 0.8,
             chord_fraction: 0.5,
+            stop_after_s: 0.5,
+            creep_fraction: 0.1,
         }
     }
 }
@@ -156,8 +176,10 @@ pub fn plan(
     let g = [g[0] / gn, g[1] / gn];
     let obstacles = discs(prm, lidar, [v[0], v[1]]);
     let start = [0.0, 0.0, p.height_m];
-    let score = |v_des: [f64; 2]| {
-        let (cost, end) = rollout(p, vehicle, start, v, v_des, &|q, t, each| {
+    let stop_after = prm.stop_after_s;
+    let score_by = |v_des: [f64; 2], stop: bool| {
+        let f = move |t: f64| if stop && t >= stop_after { [0.0; 2] } else { v_des };
+        let (cost, end) = rollout_by(p, vehicle, start, v, &f, &|q, t, each| {
             for o in &obstacles {
                 let d = [q[0] - o.pos[0] - o.vel[0] * t, q[1] - o.pos[1] - o.vel[1] * t];
                 each(d[0].hypot(d[1]) - o.radius, o.moving);
@@ -168,6 +190,14 @@ pub fn plan(
         }
         cost - 10.0 * (end[0] * g[0] + end[1] * g[1])
             + prm.continuity * (v_des[0] - v[0]).hypot(v_des[1] - v[1])
+    };
+    let score = |v_des: [f64; 2]| {
+        let c = score_by(v_des, false);
+        if stop_after > 0.0 && c >= RULED_OUT {
+            score_by(v_des, true)
+        } else {
+            c
+        }
     };
     let mut best = ([0.0; 2], score([0.0; 2]));
     let mut consider = |v_des: [f64; 2]| {
@@ -181,6 +211,10 @@ pub fn plan(
     for k in 0..p.headings {
         let h = heading0 + core::f64::consts::TAU * k as f64 / p.headings as f64;
         for f in p.speed_fractions {
+            consider([p.cruise_m_s * f * h.cos(), p.cruise_m_s * f * h.sin()]);
+        }
+        if prm.creep_fraction > 0.0 {
+            let f = prm.creep_fraction;
             consider([p.cruise_m_s * f * h.cos(), p.cruise_m_s * f * h.sin()]);
         }
     }
@@ -285,6 +319,19 @@ mod tests {
         let a = plan(&prm, &veh, &l, &state([0.0, 1.0], [0.0, 3.0]));
         assert!(a[0].abs() > 2.0, "it steers aside: {a:?}");
         assert!(a[1] < 0.5, "it does not speed up into the column: {a:?}");
+        // Hovering in a half ring 1.6 m ahead (0 to 180 degrees): every fan member of the
+        // expert's speeds collides within its 2 s rollout, and it holds; the creep and the
+        // rollouts that stop after 0.5 s let it edge forward.
+        let mut l: Lidar = [[[0.0; MAP_H]; MAP_W]; 3];
+        for i in 0..18 {
+            l[0][i][0] = (D_MAX_M - 1.6) / D_MAX_M;
+        }
+        let hover = state([0.0, 1.0], [0.0, 0.0]);
+        let held = MapPlannerParams { creep_fraction: 0.0, stop_after_s: 0.0, ..prm };
+        let a = plan(&held, &veh, &l, &hover);
+        assert!(a[1] <= 0.0, "without them it does not go on: {a:?}");
+        let a = plan(&prm, &veh, &l, &hover);
+        assert!(a[1] > 0.3, "it edges on: {a:?}");
         // Bad input: a NaN velocity gets a hover command, not a NaN.
         let a = plan(&prm, &veh, &empty, &state([0.0, 1.0], [f32::NAN, 0.0]));
         assert!(a.iter().all(|x| x.is_finite()), "{a:?}");
