@@ -232,15 +232,16 @@ impl Controller for Teacher {
         if self.relabel_every_tick {
             self.expert.continue_from([obs.velocity[0], obs.velocity[1]]);
         }
-        let a_e = self.expert.act(obs);
         let a_s = self.student.act(obs);
         let complete = self.student.last_flags() & FLAG_POLICY_COMMAND != 0;
+        // The map planner labels the ticks with a complete input; the privileged expert
+        // runs only on the others (before the first scan, or while an input is stale).
         let a_e = match (&self.map, complete) {
             (Some(m), true) => {
                 let p = self.student.pipeline();
                 mapplan::plan(m, obs.vehicle, p.lidar(), p.state_input())
             }
-            _ => a_e,
+            _ => self.expert.act(obs),
         };
         if complete {
             // The inputs were complete and fresh: a sample.
