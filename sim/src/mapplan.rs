@@ -210,11 +210,8 @@ pub fn plan(
     let heading0 = g[1].atan2(g[0]);
     for k in 0..p.headings {
         let h = heading0 + core::f64::consts::TAU * k as f64 / p.headings as f64;
-        for f in p.speed_fractions {
-            consider([p.cruise_m_s * f * h.cos(), p.cruise_m_s * f * h.sin()]);
-        }
-        if prm.creep_fraction > 0.0 {
-            let f = prm.creep_fraction;
+        let creep = (prm.creep_fraction > 0.0).then_some(prm.creep_fraction);
+        for f in p.speed_fractions.into_iter().chain(creep) {
             consider([p.cruise_m_s * f * h.cos(), p.cruise_m_s * f * h.sin()]);
         }
     }
