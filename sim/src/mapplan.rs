@@ -27,6 +27,20 @@
 //! worse (20 % against 57 % on t1-7d7s, 30 trials): the flow network's elevation flow on a
 //! surface's inside is near zero, so whatever is ahead seemed to recede at the drone's own
 //! speed.
+//!
+//! That motion is what the planner lacks, not the map's geometry: [`plan_knowing_motion`]
+//! gives each disc the true velocity of the obstacle it saw ([`know_motion`]) and flies
+//! 7 + 7 as the privileged expert does, 25 dynamic far better than without it (the
+//! measurements are there); it is a teacher for a student whose flow is to learn what the
+//! labels know.
+//!
+//! Among dense static columns (44 static) the cost is the sectors instead: on the true
+//! nearest obstacle of each sector, filling only the sector of its centre, the planner
+//! flies 26 of 30 trials; filling every sector its surface reaches, as the map does, 20
+//! (10 timeouts); on the map itself, knowing the motion, 18 (`examples/planner_probe`).
+//! Tried, not kept: a sector joining one neighbour at a similar range (within 0.5 m) has
+//! its disc at their shared edge rather than at its centre (14 against 15 of 30 on 44
+//! static, 20 against 19 on t1-7d7s).
 
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_W, MAP_H,
@@ -41,6 +55,7 @@ use crate::episode::{Controller, Observation};
 use crate::expert::{rollout_by, track, ExpertParams, RULED_OUT};
 use crate::policy::PolicyController;
 use crate::vehicle::VehicleParams;
+use crate::world::World;
 
 /// Gain of the vertical command on the vertical velocity, 1/s: the policy's input holds
 /// no height (the height filter keeps the ground out of the map, the state has no
@@ -157,6 +172,58 @@ pub fn discs(prm: &MapPlannerParams, lidar: &Lidar, velocity: [f64; 2]) -> Vec<D
     out
 }
 
+/// The discs with their true motion: each takes the velocity of the obstacle of `world`
+/// whose surface passes within [`MOTION_MATCH_M`] of the disc's arc (its range across its
+/// sector, from the drone at `position`; the nearest such surface), moving if that
+/// obstacle moves; a disc no obstacle explains keeps the velocity the flow gave it.
+///
+/// A teacher's privilege on one thing only, the motion the flow is meant to show: the
+/// geometry is still the map's. Measured (`examples/planner_probe`, 30 trials, seed 0),
+/// the planner on the map flies 30 / 28 / 19 of the t1-7d7s / t1-13d13s / t1-25d trials
+/// knowing the motion, 19 / 7 / 0 with the flow's; on the true nearest obstacle of each
+/// sector with only the motion across the line of sight (a perfect azimuth flow) it flies
+/// 18 / - / 4 of 7 + 7 and 25 dynamic: what it lacks is the motion along the line of sight.
+pub fn know_motion(discs: &mut [Disc], world: &World, position: [f64; 3]) {
+    let sector = core::f64::consts::TAU / MAP_W as f64;
+    for d in discs {
+        let rho = d.pos[0].hypot(d.pos[1]);
+        let theta = d.pos[1].atan2(d.pos[0]);
+        let mut best: Option<(f64, &crate::world::Obstacle)> = None;
+        for o in &world.obstacles {
+            let mut near = f64::INFINITY;
+            for k in 0..5 {
+                let a = theta + sector * (k as f64 / 4.0 - 0.5);
+                let q = [position[0] + rho * a.cos(), position[1] + rho * a.sin(), position[2]];
+                near = near.min(o.clearance(q).abs());
+            }
+            if near < MOTION_MATCH_M && best.is_none_or(|b| near < b.0) {
+                best = Some((near, o));
+            }
+        }
+        if let Some((_, o)) = best {
+            d.vel = o.vel;
+            d.moving = o.is_dynamic();
+        }
+    }
+}
+
+/// How near an obstacle's surface must pass to a disc's arc for [`know_motion`] to take it
+/// as what the disc saw, m.
+pub const MOTION_MATCH_M: f64 = 0.4;
+
+/// [`plan`] with the discs' motion known ([`know_motion`]): a teacher's command, for a
+/// student whose flow is to learn the motion.
+pub fn plan_knowing_motion(
+    prm: &MapPlannerParams,
+    vehicle: &VehicleParams,
+    lidar: &Lidar,
+    state: &[f32; STATE_LEN],
+    world: &World,
+    position: [f64; 3],
+) -> [f64; 3] {
+    plan_with(prm, vehicle, lidar, state, Some((world, position)))
+}
+
 /// The map planner's command for a policy input (`lidar`, `state`: the goal direction,
 /// velocity / 5, last action / 10), m/s^2, world frame.
 pub fn plan(
@@ -165,7 +232,16 @@ pub fn plan(
     lidar: &Lidar,
     state: &[f32; STATE_LEN],
 ) -> [f64; 3] {
-    let p = &prm.plan;
+    plan_with(prm, vehicle, lidar, state, None)
+}
+
+fn plan_with(
+    prm: &MapPlannerParams,
+    vehicle: &VehicleParams,
+    lidar: &Lidar,
+    state: &[f32; STATE_LEN],
+    motion: Option<(&World, [f64; 3])>,
+) -> [f64; 3] {
     let st = state.map(f64::from);
     let v = [5.0 * st[3], 5.0 * st[4], 5.0 * st[5]];
     let g = [st[0], st[1]];
@@ -173,14 +249,29 @@ pub fn plan(
     if gn.is_nan() || gn <= 1e-6 || !v.iter().all(|x| x.is_finite()) {
         return [0.0, 0.0, vertical_hold(if v[2].is_finite() { v[2] } else { 0.0 })];
     }
-    let g = [g[0] / gn, g[1] / gn];
-    let obstacles = discs(prm, lidar, [v[0], v[1]]);
+    let mut obstacles = discs(prm, lidar, [v[0], v[1]]);
+    if let Some((world, position)) = motion {
+        know_motion(&mut obstacles, world, position);
+    }
+    plan_among(prm, vehicle, &obstacles, [g[0] / gn, g[1] / gn], v)
+}
+
+/// The planner's command among `obstacles` (drone-centred), towards the unit goal
+/// direction `g` from velocity `v`, m/s^2: what [`plan`] does once it has read the discs.
+pub fn plan_among(
+    prm: &MapPlannerParams,
+    vehicle: &VehicleParams,
+    obstacles: &[Disc],
+    g: [f64; 2],
+    v: [f64; 3],
+) -> [f64; 3] {
+    let p = &prm.plan;
     let start = [0.0, 0.0, p.height_m];
     let stop_after = prm.stop_after_s;
     let score_by = |v_des: [f64; 2], stop: bool| {
         let f = move |t: f64| if stop && t >= stop_after { [0.0; 2] } else { v_des };
         let (cost, end) = rollout_by(p, vehicle, start, v, &f, &|q, t, each| {
-            for o in &obstacles {
+            for o in obstacles {
                 let d = [q[0] - o.pos[0] - o.vel[0] * t, q[1] - o.pos[1] - o.vel[1] * t];
                 each(d[0].hypot(d[1]) - o.radius, o.moving);
             }
@@ -225,12 +316,19 @@ pub fn plan(
 pub struct MapExpert<E: FlowEstimator> {
     prm: MapPlannerParams,
     eyes: PolicyController<E>,
+    /// Plans with the discs' true motion ([`plan_knowing_motion`]).
+    pub knows_motion: bool,
 }
 
 impl<E: FlowEstimator> MapExpert<E> {
     /// A map planner seeing through `eyes`.
     pub fn new(prm: MapPlannerParams, eyes: PolicyController<E>) -> Self {
-        MapExpert { prm, eyes }
+        MapExpert { prm, eyes, knows_motion: false }
+    }
+
+    /// What it sees through.
+    pub fn eyes(&self) -> &PolicyController<E> {
+        &self.eyes
     }
 }
 
@@ -253,7 +351,12 @@ impl<E: FlowEstimator> Controller for MapExpert<E> {
             return fallback;
         }
         let p = self.eyes.pipeline();
-        let a = plan(&self.prm, obs.vehicle, p.lidar(), p.state_input());
+        let a = if self.knows_motion {
+            let (l, s) = (p.lidar(), p.state_input());
+            plan_knowing_motion(&self.prm, obs.vehicle, l, s, obs.world, obs.position)
+        } else {
+            plan(&self.prm, obs.vehicle, p.lidar(), p.state_input())
+        };
         self.eyes.commanded(a);
         a
     }
@@ -332,5 +435,45 @@ mod tests {
         // Bad input: a NaN velocity gets a hover command, not a NaN.
         let a = plan(&prm, &veh, &empty, &state([0.0, 1.0], [f32::NAN, 0.0]));
         assert!(a.iter().all(|x| x.is_finite()), "{a:?}");
+    }
+
+    #[test]
+    fn knowing_the_motion_gives_each_disc_the_velocity_of_what_it_saw() {
+        use crate::world::{Footprint, Motion, Obstacle, Rect};
+        use rand::SeedableRng;
+        let prm = MapPlannerParams::default();
+        let bounds = Rect { x: [-50.0, 50.0], y: [-50.0, 50.0] };
+        let col = |pos, motion| {
+            Obstacle::new(Footprint::Cylinder { radius: 0.4 }, [0.0, 4.0], pos, motion)
+        };
+        let mover = Motion::Benchmark { amplitude: [0.0, 1.0], omega: [0.0, 0.0], bounds };
+        // A column 5 m ahead (+y) coming straight at the drone, which the azimuth flow shows
+        // as still; a static one 4 m to the right (+x).
+        let mut world = World::new(
+            vec![col([0.0, 5.4], mover), col([4.4, 0.0], Motion::Static)],
+            rand_chacha::ChaCha8Rng::seed_from_u64(1),
+        );
+        world.obstacles[0].vel = [0.0, -3.0];
+        let d = |theta_deg: f64, rho: f64, vel: [f64; 2]| {
+            let t = theta_deg.to_radians();
+            Disc { pos: [rho * t.cos(), rho * t.sin()], vel, radius: 0.2, moving: false }
+        };
+        // The sectors' centres nearest the two: 85 and 5 degrees; a third disc in the open.
+        let mut ds = [d(85.0, 5.0, [0.0; 2]), d(5.0, 4.0, [0.5, 0.0]), d(225.0, 6.0, [0.1, 0.2])];
+        know_motion(&mut ds, &world, [0.0, 0.0, 2.0]);
+        assert_eq!(ds[0].vel, [0.0, -3.0], "{:?}", ds[0]);
+        assert!(ds[0].moving);
+        assert_eq!(ds[1].vel, [0.0, 0.0], "a static obstacle's flow velocity goes: {:?}", ds[1]);
+        assert!(!ds[1].moving);
+        assert_eq!(ds[2].vel, [0.1, 0.2], "what no obstacle explains keeps its own: {:?}", ds[2]);
+        // Planned on, the approaching column turns the planner off the line where the map
+        // alone (it looks static) lets it fly on towards the goal.
+        let mut l: Lidar = [[[0.0; MAP_H]; MAP_W]; 3];
+        l[0][8][0] = (D_MAX_M - 5.0) / D_MAX_M;
+        let st = state([0.0, 1.0], [0.0, 2.0]);
+        let veh = VehicleParams::default();
+        let blind = plan(&prm, &veh, &l, &st);
+        let knowing = plan_knowing_motion(&prm, &veh, &l, &st, &world, [0.0, 0.0, 2.0]);
+        assert!(knowing[0].abs() > blind[0].abs() + 1.0, "{blind:?} {knowing:?}");
     }
 }

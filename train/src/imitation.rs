@@ -170,6 +170,9 @@ pub struct Teacher {
     /// student's own input, so every label is a function of that tick's input) instead of
     /// the privileged expert; the expert still flies the ticks without a complete input.
     pub map: Option<MapPlannerParams>,
+    /// The map planner labels with the discs' true motion
+    /// ([`mapplan::plan_knowing_motion`]).
+    pub map_knows_motion: bool,
     /// What it recorded.
     pub data: Dataset,
 }
@@ -202,6 +205,7 @@ impl Teacher {
             tick: 0,
             relabel_every_tick: false,
             map: None,
+            map_knows_motion: false,
             data: Dataset::default(),
         })
     }
@@ -239,7 +243,12 @@ impl Controller for Teacher {
         let a_e = match (&self.map, complete) {
             (Some(m), true) => {
                 let p = self.student.pipeline();
-                mapplan::plan(m, obs.vehicle, p.lidar(), p.state_input())
+                let (l, s) = (p.lidar(), p.state_input());
+                if self.map_knows_motion {
+                    mapplan::plan_knowing_motion(m, obs.vehicle, l, s, obs.world, obs.position)
+                } else {
+                    mapplan::plan(m, obs.vehicle, l, s)
+                }
             }
             _ => self.expert.act(obs),
         };

@@ -66,6 +66,11 @@ pub struct Config {
     /// ([`p2m_sim::mapplan`]) instead of the privileged expert.
     #[serde(default)]
     pub map_teacher: bool,
+    /// The map planner labels with the discs' true motion
+    /// ([`p2m_sim::mapplan::plan_knowing_motion`]): the map's geometry, and the velocity
+    /// the flow is meant to show, along the line of sight too. Needs `map_teacher`.
+    #[serde(default)]
+    pub map_teacher_knows_motion: bool,
 }
 
 /// A training world.
@@ -275,6 +280,9 @@ impl Config {
             if !(p.lr > 0.0 && (0.0..1.0).contains(&p.gamma) && (0.0..=1.0).contains(&p.lambda)) {
                 return bad("ppo", "lr > 0, gamma in [0, 1), lambda in [0, 1]".into());
             }
+        }
+        if c.map_teacher_knows_motion && !c.map_teacher {
+            return bad("map_teacher_knows_motion", "needs map_teacher = true".into());
         }
         if c.fit.batch == 0 || !(c.fit.lr > 0.0 && c.fit.lr_final > 0.0) {
             return bad("fit", "batch and learning rates must be positive".into());
@@ -703,6 +711,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
                 }
                 if cfg.map_teacher {
                     t.map = Some(p2m_sim::mapplan::MapPlannerParams::default());
+                    t.map_knows_motion = cfg.map_teacher_knows_motion;
                 }
                 Ok(t)
             };
@@ -898,7 +907,12 @@ pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport]) -> String
         cfg.seed,
         reports.iter().map(|r| r.collect_s + r.fit_s + r.eval_s).sum::<f64>(),
         reports.last().map_or(0, |r| r.frames_total),
-        if cfg.map_teacher {
+        if cfg.map_teacher && cfg.map_teacher_knows_motion {
+            "The map planner knowing the motion (`p2m_sim::mapplan::plan_knowing_motion`: the expert's planner on \
+             the student's own distance map and state of the same tick, each of the map's obstacles with the true \
+             velocity of the obstacle it saw, the motion the flow is to show; the privileged expert flies the first \
+             tick, before the first scan)"
+        } else if cfg.map_teacher {
             "The map planner (`p2m_sim::mapplan`: the expert's planner on the student's own input, the distance \
              map, flow and state of the same tick, so every label is a function of the input it is recorded with; \
              the privileged expert flies the first tick, before the first scan)"

@@ -27,6 +27,12 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     assert_eq!(n.flow, "none");
     // The ablation differs from the shipped policy in the flow and the outputs only.
     assert_eq!((&n.worlds, &n.fit, &n.stage, &n.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
+    assert_eq!((n.map_teacher, n.map_teacher_knows_motion), (c.map_teacher, false));
+    // The experiment with a teacher knowing the motion differs in that and the outputs.
+    let mt = std::fs::read_to_string(root().join("train/policy-motion.toml")).unwrap();
+    let m = Config::parse(&mt, "policy-motion.toml").unwrap();
+    assert!(m.map_teacher && m.map_teacher_knows_motion && !c.map_teacher_knows_motion);
+    assert_eq!((&m.flow, &m.worlds, &m.fit, &m.stage), (&c.flow, &c.worlds, &c.fit, &c.stage));
 
     let e = Config::parse(&text.replacen("noise_m_s2", "noise_ms2", 1), "p.toml").unwrap_err();
     assert!(e.starts_with("p.toml: key `stage[0]") && e.contains("noise_ms2"), "{e}");
@@ -42,6 +48,15 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     let e = Config::parse(&text.replacen("avoid_weight = 4.0", "avoid_weight = -1.0", 1), "p.toml")
         .unwrap_err();
     assert!(e.contains("key `fit.avoid_weight`"), "{e}");
+    // The map planner's known motion needs the map planner.
+    let no_map = text.replacen("map_teacher = true", "map_teacher = false", 1).replacen(
+        "map_teacher_knows_motion = true\n",
+        "",
+        1,
+    );
+    let no_map = format!("map_teacher_knows_motion = true\n{no_map}");
+    let e = Config::parse(&no_map, "p.toml").unwrap_err();
+    assert!(e.contains("key `map_teacher_knows_motion`"), "{e}");
 }
 
 #[test]
@@ -149,30 +164,54 @@ fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     assert!(every > 1.15 * own, "mean label jump: own plan {own:.3}, every tick {every:.3} m/s^2");
 }
 
-/// Taught by the map planner, every label is the planner's command on the very input
-/// recorded with it (so a network can fit it exactly), and the teacher flies those labels.
-#[test]
-fn the_map_teachers_labels_are_a_function_of_the_recorded_input() {
-    let scn = builtin("t1-7d7s").unwrap();
+/// One flight of `row` (trial seed `seed`) flown and labelled by the map planner (knowing
+/// the motion or not), with an untrained student: the row, the planner's settings, the
+/// recording and the flight.
+fn map_taught(
+    row: &str,
+    seed: u64,
+    knows_motion: bool,
+) -> (
+    p2m_sim::scenario::Scenario,
+    p2m_sim::mapplan::MapPlannerParams,
+    Dataset,
+    Vec<p2m_sim::episode::Flight>,
+) {
+    let scn = builtin(row).unwrap();
     let flow = std::fs::read(root().join("models/flow.p2mm")).unwrap();
     let student = PolicyNet::new(3, tch::Device::Cpu).model_file().unwrap();
-    let job = Job { scenario: scn.clone(), seed: 11 };
+    let job = Job { scenario: scn.clone(), seed };
     let prm = p2m_sim::mapplan::MapPlannerParams::default();
     let make = |j: &Job| {
         let flow = StudentFlow::load(Some(&flow))?;
         let mut t = Teacher::new(&student, flow, &j.scenario, 1.0, 0.0, 5)?;
         t.map = Some(prm);
+        t.map_knows_motion = knows_motion;
         Ok(t)
     };
     let (d, flights) = collect(std::slice::from_ref(&job), 1, &make, &|| {}).unwrap();
+    (scn, prm, d, flights)
+}
+
+/// Sample `i` of a recording: the policy's LiDAR input and state.
+fn sample(d: &Dataset, i: usize) -> (p2m_core::nn::Lidar, [f32; STATE_LEN]) {
+    let mut lidar: p2m_core::nn::Lidar = [[[0.0; 6]; 36]; 3];
+    for (k, v) in lidar.as_flattened_mut().as_flattened_mut().iter_mut().enumerate() {
+        *v = d.lidar[i * LIDAR_LEN + k];
+    }
+    let state = d.state[i * STATE_LEN..][..STATE_LEN].try_into().unwrap();
+    (lidar, state)
+}
+
+/// Taught by the map planner, every label is the planner's command on the very input
+/// recorded with it (so a network can fit it exactly), and the teacher flies those labels.
+#[test]
+fn the_map_teachers_labels_are_a_function_of_the_recorded_input() {
+    let (scn, prm, d, flights) = map_taught("t1-7d7s", 11, false);
     assert!(d.len() > 100, "{} samples", d.len());
     let mut moved = 0;
     for i in 0..d.len() {
-        let mut lidar: p2m_core::nn::Lidar = [[[0.0; 6]; 36]; 3];
-        for (k, v) in lidar.as_flattened_mut().as_flattened_mut().iter_mut().enumerate() {
-            *v = d.lidar[i * LIDAR_LEN + k];
-        }
-        let state: [f32; STATE_LEN] = d.state[i * STATE_LEN..][..STATE_LEN].try_into().unwrap();
+        let (lidar, state) = sample(&d, i);
         let want = p2m_sim::mapplan::plan(&prm, &scn.vehicle, &lidar, &state);
         for k in 0..2 {
             let got = f64::from(d.action[i * ACTION_LEN + k]);
@@ -187,6 +226,23 @@ fn the_map_teachers_labels_are_a_function_of_the_recorded_input() {
     }
     assert!(moved > 50, "the planner commanded something on {moved} ticks");
     assert!(flights[0].path_length_m > 5.0, "it flew: {:?}", flights[0].outcome);
+}
+
+/// Knowing the motion (`map_teacher_knows_motion`), the map planner's labels part from the
+/// ones it would give on the input alone where movers are in view.
+#[test]
+fn the_map_teacher_knowing_the_motion_labels_otherwise_among_movers() {
+    let (scn, prm, d, _) = map_taught("t1-25d", 4, true);
+    assert!(d.len() > 100, "{} samples", d.len());
+    let mut differ = 0;
+    for i in 0..d.len() {
+        let (lidar, state) = sample(&d, i);
+        let blind = p2m_sim::mapplan::plan(&prm, &scn.vehicle, &lidar, &state);
+        let got = [0, 1].map(|k| f64::from(d.action[i * ACTION_LEN + k]));
+        assert!(got.iter().all(|x| x.is_finite()), "sample {i}: {got:?}");
+        differ += usize::from((got[0] - blind[0]).hypot(got[1] - blind[1]) > 0.5);
+    }
+    assert!(differ * 20 > d.len(), "labels differ on {differ} of {} ticks", d.len());
 }
 
 #[test]

@@ -1,0 +1,396 @@
+//! Where the map planner loses what the privileged expert has: the map planner's fan and
+//! rollouts ([`p2m_sim::mapplan::plan_among`], memoryless, replanning every tick) on discs
+//! built from the true world instead of from the policy input, with one piece of the
+//! policy input's view put back at a time.
+//!
+//! `cargo run --release -p p2m-sim --example planner_probe -- VARIANT ROW [TRIALS] [SEED]`
+//!
+//! Variants (every obstacle whose height spans the fly height and whose surface is within
+//! the map's range, `D_MAX`):
+//! - `exact`: true centres, radii and velocities;
+//! - `tangential`: the velocity across the line of sight only (what the azimuth flow can
+//!   show), moving when that is above the planner's threshold;
+//! - `static`: no velocities;
+//! - `sector`: only the nearest obstacle of each of the map's 36 azimuth sectors (what the
+//!   distance map keeps), true geometry and velocity;
+//! - `sector-disc`: those, placed as the map planner reads the map (a disc at the sector's
+//!   centre, at the surface's range, its radius a fraction of the sector's chord), true
+//!   velocity;
+//! - `sector-disc-fill`: `sector-disc` with every sector an obstacle's surface reaches
+//!   filled, as in the map, not only the sector of its centre;
+//! - `sector-disc-tangential`: as the map planner sees a perfect flow;
+//! - `map`: the map planner itself (`p2m bench --controller map-expert`), through the core
+//!   pipeline with the shipped models (run from the repository root);
+//! - `map-motion`: it, with the discs' true motion ([`p2m_sim::mapplan::know_motion`]);
+//! - `map-check`: `map-motion`, and each tick compares the map's sectors with the truth
+//!   (the nearest surface 9 horizontal rays across each sector meet at the fly height):
+//!   sectors the map misses, sectors it fills with nothing there, and its range error.
+
+use p2m_core::dims::{
+    D_MAX_M, FLOW_SCALE_EL, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, MAP_H, MAP_W,
+};
+use p2m_core::qflow::QFlow;
+use p2m_sim::bench::{run_row, RunOptions};
+use p2m_sim::episode::{Controller, Observation, Outcome};
+use p2m_sim::mapplan::{
+    discs, know_motion, plan_among, vertical_hold, Disc, MapExpert, MapPlannerParams,
+};
+use p2m_sim::policy::PolicyController;
+use p2m_sim::scenario;
+use p2m_sim::world::Footprint;
+
+#[derive(Clone, Copy, PartialEq)]
+enum Variant {
+    Exact,
+    Tangential,
+    Static,
+    Sector,
+    SectorDisc,
+    SectorDiscFill,
+    SectorDiscTangential,
+}
+
+struct Oracle {
+    prm: MapPlannerParams,
+    variant: Variant,
+}
+
+/// The velocity `v` of something at `rel` from the drone, less its part along the line of
+/// sight.
+fn across(rel: [f64; 2], v: [f64; 2]) -> [f64; 2] {
+    let n = rel[0].hypot(rel[1]).max(1e-9);
+    let u = [rel[0] / n, rel[1] / n];
+    let along = v[0] * u[0] + v[1] * u[1];
+    [v[0] - along * u[0], v[1] - along * u[1]]
+}
+
+/// A footprint as discs: a cylinder is one; a box is a row of discs as wide as it is thin,
+/// at most 0.2 m apart, along its long axis.
+fn pieces(fp: &Footprint, pos: [f64; 2]) -> Vec<([f64; 2], f64)> {
+    match *fp {
+        Footprint::Cylinder { radius } => vec![(pos, radius)],
+        Footprint::Box { half, yaw, .. } => {
+            let (long, thin, axis) = if half[0] >= half[1] {
+                (half[0], half[1], [yaw.cos(), yaw.sin()])
+            } else {
+                (half[1], half[0], [-yaw.sin(), yaw.cos()])
+            };
+            let n = (2.0 * long / 0.2).ceil().max(1.0) as usize;
+            (0..=n)
+                .map(|k| {
+                    let s = -long + 2.0 * long * k as f64 / n as f64;
+                    ([pos[0] + s * axis[0], pos[1] + s * axis[1]], thin.max(0.05))
+                })
+                .collect()
+        }
+    }
+}
+
+impl Controller for Oracle {
+    fn name(&self) -> String {
+        "planner-probe".into()
+    }
+
+    fn needs_lidar(&self) -> bool {
+        false
+    }
+
+    fn reset(&mut self) {}
+
+    fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
+        let p = obs.position;
+        let v = obs.velocity;
+        let g = [obs.goal[0] - p[0], obs.goal[1] - p[1]];
+        let gn = g[0].hypot(g[1]).max(1e-9);
+        let d_max = f64::from(D_MAX_M);
+        let sector = std::f64::consts::TAU / MAP_W as f64;
+        let sectored = matches!(
+            self.variant,
+            Variant::Sector
+                | Variant::SectorDisc
+                | Variant::SectorDiscFill
+                | Variant::SectorDiscTangential
+        );
+        // (surface range, disc) per obstacle, or per sector's nearest.
+        let mut nearest: Vec<Option<(f64, Disc)>> = vec![None; MAP_W];
+        let mut all = Vec::new();
+        for o in &obs.world.obstacles {
+            if o.z[0] > p[2] || o.z[1] < p[2] {
+                continue;
+            }
+            for (centre, radius) in pieces(&o.footprint, o.pos) {
+                let rel = [centre[0] - p[0], centre[1] - p[1]];
+                let range = rel[0].hypot(rel[1]) - radius;
+                if range > d_max {
+                    continue;
+                }
+                let vel = match self.variant {
+                    Variant::Static => [0.0; 2],
+                    Variant::Tangential | Variant::SectorDiscTangential => across(rel, o.vel),
+                    _ => o.vel,
+                };
+                let moving = match self.variant {
+                    Variant::Static => false,
+                    Variant::Tangential | Variant::SectorDiscTangential => {
+                        vel[0].hypot(vel[1]) > self.prm.moving_min_m_s
+                    }
+                    _ => o.is_dynamic(),
+                };
+                let disc = Disc { pos: rel, vel, radius, moving };
+                if sectored {
+                    let theta = rel[1].atan2(rel[0]).rem_euclid(std::f64::consts::TAU);
+                    // Every sector its surface reaches, or the one of its centre.
+                    let w = if self.variant == Variant::SectorDiscFill {
+                        (radius / rel[0].hypot(rel[1]).max(radius)).asin()
+                    } else {
+                        0.0
+                    };
+                    let lo = ((theta - w) / sector).floor() as i64;
+                    let hi = ((theta + w) / sector).floor() as i64;
+                    for i in lo..=hi {
+                        let i = i.rem_euclid(MAP_W as i64) as usize;
+                        if nearest[i].is_none_or(|(r, _)| range < r) {
+                            nearest[i] = Some((range, disc));
+                        }
+                    }
+                } else {
+                    all.push(disc);
+                }
+            }
+        }
+        if sectored {
+            for (i, n) in nearest.iter().enumerate() {
+                let Some((range, mut disc)) = *n else { continue };
+                if matches!(
+                    self.variant,
+                    Variant::SectorDisc | Variant::SectorDiscFill | Variant::SectorDiscTangential
+                ) {
+                    let rho = range.max(0.0);
+                    let theta = (i as f64 + 0.5) * sector;
+                    disc.pos = [rho * theta.cos(), rho * theta.sin()];
+                    disc.radius = self.prm.chord_fraction * rho * (0.5 * sector).sin();
+                }
+                all.push(disc);
+            }
+        }
+        let a = plan_among(&self.prm, obs.vehicle, &all, [g[0] / gn, g[1] / gn], v);
+        [a[0], a[1], vertical_hold(v[2])]
+    }
+}
+
+/// Per-sector comparison counts of `map-check`, over every worker.
+static CHECK: std::sync::Mutex<[f64; 6]> = std::sync::Mutex::new([0.0; 6]);
+
+/// Regression sums (n, x, y, xx, yy, xy) of the elevation flow at a disc's top row (y)
+/// on the top edge's expected motion (x), for static and moving discs.
+static REG: std::sync::Mutex<[[f64; 6]; 2]> = std::sync::Mutex::new([[0.0; 6]; 2]);
+
+/// The map planner knowing the motion, comparing its discs with the truth each tick.
+struct Check {
+    inner: MapExpert<QFlow>,
+    prm: MapPlannerParams,
+}
+
+impl Controller for Check {
+    fn name(&self) -> String {
+        "map-check".into()
+    }
+
+    fn needs_lidar(&self) -> bool {
+        true
+    }
+
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
+        let a = self.inner.act(obs);
+        let p = obs.position;
+        let l = self.inner.eyes().pipeline().lidar();
+        let st = self.inner.eyes().pipeline().state_input();
+        let ds = discs(&self.prm, l, [5.0 * f64::from(st[3]), 5.0 * f64::from(st[4])]);
+        let sector = std::f64::consts::TAU / MAP_W as f64;
+        let d_max = f64::from(D_MAX_M);
+        // [sectors with truth, missed, phantom, both, sum |err|, sum err]
+        let mut c = [0.0; 6];
+        for i in 0..MAP_W {
+            let mut truth = f64::INFINITY;
+            for k in 0..9 {
+                let a = (i as f64 + (k as f64 + 0.5) / 9.0) * sector;
+                let u = [a.cos(), a.sin()];
+                for o in &obs.world.obstacles {
+                    if o.z[0] > p[2] || o.z[1] < p[2] {
+                        continue;
+                    }
+                    if let Some((t0, _)) = o.footprint.ray([p[0] - o.pos[0], p[1] - o.pos[1]], u) {
+                        truth = truth.min(t0.max(0.0));
+                    }
+                }
+            }
+            let theta = (i as f64 + 0.5) * sector;
+            let map = ds
+                .iter()
+                .find(|d| {
+                    (d.pos[1].atan2(d.pos[0]).rem_euclid(std::f64::consts::TAU) - theta).abs()
+                        < 1e-6
+                })
+                .map(|d| d.pos[0].hypot(d.pos[1]));
+            let seen = truth < d_max;
+            c[0] += f64::from(u8::from(seen));
+            match (seen, map) {
+                (true, None) => c[1] += 1.0,
+                (false, Some(_)) => c[2] += 1.0,
+                (true, Some(m)) => {
+                    c[3] += 1.0;
+                    c[4] += (m - truth).abs();
+                    c[5] += m - truth;
+                }
+                (false, None) => {}
+            }
+        }
+        if let Ok(mut g) = CHECK.lock() {
+            for (g, c) in g.iter_mut().zip(c) {
+                *g += c;
+            }
+        }
+        // The elevation flow at each disc's top row against the closing speed's expected
+        // elevation motion of a top edge 1.75 m above the drone.
+        let mut known = ds.clone();
+        know_motion(&mut known, obs.world, p);
+        let v = obs.velocity;
+        let px_per_rad = FRAME_H as f64 / (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG).to_radians();
+        for (d, k) in ds.iter().zip(&known) {
+            let rho = d.pos[0].hypot(d.pos[1]);
+            let u = [d.pos[0] / rho, d.pos[1] / rho];
+            let closing = (k.vel[0] - v[0]) * u[0] + (k.vel[1] - v[1]) * u[1];
+            let i = ((d.pos[1].atan2(d.pos[0]).rem_euclid(std::f64::consts::TAU) / sector)
+                as usize)
+                .min(MAP_W - 1);
+            // The highest row whose return is within 1 m of the nearest.
+            let mut top = None;
+            for j in 0..MAP_H {
+                let m = f64::from(l[0][i][j]);
+                if m > 0.0 && (d_max * (1.0 - m.min(1.0)) - rho).abs() < 1.0 {
+                    top = Some(j);
+                }
+            }
+            let Some(j) = top else { continue };
+            let el_px = f64::from(l[1][i][j]) * f64::from(FLOW_SCALE_EL);
+            let h = 1.75;
+            let expect = -h * closing / (rho * rho + h * h) * 0.5 * px_per_rad;
+            if let Ok(mut r) = REG.lock() {
+                let r = &mut r[usize::from(k.moving)];
+                for (a, b) in r.iter_mut().zip([
+                    1.0,
+                    expect,
+                    el_px,
+                    expect * expect,
+                    el_px * el_px,
+                    expect * el_px,
+                ]) {
+                    *a += b;
+                }
+            }
+        }
+        a
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = "usage: planner_probe VARIANT ROW [TRIALS] [SEED]";
+    let check = args.first().map(String::as_str) == Some("map-check");
+    let (map, motion) = match args.first().map(String::as_str) {
+        Some("map") => (true, false),
+        Some("map-motion" | "map-check") => (true, true),
+        _ => (false, false),
+    };
+    let variant = match args.first().map(String::as_str) {
+        _ if map => Variant::Exact,
+        Some("exact") => Variant::Exact,
+        Some("tangential") => Variant::Tangential,
+        Some("static") => Variant::Static,
+        Some("sector") => Variant::Sector,
+        Some("sector-disc") => Variant::SectorDisc,
+        Some("sector-disc-fill") => Variant::SectorDiscFill,
+        Some("sector-disc-tangential") => Variant::SectorDiscTangential,
+        _ => {
+            eprintln!("{usage}");
+            std::process::exit(2);
+        }
+    };
+    let Some(row) = args.get(1) else {
+        eprintln!("{usage}");
+        std::process::exit(2);
+    };
+    let scn = match scenario::builtin(row) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("{row}: {e}");
+            std::process::exit(2);
+        }
+    };
+    let trials = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(30);
+    let seed = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(0);
+    let threads = std::env::var("THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or(1);
+    let opts = RunOptions { trials, seed, threads, traced: 0 };
+    let prm = MapPlannerParams::default();
+    let models = map.then(|| {
+        let read = |f: &str| std::fs::read(f).unwrap_or_else(|e| panic!("{f}: {e}"));
+        (read("models/policy.p2mm"), read("models/flow.p2mm"))
+    });
+    let lidar = scn.lidar;
+    let make = move || -> Box<dyn Controller> {
+        match &models {
+            Some((policy, flow)) => {
+                let mut net = Box::new(QFlow::ZERO);
+                net.load(flow).expect("the flow model loads");
+                let eyes = PolicyController::with_estimator("map", policy, &lidar, *net)
+                    .expect("the policy loads");
+                let mut m = MapExpert::new(prm, eyes);
+                m.knows_motion = motion;
+                if check {
+                    Box::new(Check { inner: m, prm })
+                } else {
+                    Box::new(m)
+                }
+            }
+            None => Box::new(Oracle { prm, variant }),
+        }
+    };
+    let flights = run_row(&scn, &opts, &make, &|| {});
+    let ok = flights.iter().filter(|f| f.outcome == Outcome::Success).count();
+    let mut fails = std::collections::BTreeMap::new();
+    for f in &flights {
+        if f.outcome != Outcome::Success {
+            *fails.entry(format!("{:?}", f.outcome)).or_insert(0) += 1;
+        }
+    }
+    println!("{} {row}: {ok}/{trials} success, failures {fails:?}", args[0]);
+    if check {
+        let c = CHECK.lock().map(|g| *g).unwrap_or_default();
+        println!(
+            "sectors with a surface within range: {:.0}; the map misses {:.1} %, fills {:.0} more with \
+             nothing there; range error where both: mean {:.3} m, mean |err| {:.3} m",
+            c[0],
+            100.0 * c[1] / c[0].max(1.0),
+            c[2],
+            c[5] / c[3].max(1.0),
+            c[4] / c[3].max(1.0)
+        );
+        let r = REG.lock().map(|g| *g).unwrap_or_default();
+        for (name, [n, x, y, xx, yy, xy]) in ["static", "moving"].iter().zip(r) {
+            let (mx, my) = (x / n, y / n);
+            let (vx, vy, cxy) = (xx / n - mx * mx, yy / n - my * my, xy / n - mx * my);
+            println!(
+                "{name} discs: {n:.0}; top-row elevation flow on a top edge's expected motion: \
+                 slope {:.3}, correlation {:.3}, expected sd {:.3} px, measured sd {:.3} px",
+                cxy / vx,
+                cxy / (vx * vy).sqrt(),
+                vx.sqrt(),
+                vy.sqrt()
+            );
+        }
+    }
+}
