@@ -254,8 +254,8 @@ impl Controller for Check {
                 *g += c;
             }
         }
-        // The elevation flow at each disc's top row against the closing speed's expected
-        // elevation motion of a top edge 1.75 m above the drone.
+        // The elevation flow at each disc's top row against the elevation motion its range
+        // rate would give a top edge 1.75 m above the drone (over the 0.5 s pair spacing).
         let mut known = ds.clone();
         know_motion(&mut known, obs.world, p);
         let v = obs.velocity;
@@ -263,22 +263,25 @@ impl Controller for Check {
         for (d, k) in ds.iter().zip(&known) {
             let rho = d.pos[0].hypot(d.pos[1]);
             let u = [d.pos[0] / rho, d.pos[1] / rho];
-            let closing = (k.vel[0] - v[0]) * u[0] + (k.vel[1] - v[1]) * u[1];
+            // Negative while it nears.
+            let range_rate = (k.vel[0] - v[0]) * u[0] + (k.vel[1] - v[1]) * u[1];
             let i = ((d.pos[1].atan2(d.pos[0]).rem_euclid(std::f64::consts::TAU) / sector)
                 as usize)
                 .min(MAP_W - 1);
-            // The highest row whose return is within 1 m of the nearest.
+            // The highest row whose return is within 1 m of the nearest, horizontally.
             let mut top = None;
+            let row_deg = (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) / MAP_H as f64;
             for j in 0..MAP_H {
                 let m = f64::from(l[0][i][j]);
-                if m > 0.0 && (d_max * (1.0 - m.min(1.0)) - rho).abs() < 1.0 {
+                let el = (FOV_EL_MIN_DEG + (j as f64 + 0.5) * row_deg).to_radians();
+                if m > 0.0 && (d_max * (1.0 - m.min(1.0)) * el.cos() - rho).abs() < 1.0 {
                     top = Some(j);
                 }
             }
             let Some(j) = top else { continue };
             let el_px = f64::from(l[1][i][j]) * f64::from(FLOW_SCALE_EL);
             let h = 1.75;
-            let expect = -h * closing / (rho * rho + h * h) * 0.5 * px_per_rad;
+            let expect = -h * range_rate / (rho * rho + h * h) * 0.5 * px_per_rad;
             if let Ok(mut r) = REG.lock() {
                 let r = &mut r[usize::from(k.moving)];
                 for (a, b) in r.iter_mut().zip([

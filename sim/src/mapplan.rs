@@ -182,7 +182,8 @@ pub fn discs(prm: &MapPlannerParams, lidar: &Lidar, velocity: [f64; 2]) -> Vec<D
 /// the planner on the map flies 30 / 28 / 19 of the t1-7d7s / t1-13d13s / t1-25d trials
 /// knowing the motion, 19 / 7 / 0 with the flow's; on the true nearest obstacle of each
 /// sector with only the motion across the line of sight (a perfect azimuth flow) it flies
-/// 18 / - / 4 of 7 + 7 and 25 dynamic: what it lacks is the motion along the line of sight.
+/// 18 of the t1-7d7s trials and 4 of the t1-25d ones: what it lacks is the motion along the
+/// line of sight.
 pub fn know_motion(discs: &mut [Disc], world: &World, position: [f64; 3]) {
     let sector = core::f64::consts::TAU / MAP_W as f64;
     for d in discs {
