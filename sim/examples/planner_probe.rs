@@ -26,14 +26,13 @@
 //!   (the nearest surface 9 horizontal rays across each sector meet at the fly height):
 //!   sectors the map misses, sectors it fills with nothing there, and its range error.
 
-use p2m_core::dims::{
-    D_MAX_M, FLOW_SCALE_EL, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, MAP_H, MAP_W,
-};
+use p2m_core::dims::{D_MAX_M, FLOW_SCALE_EL, MAP_H, MAP_W};
 use p2m_core::qflow::QFlow;
 use p2m_sim::bench::{run_row, RunOptions};
 use p2m_sim::episode::{Controller, Observation, Outcome};
+use p2m_sim::flowgt::px_per_rad;
 use p2m_sim::mapplan::{
-    discs, know_motion, plan_among, vertical_hold, Disc, MapExpert, MapPlannerParams,
+    discs, know_motion, plan_among, row_elevation, vertical_hold, Disc, MapExpert, MapPlannerParams,
 };
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario;
@@ -259,7 +258,7 @@ impl Controller for Check {
         let mut known = ds.clone();
         know_motion(&mut known, obs.world, p);
         let v = obs.velocity;
-        let px_per_rad = FRAME_H as f64 / (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG).to_radians();
+        let px_per_rad = px_per_rad().0;
         for (d, k) in ds.iter().zip(&known) {
             let rho = d.pos[0].hypot(d.pos[1]);
             let u = [d.pos[0] / rho, d.pos[1] / rho];
@@ -270,11 +269,11 @@ impl Controller for Check {
                 .min(MAP_W - 1);
             // The highest row whose return is within 1 m of the nearest, horizontally.
             let mut top = None;
-            let row_deg = (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) / MAP_H as f64;
             for j in 0..MAP_H {
                 let m = f64::from(l[0][i][j]);
-                let el = (FOV_EL_MIN_DEG + (j as f64 + 0.5) * row_deg).to_radians();
-                if m > 0.0 && (d_max * (1.0 - m.min(1.0)) * el.cos() - rho).abs() < 1.0 {
+                if m > 0.0
+                    && (d_max * (1.0 - m.min(1.0)) * row_elevation(j).cos() - rho).abs() < 1.0
+                {
                     top = Some(j);
                 }
             }

@@ -50,7 +50,7 @@ pub struct FlowTruth {
 }
 
 /// Pixels per radian of the 96 x 16 frame, (elevation, azimuth).
-fn px_per_rad() -> (f64, f64) {
+pub fn px_per_rad() -> (f64, f64) {
     let el = FRAME_H as f64 / (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG).to_radians();
     let az = FRAME_W as f64 / std::f64::consts::TAU;
     (el, az)

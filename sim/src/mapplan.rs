@@ -127,7 +127,7 @@ pub struct Disc {
 }
 
 /// The centre elevation of coarse map row `j`, radians.
-fn row_elevation(j: usize) -> f64 {
+pub fn row_elevation(j: usize) -> f64 {
     let fine = (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) / FINE_H as f64;
     (FOV_EL_MIN_DEG + (POOL * j) as f64 * fine + 0.5 * POOL as f64 * fine).to_radians()
 }
