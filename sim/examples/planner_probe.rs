@@ -4,6 +4,7 @@
 //! policy input's view put back at a time.
 //!
 //! `cargo run --release -p p2m-sim --example planner_probe -- VARIANT ROW [TRIALS] [SEED]`
+//! (threads from `THREADS`, default 1)
 //!
 //! Variants (every obstacle whose height spans the fly height and whose surface is within
 //! the map's range, `D_MAX`):
@@ -24,13 +25,30 @@
 //! - `map-motion`: it, with the discs' true motion ([`p2m_sim::mapplan::know_motion`]);
 //! - `map-check`: `map-motion`, and each tick compares the map's sectors with the truth
 //!   (the nearest surface 9 horizontal rays across each sector meet at the fly height):
-//!   sectors the map misses, sectors it fills with nothing there, and its range error.
+//!   sectors the map misses, sectors it fills with nothing there, and its range error;
+//!   and the elevation flow of each disc's top row against the climb its true range rate
+//!   would give a top edge 1.75 m up, in the policy input and in the exact flow of that
+//!   cell ([`FlowRecorder`]);
+//! - `map-radial-exact`: the map planner with each disc's speed along the line of sight
+//!   read from the exact elevation flow of its top row (a point `z` above the drone climbs
+//!   by `-z range_rate / (rho^2 + z^2)`), and that speed's error against the truth;
+//! - `map-radial`: the same read from the policy input's flow.
+//!
+//! The planner's settings are [`MapPlannerParams::default`]'s; the environment variables
+//! `GAP_CAP_M`, `CREEP_MARGIN_FRACTION` and `CREEP_MARGIN_MOVER_M` override those fields
+//! (`GAP_CAP_M=0 CREEP_MARGIN_FRACTION=1` is the planner before the pocket changes), and
+//! `TRACE=1` prints where each failed flight ended.
 
-use p2m_core::dims::{D_MAX_M, FLOW_SCALE_EL, MAP_H, MAP_W};
+use p2m_core::dims::{
+    D_MAX_M, FINE_H, FLOW_SCALE_EL, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, MAP_H, MAP_W, POOL,
+};
+
+use p2m_core::nn::Lidar;
+use p2m_core::pipeline::FLAG_POLICY_COMMAND;
 use p2m_core::qflow::QFlow;
 use p2m_sim::bench::{run_row, RunOptions};
 use p2m_sim::episode::{Controller, Observation, Outcome};
-use p2m_sim::flowgt::px_per_rad;
+use p2m_sim::flowgt::{px_per_rad, CellClass, FlowRecorder};
 use p2m_sim::mapplan::{
     discs, know_motion, plan_among, row_elevation, vertical_hold, Disc, MapExpert, MapPlannerParams,
 };
@@ -177,17 +195,119 @@ impl Controller for Oracle {
     }
 }
 
+/// The map sector a disc is in.
+fn sector_of(d: &Disc) -> usize {
+    let sector = std::f64::consts::TAU / MAP_W as f64;
+    ((d.pos[1].atan2(d.pos[0]).rem_euclid(std::f64::consts::TAU) / sector) as usize).min(MAP_W - 1)
+}
+
+/// The highest row of sector `i` whose return is within 1 m of the horizontal range `rho`.
+fn top_row(l: &Lidar, i: usize, rho: f64) -> Option<usize> {
+    let d_max = f64::from(D_MAX_M);
+    (0..MAP_H).rev().find(|&j| {
+        let m = f64::from(l[0][i][j]);
+        m > 0.0 && (d_max * (1.0 - m.min(1.0)) * row_elevation(j).cos() - rho).abs() < 1.0
+    })
+}
+
+/// The map planner with each disc's speed along the line of sight read from the
+/// elevation flow of its top row: the flow a point on a column's side `z` above the
+/// drone climbs by as it nears is `-z range_rate / (rho^2 + z^2)`.
+struct Radial {
+    eyes: PolicyController<QFlow>,
+    prm: MapPlannerParams,
+    truth: FlowRecorder,
+    /// Read the exact flow of the cell instead of the policy input's.
+    exact: bool,
+}
+
+impl Controller for Radial {
+    fn name(&self) -> String {
+        "map-radial".into()
+    }
+
+    fn needs_lidar(&self) -> bool {
+        true
+    }
+
+    fn reset(&mut self) {
+        self.eyes.reset();
+        self.truth = FlowRecorder::new();
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
+        self.truth.record(obs.world, obs.position);
+        let fallback = self.eyes.act(obs);
+        if self.eyes.last_flags() & FLAG_POLICY_COMMAND == 0 {
+            return fallback;
+        }
+        let exact = self.truth.truth();
+        let l = self.eyes.pipeline().lidar();
+        let st = self.eyes.pipeline().state_input();
+        let v = [5.0 * f64::from(st[3]), 5.0 * f64::from(st[4]), 5.0 * f64::from(st[5])];
+        let mut ds = discs(&self.prm, l, [v[0], v[1]]);
+        let mut known = ds.clone();
+        know_motion(&mut known, obs.world, obs.position);
+        let px_per_rad = px_per_rad().0;
+        for (d, k) in ds.iter_mut().zip(&known) {
+            let rho = d.pos[0].hypot(d.pos[1]);
+            let u = [d.pos[0] / rho, d.pos[1] / rho];
+            let i = sector_of(d);
+            let Some(j) = top_row(l, i, rho) else { continue };
+            // The nearest point of the row's block is on its lowest fine row (a column's
+            // side nears the drone downwards).
+            let fine = (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) / FINE_H as f64;
+            let el = FOV_EL_MIN_DEG + (POOL * j) as f64 * fine + 0.5 * fine;
+            let z = rho * el.to_radians().tan();
+            if z < 0.5 {
+                continue;
+            }
+            let el_px = match (&exact, self.exact) {
+                (Some(t), true) => f64::from(t.flow.0[0][i][j]),
+                (None, true) => continue,
+                (_, false) => f64::from(l[1][i][j]) * f64::from(FLOW_SCALE_EL),
+            };
+            let d_el = el_px / px_per_rad / 0.5;
+            let range_rate = -d_el * (rho * rho + z * z) / z;
+            let along = range_rate + v[0] * u[0] + v[1] * u[1];
+            let true_along = k.vel[0] * u[0] + k.vel[1] * u[1];
+            if let Ok(mut r) = RAD.lock() {
+                let r = &mut r[usize::from(k.moving)];
+                let e = along - true_along;
+                r[0] += 1.0;
+                r[1] += e;
+                r[2] += e * e;
+                r[3] += true_along * true_along;
+            }
+            d.vel = [d.vel[0] + along * u[0], d.vel[1] + along * u[1]];
+            d.moving = d.vel[0].hypot(d.vel[1]) > self.prm.moving_min_m_s;
+        }
+        let g = [f64::from(st[0]), f64::from(st[1])];
+        let gn = g[0].hypot(g[1]).max(1e-9);
+        let a = plan_among(&self.prm, obs.vehicle, &ds, [g[0] / gn, g[1] / gn], v);
+        let a = [a[0], a[1], vertical_hold(v[2])];
+        self.eyes.commanded(a);
+        a
+    }
+}
+
+/// `[n, sum err, sum err^2, sum truth^2]` of the line-of-sight speed `map-radial` reads,
+/// static and moving discs.
+static RAD: std::sync::Mutex<[[f64; 4]; 2]> = std::sync::Mutex::new([[0.0; 4]; 2]);
+
 /// Per-sector comparison counts of `map-check`, over every worker.
 static CHECK: std::sync::Mutex<[f64; 6]> = std::sync::Mutex::new([0.0; 6]);
 
-/// Regression sums (n, x, y, xx, yy, xy) of the elevation flow at a disc's top row (y)
-/// on the top edge's expected motion (x), for static and moving discs.
-static REG: std::sync::Mutex<[[f64; 6]; 2]> = std::sync::Mutex::new([[0.0; 6]; 2]);
+/// Moment sums of the elevation flow at a disc's top row, for static and moving discs:
+/// `[1, x, y, z, xx, yy, zz, xy, xz, yz]` with x the top edge's expected motion, y the
+/// policy input's flow and z the exact flow of that cell ([`FlowRecorder`]).
+static REG: std::sync::Mutex<[[f64; 10]; 2]> = std::sync::Mutex::new([[0.0; 10]; 2]);
 
 /// The map planner knowing the motion, comparing its discs with the truth each tick.
 struct Check {
     inner: MapExpert<QFlow>,
     prm: MapPlannerParams,
+    truth: FlowRecorder,
 }
 
 impl Controller for Check {
@@ -201,11 +321,14 @@ impl Controller for Check {
 
     fn reset(&mut self) {
         self.inner.reset();
+        self.truth = FlowRecorder::new();
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
         let a = self.inner.act(obs);
         let p = obs.position;
+        self.truth.record(obs.world, p);
+        let exact = self.truth.truth();
         let l = self.inner.eyes().pipeline().lidar();
         let st = self.inner.eyes().pipeline().state_input();
         let ds = discs(&self.prm, l, [5.0 * f64::from(st[3]), 5.0 * f64::from(st[4])]);
@@ -264,33 +387,22 @@ impl Controller for Check {
             let u = [d.pos[0] / rho, d.pos[1] / rho];
             // Negative while it nears.
             let range_rate = (k.vel[0] - v[0]) * u[0] + (k.vel[1] - v[1]) * u[1];
-            let i = ((d.pos[1].atan2(d.pos[0]).rem_euclid(std::f64::consts::TAU) / sector)
-                as usize)
-                .min(MAP_W - 1);
-            // The highest row whose return is within 1 m of the nearest, horizontally.
-            let mut top = None;
-            for j in 0..MAP_H {
-                let m = f64::from(l[0][i][j]);
-                if m > 0.0
-                    && (d_max * (1.0 - m.min(1.0)) * row_elevation(j).cos() - rho).abs() < 1.0
-                {
-                    top = Some(j);
-                }
+            let i = sector_of(d);
+            let Some(j) = top_row(l, i, rho) else { continue };
+            let Some(t) = &exact else { continue };
+            if t.class[i][j] == CellClass::Empty {
+                continue;
             }
-            let Some(j) = top else { continue };
             let el_px = f64::from(l[1][i][j]) * f64::from(FLOW_SCALE_EL);
+            let gt = f64::from(t.flow.0[0][i][j]);
             let h = 1.75;
             let expect = -h * range_rate / (rho * rho + h * h) * 0.5 * px_per_rad;
             if let Ok(mut r) = REG.lock() {
                 let r = &mut r[usize::from(k.moving)];
-                for (a, b) in r.iter_mut().zip([
-                    1.0,
-                    expect,
-                    el_px,
-                    expect * expect,
-                    el_px * el_px,
-                    expect * el_px,
-                ]) {
+                let (x, y, z) = (expect, el_px, gt);
+                for (a, b) in
+                    r.iter_mut().zip([1.0, x, y, z, x * x, y * y, z * z, x * y, x * z, y * z])
+                {
                     *a += b;
                 }
             }
@@ -303,8 +415,13 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let usage = "usage: planner_probe VARIANT ROW [TRIALS] [SEED]";
     let check = args.first().map(String::as_str) == Some("map-check");
+    let radial = match args.first().map(String::as_str) {
+        Some("map-radial-exact") => Some(true),
+        Some("map-radial") => Some(false),
+        _ => None,
+    };
     let (map, motion) = match args.first().map(String::as_str) {
-        Some("map") => (true, false),
+        Some("map" | "map-radial" | "map-radial-exact") => (true, false),
         Some("map-motion" | "map-check") => (true, true),
         _ => (false, false),
     };
@@ -336,8 +453,17 @@ fn main() {
     let trials = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(30);
     let seed = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(0);
     let threads = std::env::var("THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or(1);
-    let opts = RunOptions { trials, seed, threads, traced: 0 };
-    let prm = MapPlannerParams::default();
+    let traced = if std::env::var_os("TRACE").is_some() { trials } else { 0 };
+    let opts = RunOptions { trials, seed, threads, traced };
+    let mut prm = MapPlannerParams::default();
+    let env = |name: &str, to: &mut f64| {
+        if let Ok(s) = std::env::var(name) {
+            *to = s.parse().unwrap_or_else(|e| panic!("{name}={s}: {e}"));
+        }
+    };
+    env("GAP_CAP_M", &mut prm.gap_cap_m);
+    env("CREEP_MARGIN_FRACTION", &mut prm.creep_margin_fraction);
+    env("CREEP_MARGIN_MOVER_M", &mut prm.creep_margin_mover_m);
     let models = map.then(|| {
         let read = |f: &str| std::fs::read(f).unwrap_or_else(|e| panic!("{f}: {e}"));
         (read("models/policy.p2mm"), read("models/flow.p2mm"))
@@ -350,10 +476,13 @@ fn main() {
                 net.load(flow).expect("the flow model loads");
                 let eyes = PolicyController::with_estimator("map", policy, &lidar, *net)
                     .expect("the policy loads");
+                if let Some(exact) = radial {
+                    return Box::new(Radial { eyes, prm, truth: FlowRecorder::new(), exact });
+                }
                 let mut m = MapExpert::new(prm, eyes);
                 m.knows_motion = motion;
                 if check {
-                    Box::new(Check { inner: m, prm })
+                    Box::new(Check { inner: m, prm, truth: FlowRecorder::new() })
                 } else {
                     Box::new(m)
                 }
@@ -370,6 +499,30 @@ fn main() {
         }
     }
     println!("{} {row}: {ok}/{trials} success, failures {fails:?}", args[0]);
+    for f in &flights {
+        let Some(t) = f.trace.as_ref().filter(|_| f.outcome != Outcome::Success) else {
+            continue;
+        };
+        let end = t.drone.last().copied().unwrap_or_default();
+        let back = t.drone.len().saturating_sub(500);
+        let then = t.drone.get(back).copied().unwrap_or_default();
+        println!(
+            "  {:?} after {:.1} s at ({:.1}, {:.1}); 10 s before at ({:.1}, {:.1})",
+            f.outcome, f.duration_s, end[0], end[1], then[0], then[1]
+        );
+    }
+    if radial.is_some() {
+        let r = RAD.lock().map(|g| *g).unwrap_or_default();
+        for (name, [n, e, ee, tt]) in ["static", "moving"].iter().zip(r) {
+            println!(
+                "{name} discs: {n:.0}; speed along the line of sight read: mean error {:.3} m/s, \
+                 rms error {:.3} m/s, rms truth {:.3} m/s",
+                e / n,
+                (ee / n).sqrt(),
+                (tt / n).sqrt()
+            );
+        }
+    }
     if check {
         let c = CHECK.lock().map(|g| *g).unwrap_or_default();
         println!(
@@ -382,16 +535,23 @@ fn main() {
             c[4] / c[3].max(1.0)
         );
         let r = REG.lock().map(|g| *g).unwrap_or_default();
-        for (name, [n, x, y, xx, yy, xy]) in ["static", "moving"].iter().zip(r) {
-            let (mx, my) = (x / n, y / n);
-            let (vx, vy, cxy) = (xx / n - mx * mx, yy / n - my * my, xy / n - mx * my);
+        for (name, [n, x, y, z, xx, yy, zz, xy, xz, yz]) in ["static", "moving"].iter().zip(r) {
+            let (mx, my, mz) = (x / n, y / n, z / n);
+            let (vx, vy, vz) = (xx / n - mx * mx, yy / n - my * my, zz / n - mz * mz);
+            let (cxy, cxz, cyz) = (xy / n - mx * my, xz / n - mx * mz, yz / n - my * mz);
             println!(
-                "{name} discs: {n:.0}; top-row elevation flow on a top edge's expected motion: \
-                 slope {:.3}, correlation {:.3}, expected sd {:.3} px, measured sd {:.3} px",
-                cxy / vx,
-                cxy / (vx * vy).sqrt(),
+                "{name} discs: {n:.0}; top-row elevation flow: sd {:.3} px expected for the top \
+                 edge, {:.3} exact, {:.3} input; correlation expected-exact {:.3}, \
+                 expected-input {:.3}, exact-input {:.3}; input on exact: slope {:.3}, \
+                 rms difference {:.3} px",
                 vx.sqrt(),
-                vy.sqrt()
+                vz.sqrt(),
+                vy.sqrt(),
+                cxz / (vx * vz).sqrt(),
+                cxy / (vx * vy).sqrt(),
+                cyz / (vy * vz).sqrt(),
+                cyz / vz,
+                ((yy - 2.0 * yz + zz) / n).sqrt()
             );
         }
     }

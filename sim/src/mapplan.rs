@@ -23,10 +23,17 @@
 //! hover until the timeout ([`MapPlannerParams::stop_after_s`] has the measurements).
 //!
 //! Motion along the line of sight could in principle be read from the elevation flow of
-//! the rows well above the horizon (a point nearing climbs); tried, it made the planner
-//! worse (20 % against 57 % on t1-7d7s, 30 trials): the flow network's elevation flow on a
-//! surface's inside is near zero, so whatever is ahead seemed to recede at the drone's own
-//! speed.
+//! the rows well above the horizon (a point on a column's side nears the drone climbing);
+//! tried, it made the planner worse (20 % against 57 % on t1-7d7s, 30 trials). It is not
+//! the flow network: read from the simulator's exact flow of the same cells, that speed is
+//! off by 1.1-2.1 m/s rms on static columns and 2.5-3.0 m/s on movers, whose true speed
+//! along the line of sight is 1.5 m/s rms, and the planner flies 5 and 1 of 30 trials on
+//! t1-7d7s and t1-44s with it (1 of 10 on t1-25d), against 19 and 15 without
+//! (`examples/planner_probe`, `map-radial-exact`; `map-radial` reads the input's flow and
+//! does no better). A 36 x 6
+//! cell's flow is that of the one point the map shows, at a height known only to within
+//! its 10-degree row, and the climb is the range rate times `z / (rho^2 + z^2)`: small and
+//! uncertain where the column is near.
 //!
 //! That motion is what the planner lacks, not the map's geometry: [`plan_knowing_motion`]
 //! gives each disc the true velocity of the obstacle it saw ([`know_motion`]) and flies
@@ -41,6 +48,22 @@
 //! Tried, not kept: a sector joining one neighbour at a similar range (within 0.5 m) has
 //! its disc at their shared edge rather than at its centre (14 against 15 of 30 on 44
 //! static, 20 against 19 on t1-7d7s).
+//!
+//! Those timeouts were the planner hovering where it stopped, every way forward ruled out
+//! or dearer than staying: two columns' faces 0.4 m either side of the way on, inside the
+//! fan's static margin. Two changes let it out, each measured on the map itself
+//! (`planner_probe map`, seed 0):
+//! - it aims at the most goal-ward open direction rather than at the goal
+//!   ([`MapPlannerParams::gap_cap_m`]), so a pocket's side is worth flying towards;
+//! - the creep's rollouts keep a fifth of the static margin
+//!   ([`MapPlannerParams::creep_margin_fraction`]), unless a moving disc is within 2 m.
+//!
+//! Of 30 trials of 44 static, 15 before, 18 with the first, 22 with the second, 24 with
+//! both, 23 with the second kept from movers. Among movers the second alone was costly:
+//! 39 of 100 t2-medium trials against 67 before and 75 with the first, 56 with both, 71
+//! with both and the mover condition. Over 100 trials a row (seed 0) the planner with both
+//! flies 71 / 40 / 5 / 12 / 75 / 93 / 71 / 30 % on the eight Table I and II rows against
+//! 63 / 25 / 0 / 6 / 49 / 96 / 67 / 19 % before.
 
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_W, MAP_H,
@@ -54,6 +77,7 @@ use serde::Serialize;
 use crate::episode::{Controller, Observation};
 use crate::expert::{rollout_by, track, ExpertParams, RULED_OUT};
 use crate::policy::PolicyController;
+use crate::reward::R_D;
 use crate::vehicle::VehicleParams;
 use crate::world::World;
 
@@ -98,6 +122,19 @@ pub struct MapPlannerParams {
     /// t1-44s / t1-7d7s / t1-13d13s against 42 / 57 / 21 % without (100 trials, seed 0);
     /// each alone gained less (30 trials).
     pub stop_after_s: f64,
+    /// Aim at the most goal-ward open direction instead of the goal (0: the goal): of the
+    /// sectors' centres and the goal's direction, the one whose free length (to the first
+    /// disc grown by the drone and the static margin), capped at this, times the cosine of
+    /// its angle to the goal is largest, m. The fan and its progress term use it; 3 and 6
+    /// measured alike (17 and 18 of 30 on 44 static, 20 and 19 on t1-7d7s), 6 better on
+    /// t1-13d13s (12 against 8).
+    pub gap_cap_m: f64,
+    /// The static margin of the creep's rollouts, as a fraction of the fan's (1: the same),
+    /// unless a moving disc is within [`MapPlannerParams::creep_margin_mover_m`]: a pocket
+    /// of static columns the fan keeps clear of by its margin is left at a creep.
+    pub creep_margin_fraction: f64,
+    /// See [`MapPlannerParams::creep_margin_fraction`], m.
+    pub creep_margin_mover_m: f64,
 }
 
 impl Default for MapPlannerParams {
@@ -109,6 +146,9 @@ impl Default for MapPlannerParams {
             chord_fraction: 0.5,
             stop_after_s: 0.5,
             creep_fraction: 0.1,
+            gap_cap_m: 6.0,
+            creep_margin_fraction: 0.2,
+            creep_margin_mover_m: 2.0,
         }
     }
 }
@@ -269,9 +309,20 @@ pub fn plan_among(
     let p = &prm.plan;
     let start = [0.0, 0.0, p.height_m];
     let stop_after = prm.stop_after_s;
+    let g = if prm.gap_cap_m > 0.0 { open_direction(prm, obstacles, g) } else { g };
+    // The creep's margin: smaller among static columns, the fan's beside a mover.
+    let mover_near =
+        obstacles.iter().any(|o| o.moving && o.pos[0].hypot(o.pos[1]) < prm.creep_margin_mover_m);
+    let creep_p = if mover_near {
+        *p
+    } else {
+        ExpertParams { margin_m: p.margin_m * prm.creep_margin_fraction, ..*p }
+    };
     let score_by = |v_des: [f64; 2], stop: bool| {
         let f = move |t: f64| if stop && t >= stop_after { [0.0; 2] } else { v_des };
-        let (cost, end) = rollout_by(p, vehicle, start, v, &f, &|q, t, each| {
+        let slow = v_des[0].hypot(v_des[1]) <= 1.01 * p.cruise_m_s * prm.creep_fraction;
+        let pp = if slow { &creep_p } else { p };
+        let (cost, end) = rollout_by(pp, vehicle, start, v, &f, &|q, t, each| {
             for o in obstacles {
                 let d = [q[0] - o.pos[0] - o.vel[0] * t, q[1] - o.pos[1] - o.vel[1] * t];
                 each(d[0].hypot(d[1]) - o.radius, o.moving);
@@ -309,6 +360,38 @@ pub fn plan_among(
     }
     let a = track(p, best.0, v, p.height_m);
     [a[0], a[1], vertical_hold(v[2])]
+}
+
+/// The direction [`MapPlannerParams::gap_cap_m`] aims at, a unit vector.
+fn open_direction(prm: &MapPlannerParams, obstacles: &[Disc], g: [f64; 2]) -> [f64; 2] {
+    let grow = R_D + prm.plan.margin_m;
+    let free = |u: [f64; 2]| {
+        let mut t_min = prm.gap_cap_m;
+        for o in obstacles {
+            let r = o.radius + grow;
+            let along = o.pos[0] * u[0] + o.pos[1] * u[1];
+            if along <= 0.0 {
+                continue;
+            }
+            let off2 = o.pos[0] * o.pos[0] + o.pos[1] * o.pos[1] - along * along;
+            if off2 >= r * r {
+                continue;
+            }
+            t_min = t_min.min((along - (r * r - off2).sqrt()).max(0.0));
+        }
+        t_min
+    };
+    let sector = core::f64::consts::TAU / MAP_W as f64;
+    let mut best = (g, free(g));
+    for i in 0..MAP_W {
+        let a = (i as f64 + 0.5) * sector;
+        let u = [a.cos(), a.sin()];
+        let s = free(u) * (u[0] * g[0] + u[1] * g[1]);
+        if s > best.1 {
+            best = (u, s);
+        }
+    }
+    best.0
 }
 
 /// The map planner as a controller: the core pipeline makes the policy input from the
@@ -436,6 +519,58 @@ mod tests {
         // Bad input: a NaN velocity gets a hover command, not a NaN.
         let a = plan(&prm, &veh, &empty, &state([0.0, 1.0], [f32::NAN, 0.0]));
         assert!(a.iter().all(|x| x.is_finite()), "{a:?}");
+    }
+
+    #[test]
+    fn it_aims_at_the_open_direction_nearest_the_goal() {
+        let prm = MapPlannerParams::default();
+        let at = |deg: f64, rho: f64| {
+            let t = deg.to_radians();
+            Disc { pos: [rho * t.cos(), rho * t.sin()], vel: [0.0; 2], radius: 0.1, moving: false }
+        };
+        let deg = |u: [f64; 2]| u[1].atan2(u[0]).to_degrees();
+        // In the open, and with only a far return ahead (beyond the cap), the goal.
+        assert_eq!(open_direction(&prm, &[], [0.0, 1.0]), [0.0, 1.0]);
+        assert_eq!(open_direction(&prm, &[at(90.0, 9.0)], [0.0, 1.0]), [0.0, 1.0]);
+        // A wall of returns 1.5 m away from 55 to 125 degrees, the goal at 90: the aim turns
+        // past its end on either side (past the end's disc grown by the drone and margin,
+        // about 26 degrees at that range), not further than it must.
+        let wall: Vec<Disc> = (0..15).map(|k| at(55.0 + 5.0 * k as f64, 1.5)).collect();
+        let a = deg(open_direction(&prm, &wall, [0.0, 1.0]));
+        assert!((15.0..=30.0).contains(&a) || (150.0..=165.0).contains(&a), "{a}");
+        // Goal at 100 degrees: the side nearer the goal.
+        let g = [100f64.to_radians().cos(), 100f64.to_radians().sin()];
+        let a = deg(open_direction(&prm, &wall, g));
+        assert!((150.0..=165.0).contains(&a), "{a}");
+        // Off: the goal.
+        let off = MapPlannerParams { gap_cap_m: 0.0, ..prm };
+        let v = [0.0; 3];
+        let veh = VehicleParams::default();
+        let a_on = plan_among(&prm, &veh, &wall, g, v);
+        let a_off = plan_among(&off, &veh, &wall, g, v);
+        assert!(a_on != a_off, "{a_on:?}");
+    }
+
+    #[test]
+    fn it_creeps_out_of_a_pocket_of_static_columns_but_not_beside_a_mover() {
+        let prm = MapPlannerParams::default();
+        let veh = VehicleParams::default();
+        // Hovering between two columns' near faces 0.4 m either side of the way ahead
+        // (returns as the map shows them, one per sector), the goal ahead: the fan's margin
+        // rules every way forward out, the creep's smaller one lets it through.
+        let d = |x: f64, y: f64| Disc { pos: [x, y], vel: [0.0; 2], radius: 0.03, moving: false };
+        let mut pocket = vec![d(0.57, 0.27), d(0.48, 0.33), d(0.43, 0.43), d(0.40, 0.58)];
+        pocket.extend([d(-0.40, 0.57), d(-0.44, 0.44), d(-0.50, 0.35), d(-0.60, 0.28)]);
+        let v = [0.0; 3];
+        let full = MapPlannerParams { creep_margin_fraction: 1.0, ..prm };
+        let a = plan_among(&full, &veh, &pocket, [0.0, 1.0], v);
+        assert!(a[1] < 0.1, "with the fan's margin it holds: {a:?}");
+        let a = plan_among(&prm, &veh, &pocket, [0.0, 1.0], v);
+        assert!(a[1] > 0.3 && a[0].abs() < 0.5, "it creeps on between them: {a:?}");
+        // The same with a mover 1.5 m to the side: it keeps the fan's margin.
+        pocket.push(Disc { pos: [1.5, 0.0], vel: [0.0, 1.0], radius: 0.1, moving: true });
+        let a = plan_among(&prm, &veh, &pocket, [0.0, 1.0], v);
+        assert!(a[1] < 0.1, "beside a mover it holds: {a:?}");
     }
 
     #[test]
