@@ -30,10 +30,9 @@
 //! along the line of sight is 1.5 m/s rms, and the planner flies 5 and 1 of 30 trials on
 //! t1-7d7s and t1-44s with it (1 of 10 on t1-25d), against 19 and 15 without
 //! (`examples/planner_probe`, `map-radial-exact`; `map-radial` reads the input's flow and
-//! does no better). A 36 x 6
-//! cell's flow is that of the one point the map shows, at a height known only to within
-//! its 10-degree row, and the climb is the range rate times `z / (rho^2 + z^2)`: small and
-//! uncertain where the column is near.
+//! does no better). A 36 x 6 cell's flow is that of the one point the map shows, at a
+//! height known only to within its 10-degree row, and the climb is the range rate times
+//! `z / (rho^2 + z^2)`: small where the column is far, uncertain where it is near.
 //!
 //! That motion is what the planner lacks, not the map's geometry: [`plan_knowing_motion`]
 //! gives each disc the true velocity of the obstacle it saw ([`know_motion`]) and flies
@@ -49,14 +48,15 @@
 //! its disc at their shared edge rather than at its centre (14 against 15 of 30 on 44
 //! static, 20 against 19 on t1-7d7s).
 //!
-//! Those timeouts were the planner hovering where it stopped, every way forward ruled out
-//! or dearer than staying: two columns' faces 0.4 m either side of the way on, inside the
+//! The timeouts on 44 static were the planner hovering where it stopped, every way forward
+//! ruled out or dearer than staying: two columns' faces 0.4 m either side of the way on, inside the
 //! fan's static margin. Two changes let it out, each measured on the map itself
 //! (`planner_probe map`, seed 0):
 //! - it aims at the most goal-ward open direction rather than at the goal
 //!   ([`MapPlannerParams::gap_cap_m`]), so a pocket's side is worth flying towards;
-//! - the creep's rollouts keep a fifth of the static margin
-//!   ([`MapPlannerParams::creep_margin_fraction`]), unless a moving disc is within 2 m.
+//! - the rollouts at the creep's speed or slower (hovering included) keep a fifth of the
+//!   static margin ([`MapPlannerParams::creep_margin_fraction`]), unless a moving disc is
+//!   within 2 m.
 //!
 //! Of 30 trials of 44 static, 15 before, 18 with the first, 22 with the second, 24 with
 //! both, 23 with the second kept from movers. Among movers the second alone was costly:
@@ -125,13 +125,14 @@ pub struct MapPlannerParams {
     /// Aim at the most goal-ward open direction instead of the goal (0: the goal): of the
     /// sectors' centres and the goal's direction, the one whose free length (to the first
     /// disc grown by the drone and the static margin), capped at this, times the cosine of
-    /// its angle to the goal is largest, m. The fan and its progress term use it; 3 and 6
-    /// measured alike (17 and 18 of 30 on 44 static, 20 and 19 on t1-7d7s), 6 better on
-    /// t1-13d13s (12 against 8).
+    /// its angle to the goal is largest, m. The fan and its progress term use it; alone, 3
+    /// and 6 measured alike (17 and 18 of 30 on 44 static, 20 and 19 on t1-7d7s), 6 better
+    /// on t1-13d13s (12 against 8).
     pub gap_cap_m: f64,
-    /// The static margin of the creep's rollouts, as a fraction of the fan's (1: the same),
-    /// unless a moving disc is within [`MapPlannerParams::creep_margin_mover_m`]: a pocket
-    /// of static columns the fan keeps clear of by its margin is left at a creep.
+    /// The static margin of the rollouts at the creep's speed or slower (hovering and a
+    /// slow "keep going" included), as a fraction of the fan's (1: the same), unless a
+    /// moving disc is within [`MapPlannerParams::creep_margin_mover_m`]: a pocket of static
+    /// columns the fan keeps clear of by its margin is left at a creep.
     pub creep_margin_fraction: f64,
     /// See [`MapPlannerParams::creep_margin_fraction`], m.
     pub creep_margin_mover_m: f64,
