@@ -236,12 +236,15 @@ impl Controller for Radial {
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
-        self.truth.record(obs.world, obs.position);
+        // The exact flow only where it is read.
+        if self.exact {
+            self.truth.record(obs.world, obs.position);
+        }
         let fallback = self.eyes.act(obs);
         if self.eyes.last_flags() & FLAG_POLICY_COMMAND == 0 {
             return fallback;
         }
-        let exact = self.truth.truth();
+        let exact = if self.exact { self.truth.truth() } else { None };
         let l = self.eyes.pipeline().lidar();
         let st = self.eyes.pipeline().state_input();
         let v = [5.0 * f64::from(st[3]), 5.0 * f64::from(st[4]), 5.0 * f64::from(st[5])];
