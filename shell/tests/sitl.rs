@@ -1,8 +1,7 @@
 //! The SITL: the unchanged `p2m fly` binary flies the simulator through real protocols (the
 //! emulated Mid-360 on loopback UDP, the emulated PX4 on a socat pty pair), and every fault
 //! of the flight runtime's issue is injected through it. Needs socat (`.ci/test` installs
-//! it). The flights run one at a time (two cores), except the long packet flood, which
-//! runs beside the others.
+//! it). The flights run one at a time (two cores).
 
 mod common;
 
@@ -17,7 +16,16 @@ const BRAKE_BY_S: f64 = FAULT_AT_S + 0.1 + 0.06;
 /// reported (the runtime's state may be a tick older: 5 m/s^2 over 20 ms, doubled).
 const BRAKE_TOL_M_S2: f64 = 0.5;
 
+/// What the goal flight asks of `[realtime]`: the loop's thread under SCHED_FIFO on the
+/// first core, the memory locked.
+const REALTIME: &str = "\n[realtime]\npriority = 20\nlock_memory = true\ncpu = 0\n";
+
 fn good_flight(name: &str, n: u16, faults: &[&str]) -> Outcome {
+    good_flight_with(name, n, faults, None)
+}
+
+/// A flight to the goal; `extra` is added to the configuration.
+fn good_flight_with(name: &str, n: u16, faults: &[&str], extra: Option<&str>) -> Outcome {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let mut r = rig(name, n);
     let (px4, fc) = r.pty();
@@ -33,6 +41,9 @@ fn good_flight(name: &str, n: u16, faults: &[&str]) -> Outcome {
     ];
     args.extend_from_slice(faults);
     r.sitl(Some(&px4), &fc, &args);
+    if let Some(text) = extra {
+        r.add_to_config(text);
+    }
     let rec = r.dir.join("flight.mcap").display().to_string();
     let mut o = r.fly(&["--exit-after-goal", "0.5", "--duration", "32", "--record", &rec], 40);
     o.mcap = std::fs::read(&rec).ok();
@@ -112,7 +123,7 @@ fn assert_told(o: &Outcome, what: &str) {
 
 #[test]
 fn sitl_flies_a_benchmark_trial_to_the_goal() {
-    let o = good_flight("goal", 0, &[]);
+    let o = good_flight_with("goal", 0, &[], Some(REALTIME));
     assert_eq!(
         o.sitl["outcome"], "success",
         "the flight: {}\nfly said:\n{}",
@@ -135,6 +146,32 @@ fn sitl_flies_a_benchmark_trial_to_the_goal() {
     let dropped = o.fly["record_dropped"].as_u64().unwrap_or(u64::MAX);
     assert_eq!(n as u64 + dropped, ticks, "{n} tick records, {dropped} dropped, {ticks} ticks");
     assert_eq!(dropped, 0);
+    // `[realtime]`: what the kernel says the loop ran under, or each refusal, logged.
+    let rt = &o.fly["realtime"];
+    let refused: Vec<&str> = rt["refused"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|v| v.as_str()).collect())
+        .unwrap_or_default();
+    assert!(o.fly_log.contains("realtime: the loop runs under"), "{}", o.fly_log);
+    for r in &refused {
+        assert!(o.fly_log.contains(&format!("{r}; flying without it")), "logged: {r}");
+    }
+    let asked = |key: &str| !refused.iter().any(|r| r.starts_with(key));
+    if asked("realtime.priority") {
+        assert_eq!((rt["scheduler"].as_str(), rt["priority"].as_i64()), (Some("fifo"), Some(20)));
+    } else {
+        assert_ne!(rt["scheduler"], "fifo");
+    }
+    if asked("realtime.cpu") {
+        assert_eq!(rt["cpus"], serde_json::json!([0]));
+    }
+    let locked = rt["memory_locked_kb"].as_u64().unwrap_or(0);
+    if asked("realtime.lock_memory") {
+        let rss = o.fly["rss_kb"][2].as_u64().unwrap_or(u64::MAX);
+        assert!(locked >= rss, "{locked} kB locked, {rss} kB resident at the last tick");
+    } else {
+        assert_eq!(locked, 0);
+    }
 }
 
 #[test]

@@ -18,8 +18,8 @@ use crate::fly::{self, config::FlyConfig, FlyOptions};
     about = "Fly on the vehicle: Mid-360 in, PX4 acceleration setpoints out, 50 Hz, failsafes"
 )]
 pub struct Args {
-    /// The flight configuration (TOML: `[lidar]`, `[px4]`, `[models]`, `[mount]`, `[flight]`; see
-    /// docs/deployment.md). Unknown keys are errors.
+    /// The flight configuration (TOML: `[lidar]`, `[px4]`, `[models]`, `[mount]`, `[flight]`,
+    /// `[realtime]`; see docs/deployment.md). Unknown keys are errors.
     #[arg(long, value_name = "FILE")]
     pub config: PathBuf,
     /// The goal, ENU in PX4's local frame (x east, y north, z up), m; overrides

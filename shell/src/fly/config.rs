@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use crate::fly::realtime::RealtimeConfig;
 use crate::fly::supervisor::Response;
 use crate::livox::client::LivoxConfig;
 use crate::px4::Px4Config;
@@ -23,6 +24,8 @@ pub struct FlyConfig {
     pub mount: MountConfig,
     /// Goal, fence, staleness limits.
     pub flight: FlightConfig,
+    /// The loop's scheduling (SCHED_FIFO, locked memory, a core of its own).
+    pub realtime: RealtimeConfig,
 }
 
 /// `[models]`.
@@ -233,6 +236,9 @@ impl FlyConfig {
         if !(c.px4.state_hz.is_finite() && c.px4.state_hz >= 0.0) {
             return bad("px4.state_hz", "must be finite and not negative".into());
         }
+        if let Err((k, m)) = c.realtime.check() {
+            return bad(k, m);
+        }
         if c.px4.connection.is_empty() {
             return bad("px4.connection", "must name a serial port or address".into());
         }
@@ -274,6 +280,9 @@ mod tests {
             ("[flight]\ngeofence_min_m = [0.0, 0.0, 9.0]", "flight.geofence_min_m"),
             ("[mount]\nrotation_wxyz = [0.0, 0.0, 0.0, 0.0]", "mount.rotation_wxyz"),
             ("[px4]\ncomponent_id = 1", "px4.component_id"),
+            ("[realtime]\npriority = 100", "realtime.priority"),
+            ("[realtime]\ncpu = 4096", "realtime.cpu"),
+            ("[realtime]\npriorty = 50", "realtime"),
             ("[px4]\nstate = \"gps\"", "px4.state"),
             ("[flihgt]\n", "flihgt"),
         ] {

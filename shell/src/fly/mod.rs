@@ -9,6 +9,7 @@
 //! and skipped slots are counted as misses too.
 
 pub mod config;
+pub mod realtime;
 pub mod supervisor;
 
 use std::path::PathBuf;
@@ -129,7 +130,7 @@ pub fn goal(cfg: &FlyConfig, opt: &FlyOptions) -> Result<[f32; 3], String> {
 pub fn describe(cfg: &FlyConfig, goal: [f32; 3]) -> String {
     let l = &cfg.lidar;
     format!(
-        "Mid-360 at {}:{} (discovery {}), streams to {}:{{points {}, IMU {}, push {}}}; PX4 at {} (we are {}/{}, it is {}/{}, state from {:?}); policy {}, flow {}; goal ENU {:?} m within {} m; geofence {:?}..{:?} m",
+        "Mid-360 at {}:{} (discovery {}), streams to {}:{{points {}, IMU {}, push {}}}; PX4 at {} (we are {}/{}, it is {}/{}, state from {:?}); policy {}, flow {}; goal ENU {:?} m within {} m; geofence {:?}..{:?} m; loop under {}",
         l.sensor_ip,
         l.sensor_cmd_port,
         if l.discovery { format!("via {}", l.discovery_addr) } else { "off".into() },
@@ -149,6 +150,7 @@ pub fn describe(cfg: &FlyConfig, goal: [f32; 3]) -> String {
         cfg.flight.goal_radius_m,
         cfg.flight.geofence_min_m,
         cfg.flight.geofence_max_m,
+        cfg.realtime.describe(),
     )
 }
 
@@ -254,6 +256,8 @@ pub struct Summary {
     pub rss_kb: (u64, u64, u64),
     /// Resident memory every 10 s (the first 4096 samples), kB.
     pub rss_trace_kb: Vec<u64>,
+    /// What the loop's thread ran under (`[realtime]`), read back from the operating system.
+    pub realtime: realtime::RealtimeReport,
     /// Wall time, s.
     pub wall_s: f64,
 }
@@ -389,11 +393,16 @@ impl MemorySampler {
 
 /// Resident memory, kB (Linux; 0 elsewhere).
 pub fn rss_kb() -> u64 {
+    status_kb("VmRSS:")
+}
+
+/// A field of `/proc/self/status` in kB, such as `VmRSS:` (Linux; 0 elsewhere).
+pub fn status_kb(field: &str) -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
             s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
+                .find(|l| l.starts_with(field))
                 .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
         })
         .unwrap_or(0)
@@ -453,6 +462,8 @@ fn fly_with<E: FlowEstimator>(
         Some(p) => Some(crate::record::Recorder::create(p)?),
         None => None,
     };
+    // Last, so that the reader, receiver and recorder threads keep the default scheduler.
+    let realtime = realtime::apply(&cfg.realtime)?;
     let mut sup = Supervisor::default();
     let mut pos_hist = PositionHistory::default();
     let mut att_hist = AttitudeHistory::default();
@@ -460,7 +471,7 @@ fn fly_with<E: FlowEstimator>(
     let mut poses: Vec<Pose> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
     let mut jitter = Histogram::new();
     let mut cost = Histogram::new();
-    let mut sum = Summary::default();
+    let mut sum = Summary { realtime, ..Summary::default() };
     let mut last_lidar_us: Option<i64> = None;
     let mut yaw_ned = cfg.flight.yaw_deg.map(f32::to_radians);
     let mut goal_at: Option<i64> = None;
@@ -625,6 +636,7 @@ fn fly_with<E: FlowEstimator>(
         if done {
             // Measured in the loop: once it stops draining, the receiver fills its queue.
             sum.rss_kb.2 = rss_kb();
+            sum.realtime.memory_locked_kb = status_kb("VmLck:");
             break;
         }
     }

@@ -170,6 +170,22 @@ impl Rig {
 }
 
 impl Rig {
+    /// Appends `text` to the configuration `p2m sitl` wrote, once it is whole (its last
+    /// line, `flight.geofence_max_m`, written).
+    pub fn add_to_config(&self, text: &str) {
+        let p = self.dir.join("fly.toml");
+        let t = Instant::now();
+        loop {
+            let now = std::fs::read_to_string(&p).unwrap_or_default();
+            if now.contains("geofence_max_m") && now.ends_with('\n') {
+                std::fs::write(&p, now + text).expect("the configuration");
+                return;
+            }
+            assert!(t.elapsed() < Duration::from_secs(5), "p2m sitl left {now:?}");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
     /// Runs `p2m fly` on the written configuration and returns its log (stderr).
     pub fn fly_only(&mut self, args: &[&str]) -> String {
         let out = Command::new(env!("CARGO_BIN_EXE_p2m"))
