@@ -175,6 +175,33 @@ fn sitl_flies_a_benchmark_trial_to_the_goal() {
 }
 
 #[test]
+fn sitl_a_required_realtime_setting_that_is_refused_stops_before_the_first_setpoint() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut r = rig("rt-required", 8);
+    let (px4, fc) = r.pty();
+    r.sitl(
+        Some(&px4),
+        &fc,
+        &["--row", GOOD_ROW, "--seed", GOOD_SEED, "--pilot-offboard-after", "0", "--duration", "3"],
+    );
+    // Core 1023 is on no machine this runs on: the pinning is refused.
+    r.add_to_config("\n[realtime]\npriority = 20\ncpu = 1023\nrequired = true\n");
+    let (ok, log, sitl) = r.fly_status(&["--duration", "3"], 5);
+    assert!(!ok, "p2m fly flew:\n{log}");
+    assert!(
+        log.contains("realtime.cpu: pinning the loop to core 1023 refused")
+            && log.contains("realtime.required = true"),
+        "the refusal and the key are named:\n{log}"
+    );
+    // The SITL's world, and its 3 s, start at the first setpoint: with none it never ends.
+    assert!(
+        sitl.is_none(),
+        "the SITL ran its world: {} setpoints were sent",
+        setpoints(sitl.as_ref().unwrap_or(&serde_json::Value::Null)).len()
+    );
+}
+
+#[test]
 fn sitl_fault_lidar_stream_stops() {
     let o = fault_flight("lidar-stop", 1, &["--fault-lidar-stop", &FAULT_AT_S.to_string()]);
     assert!(o.fly_ok, "p2m fly kept running and stopped cleanly:\n{}", o.fly_log);

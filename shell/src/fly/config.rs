@@ -24,7 +24,7 @@ pub struct FlyConfig {
     pub mount: MountConfig,
     /// Goal, fence, staleness limits.
     pub flight: FlightConfig,
-    /// The loop's scheduling (SCHED_FIFO, locked memory, a core of its own).
+    /// The loop's scheduling (SCHED_FIFO, locked memory, a pinned core).
     pub realtime: RealtimeConfig,
 }
 

@@ -463,7 +463,17 @@ fn fly_with<E: FlowEstimator>(
         None => None,
     };
     // Last, so that the reader, receiver and recorder threads keep the default scheduler.
-    let realtime = realtime::apply(&cfg.realtime)?;
+    let realtime = match realtime::apply(&cfg.realtime) {
+        Ok(r) => r,
+        Err(e) => {
+            // `required`: stop cleanly, the recording closed, before the first setpoint.
+            if let Some(r) = rec {
+                let _ = r.finish();
+            }
+            receivers.stop();
+            return Err(e);
+        }
+    };
     let mut sup = Supervisor::default();
     let mut pos_hist = PositionHistory::default();
     let mut att_hist = AttitudeHistory::default();

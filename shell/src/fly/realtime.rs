@@ -3,11 +3,12 @@
 //!
 //! Each is asked for only when configured, after the sensor's and the autopilot's threads
 //! have started (threads inherit their creator's policy, so those stay under the default
-//! scheduler). A refusal (no `CAP_SYS_NICE` and `RLIMIT_RTPRIO` too low, `RLIMIT_MEMLOCK`
-//! too low, a core that is offline or outside the process's cpuset) is a warning naming the
-//! key and a line in the flight summary, and the loop flies without it, unless
-//! `required = true` makes it an error before the first setpoint. The summary's report is
-//! what the operating system says afterwards, read back, not what was asked for.
+//! scheduler). A refusal (no `CAP_SYS_NICE` and `RLIMIT_RTPRIO` too low, a finite
+//! `RLIMIT_MEMLOCK` without `CAP_IPC_LOCK`, a core that is offline or outside the process's
+//! cpuset) is a warning naming the key and a line in the flight summary, and the loop flies
+//! without it, unless `required = true` makes it an error before the first setpoint. The
+//! summary's report is what the operating system says afterwards, read back, not what was
+//! asked for.
 
 use serde::{Deserialize, Serialize};
 
@@ -146,15 +147,53 @@ pub fn apply(cfg: &RealtimeConfig) -> Result<RealtimeReport, String> {
     Ok(report)
 }
 
+/// A thread's scheduling policy and real-time priority from its `/proc/.../stat` line:
+/// fields 41 and 40 (proc(5)), counted after the command name's closing parenthesis.
+#[cfg_attr(not(target_os = "linux"), allow(dead_code))]
+fn policy_from_stat(stat: &str) -> Option<(&'static str, i32)> {
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // The first field after the name is field 3 (state).
+    let priority: i32 = fields.get(40 - 3)?.parse().ok()?;
+    let name = match fields.get(41 - 3)?.parse::<u32>().ok()? {
+        0 => "other",
+        1 => "fifo",
+        2 => "rr",
+        3 => "batch",
+        5 => "idle",
+        6 => "deadline",
+        _ => "unknown",
+    };
+    Some((name, priority))
+}
+
+/// Why memory must not be locked under `RLIMIT_MEMLOCK` `limit` bytes (`None`: unlimited)
+/// without `CAP_IPC_LOCK`, if it must not.
+#[cfg_attr(not(target_os = "linux"), allow(dead_code))]
+fn memlock_refusal(limit: Option<u64>, capable: bool) -> Option<String> {
+    match (limit, capable) {
+        (Some(bytes), false) => Some(format!(
+            "RLIMIT_MEMLOCK is {} kB and the process lacks CAP_IPC_LOCK: with future memory \
+             locked, an allocation past the limit would abort the flight (systemd: \
+             LimitMEMLOCK=infinity)",
+            bytes / 1024
+        )),
+        _ => None,
+    }
+}
+
 #[cfg(target_os = "linux")]
 mod sys {
     use std::io::Error;
 
     use rustix::mm::{mlockall, MlockAllFlags};
-    use rustix::thread::{sched_getaffinity, sched_setaffinity, CpuSet};
+    use rustix::process::{getrlimit, Resource};
+    use rustix::thread::{
+        capabilities, sched_getaffinity, sched_setaffinity, CapabilitySet, CpuSet,
+    };
     use thread_priority::unix::{
-        set_thread_priority_and_policy, thread_native_id, thread_schedule_policy_param,
-        NormalThreadSchedulePolicy, RealtimeThreadSchedulePolicy, ThreadSchedulePolicy,
+        set_thread_priority_and_policy, thread_native_id, RealtimeThreadSchedulePolicy,
+        ThreadSchedulePolicy,
     };
     use thread_priority::{ThreadPriority, ThreadPriorityValue};
 
@@ -176,7 +215,21 @@ mod sys {
         .map_err(os)
     }
 
+    /// Locks present and future memory, where no later allocation can fail for it: with
+    /// future mappings locked, one past `RLIMIT_MEMLOCK` would fail, and Rust aborts on a
+    /// failed allocation, so the limit must be unlimited or the process hold
+    /// `CAP_IPC_LOCK` (which lifts it) in the initial user namespace.
     pub fn lock_memory() -> Result<(), String> {
+        let limit = getrlimit(Resource::Memlock).current;
+        // Inside a user namespace the kernel's mlock accounting ignores the namespace's
+        // capabilities, so CAP_IPC_LOCK counts only in the initial one.
+        let initial = std::fs::read_to_string("/proc/self/uid_map")
+            .is_ok_and(|m| m.split_whitespace().collect::<Vec<_>>() == ["0", "0", "4294967295"]);
+        let capable = initial
+            && capabilities(None).is_ok_and(|c| c.effective.contains(CapabilitySet::IPC_LOCK));
+        if let Some(why) = super::memlock_refusal(limit, capable) {
+            return Err(why);
+        }
         mlockall(MlockAllFlags::CURRENT | MlockAllFlags::FUTURE).map_err(|e| e.to_string())
     }
 
@@ -190,25 +243,14 @@ mod sys {
         sched_setaffinity(None, &set).map_err(|e| e.to_string())
     }
 
+    /// The calling thread's policy and priority as the kernel has them
+    /// (`/proc/thread-self/stat`; `pthread_getschedparam` would answer from glibc's own
+    /// copy of what was last set).
     pub fn scheduler() -> (&'static str, i32) {
-        match thread_schedule_policy_param(thread_native_id()) {
-            Ok((policy, params)) => {
-                let name = match policy {
-                    ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo) => "fifo",
-                    ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::RoundRobin) => {
-                        "rr"
-                    }
-                    ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Deadline) => {
-                        "deadline"
-                    }
-                    ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Other) => "other",
-                    ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Batch) => "batch",
-                    ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle) => "idle",
-                };
-                (name, params.sched_priority)
-            }
-            Err(_) => ("unknown", 0),
-        }
+        std::fs::read_to_string("/proc/thread-self/stat")
+            .ok()
+            .and_then(|s| super::policy_from_stat(&s))
+            .unwrap_or(("unknown", 0))
     }
 
     pub fn cpus() -> Vec<u16> {
@@ -298,6 +340,36 @@ mod tests {
         assert_ne!(r.cpus, [RealtimeConfig::MAX_CPU]);
         let e = on_a_thread(RealtimeConfig { required: true, ..absent }).unwrap_err();
         assert!(e.contains("realtime.cpu") && e.contains("realtime.required"), "{e}");
+    }
+
+    #[test]
+    fn the_policy_is_read_from_the_stat_line() {
+        // A thread named with a space and a parenthesis, under SCHED_FIFO 20.
+        let mut line = String::from("4242 (p2m (loop) x) S");
+        for field in 4..=52 {
+            let v = match field {
+                40 => "20",
+                41 => "1",
+                _ => "7",
+            };
+            line.push(' ');
+            line.push_str(v);
+        }
+        assert_eq!(policy_from_stat(&line), Some(("fifo", 20)));
+        assert_eq!(policy_from_stat("4242 (p2m) S 1 2"), None, "truncated");
+        #[cfg(target_os = "linux")]
+        {
+            let own = std::fs::read_to_string("/proc/thread-self/stat").unwrap();
+            assert_eq!(policy_from_stat(&own), Some(("other", 0)), "{own}");
+        }
+    }
+
+    #[test]
+    fn memory_is_locked_only_where_no_later_allocation_can_fail_for_it() {
+        let why = memlock_refusal(Some(8 << 20), false).expect("a limit and no capability");
+        assert!(why.starts_with("RLIMIT_MEMLOCK is 8192 kB"), "{why}");
+        assert_eq!(memlock_refusal(None, false), None, "unlimited");
+        assert_eq!(memlock_refusal(Some(8 << 20), true), None, "CAP_IPC_LOCK ignores it");
     }
 
     #[test]

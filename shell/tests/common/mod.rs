@@ -130,46 +130,68 @@ impl Rig {
         }
     }
 
-    /// Runs `p2m fly` on the written configuration to the end and collects both results
-    /// (waiting up to `wait_s` for the SITL's).
-    pub fn fly(&mut self, args: &[&str], wait_s: u64) -> Outcome {
-        let out = Command::new(env!("CARGO_BIN_EXE_p2m"))
+    /// Runs `p2m fly` on the written configuration with `args` to its exit.
+    fn run_fly(&self, args: &[&str]) -> std::process::Output {
+        Command::new(env!("CARGO_BIN_EXE_p2m"))
             .current_dir(root())
             .arg("fly")
             .arg("--config")
             .arg(self.dir.join("fly.toml"))
-            .arg("--summary")
-            .arg(self.dir.join("fly.json"))
             .args(args)
             .output()
-            .expect("p2m fly");
-        let fly_log = String::from_utf8_lossy(&out.stderr).into_owned();
+            .expect("p2m fly")
+    }
+
+    /// The SITL's result, once `p2m sitl` has written it, waiting up to `wait_s`.
+    fn sitl_result(&self, wait_s: u64) -> Option<Value> {
+        let p = self.dir.join("sitl.json");
         let t = Instant::now();
-        let sitl_path = self.dir.join("sitl.json");
-        while !sitl_path.exists() {
-            assert!(
-                t.elapsed() < Duration::from_secs(wait_s),
-                "p2m sitl wrote no result; fly said:\n{fly_log}"
-            );
+        while !p.exists() && t.elapsed() < Duration::from_secs(wait_s) {
             std::thread::sleep(Duration::from_millis(50));
         }
-        std::thread::sleep(Duration::from_millis(100));
-        let read = |p: &Path| -> Value {
-            let text = std::fs::read_to_string(p)
-                .unwrap_or_else(|e| panic!("{}: {e}\nfly said:\n{fly_log}", p.display()));
-            serde_json::from_str(&text).expect("json")
-        };
+        p.exists().then(|| {
+            std::thread::sleep(Duration::from_millis(100));
+            serde_json::from_str(&std::fs::read_to_string(&p).expect("sitl.json")).expect("json")
+        })
+    }
+
+    /// Runs `p2m fly` on the written configuration to the end and collects both results
+    /// (waiting up to `wait_s` for the SITL's).
+    pub fn fly(&mut self, args: &[&str], wait_s: u64) -> Outcome {
+        let summary = self.dir.join("fly.json").display().to_string();
+        let mut all = vec!["--summary", summary.as_str()];
+        all.extend_from_slice(args);
+        let out = self.run_fly(&all);
+        let fly_log = String::from_utf8_lossy(&out.stderr).into_owned();
+        let sitl = self
+            .sitl_result(wait_s)
+            .unwrap_or_else(|| panic!("p2m sitl wrote no result; fly said:\n{fly_log}"));
+        let text = std::fs::read_to_string(&summary)
+            .unwrap_or_else(|e| panic!("{summary}: {e}\nfly said:\n{fly_log}"));
         Outcome {
-            sitl: read(&sitl_path),
-            fly: read(&self.dir.join("fly.json")),
+            sitl,
+            fly: serde_json::from_str(&text).expect("json"),
             fly_ok: out.status.success(),
             fly_log,
             mcap: None,
         }
     }
-}
 
-impl Rig {
+    /// Runs `p2m fly` on the written configuration to its exit: whether it succeeded, its
+    /// log (stderr) and the SITL's result if `p2m sitl` writes one within `wait_s` after.
+    pub fn fly_status(&mut self, args: &[&str], wait_s: u64) -> (bool, String, Option<Value>) {
+        let out = self.run_fly(args);
+        let log = String::from_utf8_lossy(&out.stderr).into_owned();
+        (out.status.success(), log, self.sitl_result(wait_s))
+    }
+
+    /// Runs `p2m fly` on the written configuration and returns its log (stderr).
+    pub fn fly_only(&mut self, args: &[&str]) -> String {
+        let out = self.run_fly(args);
+        assert!(out.status.success(), "p2m fly failed:\n{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    }
+
     /// Appends `text` to the configuration `p2m sitl` wrote, once it is whole (its last
     /// line, `flight.geofence_max_m`, written).
     pub fn add_to_config(&self, text: &str) {
@@ -184,20 +206,6 @@ impl Rig {
             assert!(t.elapsed() < Duration::from_secs(5), "p2m sitl left {now:?}");
             std::thread::sleep(Duration::from_millis(10));
         }
-    }
-
-    /// Runs `p2m fly` on the written configuration and returns its log (stderr).
-    pub fn fly_only(&mut self, args: &[&str]) -> String {
-        let out = Command::new(env!("CARGO_BIN_EXE_p2m"))
-            .current_dir(root())
-            .arg("fly")
-            .arg("--config")
-            .arg(self.dir.join("fly.toml"))
-            .args(args)
-            .output()
-            .expect("p2m fly");
-        assert!(out.status.success(), "p2m fly failed:\n{}", String::from_utf8_lossy(&out.stderr));
-        String::from_utf8_lossy(&out.stderr).into_owned()
     }
 }
 
