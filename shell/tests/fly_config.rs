@@ -53,6 +53,33 @@ fn dry_run_validates_and_names_what_is_wrong() {
     assert!(err.contains("flight.goal_m"), "{err}");
     let (rc, _, _) = p2m(&["fly", "--config", &nogoal, "--dry-run", "--goal", "1,2,3"]);
     assert_eq!(rc, 0, "--goal gives the goal");
+
+    // `[realtime]`: what this machine would refuse is said; under `required` it is an error.
+    // Core 1023 is on no machine this runs on.
+    let absent = "[flight]\ngoal_m = [10.0, 0.0, 2.0]\n[realtime]\ncpu = 1023\n";
+    let rt = write(&dir, "rt.toml", absent);
+    let (rc, out, err) = p2m(&["fly", "--config", &rt, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        out.contains("core 1023")
+            && out.contains("would fly without it: realtime.cpu: pinning the loop to core 1023"),
+        "{out}"
+    );
+    let rt = write(&dir, "rt-required.toml", &format!("{absent}required = true\n"));
+    let (rc, out, err) = p2m(&["fly", "--config", &rt, "--dry-run"]);
+    assert_eq!(rc, 2, "{out}");
+    assert!(err.contains("realtime.cpu") && err.contains("realtime.required"), "{err}");
+    // The first core this process may run on (Linux's /proc).
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let first = status
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .and_then(|l| l.trim().split([',', '-']).next().map(str::to_owned))
+        .unwrap_or_else(|| "0".into());
+    let text = format!("[flight]\ngoal_m = [1.0, 0.0, 2.0]\n[realtime]\ncpu = {first}\n");
+    let rt = write(&dir, "rt-first.toml", &text);
+    let (rc, out, err) = p2m(&["fly", "--config", &rt, "--dry-run"]);
+    assert!(rc == 0 && !out.contains("would fly without it"), "core {first}: {out}{err}");
 }
 
 #[test]

@@ -26,8 +26,9 @@ pub struct Args {
     /// flight.goal_m.
     #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::vec3)]
     pub goal: Option<[f32; 3]>,
-    /// Check the configuration and the models, say what would be connected, and exit
-    /// (0 when valid, 2 naming the offending key or file).
+    /// Check the configuration and the models, say what would be connected and which
+    /// `[realtime]` settings this machine would refuse, and exit (0 when valid, 2 naming
+    /// the offending key or file, or a refused setting under `realtime.required`).
     #[arg(long)]
     pub dry_run: bool,
     /// Ask PX4 to switch to OFFBOARD after a second of setpoints, until it first gets
@@ -70,7 +71,15 @@ pub fn run(a: &Args) -> Result<(), String> {
     if a.dry_run {
         let (policy, _) = fly::load_models(&cfg)?;
         fly::configured_pipeline(&cfg, &policy, p2m_core::NoFlow)?;
+        let refused =
+            if cfg.realtime.asks() { fly::realtime::probe(&cfg.realtime) } else { Vec::new() };
+        if cfg.realtime.required && !refused.is_empty() {
+            return Err(format!("{} (realtime.required = true)", refused.join("; ")));
+        }
         println!("{}: valid; would connect: {}", a.config.display(), fly::describe(&cfg, goal));
+        for r in &refused {
+            println!("would fly without it: {r}");
+        }
         return Ok(());
     }
     crate::logging::init();

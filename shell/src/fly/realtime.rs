@@ -101,25 +101,7 @@ pub struct RealtimeReport {
 /// # Errors
 /// With `required`, the refusals, each naming its key.
 pub fn apply(cfg: &RealtimeConfig) -> Result<RealtimeReport, String> {
-    let mut refused = Vec::new();
-    if let Some(c) = cfg.cpu {
-        if let Err(e) = sys::pin(c) {
-            refused.push(format!("realtime.cpu: pinning the loop to core {c} refused: {e}"));
-        }
-    }
-    if cfg.lock_memory {
-        if let Err(e) = sys::lock_memory() {
-            refused.push(format!("realtime.lock_memory: mlockall refused: {e}"));
-        }
-    }
-    if cfg.priority > 0 {
-        if let Err(e) = sys::fifo(cfg.priority) {
-            refused.push(format!(
-                "realtime.priority: SCHED_FIFO at priority {} refused: {e}",
-                cfg.priority
-            ));
-        }
-    }
+    let refused = ask(cfg, true);
     if cfg.required && !refused.is_empty() {
         return Err(format!("{} (realtime.required = true)", refused.join("; ")));
     }
@@ -145,6 +127,42 @@ pub fn apply(cfg: &RealtimeConfig) -> Result<RealtimeReport, String> {
         );
     }
     Ok(report)
+}
+
+/// Asks for what `cfg` configures on the calling thread (`lock`: and locks the memory; else
+/// only checks that it could) and returns the refusals, each naming its key.
+fn ask(cfg: &RealtimeConfig, lock: bool) -> Vec<String> {
+    let mut refused = Vec::new();
+    if let Some(c) = cfg.cpu {
+        if let Err(e) = sys::pin(c) {
+            refused.push(format!("realtime.cpu: pinning the loop to core {c} refused: {e}"));
+        }
+    }
+    if cfg.lock_memory {
+        let r = if lock { sys::lock_memory() } else { sys::may_lock_memory() };
+        if let Err(e) = r {
+            refused.push(format!("realtime.lock_memory: mlockall refused: {e}"));
+        }
+    }
+    if cfg.priority > 0 {
+        if let Err(e) = sys::fifo(cfg.priority) {
+            refused.push(format!(
+                "realtime.priority: SCHED_FIFO at priority {} refused: {e}",
+                cfg.priority
+            ));
+        }
+    }
+    refused
+}
+
+/// What [`apply`] would be refused here, found on a scratch thread (pinned and put under
+/// SCHED_FIFO, then ended) and, for the memory lock, by the checks `apply` makes before
+/// locking: for `p2m fly --dry-run`.
+pub fn probe(cfg: &RealtimeConfig) -> Vec<String> {
+    let cfg = *cfg;
+    std::thread::spawn(move || ask(&cfg, false))
+        .join()
+        .unwrap_or_else(|_| vec!["realtime: the probe's thread panicked".into()])
 }
 
 /// A thread's scheduling policy and real-time priority from its `/proc/.../stat` line:
@@ -220,6 +238,12 @@ mod sys {
     /// failed allocation, so the limit must be unlimited or the process hold
     /// `CAP_IPC_LOCK` (which lifts it) in the initial user namespace.
     pub fn lock_memory() -> Result<(), String> {
+        may_lock_memory()?;
+        mlockall(MlockAllFlags::CURRENT | MlockAllFlags::FUTURE).map_err(|e| e.to_string())
+    }
+
+    /// [`lock_memory`]'s checks alone.
+    pub fn may_lock_memory() -> Result<(), String> {
         let limit = getrlimit(Resource::Memlock).current;
         // Inside a user namespace the kernel's mlock accounting ignores the namespace's
         // capabilities, so CAP_IPC_LOCK counts only in the initial one.
@@ -227,10 +251,10 @@ mod sys {
             .is_ok_and(|m| m.split_whitespace().collect::<Vec<_>>() == ["0", "0", "4294967295"]);
         let capable = initial
             && capabilities(None).is_ok_and(|c| c.effective.contains(CapabilitySet::IPC_LOCK));
-        if let Some(why) = super::memlock_refusal(limit, capable) {
-            return Err(why);
+        match super::memlock_refusal(limit, capable) {
+            Some(why) => Err(why),
+            None => Ok(()),
         }
-        mlockall(MlockAllFlags::CURRENT | MlockAllFlags::FUTURE).map_err(|e| e.to_string())
     }
 
     pub fn pin(cpu: u16) -> Result<(), String> {
@@ -273,6 +297,10 @@ mod sys {
     }
 
     pub fn lock_memory() -> Result<(), String> {
+        Err(NO.into())
+    }
+
+    pub fn may_lock_memory() -> Result<(), String> {
         Err(NO.into())
     }
 
