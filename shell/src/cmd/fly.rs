@@ -71,11 +71,7 @@ pub fn run(a: &Args) -> Result<(), String> {
     if a.dry_run {
         let (policy, _) = fly::load_models(&cfg)?;
         fly::configured_pipeline(&cfg, &policy, p2m_core::NoFlow)?;
-        let refused =
-            if cfg.realtime.asks() { fly::realtime::probe(&cfg.realtime) } else { Vec::new() };
-        if cfg.realtime.required && !refused.is_empty() {
-            return Err(format!("{} (realtime.required = true)", refused.join("; ")));
-        }
+        let refused = fly::realtime::probe(&cfg.realtime)?;
         println!("{}: valid; would connect: {}", a.config.display(), fly::describe(&cfg, goal));
         for r in &refused {
             println!("would fly without it: {r}");

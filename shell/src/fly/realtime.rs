@@ -101,10 +101,7 @@ pub struct RealtimeReport {
 /// # Errors
 /// With `required`, the refusals, each naming its key.
 pub fn apply(cfg: &RealtimeConfig) -> Result<RealtimeReport, String> {
-    let refused = ask(cfg, true);
-    if cfg.required && !refused.is_empty() {
-        return Err(format!("{} (realtime.required = true)", refused.join("; ")));
-    }
+    let refused = unless_required(cfg, ask(cfg, true))?;
     for r in &refused {
         tracing::warn!(target: "p2m::fly", "{r}; flying without it");
     }
@@ -155,14 +152,29 @@ fn ask(cfg: &RealtimeConfig, lock: bool) -> Vec<String> {
     refused
 }
 
+/// The refusals, or under `required` an error listing them.
+fn unless_required(cfg: &RealtimeConfig, refused: Vec<String>) -> Result<Vec<String>, String> {
+    if cfg.required && !refused.is_empty() {
+        return Err(format!("{} (realtime.required = true)", refused.join("; ")));
+    }
+    Ok(refused)
+}
+
 /// What [`apply`] would be refused here, found on a scratch thread (pinned and put under
 /// SCHED_FIFO, then ended) and, for the memory lock, by the checks `apply` makes before
 /// locking: for `p2m fly --dry-run`.
-pub fn probe(cfg: &RealtimeConfig) -> Vec<String> {
-    let cfg = *cfg;
-    std::thread::spawn(move || ask(&cfg, false))
+///
+/// # Errors
+/// As [`apply`]'s: with `required`, the refusals.
+pub fn probe(cfg: &RealtimeConfig) -> Result<Vec<String>, String> {
+    if !cfg.asks() {
+        return Ok(Vec::new());
+    }
+    let c = *cfg;
+    let refused = std::thread::spawn(move || ask(&c, false))
         .join()
-        .unwrap_or_else(|_| vec!["realtime: the probe's thread panicked".into()])
+        .unwrap_or_else(|_| vec!["realtime: the probe's thread panicked".into()]);
+    unless_required(cfg, refused)
 }
 
 /// A thread's scheduling policy and real-time priority from its `/proc/.../stat` line:
