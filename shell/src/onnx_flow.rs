@@ -230,6 +230,14 @@ impl TractFlow {
         Ok(TractFlow { plan: typed.into_runnable()?, full, failures: 0 })
     }
 
+    /// Another estimator on the same loaded plan, with its own failure count: workers and
+    /// trials share one load (tract's optimisation of the model is the expensive part, tens
+    /// of seconds in an unoptimised test build).
+    #[must_use]
+    pub fn share(&self) -> Self {
+        TractFlow { plan: std::sync::Arc::clone(&self.plan), full: self.full, failures: 0 }
+    }
+
     fn run(
         &self,
         image0: &FrameStack<'_>,

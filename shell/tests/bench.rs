@@ -21,6 +21,20 @@ fn ok(o: Output) -> String {
     String::from_utf8(o.stdout).unwrap()
 }
 
+/// Table II's fast row cut to its first 8 m (`short.toml` in `dir`): the tests that run
+/// tract's float flow network on every tick, unoptimised in test builds, fly this one.
+fn short_fast_row(dir: &Path) -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let text = std::fs::read_to_string(root.join("sim/scenarios/t2-fast.toml")).unwrap();
+    let (name, goal) = ("name = \"t2-fast\"", "goal = [0.0, 15.0, 2.0]");
+    assert!(text.contains(name) && text.contains(goal), "t2-fast.toml changed");
+    let text =
+        text.replace(name, "name = \"t2-fast-short\"").replace(goal, "goal = [0.0, -7.0, 2.0]");
+    let f = dir.join("short.toml");
+    std::fs::write(&f, text).unwrap();
+    f
+}
+
 /// `p2m bench --row t1-13d13s --trials 6 --no-timing` with this seed and threads, JSON to
 /// `file`; the table and the JSON bytes.
 fn bench_json(dir: &Path, file: &str, seed: u64, threads: usize) -> (String, Vec<u8>) {
@@ -146,23 +160,16 @@ fn a_policy_model_flies_and_a_broken_one_is_refused() {
     assert!(d.join("t1-7d7s.svg").is_file());
     // The same policy with block matching, and with the float ONNX flow model through
     // tract, as the flow stage.
+    let short = short_fast_row(&d);
     for flow in ["block", "models/flow.onnx"] {
         let out = ok(p2m()
-            .args([
-                "bench",
-                "--row",
-                "t1-7d7s",
-                "--trials",
-                "1",
-                "--quiet",
-                "--flow",
-                flow,
-                "--controller",
-            ])
+            .args(["bench", "--trials", "1", "--quiet", "--flow", flow, "--scenario"])
+            .arg(&short)
+            .arg("--controller")
             .arg(&model)
             .output()
             .unwrap());
-        assert!(out.contains("| t1-7d7s | policy | 1 |"), "{flow}: {out}");
+        assert!(out.contains("| t2-fast-short | policy | 1 |"), "{flow}: {out}");
     }
     let o = p2m()
         .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--flow", "nope.onnx", "--controller"])
@@ -200,24 +207,26 @@ fn demo_prints_a_table_and_writes_plots() {
 #[test]
 fn flow_eval_scores_the_estimators_against_the_truth() {
     let d = tmp("flow");
-    // The float row runs tract unoptimised in test builds: once, and the run without it
-    // checks determinism on the other rows.
-    let run = |f: &str, float: &[&str]| {
+    // `where_` is `--row NAME` or `--scenario FILE`; `float` names the float model.
+    let run = |f: &str, where_: [&std::ffi::OsStr; 2], trials: &str, float: &str| {
         let out = ok(p2m()
-            .args(["flow-eval", "--row", "t2-fast", "--trials", "2", "--quiet"])
-            .args(float)
+            .args(["flow-eval", "--trials", trials, "--quiet", "--float-model", float])
+            .args(where_)
             .arg("--json")
             .arg(d.join(f))
             .output()
             .unwrap());
         (out, std::fs::read(d.join(f)).unwrap())
     };
-    let (table, a) = run("a.json", &[]);
+    let fast = ["--row".as_ref(), "t2-fast".as_ref()];
+    let (table, a) = run("a.json", fast, "2", "none");
     assert!(table.contains("| t2-fast |"), "{table}");
+    assert!(table.contains("int8 net |") && !table.contains("float net |"), "{table}");
     let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
     let row = &v[0];
     assert!(row["ticks"].as_u64().unwrap() > 100);
     let est = row["estimators"].as_array().unwrap();
+    assert_eq!(est.len(), 3, "no float row with --float-model none");
     assert_eq!(est[0]["estimator"], "zero");
     assert_eq!(est[1]["estimator"], "block_matching");
     // t2-fast is all movers: both kinds of cells are seen, and the truth moves.
@@ -234,23 +243,33 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let (net, bm) =
         (est[2]["epe_moving"].as_f64().unwrap(), est[1]["epe_moving"].as_f64().unwrap());
     assert!(net < 0.6 * bm, "int8 {net} vs block matching {bm}");
-    // The float network it was quantised from (models/flow.onnx through tract): issue 5 asks
-    // the int8 one to be within 10 % of it; on this row they agree to about 1 %.
+
+    // The float network it was quantised from (models/flow.onnx through tract, unoptimised
+    // in test builds: on a short flight): issue 5 asks the int8 one to be within 10 % of
+    // it; they agree to about 1 %.
+    let short = short_fast_row(&d);
+    let short = ["--scenario".as_ref(), short.as_os_str()];
+    let (table, b) = run("b.json", short, "1", "models/flow.onnx");
+    assert!(table.contains("| t2-fast-short |") && table.contains("float net |"), "{table}");
+    let b: serde_json::Value = serde_json::from_slice(&b).unwrap();
+    let row = &b[0];
+    assert!(row["ticks"].as_u64().unwrap() > 50, "{row}");
+    let est = row["estimators"].as_array().unwrap();
     assert_eq!(est[3]["estimator"], "float_network");
     assert_eq!(row["float_failures"], 0);
     for k in ["epe_static", "epe_moving"] {
         let (q, f) = (est[2][k].as_f64().unwrap(), est[3][k].as_f64().unwrap());
         assert!((q - f).abs() <= 0.1 * f, "{k}: int8 {q} vs float {f}");
     }
-    // Without the float model the row is left out, the others are the same bytes (the
-    // runs are deterministic), and a float model that is not ONNX is refused by name.
-    let (out, b) = run("b.json", &["--float-model", "none"]);
-    assert!(out.contains("int8 net |") && !out.contains("float net |"), "{out}");
-    let b: serde_json::Value = serde_json::from_slice(&b).unwrap();
-    assert_eq!(b[0]["estimators"].as_array().unwrap()[..], est[..3], "deterministic");
+    // Without the float model the row is left out and the others are the same bytes (the
+    // runs are deterministic, and the float network does not disturb them).
+    let (_, c) = run("c.json", short, "1", "none");
+    let c: serde_json::Value = serde_json::from_slice(&c).unwrap();
+    assert_eq!(c[0]["estimators"].as_array().unwrap()[..], est[..3], "deterministic");
     for k in ["ticks", "truth", "float_failures"] {
-        assert_eq!(b[0][k], row[k], "{k} deterministic");
+        assert_eq!(c[0][k], row[k], "{k} deterministic");
     }
+    // A float model that is not ONNX is refused by name.
     let bad = d.join("bad.onnx");
     std::fs::write(&bad, b"not a model").unwrap();
     let out = p2m()

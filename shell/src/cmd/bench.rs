@@ -118,7 +118,8 @@ pub fn controller_factory(
         Block,
         None,
         Int8(Vec<u8>),
-        Onnx(Vec<u8>),
+        /// Loaded once here; every trial's controller shares its plan.
+        Onnx(crate::onnx_flow::TractFlow),
     }
     let flow_model = if flow == "block" {
         Flow::Block
@@ -127,8 +128,7 @@ pub fn controller_factory(
     } else {
         let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
         if flow.ends_with(".onnx") {
-            crate::onnx_flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?;
-            Flow::Onnx(f)
+            Flow::Onnx(crate::onnx_flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?)
         } else {
             let mut probe = Box::new(QFlow::ZERO);
             probe.load(&f).map_err(|e| format!("{flow}: {e}"))?;
@@ -161,10 +161,7 @@ pub fn controller_factory(
                 net.load(f).map_err(|e| e.to_string())?;
                 with(&n, &bytes, &lidar, *net, map)
             }
-            Flow::Onnx(f) => {
-                let t = crate::onnx_flow::TractFlow::load(f).map_err(|e| e.to_string())?;
-                with(&n, &bytes, &lidar, t, map)
-            }
+            Flow::Onnx(t) => with(&n, &bytes, &lidar, t.share(), map),
         }
     };
     Ok((

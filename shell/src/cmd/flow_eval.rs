@@ -21,10 +21,13 @@ use serde::Serialize;
 /// p2m-sim crate's `flowgt` module for its definition).
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Rows (scenarios) to evaluate on; repeatable. Default: worlds and motions the flow
-    /// network never trains on.
+    /// Rows (scenarios) to evaluate on; repeatable. Default (without `--row` and
+    /// `--scenario`): worlds and motions the flow network never trains on.
     #[arg(long, value_name = "NAME")]
     pub row: Vec<String>,
+    /// A scenario file of your own (TOML, as in sim/scenarios/); repeatable, after the rows.
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Vec<PathBuf>,
     /// Trials per row.
     #[arg(long, default_value_t = 10)]
     pub trials: usize,
@@ -111,10 +114,11 @@ struct Acc {
     ticks: u64,
 }
 
-/// The models a worker loads: the int8 file and the float ONNX, if any (both checked by `run`).
+/// The models the workers use: the int8 file (each loads it; checked by `run`) and the float
+/// ONNX, if any, loaded once by `run` (each worker shares that plan).
 struct Models {
     int8: Vec<u8>,
-    float: Option<Vec<u8>>,
+    float: Option<TractFlow>,
 }
 
 fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &ProgressBar) -> Row {
@@ -131,10 +135,10 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
             s.spawn(|| {
                 let mut bm = BlockMatcher::new();
                 let mut net = Box::new(QFlow::ZERO);
-                // Both checked by the caller; a model that fails here scores as zero flow
-                // (the float one's failed ticks are counted and reported).
+                // Checked by the caller; the float network's failed ticks are counted and
+                // reported.
                 let _ = net.load(&m.int8);
-                let mut float = m.float.as_deref().and_then(|b| TractFlow::load(b).ok());
+                let mut float = m.float.as_ref().map(TractFlow::share);
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     if i >= a.trials {
@@ -192,15 +196,18 @@ pub fn run(a: &Args) -> Result<(), String> {
     if a.trials == 0 {
         return Err("--trials must be at least 1".into());
     }
-    let names: Vec<String> = if a.row.is_empty() {
+    let names: Vec<String> = if a.row.is_empty() && a.scenario.is_empty() {
         EVAL_ROWS.iter().map(|s| s.to_string()).collect()
     } else {
         a.row.clone()
     };
-    let scns: Vec<Scenario> = names
+    let mut scns: Vec<Scenario> = names
         .iter()
         .map(|n| scenario::builtin(n).map_err(|e| e.to_string()))
         .collect::<Result<_, _>>()?;
+    for f in &a.scenario {
+        scns.push(Scenario::load(f).map_err(|e| e.to_string())?);
+    }
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
@@ -226,8 +233,7 @@ pub fn run(a: &Args) -> Result<(), String> {
     } else {
         let f = &a.float_model;
         let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
-        TractFlow::load(&bytes).map_err(|e| format!("{}: {e}", f.display()))?;
-        Some(bytes)
+        Some(TractFlow::load(&bytes).map_err(|e| format!("{}: {e}", f.display()))?)
     };
     let models = Models { int8, float };
     let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, &models, threads, &bar)).collect();
