@@ -16,8 +16,12 @@ const BRAKE_BY_S: f64 = FAULT_AT_S + 0.1 + 0.06;
 /// reported (the runtime's state may be a tick older: 5 m/s^2 over 20 ms, doubled).
 const BRAKE_TOL_M_S2: f64 = 0.5;
 
-/// What the goal flight asks of `[realtime]`: the loop's thread under SCHED_FIFO on the
-/// first core, the memory locked.
+/// What the goal flight, the fault flights and the flood ask of `[realtime]`, as deployed
+/// (docs/deployment.md): the loop's thread under SCHED_FIFO on the first core, the memory
+/// locked. Where the kernel refuses it they fly without it; the goal flight asserts which.
+/// Without it, on this 2-core VM in a slow hour, the corrupted-packet and wrong-source
+/// flights missed 10-16 deadlines in 685-703 ticks (the limit is 1 %), the flood 126 in
+/// 10 089.
 const REALTIME: &str = "\n[realtime]\npriority = 20\nlock_memory = true\ncpu = 0\n";
 
 fn good_flight(name: &str, n: u16, faults: &[&str]) -> Outcome {
@@ -66,6 +70,7 @@ fn fault_flight_with(name: &str, n: u16, fault: &[&str], engage: bool) -> Outcom
     }
     args.extend_from_slice(fault);
     r.sitl(Some(&px4), &fc, &args);
+    r.add_to_config(REALTIME);
     let mut fly = vec!["--duration", "5.5"];
     if engage {
         fly.push("--engage");
@@ -299,6 +304,7 @@ fn sitl_fault_packet_flood_keeps_deadlines_and_memory_flat() {
         &fc,
         &["--row", GOOD_ROW, "--seed", GOOD_SEED, "--duration", "203", "--fault-flood", "10"],
     );
+    r.add_to_config(REALTIME);
     let o = r.fly(&["--duration", "202"], 30);
     assert!(o.fly_ok, "{}", o.fly_log);
     let ticks = o.fly["ticks"].as_u64().unwrap_or(0);
