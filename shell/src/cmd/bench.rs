@@ -180,9 +180,15 @@ pub fn controller_factory(
     ))
 }
 
+/// The shipped rows `names`, then the scenario files `files`, in order.
+pub fn load_scenarios(names: &[String], files: &[PathBuf]) -> Result<Vec<Scenario>, String> {
+    let rows = names.iter().map(|n| scenario::builtin(n).map_err(|e| e.to_string()));
+    let files = files.iter().map(|f| Scenario::load(f).map_err(|e| e.to_string()));
+    rows.chain(files).collect()
+}
+
 /// The scenarios the arguments name, in order.
 pub fn scenarios(a: &Args) -> Result<Vec<Scenario>, String> {
-    let mut out = Vec::new();
     // `--all` is the Table I and II rows; `--row` adds to them.
     let mut names: Vec<String> =
         if a.all { ROWS.iter().map(|s| s.to_string()).collect() } else { Vec::new() };
@@ -191,12 +197,7 @@ pub fn scenarios(a: &Args) -> Result<Vec<Scenario>, String> {
             names.push(r.clone());
         }
     }
-    for n in &names {
-        out.push(scenario::builtin(n).map_err(|e| e.to_string())?);
-    }
-    for f in &a.scenario {
-        out.push(Scenario::load(f).map_err(|e| e.to_string())?);
-    }
+    let out = load_scenarios(&names, &a.scenario)?;
     if out.is_empty() {
         return Err("name a row (--row NAME), --all or --scenario FILE".into());
     }

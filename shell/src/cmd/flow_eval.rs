@@ -11,7 +11,7 @@ use p2m_core::flow::{BlockMatcher, FlowEstimator};
 use p2m_core::qflow::QFlow;
 use p2m_sim::bench::trial_seed;
 use p2m_sim::flowgt::{evaluate_trial, quantile, EpeSplit, TruthStats};
-use p2m_sim::scenario::{self, Scenario};
+use p2m_sim::scenario::Scenario;
 use serde::Serialize;
 
 /// Score the flow estimators (zero flow, core block matching, the int8 network, and the
@@ -201,13 +201,7 @@ pub fn run(a: &Args) -> Result<(), String> {
     } else {
         a.row.clone()
     };
-    let mut scns: Vec<Scenario> = names
-        .iter()
-        .map(|n| scenario::builtin(n).map_err(|e| e.to_string()))
-        .collect::<Result<_, _>>()?;
-    for f in &a.scenario {
-        scns.push(Scenario::load(f).map_err(|e| e.to_string())?);
-    }
+    let scns = super::bench::load_scenarios(&names, &a.scenario)?;
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
