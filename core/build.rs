@@ -1,11 +1,15 @@
-//! `P2M_PORTABLE_KERNELS=1` sets `p2m_portable`: the flow network's pair kernels
-//! (`src/qflow/pairs.rs`) even where the target has AVX-512 VNNI, which otherwise runs the
-//! quad kernels of `src/qquad.rs` (chosen by the compiler's own `target_feature` cfg).
+//! The fast-path cfg, written once: `p2m_fast_x86` where the target is x86_64, unless
+//! `P2M_PORTABLE_KERNELS=1` at build time, which pins the flow network to the portable pair
+//! kernels and the vectorised stages to the build's baseline (no CPUID, no x86 family
+//! compiled: for firmware that wants one code path). Which x86 path runs is decided at run
+//! time (`qflow::Kernels`, `isa.rs`).
 
 fn main() {
-    println!("cargo::rustc-check-cfg=cfg(p2m_portable)");
+    println!("cargo::rustc-check-cfg=cfg(p2m_fast_x86)");
     println!("cargo::rerun-if-env-changed=P2M_PORTABLE_KERNELS");
-    if std::env::var("P2M_PORTABLE_KERNELS").is_ok_and(|v| v == "1") {
-        println!("cargo::rustc-cfg=p2m_portable");
+    let pinned = std::env::var("P2M_PORTABLE_KERNELS").is_ok_and(|v| v == "1");
+    let x86_64 = std::env::var("CARGO_CFG_TARGET_ARCH").is_ok_and(|a| a == "x86_64");
+    if x86_64 && !pinned {
+        println!("cargo::rustc-cfg=p2m_fast_x86");
     }
 }

@@ -192,6 +192,15 @@ impl BlockMatcher {
 
     /// Integer displacements only (no resample): what [`block_match_reference`] computes.
     pub fn match_pixels(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
+        crate::isa::vectorised(
+            #[inline(always)]
+            || self.match_on(image0, image1),
+        )
+    }
+
+    /// [`BlockMatcher::match_pixels`]'s body, inlined into each instruction set's copy.
+    #[inline(always)]
+    fn match_on(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
         // A column is one u128 (little-endian: row 0 in the low byte); moving it by `de`
         // rows is a shift that brings in zero rows.
         const _: () = assert!(FRAME_H == 16, "a column is one u128");

@@ -311,6 +311,20 @@ impl Geometry {
         position_m: [f32; 3],
         batches: &[PointBatch<'_>],
     ) -> TickReport {
+        crate::isa::vectorised(
+            #[inline(always)]
+            || self.tick_on(now_us, position_m, batches),
+        )
+    }
+
+    /// [`Geometry::tick`]'s body, inlined into each instruction set's copy.
+    #[inline(always)]
+    fn tick_on(
+        &mut self,
+        now_us: i64,
+        position_m: [f32; 3],
+        batches: &[PointBatch<'_>],
+    ) -> TickReport {
         let mut rep = TickReport::default();
         self.totals.ticks = self.totals.ticks.saturating_add(1);
         let now = match check_position(position_m) {

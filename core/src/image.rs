@@ -25,6 +25,7 @@ impl DistanceMap {
     pub const EMPTY: DistanceMap = DistanceMap([[0.0; MAP_H]; MAP_W]);
 
     /// Min-pools a fine grid (3 x 3 blocks) and maps distances to `(d_max - d) / d_max`.
+    #[inline(always)]
     pub fn from_fine(fine: &FineGrid) -> Self {
         let mut out = [[0.0f32; MAP_H]; MAP_W];
         for (i, col) in out.iter_mut().enumerate() {
@@ -52,6 +53,7 @@ impl FlowFrame {
     pub const EMPTY: FlowFrame = FlowFrame([[0.0; FRAME_H]; FRAME_W]);
 
     /// Grey values of a fine grid, resized bilinearly (`align_corners=False`).
+    #[inline(always)]
     pub fn from_fine(fine: &FineGrid) -> Self {
         let mut grey = [[0.0f32; FINE_H]; FINE_W];
         for (g, d) in grey.iter_mut().zip(fine.0.iter()) {
@@ -146,6 +148,7 @@ impl<const IW: usize, const IH: usize, const OW: usize, const OH: usize> Resize<
     }
 
     /// Resizes `src` into `dst`: `l0w (l0h a + l1h b) + l1w (l0h c + l1h d)`.
+    #[inline(always)]
     pub fn apply(&self, src: &[[f32; IH]; IW], dst: &mut [[f32; OH]; OW]) {
         for (ow, out_col) in dst.iter_mut().enumerate() {
             let c0 = &src[self.w.i0[ow] as usize];

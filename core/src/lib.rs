@@ -1,7 +1,8 @@
 //! # p2m-core: from LiDAR points to motion, with no heap
 //!
-//! `#![no_std]`, no `alloc`, no platform libm, no `unsafe` but the two calls into the AVX-512
-//! VNNI kernels (`qquad`, compiled only for targets with those instructions). Every buffer
+//! `#![no_std]`, no `alloc`, no platform libm, no `unsafe` but the calls into the x86_64
+//! flow kernels chosen at run time (`qflow::Kernels`: each behind a token that exists only
+//! where CPUID reports the instructions). Every buffer
 //! is a fixed-size field of a value built once by a validating constructor; after that no
 //! call can fail, panic or allocate, whatever the input (NaN points, garbage poses, time
 //! going backwards).
@@ -18,7 +19,7 @@
 //!    -- 3 x 3 min-pool, (d_max - d) / d_max                 image::DistanceMap  (channel 0)
 //!    -- grey * 255, bilinear 96 x 16 (align_corners=False)  image::FlowFrame
 //!  frame queue (28), stacks 0.5 s apart                     flow::FlowStage
-//!    -- flow estimator (block matching; later the int8 net) flow::FlowEstimator
+//!    -- flow estimator (the int8 net, or block matching)   qflow::QFlow, flow::FlowEstimator
 //!    -- mean of 5, scaled 1/3.6, 1/0.6                      flow::PointFlow     (channels 1, 2)
 //!  lidar 3 x 36 x 6 + state 9 (goal direction, v/5, a/10)
 //!    -- policy: 3 convs + ELU, 432 -> 128 + LN, MLP        nn::Policy          (weights: model)
@@ -47,32 +48,13 @@ pub mod flow;
 pub mod frame;
 pub mod geometry;
 pub mod image;
+mod isa;
 pub mod model;
 pub mod nn;
 pub mod pipeline;
 pub mod qflow;
 pub mod qnn;
-// The pair kernels serve every target but those with AVX-512 VNNI, which run `qquad`
-// (`P2M_PORTABLE_KERNELS=1` at build time sets `p2m_portable`: the pair kernels everywhere).
-#[cfg_attr(
-    all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "avx512bw",
-        target_feature = "avx512vnni",
-        not(p2m_portable)
-    ),
-    allow(dead_code)
-)]
 pub mod qpair;
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "avx512bw",
-    target_feature = "avx512vnni",
-    not(p2m_portable)
-))]
-pub mod qquad;
 pub mod queue;
 pub mod raycast;
 

@@ -150,6 +150,29 @@ pub fn conv2d_co<
     b: &[f32; CO],
     out: &mut [[[f32; OH]; OW]; CO],
 ) {
+    crate::isa::vectorised(
+        #[inline(always)]
+        || conv2d_co_on::<CI, CO, IW, IH, OW, OH, SW, SH>(input, wt, b, out),
+    )
+}
+
+/// [`conv2d_co`]'s body, inlined into each instruction set's copy ([`crate::isa`]).
+#[inline(always)]
+fn conv2d_co_on<
+    const CI: usize,
+    const CO: usize,
+    const IW: usize,
+    const IH: usize,
+    const OW: usize,
+    const OH: usize,
+    const SW: usize,
+    const SH: usize,
+>(
+    input: &[[[f32; IH]; IW]; CI],
+    wt: &[[[[f32; CO]; KH]; KW]; CI],
+    b: &[f32; CO],
+    out: &mut [[[f32; OH]; OW]; CO],
+) {
     const { assert!(OW == conv_out(IW, KW, SW, PW) && OH == conv_out(IH, KH, SH, PH)) };
     // Columns whose taps all fall inside the input along azimuth.
     let inside = |ow: usize| ow * SW >= PW && ow * SW + KW <= IW + PW;
@@ -242,6 +265,20 @@ pub fn dense_t<const I: usize, const O: usize>(
     b: &[f32; O],
     y: &mut [f32; O],
 ) {
+    crate::isa::vectorised(
+        #[inline(always)]
+        || dense_t_on(x, wt, b, y),
+    )
+}
+
+/// [`dense_t`]'s body, inlined into each instruction set's copy ([`crate::isa`]).
+#[inline(always)]
+fn dense_t_on<const I: usize, const O: usize>(
+    x: &[f32; I],
+    wt: &[[f32; O]; I],
+    b: &[f32; O],
+    y: &mut [f32; O],
+) {
     // Blocks of outputs small enough to stay in registers across all inputs.
     const BLOCK: usize = 32;
     let mut o0 = 0;
@@ -275,6 +312,20 @@ pub const DENSE_BLOCK: usize = if cfg!(target_feature = "avx512f") { 128 } else 
 /// block's 32 sums stay in registers while its weights stream contiguously. Each output sums
 /// in [`dense_ref`]'s order, so the bits are identical.
 pub fn dense_blocked<const I: usize, const O: usize, const NB: usize>(
+    x: &[f32; I],
+    wb: &[[[f32; DENSE_BLOCK]; I]; NB],
+    b: &[f32; O],
+    y: &mut [f32; O],
+) {
+    crate::isa::vectorised(
+        #[inline(always)]
+        || dense_blocked_on(x, wb, b, y),
+    )
+}
+
+/// [`dense_blocked`]'s body, inlined into each instruction set's copy ([`crate::isa`]).
+#[inline(always)]
+fn dense_blocked_on<const I: usize, const O: usize, const NB: usize>(
     x: &[f32; I],
     wb: &[[[f32; DENSE_BLOCK]; I]; NB],
     b: &[f32; O],
@@ -362,6 +413,15 @@ pub fn expm1_nonpos(x: f32) -> f32 {
 
 /// ELU with alpha = 1, in place (NaN stays NaN).
 pub fn elu(x: &mut [f32]) {
+    crate::isa::vectorised(
+        #[inline(always)]
+        || elu_on(x),
+    )
+}
+
+/// [`elu`]'s body, inlined into each instruction set's copy ([`crate::isa`]).
+#[inline(always)]
+fn elu_on(x: &mut [f32]) {
     for v in x.iter_mut() {
         let e = expm1_nonpos(*v);
         *v = if *v <= 0.0 { e } else { *v };

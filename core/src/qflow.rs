@@ -23,12 +23,16 @@
 //! reset or the start-up copies are recomputed, never wrong). Per tick that is one encoder
 //! (1.12 M multiply-accumulates), the correlation (0.46 M) and the decoder (1.6 M).
 //!
-//! The estimator runs fast kernels: on x86_64 with AVX-512 VNNI those of `qquad` (maps as
-//! channel quads of bytes, `vpdpbusd`), elsewhere, or with `P2M_PORTABLE_KERNELS=1` at build
-//! time, those of [`crate::qpair`] (maps as channel pairs, rows along elevation, the cached
-//! features as int8 pairs; `qflow/pairs.rs`).
+//! The estimator runs one family of fast kernels ([`Kernels`]), chosen once when a model is
+//! loaded (the fastest this CPU has, or the one [`QFlow::select`] asked for) and kept in the
+//! estimator: on x86_64 with AVX-512 VNNI the quad kernels (`qflow/quads.rs`: maps as
+//! channel quads of bytes, `vpdpbusd`), with AVX2 the pair kernels on 256-bit vectors
+//! (`qflow/avx2.rs`), elsewhere the portable pair kernels of [`crate::qpair`] (maps as
+//! channel pairs, rows along elevation, the cached features as int8 pairs;
+//! `qflow/pairs.rs`; NEON on aarch64). `P2M_PORTABLE_KERNELS=1` at build time pins the
+//! portable family (no x86 family is compiled: firmware that wants no CPUID).
 //! [`QFlow::run_reference`] runs the reference kernels of [`crate::qnn`] on the core's
-//! usual layout, and the tests hold each fast path to the same integers.
+//! usual layout, and the tests hold every family to the same integers.
 
 use crate::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
 use crate::flow::{FlowEstimator, FrameStack, RawFlow};
@@ -37,36 +41,14 @@ use crate::model::{Dtype, ModelError, ModelKind, ModelView};
 use crate::qnn::{conv1x1_cat, conv3x3, conv3x3_raw, correlate, valid_multiplier, Requant};
 use crate::qpair::Scale;
 
-// The fast path: the quad kernels where the compiler targets AVX-512 VNNI (the same
-// condition as `qquad` in lib.rs), the pair kernels elsewhere.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "avx512bw",
-    target_feature = "avx512vnni",
-    not(p2m_portable)
-))]
-use crate::qquad as fast;
-#[cfg(not(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "avx512bw",
-    target_feature = "avx512vnni",
-    not(p2m_portable)
-)))]
+#[cfg(p2m_fast_x86)]
+mod avx2;
+mod kernels;
 mod pairs;
-#[cfg(test)]
-use fast::features_from;
-pub use fast::Features;
-use fast::{decode, encode, Maps as Pairs, Packed, NO_FEATURES};
-#[cfg(not(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "avx512bw",
-    target_feature = "avx512vnni",
-    not(p2m_portable)
-)))]
-use pairs as fast;
+#[cfg(p2m_fast_x86)]
+mod quads;
+
+pub use kernels::{Kernels, Unavailable};
 
 /// Feature map width (azimuth).
 pub const QW: usize = FRAME_W / 2;
@@ -368,6 +350,142 @@ struct Scratch {
     flow: [[[f32; QH]; QW]; OUT],
 }
 
+/// Bytes of one stack's encoded features, in the running family's layout.
+const FEATURE_BYTES: usize = ENC * QW * QH;
+
+/// Encoded features as the cache keeps them: bytes every family reads in its own layout
+/// (channel pairs of `i8` for the pair families, channel quads for the quad family).
+type Features = [u8; FEATURE_BYTES];
+
+const NO_FEATURES: Features = [0; FEATURE_BYTES];
+
+const _: () = {
+    assert!(core::mem::size_of::<pairs::Features>() == FEATURE_BYTES);
+    #[cfg(p2m_fast_x86)]
+    assert!(core::mem::size_of::<quads::Features>() == FEATURE_BYTES);
+};
+
+/// The fast kernels of one family with their packed weights and maps.
+// No heap in core: the estimator holds the largest family's maps (190 KB; the whole
+// estimator stays under 512 KiB, a test holds it) whichever family runs.
+#[allow(clippy::large_enum_variant)]
+#[derive(Clone)]
+enum Engine {
+    /// The pair families (portable and AVX2 share layouts, packing and glue).
+    Pairs { ops: PairFamily, packed: pairs::Packed, maps: pairs::Maps },
+    /// The quad family (AVX-512 VNNI).
+    #[cfg(p2m_fast_x86)]
+    Quads { vnni: quads::Vnni, packed: quads::Packed, maps: quads::Maps },
+}
+
+/// Which instructions run the pair kernels (a token for the ones that need the CPU's word).
+#[derive(Clone, Copy)]
+enum PairFamily {
+    Portable,
+    #[cfg(p2m_fast_x86)]
+    Avx2(crate::qpair::avx2::Avx2),
+}
+
+impl Engine {
+    const PORTABLE: Engine = Engine::Pairs {
+        ops: PairFamily::Portable,
+        packed: pairs::Packed::ZERO,
+        maps: pairs::Maps::ZERO,
+    };
+
+    /// The engine of `k`, with nothing packed; `None` where `k` is not available.
+    fn new(k: Kernels) -> Option<Engine> {
+        match k {
+            Kernels::Portable => Some(Engine::PORTABLE),
+            #[cfg(p2m_fast_x86)]
+            Kernels::Avx2 => crate::qpair::avx2::Avx2::detect().map(|a| Engine::Pairs {
+                ops: PairFamily::Avx2(a),
+                packed: pairs::Packed::ZERO,
+                maps: pairs::Maps::ZERO,
+            }),
+            #[cfg(p2m_fast_x86)]
+            Kernels::Avx512Vnni => quads::Vnni::detect().map(|vnni| Engine::Quads {
+                vnni,
+                packed: quads::Packed::ZERO,
+                maps: quads::Maps::ZERO,
+            }),
+            #[cfg(not(p2m_fast_x86))]
+            _ => None,
+        }
+    }
+
+    fn kernels(&self) -> Kernels {
+        match self {
+            Engine::Pairs { ops: PairFamily::Portable, .. } => Kernels::Portable,
+            #[cfg(p2m_fast_x86)]
+            Engine::Pairs { ops: PairFamily::Avx2(_), .. } => Kernels::Avx2,
+            #[cfg(p2m_fast_x86)]
+            Engine::Quads { .. } => Kernels::Avx512Vnni,
+        }
+    }
+
+    fn pack(&mut self, w: &QFlowWeights) {
+        match self {
+            Engine::Pairs { packed, .. } => packed.pack(w),
+            #[cfg(p2m_fast_x86)]
+            Engine::Quads { packed, .. } => packed.pack(w),
+        }
+    }
+
+    /// The encoder on `stack`, features into `out`.
+    fn encode(&mut self, q: &QFlowWeights, stack: &Stack, out: &mut Features) {
+        match self {
+            Engine::Pairs { ops, packed, maps } => {
+                let out = bytemuck::cast_mut(out);
+                match *ops {
+                    PairFamily::Portable => pairs::encode_portable(packed, q, maps, stack, out),
+                    #[cfg(p2m_fast_x86)]
+                    PairFamily::Avx2(o) => avx2::encode(o, packed, q, maps, stack, out),
+                }
+            }
+            #[cfg(p2m_fast_x86)]
+            Engine::Quads { vnni, packed, maps } => {
+                quads::encode(*vnni, packed, q, maps, stack, bytemuck::cast_mut(out))
+            }
+        }
+    }
+
+    /// The decoder on two encodings: d3's accumulators into `acc`.
+    fn decode(
+        &mut self,
+        q: &QFlowWeights,
+        f0: &Features,
+        f1: &Features,
+        acc: &mut [[[i32; QH]; QW]; OUT],
+    ) {
+        match self {
+            Engine::Pairs { ops, packed, maps } => {
+                let (f0, f1) = (bytemuck::cast_ref(f0), bytemuck::cast_ref(f1));
+                match *ops {
+                    PairFamily::Portable => pairs::decode_portable(packed, q, maps, f0, f1, acc),
+                    #[cfg(p2m_fast_x86)]
+                    PairFamily::Avx2(o) => avx2::decode(o, packed, q, maps, f0, f1, acc),
+                }
+            }
+            #[cfg(p2m_fast_x86)]
+            Engine::Quads { vnni, packed, maps } => {
+                let (f0, f1) = (bytemuck::cast_ref(f0), bytemuck::cast_ref(f1));
+                quads::decode(*vnni, packed, q, maps, f0, f1, acc)
+            }
+        }
+    }
+
+    /// Reference-layout features in this family's layout.
+    #[cfg(test)]
+    fn features_from(&self, f: &Feat<ENC>) -> Features {
+        match self {
+            Engine::Pairs { .. } => bytemuck::cast(pairs::features_from(f)),
+            #[cfg(p2m_fast_x86)]
+            Engine::Quads { .. } => bytemuck::cast(quads::features_from(f)),
+        }
+    }
+}
+
 /// One cached encoding: the stack it was computed from and its features.
 #[derive(Clone)]
 struct Cached {
@@ -388,11 +506,12 @@ impl Cached {
 #[derive(Clone)]
 pub struct QFlow {
     w: QFlowWeights,
-    packed: Packed,
+    /// The family asked for by [`QFlow::select`]; `None`: the best, chosen at [`QFlow::load`].
+    asked: Option<Kernels>,
+    engine: Engine,
     cache: [Cached; CACHE],
     tick: usize,
     s: Scratch,
-    p: Pairs,
     /// image0's frames and features when the cache does not hold them (kept here, not on
     /// the stack of a tick).
     stack0: Stack,
@@ -433,7 +552,8 @@ impl QFlow {
     /// A network with zero weights (outputs zero flow) until [`QFlow::load`].
     pub const ZERO: QFlow = QFlow {
         w: QFlowWeights::ZERO,
-        packed: Packed::ZERO,
+        asked: None,
+        engine: Engine::PORTABLE,
         cache: [Cached::EMPTY; CACHE],
         tick: 0,
         s: Scratch {
@@ -445,14 +565,15 @@ impl QFlow {
             acc: [[[0; QH]; QW]; OUT],
             flow: [[[0.0; QH]; QW]; OUT],
         },
-        p: Pairs::ZERO,
         stack0: [[[0; FRAME_H]; FRAME_W]; STACK],
         feat0: NO_FEATURES,
         encodes: 0,
         reused: 0,
     };
 
-    /// Loads a flow model file (see [`QFlowWeights::load`]) and empties the cache.
+    /// Loads a flow model file (see [`QFlowWeights::load`]) and empties the cache. The
+    /// kernels are the family [`QFlow::select`] asked for, or else the fastest this CPU has
+    /// ([`Kernels::best`], decided here, once).
     ///
     /// # Errors
     /// The first problem, typed; the network is then unchanged.
@@ -460,12 +581,40 @@ impl QFlow {
         let view = ModelView::parse(bytes)?;
         let mut w = QFlowWeights::ZERO;
         w.load(&view)?;
-        self.packed.pack(&w);
         self.w = w;
+        let k = self.asked.unwrap_or_else(Kernels::best);
+        if self.engine.kernels() != k {
+            // `k` is available: `select` checked it, `best` returns an available family.
+            self.engine = Engine::new(k).unwrap_or(Engine::PORTABLE);
+        }
+        self.repack();
+        Ok(())
+    }
+
+    /// Runs the kernels of family `k` from now on (the same integers, at its speed), for a
+    /// model loaded before or after.
+    ///
+    /// # Errors
+    /// [`Unavailable`] where this build or CPU has no such family; nothing changes then.
+    pub fn select(&mut self, k: Kernels) -> Result<(), Unavailable> {
+        self.engine = Engine::new(k).ok_or(Unavailable(k))?;
+        self.asked = Some(k);
+        self.repack();
+        Ok(())
+    }
+
+    /// The family the estimator runs.
+    pub fn kernels(&self) -> Kernels {
+        self.engine.kernels()
+    }
+
+    /// Packs the weights for the engine and empties the cache (its features are in the
+    /// engine's layout).
+    fn repack(&mut self) {
+        self.engine.pack(&self.w);
         for c in &mut self.cache {
             c.valid = false;
         }
-        Ok(())
     }
 
     /// The weights.
@@ -509,10 +658,10 @@ impl QFlow {
     pub fn run_uncached(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>) {
         let (s0, s1) = (stack_of(image0), stack_of(image1));
         let (mut f0, mut f1) = (NO_FEATURES, NO_FEATURES);
-        let QFlow { w, packed, p, s, .. } = self;
-        encode(packed, w, p, &s0, &mut f0);
-        encode(packed, w, p, &s1, &mut f1);
-        decode(packed, w, p, &f0, &f1, &mut s.acc);
+        let QFlow { w, engine, s, .. } = self;
+        engine.encode(w, &s0, &mut f0);
+        engine.encode(w, &s1, &mut f1);
+        engine.decode(w, &f0, &f1, &mut s.acc);
     }
 }
 
@@ -524,11 +673,11 @@ impl FlowEstimator for QFlow {
         let then = (now + 1) % CACHE;
         self.tick = then;
         // In place, field by field: a tick's stack holds no copy of frames or features.
-        let QFlow { w, packed, cache, s, p, stack0, feat0, encodes, reused, .. } = self;
+        let QFlow { w, engine, cache, s, stack0, feat0, encodes, reused, .. } = self;
         // image1's features, cached for when these frames are image0.
         let slot = &mut cache[now];
         copy_stack(&mut slot.stack, image1);
-        encode(packed, w, p, &slot.stack, &mut slot.feat);
+        engine.encode(w, &slot.stack, &mut slot.feat);
         slot.valid = true;
         *encodes = encodes.saturating_add(1);
         let (old, new) = (&cache[then], &cache[now]);
@@ -539,11 +688,11 @@ impl FlowEstimator for QFlow {
             &new.feat
         } else {
             copy_stack(stack0, image0);
-            encode(packed, w, p, stack0, feat0);
+            engine.encode(w, stack0, feat0);
             *encodes = encodes.saturating_add(1);
             &*feat0
         };
-        decode(packed, w, p, f0, &new.feat, &mut s.acc);
+        engine.decode(w, f0, &new.feat, &mut s.acc);
         for c in 0..OUT {
             for a in 0..QW {
                 for e in 0..QH {
@@ -786,25 +935,63 @@ mod tests {
         assert_eq!(q.weights(), &QFlowWeights::ZERO);
     }
 
+    /// The families this CPU runs (the portable one always).
+    fn families() -> std::vec::Vec<Kernels> {
+        let k: std::vec::Vec<Kernels> =
+            Kernels::ALL.into_iter().filter(|k| k.available()).collect();
+        std::eprintln!("qflow: testing the {k:?} kernels (the others are not on this CPU)");
+        k
+    }
+
+    #[test]
+    fn a_family_runs_where_it_is_available_and_is_refused_elsewhere() {
+        let mut q = Box::new(QFlow::ZERO);
+        for k in Kernels::ALL {
+            match q.select(k) {
+                Ok(()) => assert_eq!(q.kernels(), k),
+                Err(e) => assert!(!k.available() && e == Unavailable(k), "{k}"),
+            }
+        }
+        let mut q = Box::new(QFlow::ZERO);
+        q.load(&file(&random_weights(1))).unwrap();
+        assert_eq!(q.kernels(), Kernels::best(), "load picks the best unless asked");
+        q.select(Kernels::Portable).unwrap();
+        q.load(&file(&random_weights(2))).unwrap();
+        assert_eq!(q.kernels(), Kernels::Portable, "a family asked for is kept across loads");
+    }
+
     #[test]
     fn fast_kernels_give_the_reference_integers() {
+        for k in families() {
+            fast_kernels_give_the_reference_integers_with(k);
+        }
+    }
+
+    fn fast_kernels_give_the_reference_integers_with(k: Kernels) {
         for seed in 0..4 {
             let mut w = random_weights(10 + seed);
             let (a, b) = (frames(seed * 2), frames(seed * 2 + 1));
             calibrate(&mut w, &[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
             let f = file(&w);
             let mut q = Box::new(QFlow::ZERO);
+            q.select(k).unwrap();
             q.load(&f).unwrap();
             q.run_reference(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
             assert_active(&q, &std::format!("seed {seed}"));
             let want = *q.last_accumulators();
             q.run_uncached(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
-            assert_eq!(q.last_accumulators(), &want, "seed {seed}");
+            assert_eq!(q.last_accumulators(), &want, "{k}, seed {seed}");
         }
     }
 
     #[test]
     fn the_fast_decoder_matches_the_reference_at_the_int8_extremes() {
+        for k in families() {
+            the_fast_decoder_matches_the_reference_at_the_int8_extremes_with(k);
+        }
+    }
+
+    fn the_fast_decoder_matches_the_reference_at_the_int8_extremes_with(k: Kernels) {
         // Features and d1 weights at -128 and 127 (the quad kernels read signed maps offset
         // by 128 and fold -128 sum w into d1's biases; a saturated correlation channel is
         // -128 or 127 too): random values, then blocks of each extreme.
@@ -830,6 +1017,7 @@ mod tests {
                 };
             }
             let mut q = Box::new(QFlow::ZERO);
+            q.select(k).unwrap();
             q.load(&file(&w)).unwrap();
             QFlow::decode_reference(&q.w, &mut q.s, &f[0], &f[1]);
             let want = q.s.acc;
@@ -838,20 +1026,27 @@ mod tests {
             let d1 = informative(q.s.d1.as_flattened().as_flattened());
             // (0.25-0.27 measured: about half of a ReLU map is zero.)
             assert!(d1 > 0.15, "d1 is active: {d1:.2} of its values informative");
-            let (f0, f1) = (features_from(&f[0]), features_from(&f[1]));
-            let QFlow { w: qw, packed, p, s, .. } = &mut *q;
-            decode(packed, qw, p, &f0, &f1, &mut s.acc);
-            assert_eq!(s.acc, want, "seed {seed}");
+            let (f0, f1) = (q.engine.features_from(&f[0]), q.engine.features_from(&f[1]));
+            let QFlow { w: qw, engine, s, .. } = &mut *q;
+            engine.decode(qw, &f0, &f1, &mut s.acc);
+            assert_eq!(s.acc, want, "{k}, seed {seed}");
         }
     }
 
     #[test]
     fn the_cache_gives_the_reference_integers() {
+        for k in families() {
+            the_cache_gives_the_reference_integers_with(k);
+        }
+    }
+
+    fn the_cache_gives_the_reference_integers_with(k: Kernels) {
         let mut w = random_weights(5);
         let seq: std::vec::Vec<GreyFrame> = (0..20).flat_map(frames).collect();
         calibrate(&mut w, &[&seq[0], &seq[1], &seq[2]], &[&seq[25], &seq[26], &seq[27]]);
         let f = file(&w);
         let mut cached = Box::new(QFlow::ZERO);
+        cached.select(k).unwrap();
         cached.load(&f).unwrap();
         let mut reference = Box::new(QFlow::ZERO);
         reference.load(&f).unwrap();

@@ -14,8 +14,89 @@
 //! kernels of [`crate::qnn`] bit for bit.
 //!
 //! Odd channel counts are padded with a channel of zeros (zero weights, zero inputs).
+//!
+//! The kernels are written once over [`PairOps`], the few vector operations they need:
+//! [`Wide`] is the portable family (the `wide` crate: SSE2 on a baseline x86_64 build, NEON
+//! on aarch64), `avx2::Avx2` the same instructions on 256 bits where the CPU has AVX2
+//! (detected at run time). A family's entry point carries its `#[target_feature]`, and
+//! every kernel here is `#[inline(always)]`, so the whole network is compiled for it.
 
 use wide::{i16x16, i32x8};
+
+#[cfg(p2m_fast_x86)]
+pub mod avx2;
+
+/// The vector operations of the pair kernels: `X` holds eight columns of one channel pair
+/// (16 `i16`), `S` eight `i32` sums. A value of the type is the right to run them (a
+/// zero-sized token).
+pub trait PairOps: Copy {
+    /// Eight columns of one channel pair.
+    type X: Copy;
+    /// Eight sums.
+    type S: Copy;
+    /// The vector of `a`.
+    fn load(self, a: &[i16; 2 * V]) -> Self::X;
+    /// Zeros.
+    fn zero(self) -> Self::X;
+    /// A weight pair repeated across a vector.
+    fn splat_pair(self, w: [i16; 2]) -> Self::X;
+    /// `v` in every sum.
+    fn splat_sum(self, v: i32) -> Self::S;
+    /// `acc` plus, per lane, the dot product of the lane's pair in `x` and in `w`
+    /// (`vpmaddwd` and `vpaddd`; exact: two products of `i16` and their sum fit `i32`).
+    fn dot_add(self, acc: Self::S, x: Self::X, w: Self::X) -> Self::S;
+    /// The sums as `wide`'s vector (the same 256 bits).
+    fn sums(self, s: Self::S) -> i32x8;
+    /// Two channels' eight sums requantised (by `sx` and `sy`, clamped as `relu` says) and
+    /// interleaved as one run of a channel pair, `[x0, y0, x1, y1, ...]`: exactly
+    /// [`Scale::apply`] lane by lane.
+    #[inline(always)]
+    fn requant_pair(self, x: i32x8, y: i32x8, sx: Scale, sy: Scale, relu: bool) -> [i16; 2 * V] {
+        let (mut qx, mut qy) = ([0i32; V], [0i32; V]);
+        apply_lanes_narrow(&x.to_array(), sx, relu, &mut qx);
+        apply_lanes_narrow(&y.to_array(), sy, relu, &mut qy);
+        let mut words = [0i32; V];
+        for l in 0..V {
+            let (x, y) = (qx[l] & 0xffff, qy[l] & 0xffff);
+            // One i32 holding the two i16 in memory order.
+            words[l] = if cfg!(target_endian = "little") { x | (y << 16) } else { (x << 16) | y };
+        }
+        bytemuck::cast(words)
+    }
+}
+
+/// The portable family: `wide`'s vectors, whatever the target's baseline compiles them to.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Wide;
+
+impl PairOps for Wide {
+    type X = i16x16;
+    type S = i32x8;
+    #[inline(always)]
+    fn load(self, a: &[i16; 2 * V]) -> i16x16 {
+        i16x16::new(*a)
+    }
+    #[inline(always)]
+    fn zero(self) -> i16x16 {
+        i16x16::splat(0)
+    }
+    #[inline(always)]
+    fn splat_pair(self, w: [i16; 2]) -> i16x16 {
+        bytemuck::cast(i32x8::splat(bytemuck::cast::<[i16; 2], i32>(w)))
+    }
+    #[inline(always)]
+    fn splat_sum(self, v: i32) -> i32x8 {
+        i32x8::splat(v)
+    }
+    #[inline(always)]
+    fn dot_add(self, acc: i32x8, x: i16x16, w: i16x16) -> i32x8 {
+        acc + x.dot(w)
+    }
+    #[inline(always)]
+    fn sums(self, s: i32x8) -> i32x8 {
+        s
+    }
+}
 
 /// Columns per vector.
 pub const V: usize = 8;
@@ -93,11 +174,11 @@ pub fn pack3x3<const CI: usize, const CO: usize, const NP: usize>(
 
 /// Vector `v` of a row segment (columns `V v..V v + V`).
 #[inline(always)]
-fn load<const W: usize>(seg: &[[i16; 2]; W], v: usize) -> i16x16 {
+fn load<O: PairOps, const W: usize>(o: O, seg: &[[i16; 2]; W], v: usize) -> O::X {
     // The segment's length is a constant: with `v` unrolled the check folds away.
     match seg.as_flattened().get(2 * V * v..).and_then(|r| r.first_chunk::<{ 2 * V }>()) {
-        Some(a) => i16x16::new(*a),
-        None => i16x16::splat(0),
+        Some(a) => o.load(a),
+        None => o.zero(),
     }
 }
 
@@ -107,10 +188,20 @@ pub fn segment<T, const W: usize>(row: Option<&[T]>, col: usize) -> Option<&[T; 
     row?.get(col..)?.first_chunk::<W>()
 }
 
-/// A weight pair repeated across a vector.
+/// A tile's sums as `wide`'s vectors (loops, not `array::map`, which is not inlined into a
+/// family's `#[target_feature]` entry point and would take the tile through memory).
 #[inline(always)]
-fn splat_pair(w: [i16; 2]) -> i16x16 {
-    bytemuck::cast(i32x8::splat(bytemuck::cast::<[i16; 2], i32>(w)))
+fn sums<O: PairOps, const NV: usize, const CB: usize>(
+    o: O,
+    acc: &[[O::S; NV]; CB],
+) -> [[i32x8; NV]; CB] {
+    let mut out = [[i32x8::splat(0); NV]; CB];
+    for (d, s) in out.iter_mut().zip(acc) {
+        for (d, s) in d.iter_mut().zip(s) {
+            *d = o.sums(*s);
+        }
+    }
+    out
 }
 
 /// The sums of `NV` vectors of [`V`] output columns from column `col0` of one output row
@@ -123,6 +214,7 @@ fn splat_pair(w: [i16; 2]) -> i16x16 {
 // hide what the kernel reads.
 #[allow(clippy::too_many_arguments)]
 pub fn row_sums<
+    O: PairOps,
     const R: usize,
     const C: usize,
     const NP: usize,
@@ -132,6 +224,7 @@ pub fn row_sums<
     const NV: usize,
     const W: usize,
 >(
+    o: O,
     x: &[Plane<R, C>],
     taps: &[Tap; T],
     w: &[[[[i16; 2]; T]; NP]; CB],
@@ -140,21 +233,21 @@ pub fn row_sums<
     col0: usize,
 ) -> [[i32x8; NV]; CB] {
     const { assert!(W == NV * V) };
-    let mut acc: [[i32x8; NV]; CB] = core::array::from_fn(|c| [i32x8::splat(bias[c]); NV]);
+    let mut acc: [[O::S; NV]; CB] = core::array::from_fn(|c| [o.splat_sum(bias[c]); NV]);
     for k in 0..NP {
         for (t, tap) in taps.iter().enumerate() {
             let r = x.get(G * k + tap.plane).and_then(|p| p.get(row + tap.row));
             let Some(seg) = segment::<_, W>(r.map(|r| &r[..]), col0 + tap.col) else { continue };
-            let xs: [i16x16; NV] = core::array::from_fn(|v| load(seg, v));
+            let xs: [O::X; NV] = core::array::from_fn(|v| load(o, seg, v));
             for c in 0..CB {
-                let wv = splat_pair(w[c][k][t]);
+                let wv = o.splat_pair(w[c][k][t]);
                 for v in 0..NV {
-                    acc[c][v] += xs[v].dot(wv);
+                    acc[c][v] = o.dot_add(acc[c][v], xs[v], wv);
                 }
             }
         }
     }
-    acc
+    sums(o, &acc)
 }
 
 /// The correlation of `NV` vectors of one output row from column `col0` (`W = NV V`
@@ -166,6 +259,7 @@ pub fn row_sums<
 // As `row_sums`.
 #[allow(clippy::too_many_arguments)]
 pub fn corr_row<
+    O: PairOps,
     const R0: usize,
     const C0: usize,
     const R1: usize,
@@ -175,6 +269,7 @@ pub fn corr_row<
     const NV: usize,
     const W: usize,
 >(
+    o: O,
     f0: &[Plane<R0, C0>; NP],
     f1p: &[Plane<R1, C1>; NP],
     ne: usize,
@@ -185,20 +280,20 @@ pub fn corr_row<
 ) -> [[i32x8; NV]; CB] {
     const { assert!(W == NV * V) };
     let ne = ne.max(1);
-    let mut acc = [[i32x8::splat(0); NV]; CB];
+    let mut acc = [[o.splat_sum(0); NV]; CB];
     for k in 0..NP {
         let Some(s0) = segment::<_, W>(f0[k].get(row).map(|r| &r[..]), col0) else { continue };
-        let xs: [i16x16; NV] = core::array::from_fn(|v| load(s0, v));
+        let xs: [O::X; NV] = core::array::from_fn(|v| load(o, s0, v));
         for (c, a) in acc.iter_mut().enumerate() {
             let d = d0 + c;
             let r1 = f1p[k].get(row + d % ne).map(|r| &r[..]);
             let (true, Some(s1)) = (d < nd, segment::<_, W>(r1, col0 + d / ne)) else { continue };
             for v in 0..NV {
-                a[v] += xs[v].dot(load(s1, v));
+                a[v] = o.dot_add(a[v], xs[v], load(o, s1, v));
             }
         }
     }
-    acc
+    sums(o, &acc)
 }
 
 /// A requantisation as the fast kernels apply it: TFLite's, rewritten for vector lanes
@@ -226,6 +321,10 @@ pub struct Scale {
     c_neg: i64,
     /// `31 + shift`.
     shift: u32,
+    /// `2^shift - 1`: the bits `rdbpot` drops.
+    mask: i32,
+    /// `mask / 2`: the largest dropped part rounded down, for a non-negative value.
+    half_mask: i32,
 }
 
 impl Scale {
@@ -241,6 +340,8 @@ impl Scale {
             c_pos: (1 << 30) + (half << 31),
             c_neg: (1 << 30) + ((half - neg) << 31),
             shift: 31 + shift,
+            mask: ((1i64 << shift) - 1) as i32,
+            half_mask: (((1i64 << shift) - 1) >> 1) as i32,
         }
     }
 
@@ -262,11 +363,40 @@ pub fn apply_lanes(acc: &[i32], s: Scale, relu: bool, out: &mut [i32]) {
     }
 }
 
+impl Scale {
+    /// The same value as [`Scale::apply`], with the 64-bit product its only 64-bit step:
+    /// `srdhm` is bits 31..62 of `acc m0 + 2^30` (it fits `i32`, so a logical shift's low
+    /// word is the arithmetic shift's), then TFLite's `rdbpot` on 32-bit lanes (`x >> s`
+    /// plus one where the dropped bits exceed half, less one for a negative `x`). AVX2 has
+    /// no 64-bit arithmetic shift, which `apply` needs: its pair kernels requantise with
+    /// this (about 43 of 149 us of the cached tick with `apply`, measured on Zen 3).
+    #[inline(always)]
+    pub fn apply_narrow(&self, acc: i32, relu: bool) -> i32 {
+        let p = i64::from(acc) * i64::from(self.m0);
+        // |p| < 2^62: the sum cannot overflow.
+        let x = (((p + (1 << 30)) as u64) >> 31) as u32 as i32;
+        let dropped = x & self.mask;
+        // `x >> 31` is -1 for a negative x: its halves round away from zero too.
+        let threshold = self.half_mask - (x >> 31);
+        ((x >> (self.shift - 31)) + i32::from(dropped > threshold))
+            .clamp(if relu { 0 } else { -128 }, 127)
+    }
+}
+
+/// [`apply_lanes`] with [`Scale::apply_narrow`].
+#[inline(always)]
+pub fn apply_lanes_narrow(acc: &[i32], s: Scale, relu: bool, out: &mut [i32]) {
+    for (o, a) in out.iter_mut().zip(acc) {
+        *o = s.apply_narrow(*a, relu);
+    }
+}
+
 /// Requantises the `CB` channels of a row block (`CB` even) and hands each pair's runs to
 /// `put(pair of the block, vector, run)`: run `v` holds both channels' eight columns
 /// interleaved, `[x0, y0, x1, y1, ...]`.
 #[inline(always)]
-pub fn requant_block<const CB: usize, const NV: usize>(
+pub fn requant_block<O: PairOps, const CB: usize, const NV: usize>(
+    o: O,
     acc: &[[i32x8; NV]; CB],
     scales: &[Scale; CB],
     relu: bool,
@@ -274,22 +404,15 @@ pub fn requant_block<const CB: usize, const NV: usize>(
 ) {
     const { assert!(CB.is_multiple_of(2)) };
     for j in 0..CB / 2 {
-        // A channel's whole row at once, so the lane loop runs over contiguous values (a
-        // loop over the vectors would be vectorised across them, with gathers).
-        let a: [[i32; V]; NV] = bytemuck::cast(acc[2 * j]);
-        let b: [[i32; V]; NV] = bytemuck::cast(acc[2 * j + 1]);
-        let (mut x, mut y) = ([[0i32; V]; NV], [[0i32; V]; NV]);
-        apply_lanes(a.as_flattened(), scales[2 * j], relu, x.as_flattened_mut());
-        apply_lanes(b.as_flattened(), scales[2 * j + 1], relu, y.as_flattened_mut());
         for v in 0..NV {
-            let mut words = [0i32; V];
-            for l in 0..V {
-                let (x, y) = (x[v][l] & 0xffff, y[v][l] & 0xffff);
-                // One i32 holding the two i16 in memory order.
-                words[l] =
-                    if cfg!(target_endian = "little") { x | (y << 16) } else { (x << 16) | y };
-            }
-            put(j, v, bytemuck::cast(words));
+            let run = o.requant_pair(
+                acc[2 * j][v],
+                acc[2 * j + 1][v],
+                scales[2 * j],
+                scales[2 * j + 1],
+                relu,
+            );
+            put(j, v, run);
         }
     }
 }
@@ -325,6 +448,19 @@ mod tests {
     use std::boxed::Box;
     use std::vec;
     use std::vec::Vec;
+
+    /// Runs the generic check `$f` with every family this CPU has: [`Wide`] always, `Avx2`
+    /// where detected (the detector itself is held to std's in `avx2`'s tests).
+    macro_rules! every_family {
+        ($f:ident) => {{
+            $f(Wide);
+            #[cfg(p2m_fast_x86)]
+            match avx2::Avx2::detect() {
+                Some(a) => $f(a),
+                None => std::eprintln!("qpair: no AVX2 on this CPU; its kernels are not run here"),
+            }
+        }};
+    }
 
     fn fill(v: &mut [i8], seed: u32) {
         let mut x = seed.wrapping_mul(2_654_435_761) | 1;
@@ -368,7 +504,8 @@ mod tests {
 
     /// Every tile of `row_sums` (`CB` channels x `W` columns) over 12 input channels against
     /// the reference accumulators `want` of 12 output channels.
-    fn check_tiles<const CB: usize, const NV: usize, const W: usize>(
+    fn check_tiles<O: PairOps, const CB: usize, const NV: usize, const W: usize>(
+        o: O,
         planes: &[Plane<10, 50>],
         packed: &[[[[i16; 2]; 9]; 6]; 12],
         bias: &[i32; 12],
@@ -379,8 +516,8 @@ mod tests {
                 for co in (0..12).step_by(CB) {
                     let (wb, b) =
                         (packed[co..].first_chunk().unwrap(), bias[co..].first_chunk().unwrap());
-                    let got = lanes(&row_sums::<10, 50, 6, 9, 1, CB, NV, W>(
-                        planes, &TAPS_S1, wb, b, e, c0,
+                    let got = lanes(&row_sums::<O, 10, 50, 6, 9, 1, CB, NV, W>(
+                        o, planes, &TAPS_S1, wb, b, e, c0,
                     ));
                     for c in 0..CB {
                         for i in 0..W {
@@ -395,6 +532,10 @@ mod tests {
 
     #[test]
     fn stride_one_sums_are_the_reference_accumulators() {
+        every_family!(stride_one_sums_are_the_reference_accumulators_with);
+    }
+
+    fn stride_one_sums_are_the_reference_accumulators_with<O: PairOps>(o: O) {
         // 48 x 8 as the network's maps, 12 channels (6 pairs), in every tile shape the network
         // uses and a few more; then 5 channels (an odd one padded with zeros). Random inputs
         // and weights with the extremes.
@@ -414,11 +555,11 @@ mod tests {
             let planes = pairs_of::<i8, 12, 48, 8, 10, 50>(&x, 1);
             let mut packed = Box::new([[[[0i16; 2]; 9]; 6]; 12]);
             pack3x3(&w, &mut packed);
-            check_tiles::<4, 6, 48>(&planes, &packed, &bias, &want);
-            check_tiles::<6, 3, 24>(&planes, &packed, &bias, &want);
-            check_tiles::<2, 6, 48>(&planes, &packed, &bias, &want);
-            check_tiles::<12, 2, 16>(&planes, &packed, &bias, &want);
-            check_tiles::<4, 1, 8>(&planes, &packed, &bias, &want);
+            check_tiles::<O, 4, 6, 48>(o, &planes, &packed, &bias, &want);
+            check_tiles::<O, 6, 3, 24>(o, &planes, &packed, &bias, &want);
+            check_tiles::<O, 2, 6, 48>(o, &planes, &packed, &bias, &want);
+            check_tiles::<O, 12, 2, 16>(o, &planes, &packed, &bias, &want);
+            check_tiles::<O, 4, 1, 8>(o, &planes, &packed, &bias, &want);
             // Five channels: the third pair's partner is zero in both inputs and weights.
             let x5: Box<[[[i8; 8]; 48]; 5]> = Box::new(core::array::from_fn(|c| x[c]));
             let w5: [[[[i8; 3]; 3]; 5]; 2] =
@@ -429,7 +570,8 @@ mod tests {
             let mut packed = [[[[0i16; 2]; 9]; 3]; 2];
             pack3x3(&w5, &mut packed);
             for e in 0..8 {
-                let got = lanes(&row_sums::<10, 50, 3, 9, 1, 2, 6, 48>(
+                let got = lanes(&row_sums::<O, 10, 50, 3, 9, 1, 2, 6, 48>(
+                    o,
                     &planes,
                     &TAPS_S1,
                     &packed,
@@ -448,6 +590,10 @@ mod tests {
 
     #[test]
     fn stride_two_phases_give_the_reference_layer() {
+        every_family!(stride_two_phases_give_the_reference_layer_with);
+    }
+
+    fn stride_two_phases_give_the_reference_layer_with<O: PairOps>(o: O) {
         // The first layer's sizes: 3 u8 frames of 96 x 16 -> 48 x 8, requantised with ReLU.
         for seed in 1..4u32 {
             let mut x = Box::new([[[0i8; 16]; 96]; 3]);
@@ -479,12 +625,12 @@ mod tests {
             let mut packed = [[[[0i16; 2]; 9]; 2]; 4];
             pack3x3(&w, &mut packed);
             for e in 0..8 {
-                let acc = row_sums::<9, 49, 2, 9, 4, 4, 6, 48>(
-                    &phases, &TAPS_S2, &packed, &rq.bias, e, 0,
+                let acc = row_sums::<O, 9, 49, 2, 9, 4, 4, 6, 48>(
+                    o, &phases, &TAPS_S2, &packed, &rq.bias, e, 0,
                 );
                 let scales: [Scale; 4] =
                     core::array::from_fn(|c| Scale::new(rq.m0[c], rq.shift[c]));
-                requant_block(&acc, &scales, true, |j, v, run| {
+                requant_block(o, &acc, &scales, true, |j, v, run| {
                     for l in 0..V {
                         for s in 0..2 {
                             let (co, a) = (2 * j + s, V * v + l);
@@ -502,6 +648,10 @@ mod tests {
 
     #[test]
     fn one_by_one_sums_are_the_reference_accumulators() {
+        every_family!(one_by_one_sums_are_the_reference_accumulators_with);
+    }
+
+    fn one_by_one_sums_are_the_reference_accumulators_with<O: PairOps>(o: O) {
         // d1's fan-in: 111 input channels (56 pairs, the last one's partner zero) at 48 x 8.
         let mut x = Box::new([[[0i8; 8]; 48]; 111]);
         fill(x.as_flattened_mut().as_flattened_mut(), 5);
@@ -526,7 +676,8 @@ mod tests {
             })
         });
         for e in 0..8 {
-            let got = lanes(&row_sums::<8, 48, 56, 1, 1, 4, 6, 48>(
+            let got = lanes(&row_sums::<O, 8, 48, 56, 1, 1, 4, 6, 48>(
+                o,
                 &planes,
                 &TAPS_1X1,
                 &packed,
@@ -544,7 +695,8 @@ mod tests {
 
     /// Every tile of `corr_row` (`CB` displacements x `W` columns) against the reference
     /// correlation `want`; returns how many outputs are neither zero nor clamped.
-    fn check_corr<const CB: usize, const NV: usize, const W: usize>(
+    fn check_corr<O: PairOps, const CB: usize, const NV: usize, const W: usize>(
+        o: O,
         p0: &[Plane<8, 48>; 6],
         p1: &[Plane<10, 80>; 6],
         s: Scale,
@@ -554,8 +706,9 @@ mod tests {
         for e in 0..8 {
             for c0 in (0..48).step_by(W) {
                 for d0 in (0..100).step_by(CB) {
-                    let acc = corr_row::<8, 48, 10, 80, 6, CB, NV, W>(p0, p1, 3, 99, d0, e, c0);
-                    requant_block(&acc, &[s; CB], false, |j, v, run| {
+                    let acc =
+                        corr_row::<O, 8, 48, 10, 80, 6, CB, NV, W>(o, p0, p1, 3, 99, d0, e, c0);
+                    requant_block(o, &acc, &[s; CB], false, |j, v, run| {
                         for l in 0..V {
                             for k in 0..2 {
                                 let (d, a) = (d0 + 2 * j + k, c0 + V * v + l);
@@ -573,6 +726,10 @@ mod tests {
 
     #[test]
     fn correlation_rows_give_the_reference_correlation() {
+        every_family!(correlation_rows_give_the_reference_correlation_with);
+    }
+
+    fn correlation_rows_give_the_reference_correlation_with<O: PairOps>(o: O) {
         // The network's correlation: 12 channels, azimuth -16..=16 (circular) x elevation
         // -1..=1 at 48 x 8, 99 channels, requantised; the network's tile and others.
         for seed in 1..3u32 {
@@ -597,10 +754,10 @@ mod tests {
             let (p0, p1): (&[Plane<8, 48>; 6], &[Plane<10, 80>; 6]) =
                 (p0.first_chunk().unwrap(), p1.first_chunk().unwrap());
             let s = Scale::new(m0, shift);
-            let n = check_corr::<2, 6, 48>(p0, p1, s, &want);
+            let n = check_corr::<O, 2, 6, 48>(o, p0, p1, s, &want);
             assert!(n > 25_000, "most of the 38 016 outputs are informative: {n}");
-            check_corr::<4, 3, 24>(p0, p1, s, &want);
-            check_corr::<10, 2, 16>(p0, p1, s, &want);
+            check_corr::<O, 4, 3, 24>(o, p0, p1, s, &want);
+            check_corr::<O, 10, 2, 16>(o, p0, p1, s, &want);
         }
     }
 
@@ -630,13 +787,45 @@ mod tests {
             x ^= x << 5;
             m0s.push(M0_MIN + (x >> 2) as i32);
         }
-        for m0 in m0s {
+        for m0 in &m0s {
             for shift in 0..=31u8 {
-                let s = Scale::new(m0, shift);
+                let s = Scale::new(*m0, shift);
                 for &acc in &accs {
                     for relu in [false, true] {
-                        let want = i32::from(to_i8(requantize(acc, m0, shift), relu));
+                        let want = i32::from(to_i8(requantize(acc, *m0, shift), relu));
                         assert_eq!(s.apply(acc, relu), want, "acc {acc} m0 {m0} shift {shift}");
+                        let narrow = s.apply_narrow(acc, relu);
+                        assert_eq!(narrow, want, "narrow: acc {acc} m0 {m0} shift {shift}");
+                    }
+                }
+            }
+        }
+        requant_pairs_are_tflites(&accs, &m0s, Wide);
+        #[cfg(p2m_fast_x86)]
+        if let Some(a) = avx2::Avx2::detect() {
+            requant_pairs_are_tflites(&accs, &m0s, a);
+        }
+    }
+
+    /// Every family's `requant_pair` against TFLite's scalar requantisation: eight
+    /// accumulators at a time, the second channel by another multiplier and shift.
+    fn requant_pairs_are_tflites<O: PairOps>(accs: &[i32], m0s: &[i32], o: O) {
+        for (i, &m0) in m0s.iter().enumerate() {
+            let m1 = m0s[(i + 1) % m0s.len()];
+            for shift in 0..=31u8 {
+                let (sx, sy) = (Scale::new(m0, shift), Scale::new(m1, 31 - shift));
+                for chunk in accs.chunks_exact(V) {
+                    let x: [i32; V] = chunk.try_into().unwrap();
+                    let y: [i32; V] = core::array::from_fn(|l| x[V - 1 - l].wrapping_neg());
+                    for relu in [false, true] {
+                        let run = o.requant_pair(i32x8::new(x), i32x8::new(y), sx, sy, relu);
+                        for l in 0..V {
+                            let want = [
+                                to_i8(requantize(x[l], m0, shift), relu),
+                                to_i8(requantize(y[l], m1, 31 - shift), relu),
+                            ];
+                            assert_eq!([run[2 * l], run[2 * l + 1]], want.map(i16::from));
+                        }
                     }
                 }
             }
@@ -657,7 +846,7 @@ mod tests {
             let scales = [Scale::new(m0[0], shift[0]), Scale::new(m0[1], shift[1])];
             for relu in [false, true] {
                 let mut runs = 0;
-                requant_block(&[a, b], &scales, relu, |j, v, run| {
+                requant_block(Wide, &[a, b], &scales, relu, |j, v, run| {
                     assert_eq!(j, 0);
                     for l in 0..V {
                         let x = to_i8(requantize(a[v].to_array()[l], m0[0], shift[0]), relu);

@@ -638,7 +638,20 @@ impl ChunkHits {
 }
 
 /// Classifies the chunk's points: the same result as [`classify_coded`] per point.
+///
+/// A function of its own, with its own AVX2 copy ([`crate::isa`]), as [`offer_all`] and
+/// [`Nearest::write_grid`] are: with all three inlined into one AVX2 copy of the raycast,
+/// 4 000 points took 57 us against 40 (Zen 3).
 pub fn classify_chunk(c: &Chunk, out: &mut ChunkHits) {
+    crate::isa::vectorised(
+        #[inline(always)]
+        || classify_chunk_on(c, out),
+    )
+}
+
+/// [`classify_chunk`]'s body, inlined into each instruction set's copy.
+#[inline(always)]
+fn classify_chunk_on(c: &Chunk, out: &mut ChunkHits) {
     let mut cell = [0u16; CHUNK];
     let mut code = [0u8; CHUNK];
     let mut unsure = [false; CHUNK];
@@ -721,6 +734,15 @@ pub fn tally_codes(codes: &[u8; CHUNK], n: usize, tally: &mut [u32; 7]) {
 /// Feeds points through [`classify_chunk`] in chunks, offering each hit to `nearest`, and
 /// returns the per-code tally (index 0 = kept).
 pub fn offer_all(points: &[[f32; 3]], nearest: &mut Nearest) -> [u32; 7] {
+    crate::isa::vectorised(
+        #[inline(always)]
+        || offer_all_on(points, nearest),
+    )
+}
+
+/// [`offer_all`]'s body, inlined into each instruction set's copy.
+#[inline(always)]
+fn offer_all_on(points: &[[f32; 3]], nearest: &mut Nearest) -> [u32; 7] {
     let mut tally = [0u32; 7];
     let mut chunk = Chunk::EMPTY;
     let mut hits = ChunkHits::EMPTY;
@@ -828,6 +850,15 @@ impl Nearest {
     /// the bits match on every target), computed in vector lanes from an inverse square root, with
     /// libm itself for the rare lane it cannot vouch for.
     pub fn write_grid(&self, grid: &mut FineGrid) {
+        crate::isa::vectorised(
+            #[inline(always)]
+            || self.write_grid_on(grid),
+        )
+    }
+
+    /// [`Nearest::write_grid`]'s body, inlined into each instruction set's copy.
+    #[inline(always)]
+    fn write_grid_on(&self, grid: &mut FineGrid) {
         const L: usize = 8;
         const _: () = assert!(FINE_LEN.is_multiple_of(L));
         let (keys, _) = self.key[..FINE_LEN].as_chunks::<L>();

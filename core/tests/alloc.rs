@@ -88,9 +88,17 @@ fn whole_pipeline() {
 }
 
 fn int8_flow_stage() {
+    use p2m_core::qflow::Kernels;
+    for k in Kernels::ALL.into_iter().filter(|k| k.available()) {
+        int8_flow_stage_on(k);
+    }
+}
+
+fn int8_flow_stage_on(k: p2m_core::qflow::Kernels) {
     let model =
         std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/flow/model.p2mm")).unwrap();
     let mut net = Box::new(p2m_core::qflow::QFlow::ZERO);
+    net.select(k).unwrap();
     net.load(&model).unwrap();
     let mut stage = Box::new(FlowStage::new(*net));
     let mut frame = p2m_core::FlowFrame::EMPTY;
@@ -104,7 +112,7 @@ fn int8_flow_stage() {
         stage.tick(&frame);
     }
     let during = ALLOCS.load(Ordering::SeqCst) - before;
-    assert_eq!(during, 0, "{during} allocations in 200 int8 flow-stage ticks");
+    assert_eq!(during, 0, "{k}: {during} allocations in 200 int8 flow-stage ticks");
     assert!(stage.estimator().reused > 150, "the cache works: {}", stage.estimator().reused);
 }
 

@@ -9,6 +9,7 @@
 mod common;
 
 use common::*;
+use p2m_core::qflow::Kernels;
 
 fn close(what: &str, case: &str, got: &[f32], want: &[f32], tol: f64) -> usize {
     assert_eq!(got.len(), want.len(), "{case}/{what}: length");
@@ -116,14 +117,31 @@ fn policy_matches_the_reference_and_the_recorded_core() {
     bits("policy", "policy", &got, &f32s(&dir, "core_action"));
 }
 
+/// Every kernel family this CPU and build have (`P2M_FLOW_KERNELS=<name>` runs just that
+/// one, and fails where it is not available).
+fn flow_families() -> Vec<Kernels> {
+    match std::env::var("P2M_FLOW_KERNELS") {
+        Ok(name) => {
+            let k = Kernels::from_name(&name).unwrap_or_else(|| panic!("P2M_FLOW_KERNELS={name}"));
+            assert!(k.available(), "P2M_FLOW_KERNELS={name}: not on this CPU or build");
+            vec![k]
+        }
+        Err(_) => Kernels::ALL.into_iter().filter(|k| k.available()).collect(),
+    }
+}
+
 fn flow_network_matches_the_recorded_core() {
     let dir = flow_dir();
-    let (acc, raw) = run_flow(&dir);
     let pairs = bytes_len(&dir, "stacks") / (2 * FLOW_STACK);
     assert!(pairs >= 16, "at least 16 pairs: {pairs}");
-    assert_eq!(acc, i32s(&dir, "core_acc"), "d3 accumulators, bit for bit");
-    bits("flow", "flow", &raw, &f32s(&dir, "core_raw"));
-    assert!(acc.iter().filter(|&&a| a != 0).count() > acc.len() / 2, "the network is not idle");
+    let families = flow_families();
+    for &k in &families {
+        let (acc, raw) = run_flow(&dir, k);
+        assert_eq!(acc, i32s(&dir, "core_acc"), "{k}: d3 accumulators, bit for bit");
+        bits("flow", k.name(), &raw, &f32s(&dir, "core_raw"));
+        assert!(acc.iter().filter(|&&a| a != 0).count() > acc.len() / 2, "the network is idle");
+    }
+    println!("fixtures: flow network bit for bit on the {families:?} kernels");
 }
 
 fn main() {

@@ -3,8 +3,8 @@
 
 use super::*;
 use crate::qpair::{
-    block, corr_row, pack3x3, phase_index, put_run, requant_block, row_sums, wrap_columns, Plane,
-    Plane8, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2, V,
+    block, corr_row, pack3x3, phase_index, put_run, requant_block, row_sums, wrap_columns, PairOps,
+    Plane, Plane8, Scale, Tap, Wide, TAPS_1X1, TAPS_S1, TAPS_S2, V,
 };
 
 /// Channel pairs of the encoder's maps.
@@ -17,13 +17,13 @@ const SP: usize = STACK.div_ceil(2);
 const CP: usize = CORR.div_ceil(2);
 /// Channel pairs of d1's input: the correlation's, then image0's features.
 const D1P: usize = CP + EP;
-// Tiles of the fast kernels: one output row's `NV V` columns for a block of output
-// channels, every sum in a register across all taps (AVX-512 has 32 vector registers).
-// Chosen by measurement on the Zen 4 machine (`cargo bench -p p2m-benches --bench flow`,
-// cached tick): encoder 6 channels x 3 vectors 69-72 us against 4 x 6 (24 sums, with
-// spills) 80 us; decoder 8 x 3 against 4 x 6, 8 x 2 and 16 x 1 (70-80 us); the correlation
-// 2 x 6 (each displacement's vectors read image1 at their own offset) 68 us against 4 x 3
-// 72-74 us and 10 x 2 106 us.
+// The portable family's tiles (`Wide`): one output row's `NV V` columns for a block of
+// output channels, every sum in a register across all taps. Chosen by measurement on the
+// Zen 4 machine with AVX-512 (32 vector registers; `cargo bench -p p2m-benches --bench
+// flow`, cached tick, native build): encoder 6 channels x 3 vectors 69-72 us against 4 x 6
+// (24 sums, with spills) 80 us; decoder 8 x 3 against 4 x 6, 8 x 2 and 16 x 1 (70-80 us);
+// the correlation 2 x 6 (each displacement's vectors read image1 at their own offset) 68 us
+// against 4 x 3 72-74 us and 10 x 2 106 us. The AVX2 family's are in `avx2.rs`.
 /// Output channels per tile of the encoder's layers.
 const ENC_CB: usize = 6;
 /// Output channels per tile of d1 and d2.
@@ -44,10 +44,7 @@ const PR: usize = (FRAME_H + 2) / 2;
 const PC: usize = (FRAME_W + 2) / 2;
 
 const _: () = {
-    assert!(ENC.is_multiple_of(2) && DEC.is_multiple_of(2) && QW.is_multiple_of(TW));
-    assert!(QW.is_multiple_of(CORR_TW) && OUT.is_multiple_of(2));
-    assert!(ENC.is_multiple_of(ENC_CB) && DEC.is_multiple_of(DEC_CB));
-    assert!((2 * CP).is_multiple_of(CORR_CB));
+    assert!(ENC.is_multiple_of(2) && DEC.is_multiple_of(2) && OUT.is_multiple_of(2));
     // The phase planes hold every padded cell: output (a, e) of the stride-2 layer reads
     // padded (2a + ka, 2e + ke), phase row e + ke / 2 <= QH, column a + ka / 2 <= QW.
     assert!(PR == QH + 1 && PC == QW + 1);
@@ -146,6 +143,7 @@ fn wblock<T, const N: usize>(w: &[T], co: usize) -> Option<&[T; N]> {
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn conv_tiles<
+    O: PairOps,
     const R: usize,
     const C: usize,
     const NP: usize,
@@ -153,7 +151,10 @@ fn conv_tiles<
     const G: usize,
     const CO: usize,
     const CB: usize,
+    const NV: usize,
+    const TW: usize,
 >(
+    o: O,
     x: &[Plane<R, C>],
     taps: &[Tap; T],
     w: &[[[[i16; 2]; T]; NP]; CO],
@@ -166,9 +167,9 @@ fn conv_tiles<
         for c0 in (0..QW).step_by(TW) {
             for co in (0..CO).step_by(CB) {
                 let Some(wb) = wblock::<_, CB>(w, co) else { continue };
-                let acc =
-                    row_sums::<R, C, NP, T, G, CB, NV, TW>(x, taps, wb, &block(bias, co), e, c0);
-                requant_block(&acc, &block(scales, co), relu, |j, v, run| {
+                let bias = block(bias, co);
+                let acc = row_sums::<O, R, C, NP, T, G, CB, NV, TW>(o, x, taps, wb, &bias, e, c0);
+                requant_block(o, &acc, &block(scales, co), relu, |j, v, run| {
                     put(co / 2 + j, e, c0 + V * v, &run);
                 });
             }
@@ -181,6 +182,7 @@ fn conv_tiles<
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn conv_pairs<
+    O: PairOps,
     const R: usize,
     const C: usize,
     const NP: usize,
@@ -190,7 +192,10 @@ fn conv_pairs<
     const RO: usize,
     const CL: usize,
     const CB: usize,
+    const NV: usize,
+    const TW: usize,
 >(
+    o: O,
     x: &[Plane<R, C>],
     taps: &[Tap; T],
     w: &[[[[i16; 2]; T]; NP]; CO],
@@ -199,22 +204,37 @@ fn conv_pairs<
     relu: bool,
     out: &mut [Plane<RO, CL>],
 ) {
-    conv_tiles::<R, C, NP, T, G, CO, CB>(x, taps, w, bias, scales, relu, |k, e, a, run| {
-        if let Some(row) = out.get_mut(k).and_then(|p| p.get_mut(e + 1)) {
-            put_run(row, a + 1, run);
-        }
-    });
+    conv_tiles::<O, R, C, NP, T, G, CO, CB, NV, TW>(
+        o,
+        x,
+        taps,
+        w,
+        bias,
+        scales,
+        relu,
+        |k, e, a, run| {
+            if let Some(row) = out.get_mut(k).and_then(|p| p.get_mut(e + 1)) {
+                put_run(row, a + 1, run);
+            }
+        },
+    );
     out.iter_mut().for_each(wrap_columns);
 }
 
-/// The encoder with the fast kernels (the same integers as [`encode_reference`]).
-pub(super) fn encode(
+/// The encoder with the pair kernels of `o`, tiles of `ECB` output channels by `NV` vectors
+/// (`TW` columns): the same integers as [`encode_reference`].
+#[inline(always)]
+pub(super) fn encode<O: PairOps, const ECB: usize, const NV: usize, const TW: usize>(
+    o: O,
     w: &Packed,
     q: &QFlowWeights,
     p: &mut Maps,
     stack: &Stack,
     out: &mut Features,
 ) {
+    // Whole tiles cover the layers' rows and channels (`requant_block` takes channel pairs).
+    const { assert!(TW == NV * V && QW.is_multiple_of(TW) && ENC.is_multiple_of(ECB)) };
+    const { assert!(ECB.is_multiple_of(2)) };
     // The padded stack's phases: padded column pa = a + 1 (circular), row pe = e + 1 (the
     // zero rows are never written).
     for (c, frame) in stack.iter().enumerate() {
@@ -229,7 +249,8 @@ pub(super) fn encode(
             }
         }
     }
-    conv_pairs::<PR, PC, SP, 9, 4, ENC, { QH + 2 }, { QW + 2 }, ENC_CB>(
+    conv_pairs::<O, PR, PC, SP, 9, 4, ENC, { QH + 2 }, { QW + 2 }, ECB, NV, TW>(
+        o,
         &p.phases,
         &TAPS_S2,
         &w.e1,
@@ -238,7 +259,8 @@ pub(super) fn encode(
         true,
         &mut p.e1,
     );
-    conv_pairs::<{ QH + 2 }, { QW + 2 }, EP, 9, 1, ENC, { QH + 2 }, { QW + 2 }, ENC_CB>(
+    conv_pairs::<O, { QH + 2 }, { QW + 2 }, EP, 9, 1, ENC, { QH + 2 }, { QW + 2 }, ECB, NV, TW>(
+        o,
         &p.e1,
         &TAPS_S1,
         &w.e2,
@@ -247,7 +269,8 @@ pub(super) fn encode(
         true,
         &mut p.e2,
     );
-    conv_tiles::<{ QH + 2 }, { QW + 2 }, EP, 9, 1, ENC, ENC_CB>(
+    conv_tiles::<O, { QH + 2 }, { QW + 2 }, EP, 9, 1, ENC, ECB, NV, TW>(
+        o,
         &p.e2,
         &TAPS_S1,
         &w.e3,
@@ -263,8 +286,21 @@ pub(super) fn encode(
     );
 }
 
-/// The decoder with the fast kernels on two encodings: d3's accumulators into `acc`.
-pub(super) fn decode(
+/// The decoder with the pair kernels of `o` on two encodings, d3's accumulators into `acc`:
+/// tiles of `DCB` output channels by `NV` vectors (`TW` columns), the correlation's of
+/// `CCB` displacements by `CNV` vectors (`CTW` columns).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(super) fn decode<
+    O: PairOps,
+    const DCB: usize,
+    const NV: usize,
+    const TW: usize,
+    const CCB: usize,
+    const CNV: usize,
+    const CTW: usize,
+>(
+    o: O,
     w: &Packed,
     q: &QFlowWeights,
     p: &mut Maps,
@@ -272,6 +308,9 @@ pub(super) fn decode(
     f1: &Features,
     acc: &mut [[[i32; QH]; QW]; OUT],
 ) {
+    const { assert!(TW == NV * V && QW.is_multiple_of(TW) && DEC.is_multiple_of(DCB)) };
+    const { assert!(CTW == CNV * V && QW.is_multiple_of(CTW) && (2 * CP).is_multiple_of(CCB)) };
+    const { assert!(DCB.is_multiple_of(2) && CCB.is_multiple_of(2)) };
     let widen = |d: &mut [[i16; 2]], s: &[[i8; 2]]| {
         for (d, s) in d.iter_mut().zip(s) {
             *d = s.map(i16::from);
@@ -294,19 +333,13 @@ pub(super) fn decode(
     let Some(f0p) = f0p.first_chunk::<EP>() else { return };
     let ne = 2 * R_EL + 1;
     for e in 0..QH {
-        for c0 in (0..QW).step_by(CORR_TW) {
-            for d0 in (0..2 * CP).step_by(CORR_CB) {
-                let sums = corr_row::<
-                    QH,
-                    QW,
-                    { QH + 2 * R_EL },
-                    { QW + 2 * R_AZ },
-                    EP,
-                    CORR_CB,
-                    CORR_NV,
-                    CORR_TW,
-                >(f0p, &p.f1p, ne, CORR, d0, e, c0);
-                requant_block(&sums, &[w.corr; CORR_CB], false, |j, v, run| {
+        for c0 in (0..QW).step_by(CTW) {
+            for d0 in (0..2 * CP).step_by(CCB) {
+                let sums =
+                    corr_row::<O, QH, QW, { QH + 2 * R_EL }, { QW + 2 * R_AZ }, EP, CCB, CNV, CTW>(
+                        o, f0p, &p.f1p, ne, CORR, d0, e, c0,
+                    );
+                requant_block(o, &sums, &[w.corr; CCB], false, |j, v, run| {
                     if let Some(row) = corr.get_mut(d0 / 2 + j).and_then(|p| p.get_mut(e)) {
                         put_run(row, c0 + V * v, &run);
                     }
@@ -314,7 +347,8 @@ pub(super) fn decode(
             }
         }
     }
-    conv_pairs::<QH, QW, D1P, 1, 1, DEC, { QH + 2 }, { QW + 2 }, DEC_CB>(
+    conv_pairs::<O, QH, QW, D1P, 1, 1, DEC, { QH + 2 }, { QW + 2 }, DCB, NV, TW>(
+        o,
         &p.d1in,
         &TAPS_1X1,
         &w.d1,
@@ -323,7 +357,8 @@ pub(super) fn decode(
         true,
         &mut p.d1,
     );
-    conv_pairs::<{ QH + 2 }, { QW + 2 }, DP, 9, 1, DEC, { QH + 2 }, { QW + 2 }, DEC_CB>(
+    conv_pairs::<O, { QH + 2 }, { QW + 2 }, DP, 9, 1, DEC, { QH + 2 }, { QW + 2 }, DCB, NV, TW>(
+        o,
         &p.d1,
         &TAPS_S1,
         &w.d2,
@@ -333,8 +368,8 @@ pub(super) fn decode(
         &mut p.d2,
     );
     for e in 0..QH {
-        let sums = row_sums::<{ QH + 2 }, { QW + 2 }, DP, 9, 1, OUT, { QW / V }, QW>(
-            &p.d2, &TAPS_S1, &w.d3, &q.d3_b, e, 0,
+        let sums = row_sums::<O, { QH + 2 }, { QW + 2 }, DP, 9, 1, OUT, { QW / V }, QW>(
+            o, &p.d2, &TAPS_S1, &w.d3, &q.d3_b, e, 0,
         );
         for (c, s) in sums.iter().enumerate() {
             let s: [i32; QW] = bytemuck::cast(*s);
@@ -345,13 +380,33 @@ pub(super) fn decode(
     }
 }
 
-/// Features of nothing.
-pub const NO_FEATURES: Features = [[[[0; 2]; QW]; QH]; EP];
+/// The encoder on the portable family.
+pub(super) fn encode_portable(
+    w: &Packed,
+    q: &QFlowWeights,
+    p: &mut Maps,
+    stack: &Stack,
+    out: &mut Features,
+) {
+    encode::<Wide, ENC_CB, NV, TW>(Wide, w, q, p, stack, out);
+}
+
+/// The decoder on the portable family.
+pub(super) fn decode_portable(
+    w: &Packed,
+    q: &QFlowWeights,
+    p: &mut Maps,
+    f0: &Features,
+    f1: &Features,
+    acc: &mut [[[i32; QH]; QW]; OUT],
+) {
+    decode::<Wide, DEC_CB, NV, TW, CORR_CB, CORR_NV, CORR_TW>(Wide, w, q, p, f0, f1, acc);
+}
 
 /// Reference-layout features (`[channel][azimuth][elevation]`) as the cache keeps them.
 #[cfg(test)]
 pub(super) fn features_from(f: &[[[i8; QH]; QW]; ENC]) -> Features {
-    let mut out = NO_FEATURES;
+    let mut out: Features = [[[[0; 2]; QW]; QH]; EP];
     for (c, fc) in f.iter().enumerate() {
         for (a, col) in fc.iter().enumerate() {
             for (e, &x) in col.iter().enumerate() {

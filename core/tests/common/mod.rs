@@ -44,9 +44,10 @@ pub fn flow_dir() -> PathBuf {
 /// Bytes of one 3-frame stack.
 pub const FLOW_STACK: usize = 3 * p2m_core::dims::FRAME_LEN;
 
-/// Runs the int8 flow network of `dir/model.p2mm` on every pair of `dir/stacks.bin`:
-/// d3's accumulators (without the cache) and the raw flow (through the estimator).
-pub fn run_flow(dir: &Path) -> (Vec<i32>, Vec<f32>) {
+/// Runs the int8 flow network of `dir/model.p2mm` on every pair of `dir/stacks.bin` with
+/// the kernels `k`: d3's accumulators (without the cache) and the raw flow (through the
+/// estimator).
+pub fn run_flow(dir: &Path, k: p2m_core::qflow::Kernels) -> (Vec<i32>, Vec<f32>) {
     use p2m_core::flow::{FlowEstimator, RawFlow};
     use p2m_core::image::GreyFrame;
     use p2m_core::qflow::QFlow;
@@ -63,10 +64,12 @@ pub fn run_flow(dir: &Path) -> (Vec<i32>, Vec<f32>) {
     for pair in 0..stacks.len() / (2 * FLOW_STACK) {
         let f: Vec<GreyFrame> = (0..6).map(|k| frame(6 * pair + k)).collect();
         let mut q = Box::new(QFlow::ZERO);
+        q.select(k).unwrap();
         q.load(&model).unwrap();
         q.run_uncached(&[&f[0], &f[1], &f[2]], &[&f[3], &f[4], &f[5]]);
         acc.extend(q.last_accumulators().as_flattened().as_flattened());
         let mut q = Box::new(QFlow::ZERO);
+        q.select(k).unwrap();
         q.load(&model).unwrap();
         let mut out = RawFlow::ZERO;
         q.estimate(&[&f[0], &f[1], &f[2]], &[&f[3], &f[4], &f[5]], &mut out);

@@ -1,9 +1,8 @@
 //! The flow network's fast path on CPUs with AVX-512 VNNI: channels in quads, for
 //! `vpdpbusd`.
 //!
-//! Compiled where the compiler targets `avx512f`, `avx512bw` and `avx512vnni` (the x86_64
-//! build's `-C target-cpu=native` on Ice Lake, Sapphire Rapids or Zen 4), unless
-//! `P2M_PORTABLE_KERNELS=1` at build time (then [`crate::qpair`]'s kernels run everywhere).
+//! Chosen at run time where CPUID reports `avx512f`, `avx512bw` and `avx512vnni` (Ice Lake,
+//! Sapphire Rapids, Zen 4 and later): [`Vnni`] is the token of that answer.
 //! `vpdpbusd` multiplies 64 unsigned bytes by 64 signed bytes and adds each four adjacent
 //! products to one of 16 int32 lanes, exactly (no saturation): one instruction is 64
 //! multiply-accumulates, four times the pair kernels' `vpdpwssd` on 256 bits.
@@ -18,18 +17,30 @@
 //! The integer sums are the reference kernels' exactly: the tests hold the whole network
 //! to [`crate::qnn`] bit for bit.
 //!
-//! The core's only `unsafe` is here, two calls: [`encode`] and [`decode`] call the
-//! `#[target_feature]` kernels, sound because this module exists only in builds whose
-//! target has those features (the same contract as every instruction the compiler itself
-//! picks for such a build).
+//! Two calls are `unsafe`: [`encode`] and [`decode`] call the `#[target_feature]` kernels,
+//! sound because they take a [`Vnni`], which exists only where the CPU has those features.
 
 use core::arch::x86_64::{__m512i, _mm512_dpbusd_epi32, _mm512_set1_epi32, _mm512_setzero_si512};
 
+use super::{QFlowWeights, CORR, DEC, ENC, OUT, QH, QW, R_AZ, R_EL};
 use crate::dims::{FRAME_H, FRAME_W, STACK};
-use crate::qflow::{QFlowWeights, CORR, DEC, ENC, OUT, QH, QW, R_AZ, R_EL};
 use crate::qpair::{
     apply_lanes, block, phase_index, segment, wrap_columns, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2,
 };
+
+cpufeatures::new!(cpuid_vnni, "avx512f", "avx512bw", "avx512vnni");
+
+/// The right to run AVX-512 VNNI instructions: this CPU has them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Vnni(());
+
+impl Vnni {
+    /// The token, where this CPU has AVX-512 F, BW and VNNI with the OS saving their state
+    /// (CPUID once, then a cached answer).
+    pub fn detect() -> Option<Vnni> {
+        cpuid_vnni::get().then_some(Vnni(()))
+    }
+}
 
 /// Columns per vector.
 const VQ: usize = 16;
@@ -75,13 +86,10 @@ type Padded = Quads<{ QH + 2 }, { QW + 2 }>;
 /// Encoded features as the cache keeps them: channel quads, int8 bit patterns.
 pub type Features = [Quads<QH, QW>; EQ];
 
-/// Features of nothing.
-pub const NO_FEATURES: Features = [[[[0; 4]; QW]; QH]; EQ];
-
 /// Reference-layout features (`[channel][azimuth][elevation]`) as the cache keeps them.
 #[cfg(test)]
 pub fn features_from(f: &[[[i8; QH]; QW]; ENC]) -> Features {
-    let mut out = NO_FEATURES;
+    let mut out: Features = [[[[0; 4]; QW]; QH]; EQ];
     for (c, fc) in f.iter().enumerate() {
         for (a, col) in fc.iter().enumerate() {
             for (e, &x) in col.iter().enumerate() {
@@ -507,6 +515,7 @@ fn decode_vnni(
 /// The encoder (the same integers as the reference kernels).
 #[allow(unsafe_code)]
 pub fn encode(
+    _: Vnni,
     w: &Packed,
     q: &QFlowWeights,
     m: &mut Maps,
@@ -514,14 +523,14 @@ pub fn encode(
     out: &mut Features,
 ) {
     // SAFETY: the only requirement of a `#[target_feature]` function is that the CPU has
-    // the features; this module is compiled only for targets that have them (see the
-    // module's documentation).
+    // the features; a `Vnni` exists only where it has (`Vnni::detect`).
     unsafe { encode_vnni(w, q, m, stack, out) }
 }
 
 /// The decoder on two encodings: d3's accumulators into `acc`.
 #[allow(unsafe_code)]
 pub fn decode(
+    _: Vnni,
     w: &Packed,
     q: &QFlowWeights,
     m: &mut Maps,

@@ -1,0 +1,96 @@
+//! The families of fast int8 kernels, and which one this CPU runs.
+
+use core::fmt;
+
+/// A family of the flow network's fast int8 kernels. Every family computes the integers of
+/// the reference kernels ([`crate::qnn`]) bit for bit; they differ only in speed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Kernels {
+    /// Channel pairs on the build's baseline vectors (`wide`: SSE in the default x86_64
+    /// build, NEON on aarch64, scalar elsewhere). Runs everywhere.
+    Portable,
+    /// Channel pairs on 256-bit AVX2 vectors (`vpmaddwd`): x86_64 CPUs with AVX2 and the
+    /// rest of x86-64-v3 (Haswell, Zen and later).
+    Avx2,
+    /// Channel quads of bytes on 512-bit vectors (`vpdpbusd`): x86_64 CPUs with AVX-512 F,
+    /// BW and VNNI.
+    Avx512Vnni,
+}
+
+/// A family this build or CPU cannot run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Unavailable(pub Kernels);
+
+impl fmt::Display for Unavailable {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "the {} flow kernels are not available on this CPU or build", self.0.name())
+    }
+}
+
+impl Kernels {
+    /// Every family, slowest first.
+    pub const ALL: [Kernels; 3] = [Kernels::Portable, Kernels::Avx2, Kernels::Avx512Vnni];
+
+    /// The family's name: `portable`, `avx2`, `avx512-vnni`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Kernels::Portable => "portable",
+            Kernels::Avx2 => "avx2",
+            Kernels::Avx512Vnni => "avx512-vnni",
+        }
+    }
+
+    /// The family of a [`Kernels::name`].
+    pub fn from_name(name: &str) -> Option<Kernels> {
+        Kernels::ALL.into_iter().find(|k| k.name() == name)
+    }
+
+    /// Whether this build has the family and this CPU runs it (CPUID once per family,
+    /// then a cached answer).
+    pub fn available(self) -> bool {
+        match self {
+            Kernels::Portable => true,
+            #[cfg(p2m_fast_x86)]
+            Kernels::Avx2 => crate::qpair::avx2::Avx2::detect().is_some(),
+            #[cfg(p2m_fast_x86)]
+            Kernels::Avx512Vnni => super::quads::Vnni::detect().is_some(),
+            #[cfg(not(p2m_fast_x86))]
+            _ => false,
+        }
+    }
+
+    /// The fastest available family.
+    pub fn best() -> Kernels {
+        Kernels::ALL.into_iter().rev().find(|k| k.available()).unwrap_or(Kernels::Portable)
+    }
+}
+
+impl fmt::Display for Kernels {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_the_best_is_available() {
+        for k in Kernels::ALL {
+            assert_eq!(Kernels::from_name(k.name()), Some(k));
+        }
+        assert_eq!(Kernels::from_name("avx512"), None);
+        assert!(Kernels::Portable.available());
+        assert!(Kernels::best().available());
+    }
+
+    #[cfg(p2m_fast_x86)]
+    #[test]
+    fn availability_is_what_std_detects() {
+        use std::is_x86_feature_detected as has;
+        assert_eq!(Kernels::Avx2.available(), has!("avx2"));
+        let vnni = has!("avx512f") && has!("avx512bw") && has!("avx512vnni");
+        assert_eq!(Kernels::Avx512Vnni.available(), vnni);
+    }
+}
