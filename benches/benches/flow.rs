@@ -1,17 +1,20 @@
 //! The flow stage's estimators per tick, in the same run: the shipped int8 network
 //! (`models/flow.p2mm`) in its steady state (a sliding queue, so image0's features come from
-//! the cache), the same network without the cache and with the reference kernels, and core
-//! block matching as the peer.
+//! the cache) on the family of kernels a flight would pick (`int8_network_cached`) and on
+//! every family this CPU has (`int8_network_cached_<family>`), the same network without the
+//! cache and with the reference kernels, and the peers: core block matching and the float
+//! twin (`models/flow.onnx`) through tract-onnx.
 //!
 //!     cargo bench -p p2m-benches --bench flow
 
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use p2m::onnx_flow::TractFlow;
 use p2m_core::dims::FRAME_QUEUE_LEN;
 use p2m_core::flow::{BlockMatcher, FlowEstimator, RawFlow};
 use p2m_core::image::GreyFrame;
-use p2m_core::qflow::QFlow;
+use p2m_core::qflow::{Kernels, QFlow};
 
 /// A sequence of textured frames drifting in azimuth.
 fn frames(n: usize) -> Vec<GreyFrame> {
@@ -41,6 +44,8 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("flow_stage_tick");
     let mut net = Box::new(QFlow::ZERO);
     net.load(&model).expect("a valid model");
+    let avail: Vec<Kernels> = Kernels::ALL.into_iter().filter(|k| k.available()).collect();
+    eprintln!("flow kernels: {} chosen; on this CPU: {avail:?}", net.kernels());
     let mut out = RawFlow::ZERO;
     let mut t = 0usize;
     let n = FRAME_QUEUE_LEN;
@@ -51,6 +56,18 @@ fn bench(c: &mut Criterion) {
             net.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
         })
     });
+    for k in avail {
+        let mut fam = Box::new(QFlow::ZERO);
+        fam.select(k).expect("an available family");
+        fam.load(&model).expect("a valid model");
+        g.bench_function(format!("int8_network_cached_{}", k.name()), |b| {
+            b.iter(|| {
+                let q = &seq[t % 400..t % 400 + n];
+                t += 1;
+                fam.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
+            })
+        });
+    }
     g.bench_function("int8_network_uncached", |b| {
         b.iter(|| {
             let q = &seq[t % 400..t % 400 + n];
@@ -71,6 +88,16 @@ fn bench(c: &mut Criterion) {
             let q = &seq[t % 400..t % 400 + n];
             t += 1;
             bm.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
+        })
+    });
+    let onnx = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/flow.onnx"))
+        .expect("models/flow.onnx");
+    let mut float = TractFlow::load(&onnx).expect("a valid ONNX flow model");
+    g.bench_function("tract_onnx_float", |b| {
+        b.iter(|| {
+            let q = &seq[t % 400..t % 400 + n];
+            t += 1;
+            float.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
         })
     });
     g.finish();

@@ -5,6 +5,7 @@
 pub mod args;
 pub mod clock;
 pub mod cmd;
+pub mod flow_kernels;
 pub mod fly;
 pub mod livox;
 pub mod logging;

@@ -5,7 +5,8 @@ use std::process::{Command, Output};
 
 fn p2m() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_p2m"));
-    c.current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."));
+    // The kernels are chosen here unless a test says otherwise.
+    c.current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("..")).env_remove("P2M_FLOW_KERNELS");
     c
 }
 
@@ -101,6 +102,24 @@ fn the_shipped_policy_flies_by_default_deterministically() {
     assert!(table.contains("| t1-7d7s | policy | 3 |"), "{table}");
     let (_, b) = run("1", "b.json");
     assert_eq!(a, b, "the policy's trials are byte-identical across thread counts");
+    // The int8 flow network's kernels are named, and the portable ones, forced, fly the
+    // same trials bit for bit.
+    let mut v: serde_json::Value = serde_json::from_slice(&a).unwrap();
+    let best = p2m_core::qflow::Kernels::best().name();
+    assert_eq!(v[0]["flow_kernels"], best, "{}", v[0]);
+    ok(p2m()
+        .args(["bench", "--row", "t1-7d7s", "--trials", "3", "--no-timing", "--quiet"])
+        .args(["--threads", "2", "--json"])
+        .arg(d.join("portable.json"))
+        .env("P2M_FLOW_KERNELS", "portable")
+        .output()
+        .unwrap());
+    let mut w: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("portable.json")).unwrap()).unwrap();
+    assert_eq!(w[0]["flow_kernels"], "portable");
+    v[0]["flow_kernels"] = serde_json::Value::Null;
+    w[0]["flow_kernels"] = serde_json::Value::Null;
+    assert_eq!(v, w, "every kernel family flies the same trials");
     // Without flow it is another policy input, so other flights.
     let t = ok(p2m()
         .args(["bench", "--row", "t1-7d7s", "--trials", "3", "--no-timing", "--quiet"])

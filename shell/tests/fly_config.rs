@@ -5,11 +5,18 @@ use std::path::Path;
 use std::process::Command;
 
 fn p2m(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_p2m"))
-        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
-        .args(args)
-        .output()
-        .expect("p2m");
+    p2m_with(args, None)
+}
+
+/// `p2m` with `P2M_FLOW_KERNELS` set to `kernels`, or unset.
+fn p2m_with(args: &[&str], kernels: Option<&str>) -> (i32, String, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_p2m"));
+    cmd.current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("..")).args(args);
+    match kernels {
+        Some(k) => cmd.env("P2M_FLOW_KERNELS", k),
+        None => cmd.env_remove("P2M_FLOW_KERNELS"),
+    };
+    let out = cmd.output().expect("p2m");
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -80,6 +87,41 @@ fn dry_run_validates_and_names_what_is_wrong() {
     let rt = write(&dir, "rt-first.toml", &text);
     let (rc, out, err) = p2m(&["fly", "--config", &rt, "--dry-run"]);
     assert!(rc == 0 && !out.contains("would fly without it"), "core {first}: {out}{err}");
+}
+
+#[test]
+fn the_dry_run_names_the_flow_kernels_and_a_bad_choice_is_refused() {
+    use p2m_core::qflow::Kernels;
+    let dir = std::env::temp_dir().join(format!("p2m-flykernels-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let base = "[flight]\ngoal_m = [10.0, 0.0, 2.0]\n";
+    let auto = write(&dir, "auto.toml", base);
+    let (rc, out, err) = p2m(&["fly", "--config", &auto, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains(&format!("flow kernels {} (available here: ", Kernels::best())), "{out}");
+    // The environment forces the fallback path; the configuration chooses one too.
+    let (rc, out, err) = p2m_with(&["fly", "--config", &auto, "--dry-run"], Some("portable"));
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("flow kernels portable ("), "{out}");
+    let pinned =
+        write(&dir, "pinned.toml", &format!("[models]\nflow_kernels = \"portable\"\n{base}"));
+    let (rc, out, _) = p2m(&["fly", "--config", &pinned, "--dry-run"]);
+    assert_eq!(rc, 0);
+    assert!(out.contains("flow kernels portable ("), "{out}");
+    let typo = write(&dir, "typo.toml", &format!("[models]\nflow_kernels = \"avx3\"\n{base}"));
+    let (rc, _, err) = p2m(&["fly", "--config", &typo, "--dry-run"]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("models.flow_kernels") && err.contains("\"avx3\""), "{err}");
+    let (rc, _, err) = p2m_with(&["fly", "--config", &auto, "--dry-run"], Some("sse9"));
+    assert_eq!(rc, 2);
+    assert!(err.contains("P2M_FLOW_KERNELS") && err.contains("\"sse9\""), "{err}");
+    // A family this CPU lacks is refused by name, not run.
+    if let Some(k) = Kernels::ALL.into_iter().find(|k| !k.available()) {
+        let (rc, _, err) = p2m_with(&["fly", "--config", &auto, "--dry-run"], Some(k.name()));
+        assert_eq!(rc, 2);
+        assert!(err.contains(k.name()) && err.contains("not available"), "{err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

@@ -147,6 +147,10 @@ pub struct RowReport {
     pub safety_distance: Option<f64>,
     /// Smallest clearance over successful trials, m.
     pub min_clearance: Option<f64>,
+    /// The int8 flow network's kernel family, where the controller runs one (the runner
+    /// fills it in; every family gives the same integers).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub flow_kernels: Option<String>,
     /// Outcome counts.
     pub outcomes: Vec<(Outcome, usize)>,
     /// Every trial.
@@ -185,6 +189,7 @@ pub fn report(
         path_ratio: mean(ok.iter().map(|f| f.path_length_m / f.direct_m.max(1e-9))),
         safety_distance: mean(ok.iter().map(|f| f.safety_distance_m)),
         min_clearance: ok.iter().map(|f| f.min_clearance_m).reduce(f64::min),
+        flow_kernels: None,
         outcomes,
         trials_detail: flights
             .iter()

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
-use p2m_core::qflow::QFlow;
+use p2m_core::qflow::Kernels;
 use p2m_core::FlowEstimator;
 use p2m_sim::bench::{markdown, report, run_row, ControllerFactory, RowReport, RunOptions};
 use p2m_sim::episode::Controller;
@@ -83,7 +83,7 @@ pub fn controller_factory(
     kind: &str,
     flow: &str,
     scn: &Scenario,
-) -> Result<(String, Box<ControllerFactory>), String> {
+) -> Result<(String, Box<ControllerFactory>, Option<Kernels>), String> {
     let expert = match kind {
         "expert" => Some(ExpertParams::default()),
         "expert-visible" => Some(ExpertParams { visible_only: true, ..ExpertParams::default() }),
@@ -93,6 +93,7 @@ pub fn controller_factory(
         return Ok((
             kind.into(),
             Box::new(move || Box::new(Expert::new(prm)) as Box<dyn Controller>),
+            None,
         ));
     }
     // The map planner sees through a pipeline configured with the shipped policy (whose
@@ -117,7 +118,8 @@ pub fn controller_factory(
     enum Flow {
         Block,
         None,
-        Int8(Vec<u8>),
+        /// The file and the kernels every trial runs.
+        Int8(Vec<u8>, Kernels),
         /// Loaded once here; every trial's controller shares its plan.
         Onnx(crate::onnx_flow::TractFlow),
     }
@@ -130,10 +132,15 @@ pub fn controller_factory(
         if flow.ends_with(".onnx") {
             Flow::Onnx(crate::onnx_flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?)
         } else {
-            let mut probe = Box::new(QFlow::ZERO);
-            probe.load(&f).map_err(|e| format!("{flow}: {e}"))?;
-            Flow::Int8(f)
+            let kernels = crate::flow_kernels::choice("auto")?;
+            let probe =
+                crate::flow_kernels::load(&f, kernels).map_err(|e| format!("{flow}: {e}"))?;
+            Flow::Int8(f, probe.kernels())
         }
+    };
+    let kernels = match &flow_model {
+        Flow::Int8(_, k) => Some(*k),
+        _ => None,
     };
     let lidar = scn.lidar;
     let n = name.clone();
@@ -156,9 +163,8 @@ pub fn controller_factory(
         match &flow_model {
             Flow::Block => with(&n, &bytes, &lidar, p2m_core::BlockMatcher::new(), map),
             Flow::None => with(&n, &bytes, &lidar, p2m_core::NoFlow, map),
-            Flow::Int8(f) => {
-                let mut net = Box::new(QFlow::ZERO);
-                net.load(f).map_err(|e| e.to_string())?;
+            Flow::Int8(f, k) => {
+                let net = crate::flow_kernels::load(f, Some(*k))?;
                 with(&n, &bytes, &lidar, *net, map)
             }
             Flow::Onnx(t) => with(&n, &bytes, &lidar, t.share(), map),
@@ -177,6 +183,7 @@ pub fn controller_factory(
                 Box::new(p2m_sim::episode::Hover) as Box<dyn Controller>
             }
         }),
+        kernels,
     ))
 }
 
@@ -229,7 +236,7 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
     }
     let mut reports = Vec::new();
     for scn in scns {
-        let (name, make) = controller_factory(&a.controller, &a.flow, scn)?;
+        let (name, make, kernels) = controller_factory(&a.controller, &a.flow, scn)?;
         bar.set_prefix(scn.name.clone());
         let opts = RunOptions {
             trials: a.trials,
@@ -238,7 +245,8 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
             traced: if a.plot.is_some() { a.plot_trials } else { 0 },
         };
         let flights = run_row(scn, &opts, make.as_ref(), &|| bar.inc(1));
-        let rep = report(&scn.name, &name, a.seed, &flights, !a.no_timing);
+        let mut rep = report(&scn.name, &name, a.seed, &flights, !a.no_timing);
+        rep.flow_kernels = kernels.map(|k| k.name().to_string());
         if let Some(d) = &a.plot {
             let f = d.join(format!("{}.svg", scn.name));
             std::fs::write(&f, row_svg(scn, &rep, &flights))

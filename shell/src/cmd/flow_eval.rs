@@ -118,6 +118,8 @@ struct Acc {
 /// ONNX, if any, loaded once by `run` (each worker shares that plan).
 struct Models {
     int8: Vec<u8>,
+    /// The int8 network's kernels (every family gives the same integers).
+    kernels: p2m_core::qflow::Kernels,
     float: Option<TractFlow>,
 }
 
@@ -135,8 +137,9 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
             s.spawn(|| {
                 let mut bm = BlockMatcher::new();
                 let mut net = Box::new(QFlow::ZERO);
-                // Checked by the caller; the float network's failed ticks are counted and
-                // reported.
+                // Checked by the caller (kernels included); the float network's failed
+                // ticks are counted and reported.
+                let _ = net.select(m.kernels);
                 let _ = net.load(&m.int8);
                 let mut float = m.float.as_ref().map(TractFlow::share);
                 loop {
@@ -220,8 +223,9 @@ pub fn run(a: &Args) -> Result<(), String> {
     );
     let int8 =
         std::fs::read(&a.flow_model).map_err(|e| format!("{}: {e}", a.flow_model.display()))?;
-    let mut probe = Box::new(QFlow::ZERO);
-    probe.load(&int8).map_err(|e| format!("{}: {e}", a.flow_model.display()))?;
+    let kernels = crate::flow_kernels::choice("auto")?;
+    let probe = crate::flow_kernels::load(&int8, kernels)
+        .map_err(|e| format!("{}: {e}", a.flow_model.display()))?;
     let float = if a.float_model.as_os_str() == "none" {
         None
     } else {
@@ -229,7 +233,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
         Some(TractFlow::load(&bytes).map_err(|e| format!("{}: {e}", f.display()))?)
     };
-    let models = Models { int8, float };
+    let models = Models { int8, kernels: probe.kernels(), float };
     let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, &models, threads, &bar)).collect();
     bar.finish_and_clear();
     let names = if models.float.is_some() {

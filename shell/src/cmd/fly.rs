@@ -69,10 +69,13 @@ pub fn run(a: &Args) -> Result<(), String> {
     };
     let goal = fly::goal(&cfg, &opt)?;
     if a.dry_run {
-        let (policy, _) = fly::load_models(&cfg)?;
+        let (policy, flow) = fly::load_models(&cfg)?;
         fly::configured_pipeline(&cfg, &policy, p2m_core::NoFlow)?;
         let refused = fly::realtime::probe(&cfg.realtime)?;
         println!("{}: valid; would connect: {}", a.config.display(), fly::describe(&cfg, goal));
+        if let fly::FlowChoice::Int8(net) = &flow {
+            println!("{}", crate::flow_kernels::describe(Some(net.kernels())));
+        }
         for r in &refused {
             println!("would fly without it: {r}");
         }

@@ -37,11 +37,18 @@ pub struct ModelsConfig {
     /// The flow stage: an int8 flow network file (P2MMODEL), `"block"` (the core's block
     /// matcher) or `"none"` (for a policy trained without flow).
     pub flow: String,
+    /// The int8 flow network's kernels: `"auto"` (the fastest this CPU has), or
+    /// `"portable"`, `"avx2"`, `"avx512-vnni"`; `P2M_FLOW_KERNELS` overrides it.
+    pub flow_kernels: String,
 }
 
 impl Default for ModelsConfig {
     fn default() -> Self {
-        ModelsConfig { policy: "models/policy.p2mm".into(), flow: "models/flow.p2mm".into() }
+        ModelsConfig {
+            policy: "models/policy.p2mm".into(),
+            flow: "models/flow.p2mm".into(),
+            flow_kernels: "auto".into(),
+        }
     }
 }
 

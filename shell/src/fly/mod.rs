@@ -76,13 +76,15 @@ pub enum FlowChoice {
 pub fn load_models(cfg: &FlyConfig) -> Result<(Vec<u8>, FlowChoice), String> {
     let p = &cfg.models.policy;
     let policy = std::fs::read(p).map_err(|e| format!("models.policy {}: {e}", p.display()))?;
+    // Checked whatever the flow stage, so a typo is an error even where it would not matter.
+    let kernels = crate::flow_kernels::choice(&cfg.models.flow_kernels)?;
     let flow = match cfg.models.flow.as_str() {
         "block" => FlowChoice::Block,
         "none" => FlowChoice::None,
         f => {
             let bytes = std::fs::read(f).map_err(|e| format!("models.flow {f}: {e}"))?;
-            let mut net = Box::new(QFlow::ZERO);
-            net.load(&bytes).map_err(|e| format!("models.flow {f}: {e}"))?;
+            let net = crate::flow_kernels::load(&bytes, kernels)
+                .map_err(|e| format!("models.flow {f}: {e}"))?;
             FlowChoice::Int8(net)
         }
     };
