@@ -156,7 +156,7 @@ pub fn conv2d_co<
     )
 }
 
-/// [`conv2d_co`]'s body, inlined into each instruction set's copy ([`crate::isa`]).
+/// [`conv2d_co`]'s body, inlined into each instruction set's copy (`core/src/isa.rs`).
 #[inline(always)]
 fn conv2d_co_on<
     const CI: usize,
@@ -271,7 +271,7 @@ pub fn dense_t<const I: usize, const O: usize>(
     )
 }
 
-/// [`dense_t`]'s body, inlined into each instruction set's copy ([`crate::isa`]).
+/// [`dense_t`]'s body, inlined into each instruction set's copy (`core/src/isa.rs`).
 #[inline(always)]
 fn dense_t_on<const I: usize, const O: usize>(
     x: &[f32; I],
@@ -323,7 +323,7 @@ pub fn dense_blocked<const I: usize, const O: usize, const NB: usize>(
     )
 }
 
-/// [`dense_blocked`]'s body, inlined into each instruction set's copy ([`crate::isa`]).
+/// [`dense_blocked`]'s body, inlined into each instruction set's copy (`core/src/isa.rs`).
 #[inline(always)]
 fn dense_blocked_on<const I: usize, const O: usize, const NB: usize>(
     x: &[f32; I],
@@ -419,7 +419,7 @@ pub fn elu(x: &mut [f32]) {
     )
 }
 
-/// [`elu`]'s body, inlined into each instruction set's copy ([`crate::isa`]).
+/// [`elu`]'s body, inlined into each instruction set's copy (`core/src/isa.rs`).
 #[inline(always)]
 fn elu_on(x: &mut [f32]) {
     for v in x.iter_mut() {

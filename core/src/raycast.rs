@@ -639,7 +639,7 @@ impl ChunkHits {
 
 /// Classifies the chunk's points: the same result as [`classify_coded`] per point.
 ///
-/// A function of its own, with its own AVX2 copy ([`crate::isa`]), as [`offer_all`] and
+/// A function of its own, with its own AVX2 copy (`core/src/isa.rs`), as [`offer_all`] and
 /// [`Nearest::write_grid`] are: with all three inlined into one AVX2 copy of the raycast,
 /// 4 000 points took 57 us against 40 (Zen 3).
 pub fn classify_chunk(c: &Chunk, out: &mut ChunkHits) {
