@@ -136,6 +136,11 @@ fn sitl_flies_a_benchmark_trial_to_the_goal() {
     );
     assert_clean_flight(&o);
     assert_eq!(o.fly["goal_reached"], true);
+    // The flight names the int8 flow network's kernels, in its summary and its log.
+    let k =
+        p2m::flow_kernels::choice("auto").unwrap().unwrap_or_else(p2m_core::qflow::Kernels::best);
+    assert_eq!(o.fly["flow_kernels"], k.name(), "{}", o.fly);
+    assert!(o.fly_log.contains(&format!("runs the {k} kernels")), "{}", o.fly_log);
     let ap = &o.sitl["autopilot"];
     assert!(ap["onboard_heartbeats"].as_u64().unwrap_or(0) >= 5, "1 Hz heartbeats");
     assert!(ap["obstacle_messages"].as_u64().unwrap_or(0) >= 50, "OBSTACLE_DISTANCE at 10 Hz");

@@ -260,6 +260,8 @@ pub struct Summary {
     pub rss_trace_kb: Vec<u64>,
     /// What the loop's thread ran under (`[realtime]`), read back from the operating system.
     pub realtime: realtime::RealtimeReport,
+    /// The int8 flow network's kernel family (`None`: another flow stage).
+    pub flow_kernels: Option<String>,
     /// Wall time, s.
     pub wall_s: f64,
 }
@@ -419,7 +421,13 @@ pub fn run(cfg: &FlyConfig, opt: &FlyOptions, stop: Arc<AtomicBool>) -> Result<S
     let goal = goal(cfg, opt)?;
     let (policy, flow) = load_models(cfg)?;
     match flow {
-        FlowChoice::Int8(net) => fly_with(cfg, opt, goal, &policy, *net, stop),
+        FlowChoice::Int8(net) => {
+            let k = net.kernels();
+            tracing::info!(target: "p2m::fly", "the int8 flow network runs the {k} kernels");
+            let mut sum = fly_with(cfg, opt, goal, &policy, *net, stop)?;
+            sum.flow_kernels = Some(k.name().to_string());
+            Ok(sum)
+        }
         FlowChoice::Block => fly_with(cfg, opt, goal, &policy, BlockMatcher::new(), stop),
         FlowChoice::None => fly_with(cfg, opt, goal, &policy, p2m_core::NoFlow, stop),
     }
