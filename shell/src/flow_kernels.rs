@@ -46,10 +46,9 @@ pub fn load(bytes: &[u8], kernels: Option<Kernels>) -> Result<Box<QFlow>, String
     Ok(net)
 }
 
-/// What runs here: the family chosen and every family this CPU and build have, for
-/// `--dry-run` and the benches' reports.
-pub fn describe(kernels: Option<Kernels>) -> String {
-    let k = kernels.unwrap_or_else(Kernels::best);
+/// What runs here: the family `k` and every family this CPU and build have, for
+/// `--dry-run`.
+pub fn describe(k: Kernels) -> String {
     let avail: Vec<&str> =
         Kernels::ALL.iter().filter(|k| k.available()).map(|k| k.name()).collect();
     format!("flow kernels {k} (available here: {})", avail.join(", "))

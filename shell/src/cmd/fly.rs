@@ -74,7 +74,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         let refused = fly::realtime::probe(&cfg.realtime)?;
         println!("{}: valid; would connect: {}", a.config.display(), fly::describe(&cfg, goal));
         if let fly::FlowChoice::Int8(net) = &flow {
-            println!("{}", crate::flow_kernels::describe(Some(net.kernels())));
+            println!("{}", crate::flow_kernels::describe(net.kernels()));
         }
         for r in &refused {
             println!("would fly without it: {r}");
