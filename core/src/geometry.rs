@@ -30,8 +30,8 @@ use crate::dims::*;
 use crate::frame::{check_position, BatchTransform, Mount, PointBatch, PoseError};
 use crate::image::{DistanceMap, FineGrid, FlowFrame};
 use crate::raycast::{
-    classify_chunk, tally_codes, verdict, Chunk, ChunkHits, DropCounts, Nearest, CHUNK, NO_CELL,
-    ORIGIN_D2_M2,
+    classify_chunk, tally_codes, verdict, Chunk, ChunkHits, CodeTally, DropCounts, Nearest, CHUNK,
+    NO_CELL, ORIGIN_D2_M2,
 };
 
 /// Geometry configuration, validated by [`Geometry::new`].
@@ -342,8 +342,25 @@ impl Geometry {
         }
         self.last_time_us = Some(now_us);
         let oldest_ok = now_us.saturating_sub(self.window_us);
+        self.evict(oldest_ok, &mut rep);
+        let fresh = self.take_new_points(now_us, position_m, &now, batches, oldest_ok, &mut rep);
+        rep.hits_live = self.remeasure(position_m, fresh);
+        self.nearest.write_grid(&mut self.fine);
+        self.map = DistanceMap::from_fine(&self.fine);
+        self.frame = FlowFrame::from_fine(&self.fine);
+        rep.slots_live = self.live as u8;
+        let t = &mut self.totals;
+        t.drops.merge(&rep.drops);
+        t.bad_pose_batches = t.bad_pose_batches.saturating_add(rep.bad_pose_batches);
+        t.stale_batches = t.stale_batches.saturating_add(rep.stale_batches);
+        t.future_batches = t.future_batches.saturating_add(rep.future_batches);
+        rep
+    }
 
-        // 1. Evict slots that left the window; make room for the new one.
+    /// Step 1 of a tick: evicts the slots that left the window and makes room for the new
+    /// one.
+    #[inline(always)]
+    fn evict(&mut self, oldest_ok: i64, rep: &mut TickReport) {
         while self.live > 0 && self.slots[self.slot_index(self.live - 1)].time_us <= oldest_ok {
             self.live -= 1;
         }
@@ -354,11 +371,23 @@ impl Geometry {
         }
         self.newest = (self.newest + 1) % WINDOW_SLOTS;
         self.live += 1;
+    }
 
-        // 2. New points: deskew per batch, keep each partition's nearest in the new slot.
+    /// Step 2: the new points, deskewed per batch; each partition's nearest is kept in the
+    /// new slot. Returns the slot's hits.
+    #[inline(always)]
+    fn take_new_points(
+        &mut self,
+        now_us: i64,
+        position_m: [f32; 3],
+        now: &Vector3<f32>,
+        batches: &[PointBatch<'_>],
+        oldest_ok: i64,
+        rep: &mut TickReport,
+    ) -> usize {
         self.nearest.clear();
         let slot = &mut self.slots[self.newest];
-        let mut tally = [0u32; 7];
+        let mut tally = CodeTally::default();
         slot.time_us = now_us;
         slot.anchor = position_m;
         for b in batches {
@@ -370,7 +399,7 @@ impl Geometry {
                 rep.stale_batches += 1;
                 continue;
             }
-            let tf = match BatchTransform::new(&self.mount_r, &self.mount_t, &b.pose, &now) {
+            let tf = match BatchTransform::new(&self.mount_r, &self.mount_t, &b.pose, now) {
                 Ok(t) => t,
                 Err(_) => {
                     rep.bad_pose_batches += 1;
@@ -414,7 +443,7 @@ impl Geometry {
             }
             rep.points_in = rep.points_in.saturating_add(b.points.len() as u32);
         }
-        rep.points_kept = tally[0];
+        rep.points_kept = tally.kept();
         rep.drops = DropCounts::from_tally(&tally);
         // Compact the occupied cells to the front, branch-free (`n <= c`: in place).
         let mut n = 0usize;
@@ -425,11 +454,15 @@ impl Geometry {
             n += self.nearest.occupied(c) as usize;
         }
         slot.len = n as u16;
+        n
+    }
 
-        // 3. Re-measure the older slots' hits from the current position. The new slot's
-        //    hits were just measured from here: they are already in `nearest` (unquantised),
-        //    so on an exact tie the newer hit wins.
-        let mut hits_live = n as u32;
+    /// Step 3: re-measures the older slots' hits from the current position. The new slot's
+    /// `fresh` hits were just measured from here: they are already in `nearest`
+    /// (unquantised), so on an exact tie the newer hit wins. Returns the live hits.
+    #[inline(always)]
+    fn remeasure(&mut self, position_m: [f32; 3], fresh: usize) -> u32 {
+        let mut hits_live = fresh as u32;
         for age in (1..self.live).rev() {
             let s = &self.slots[self.slot_index(age)];
             let shift = [
@@ -456,18 +489,7 @@ impl Geometry {
             }
             hits_live += s.len as u32;
         }
-        self.nearest.write_grid(&mut self.fine);
-        self.map = DistanceMap::from_fine(&self.fine);
-        self.frame = FlowFrame::from_fine(&self.fine);
-
-        rep.slots_live = self.live as u8;
-        rep.hits_live = hits_live;
-        let t = &mut self.totals;
-        t.drops.merge(&rep.drops);
-        t.bad_pose_batches = t.bad_pose_batches.saturating_add(rep.bad_pose_batches);
-        t.stale_batches = t.stale_batches.saturating_add(rep.stale_batches);
-        t.future_batches = t.future_batches.saturating_add(rep.future_batches);
-        rep
+        hits_live
     }
 }
 

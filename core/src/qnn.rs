@@ -12,7 +12,7 @@
 //!
 //! Layouts are the core's: `[channel][azimuth][elevation]`; 3 x 3 convolutions pad the
 //! azimuth circularly (the image is a 360-degree panorama) and the elevation with zeros.
-//! These are the reference kernels; the fast ones ([`crate::qpair`], and `qquad` on AVX-512
+//! These are the reference kernels; the fast ones ([`crate::qpair`], and `qflow`'s quads on AVX-512
 //! VNNI) match them bit for bit.
 
 /// Smallest accepted `m0` (the multiplier's mantissa is normalised).

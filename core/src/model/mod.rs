@@ -36,11 +36,11 @@ pub const MAGIC: [u8; 8] = *b"P2MMODEL";
 /// The format version this core reads and writes.
 pub const VERSION: u16 = 1;
 /// Header length.
-pub const HEADER_LEN: usize = 64;
+pub const HEADER_LEN: usize = field::header::RESERVED1.end;
 /// Tensor table entry length.
-pub const ENTRY_LEN: usize = 64;
+pub const ENTRY_LEN: usize = field::entry::OFFSET.end;
 /// Longest tensor name.
-pub const NAME_LEN: usize = 40;
+pub const NAME_LEN: usize = field::entry::NAME.end;
 /// Most tensors in one file.
 pub const MAX_TENSORS: usize = 64;
 /// Alignment of the data section.
@@ -224,16 +224,76 @@ impl fmt::Display for ModelError {
 
 impl core::error::Error for ModelError {}
 
-fn u16_at(b: &[u8], o: usize) -> u16 {
-    u16::from_le_bytes([b[o], b[o + 1]])
+/// Byte positions of the header's and a table entry's fields (the layout in the module
+/// docs); the parser and [`encode`] both read them from here.
+mod field {
+    /// A multi-byte field: its byte range.
+    pub type Field = core::ops::Range<usize>;
+
+    /// The header.
+    pub mod header {
+        use super::Field;
+        /// `b"P2MMODEL"`.
+        pub const MAGIC: Field = 0..8;
+        /// u16.
+        pub const VERSION: Field = 8..10;
+        /// u16.
+        pub const KIND: Field = 10..12;
+        /// u32.
+        pub const N_TENSORS: Field = 12..16;
+        /// u32.
+        pub const TABLE_OFF: Field = 16..20;
+        /// u32.
+        pub const DATA_OFF: Field = 20..24;
+        /// u32.
+        pub const DATA_LEN: Field = 24..28;
+        /// u32, zero.
+        pub const RESERVED0: Field = 28..32;
+        /// u64.
+        pub const CRC64: Field = 32..40;
+        /// Zero.
+        pub const RESERVED1: Field = 40..64;
+    }
+
+    /// A tensor table entry.
+    pub mod entry {
+        use super::Field;
+        /// ASCII, NUL-padded.
+        pub const NAME: Field = 0..40;
+        /// u8.
+        pub const DTYPE: usize = 40;
+        /// u8.
+        pub const RANK: usize = 41;
+        /// u16, zero.
+        pub const RESERVED: Field = 42..44;
+        /// Dimension `d` (0..4), u32.
+        pub const fn shape(d: usize) -> Field {
+            44 + 4 * d..48 + 4 * d
+        }
+        /// u32, into the data.
+        pub const OFFSET: Field = 60..64;
+    }
 }
-fn u32_at(b: &[u8], o: usize) -> u32 {
-    u32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]])
+
+use field::{entry as E, header as H, Field};
+
+mod encode;
+
+pub use encode::{encode, encoded_len, EncodeError, TensorData, TensorOut};
+
+fn u16_at(b: &[u8], f: Field) -> u16 {
+    u16::from_le_bytes([b[f.start], b[f.start + 1]])
 }
-fn u64_at(b: &[u8], o: usize) -> u64 {
+fn u32_at(b: &[u8], f: Field) -> u32 {
+    u32::from_le_bytes([b[f.start], b[f.start + 1], b[f.start + 2], b[f.start + 3]])
+}
+fn u64_at(b: &[u8], f: Field) -> u64 {
     let mut a = [0u8; 8];
-    a.copy_from_slice(&b[o..o + 8]);
+    a.copy_from_slice(&b[f.start..f.start + 8]);
     u64::from_le_bytes(a)
+}
+fn put(b: &mut [u8], f: Field, v: &[u8]) {
+    b[f].copy_from_slice(v);
 }
 
 /// One tensor of a checked file: its name, type, shape and bytes.
@@ -299,28 +359,28 @@ impl<'a> ModelView<'a> {
         if bytes.len() < HEADER_LEN {
             return Err(ModelError::Truncated { needed: HEADER_LEN, got: bytes.len() });
         }
-        if bytes[..8] != MAGIC {
+        if bytes[H::MAGIC] != MAGIC {
             return Err(ModelError::BadMagic);
         }
-        let version = u16_at(bytes, 8);
+        let version = u16_at(bytes, H::VERSION);
         if version != VERSION {
             return Err(ModelError::UnsupportedVersion { got: version });
         }
-        let kind = u16_at(bytes, 10);
-        let n = u32_at(bytes, 12);
+        let kind = u16_at(bytes, H::KIND);
+        let n = u32_at(bytes, H::N_TENSORS);
         if n as usize > MAX_TENSORS {
             return Err(ModelError::TooManyTensors { got: n });
         }
         let n = n as usize;
-        if u32_at(bytes, 16) as usize != HEADER_LEN {
+        if u32_at(bytes, H::TABLE_OFF) as usize != HEADER_LEN {
             return Err(ModelError::BadHeader("table_off"));
         }
-        let data_off = u32_at(bytes, 20) as usize;
+        let data_off = u32_at(bytes, H::DATA_OFF) as usize;
         if data_off != data_offset(n) {
             return Err(ModelError::BadHeader("data_off"));
         }
-        let data_len = u32_at(bytes, 24) as usize;
-        if u32_at(bytes, 28) != 0 || bytes[40..64].iter().any(|b| *b != 0) {
+        let data_len = u32_at(bytes, H::DATA_LEN) as usize;
+        if u32_at(bytes, H::RESERVED0) != 0 || bytes[H::RESERVED1].iter().any(|b| *b != 0) {
             return Err(ModelError::BadHeader("reserved"));
         }
         let needed = data_off + data_len;
@@ -330,7 +390,7 @@ impl<'a> ModelView<'a> {
         if bytes.len() > needed {
             return Err(ModelError::BadHeader("data_len"));
         }
-        let stored = u64_at(bytes, 32);
+        let stored = u64_at(bytes, H::CRC64);
         let computed = CRC.checksum(&bytes[HEADER_LEN..]);
         // Under the fuzzer the checksum is not checked, so mutations reach the table checks.
         if stored != computed && !cfg!(fuzzing) {
@@ -368,32 +428,33 @@ impl<'a> ModelView<'a> {
             return Err(bad("index"));
         }
         let e = &self.bytes[HEADER_LEN + i * ENTRY_LEN..HEADER_LEN + (i + 1) * ENTRY_LEN];
-        let name_len = e[..NAME_LEN].iter().position(|b| *b == 0).unwrap_or(NAME_LEN);
-        let name = &e[..name_len];
+        let field = &e[E::NAME];
+        let name_len = field.iter().position(|b| *b == 0).unwrap_or(NAME_LEN);
+        let name = &field[..name_len];
         if name.is_empty()
             || !name.iter().all(|b| b.is_ascii_graphic())
-            || e[name_len..NAME_LEN].iter().any(|b| *b != 0)
+            || field[name_len..].iter().any(|b| *b != 0)
         {
             return Err(bad("name"));
         }
-        let dtype = Dtype::from_code(e[40]).ok_or(bad("dtype"))?;
-        let rank = e[41];
+        let dtype = Dtype::from_code(e[E::DTYPE]).ok_or(bad("dtype"))?;
+        let rank = e[E::RANK];
         if !(1..=4).contains(&rank) {
             return Err(bad("rank"));
         }
-        if u16_at(e, 42) != 0 {
+        if u16_at(e, E::RESERVED) != 0 {
             return Err(bad("reserved"));
         }
         let mut shape = [1u32; 4];
         let mut count: usize = 1;
         for (d, s) in shape.iter_mut().enumerate() {
-            *s = u32_at(e, 44 + 4 * d);
+            *s = u32_at(e, E::shape(d));
             if (d as u8) >= rank && *s != 1 {
                 return Err(bad("shape"));
             }
             count = count.checked_mul(*s as usize).ok_or(bad("shape"))?;
         }
-        let offset = u32_at(e, 60) as usize;
+        let offset = u32_at(e, E::OFFSET) as usize;
         if !offset.is_multiple_of(TENSOR_ALIGN) {
             return Err(bad("offset alignment"));
         }
@@ -460,184 +521,4 @@ const fn round_up(v: usize, a: usize) -> usize {
 
 const fn data_offset(n: usize) -> usize {
     round_up(HEADER_LEN + n * ENTRY_LEN, DATA_ALIGN)
-}
-
-/// The values of a tensor to write.
-#[derive(Debug, Clone, Copy)]
-pub enum TensorData<'a> {
-    /// f32 values.
-    F32(&'a [f32]),
-    /// i8 values.
-    I8(&'a [i8]),
-    /// i32 values.
-    I32(&'a [i32]),
-}
-
-impl TensorData<'_> {
-    /// Elements.
-    pub fn len(&self) -> usize {
-        match self {
-            TensorData::F32(d) => d.len(),
-            TensorData::I8(d) => d.len(),
-            TensorData::I32(d) => d.len(),
-        }
-    }
-
-    /// Whether there are none.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    fn dtype(&self) -> Dtype {
-        match self {
-            TensorData::F32(_) => Dtype::F32,
-            TensorData::I8(_) => Dtype::I8,
-            TensorData::I32(_) => Dtype::I32,
-        }
-    }
-
-    fn bytes(&self) -> usize {
-        self.len() * self.dtype().size()
-    }
-
-    /// Writes the little-endian bytes into `out` (exactly [`Self::bytes`] long).
-    fn write(&self, out: &mut [u8]) {
-        match self {
-            TensorData::F32(d) => {
-                for (o, v) in out.chunks_exact_mut(4).zip(d.iter()) {
-                    o.copy_from_slice(&v.to_le_bytes());
-                }
-            }
-            TensorData::I8(d) => {
-                for (o, v) in out.iter_mut().zip(d.iter()) {
-                    *o = *v as u8;
-                }
-            }
-            TensorData::I32(d) => {
-                for (o, v) in out.chunks_exact_mut(4).zip(d.iter()) {
-                    o.copy_from_slice(&v.to_le_bytes());
-                }
-            }
-        }
-    }
-}
-
-impl<'a> From<&'a [f32]> for TensorData<'a> {
-    fn from(d: &'a [f32]) -> Self {
-        TensorData::F32(d)
-    }
-}
-
-/// A tensor to write: name, shape (rank 1..=4) and values.
-#[derive(Debug, Clone, Copy)]
-pub struct TensorOut<'a> {
-    /// Name, ASCII, at most [`NAME_LEN`] bytes.
-    pub name: &'a str,
-    /// Shape.
-    pub shape: &'a [u32],
-    /// Values (`shape`'s product of them).
-    pub data: TensorData<'a>,
-}
-
-/// Why [`encode`] could not write a file.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[non_exhaustive]
-pub enum EncodeError {
-    /// The output buffer is shorter than [`encoded_len`].
-    BufferTooSmall {
-        /// Bytes needed.
-        needed: usize,
-    },
-    /// Tensor `index` has a bad name, rank, or a data length that is not its shape's.
-    BadTensor {
-        /// Index in the list.
-        index: usize,
-    },
-    /// More than [`MAX_TENSORS`] tensors, or a file over 4 GiB.
-    TooLarge,
-}
-
-impl fmt::Display for EncodeError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            EncodeError::BufferTooSmall { needed } => {
-                write!(f, "output buffer needs {needed} bytes")
-            }
-            EncodeError::BadTensor { index } => {
-                write!(f, "tensor {index} has a bad name, rank or length")
-            }
-            EncodeError::TooLarge => f.write_str("too many tensors or too much data"),
-        }
-    }
-}
-
-impl core::error::Error for EncodeError {}
-
-/// Bytes [`encode`] writes for these tensors.
-pub fn encoded_len(tensors: &[TensorOut<'_>]) -> usize {
-    let mut len = 0;
-    for t in tensors {
-        len = round_up(len, TENSOR_ALIGN) + t.data.bytes();
-    }
-    data_offset(tensors.len()) + round_up(len, TENSOR_ALIGN)
-}
-
-/// Writes a model file into `out` (no allocation); returns its length.
-///
-/// # Errors
-/// An [`EncodeError`].
-pub fn encode(
-    kind: ModelKind,
-    tensors: &[TensorOut<'_>],
-    out: &mut [u8],
-) -> Result<usize, EncodeError> {
-    if tensors.len() > MAX_TENSORS {
-        return Err(EncodeError::TooLarge);
-    }
-    let total = encoded_len(tensors);
-    if total > u32::MAX as usize {
-        return Err(EncodeError::TooLarge);
-    }
-    if out.len() < total {
-        return Err(EncodeError::BufferTooSmall { needed: total });
-    }
-    let out = &mut out[..total];
-    out.fill(0);
-    let data_off = data_offset(tensors.len());
-    let mut at = 0usize;
-    for (i, t) in tensors.iter().enumerate() {
-        let bad = EncodeError::BadTensor { index: i };
-        let count: usize = t.shape.iter().map(|d| *d as usize).product();
-        if t.name.is_empty()
-            || t.name.len() > NAME_LEN
-            || !t.name.bytes().all(|b| b.is_ascii_graphic())
-            || !(1..=4).contains(&t.shape.len())
-            || count != t.data.len()
-        {
-            return Err(bad);
-        }
-        at = round_up(at, TENSOR_ALIGN);
-        let e = &mut out[HEADER_LEN + i * ENTRY_LEN..HEADER_LEN + (i + 1) * ENTRY_LEN];
-        e[..t.name.len()].copy_from_slice(t.name.as_bytes());
-        e[40] = t.data.dtype().code();
-        e[41] = t.shape.len() as u8;
-        for d in 0..4 {
-            let s = t.shape.get(d).copied().unwrap_or(1);
-            e[44 + 4 * d..48 + 4 * d].copy_from_slice(&s.to_le_bytes());
-        }
-        e[60..64].copy_from_slice(&(at as u32).to_le_bytes());
-        let o = data_off + at;
-        t.data.write(&mut out[o..o + t.data.bytes()]);
-        at += t.data.bytes();
-    }
-    out[..8].copy_from_slice(&MAGIC);
-    out[8..10].copy_from_slice(&VERSION.to_le_bytes());
-    out[10..12].copy_from_slice(&kind.code().to_le_bytes());
-    out[12..16].copy_from_slice(&(tensors.len() as u32).to_le_bytes());
-    out[16..20].copy_from_slice(&(HEADER_LEN as u32).to_le_bytes());
-    out[20..24].copy_from_slice(&(data_off as u32).to_le_bytes());
-    out[24..28].copy_from_slice(&((total - data_off) as u32).to_le_bytes());
-    let crc = CRC.checksum(&out[HEADER_LEN..]);
-    out[32..40].copy_from_slice(&crc.to_le_bytes());
-    Ok(total)
 }

@@ -1,0 +1,247 @@
+//! The kernels against the reference and f64, the network against its reference forward pass.
+
+use super::*;
+use std::boxed::Box;
+
+fn seeded(seed: u64) -> impl FnMut() -> f32 {
+    let mut s = seed | 1;
+    move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.4
+    }
+}
+
+/// The fast kernels give the reference's bits: every layer shape of the network, odd
+/// shapes, and whole forward passes.
+#[test]
+fn fast_kernels_are_bit_identical_to_the_reference() {
+    let mut r = seeded(7);
+    let mut input = [[[0.0f32; 6]; 36]; 3];
+    input.as_flattened_mut().as_flattened_mut().iter_mut().for_each(|v| *v = r());
+    let mut w = [[[[0.0f32; KH]; KW]; 3]; 5];
+    w.as_flattened_mut().as_flattened_mut().as_flattened_mut().iter_mut().for_each(|v| *v = r());
+    let b = [0.1, -0.2, 0.3, 0.0, 1.0];
+    let (mut a, mut c) = ([[[0.0f32; 3]; 18]; 5], [[[0.0f32; 3]; 18]; 5]);
+    let mut wt = [[[[0.0f32; 5]; KH]; KW]; 3];
+    conv_weights_t(&w, &mut wt);
+    conv2d_ref::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &w, &b, &mut a);
+    conv2d_co::<3, 5, 36, 6, 18, 3, 2, 2>(&input, &wt, &b, &mut c);
+    assert_eq!(a, c);
+    let (mut a, mut c) = ([[[0.0f32; 6]; 36]; 5], [[[0.0f32; 6]; 36]; 5]);
+    conv2d_ref::<3, 5, 36, 6, 36, 6, 1, 1>(&input, &w, &b, &mut a);
+    conv2d_co::<3, 5, 36, 6, 36, 6, 1, 1>(&input, &wt, &b, &mut c);
+    assert_eq!(a, c);
+
+    let pw = random_weights(7);
+    let mut p = Box::new(Policy::ZERO);
+    Policy::prepare(&pw, &mut p);
+    let mut s = Box::new(PolicyScratch::new());
+    for _ in 0..50 {
+        let mut obs: Lidar = [[[0.0; 6]; 36]; 3];
+        obs.as_flattened_mut().as_flattened_mut().iter_mut().for_each(|v| *v = 2.5 * r());
+        let st: [f32; STATE_LEN] = core::array::from_fn(|_| 4.0 * r());
+        let want = policy_forward_ref(&pw, &obs, &st, &mut s);
+        let got = p.forward(&obs, &st);
+        assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits));
+    }
+}
+
+fn random_weights(seed: u64) -> Box<PolicyWeights> {
+    let mut r = seeded(seed);
+    let mut pw = Box::new(PolicyWeights::ZERO);
+    for (name, t) in pw.tensors_mut() {
+        let gain = name.starts_with("ln") && name.ends_with("weight");
+        t.iter_mut().for_each(|v| *v = if gain { 1.0 + r() } else { r() });
+    }
+    pw
+}
+
+fn encode_policy(w: &PolicyWeights, extra: &[crate::model::TensorOut<'_>]) -> std::vec::Vec<u8> {
+    use crate::model::{encode, encoded_len, TensorOut};
+    let mut list: std::vec::Vec<TensorOut<'_>> = PolicyWeights::SHAPES
+        .iter()
+        .zip(w.tensors())
+        .map(|((name, shape), (_, data))| TensorOut { name, shape, data: data.into() })
+        .collect();
+    list.extend_from_slice(extra);
+    let mut buf = std::vec![0u8; encoded_len(&list)];
+    let n = encode(ModelKind::Policy, &list, &mut buf).unwrap();
+    assert_eq!(n, buf.len());
+    buf
+}
+
+#[test]
+fn model_file_round_trips() {
+    let w = random_weights(11);
+    let critic = [0.5f32; HIDDEN];
+    let extra = [crate::model::TensorOut {
+        name: "critic.weight",
+        shape: &[1, HIDDEN as u32],
+        data: (&critic[..]).into(),
+    }];
+    let bytes = encode_policy(&w, &extra);
+    let view = ModelView::parse(&bytes).unwrap();
+    assert_eq!(view.len(), 21);
+    let mut back = Box::new(PolicyWeights::ZERO);
+    back.load(&view).unwrap();
+    for ((_, a), (_, b)) in w.tensors().iter().zip(back.tensors()) {
+        assert_eq!(*a, b);
+    }
+}
+
+#[test]
+fn damaged_model_files_are_refused_with_typed_errors() {
+    use crate::model::ModelError as E;
+    let w = random_weights(12);
+    let good = encode_policy(&w, &[]);
+    let mut out = Box::new(PolicyWeights::ZERO);
+    let load = |b: &[u8], out: &mut PolicyWeights| ModelView::parse(b).and_then(|v| out.load(&v));
+    // Truncated at many lengths, including inside the header and the table.
+    for cut in (0..good.len()).step_by(997).chain([0, 7, 63, 64, 100, good.len() - 1]) {
+        match load(&good[..cut], &mut out) {
+            Err(E::Truncated { .. }) => {}
+            other => panic!("cut at {cut}: {other:?}"),
+        }
+    }
+    // Any single flipped bit is caught (by the checksum, or before it).
+    for (k, pos) in (0..good.len()).step_by(331).enumerate() {
+        let mut b = good.clone();
+        b[pos] ^= 1 << (k % 8);
+        assert!(load(&b, &mut out).is_err(), "flip at {pos} accepted");
+    }
+    let mut b = good.clone();
+    b[8] = 2;
+    assert_eq!(load(&b, &mut out), Err(E::UnsupportedVersion { got: 2 }));
+    let mut b = good.clone();
+    b[0] = b'Q';
+    assert_eq!(load(&b, &mut out), Err(E::BadMagic));
+    // Wrong shape: a user's checkpoint with an 8-channel first conv.
+    let mut wrong = std::vec::Vec::new();
+    for ((name, shape), (_, data)) in PolicyWeights::SHAPES.iter().zip(w.tensors()) {
+        wrong.push((name, if *name == "conv1.bias" { &[2u32, 2][..] } else { *shape }, data));
+    }
+    let list: std::vec::Vec<_> = wrong
+        .iter()
+        .map(|(n, s, d)| crate::model::TensorOut { name: n, shape: s, data: (*d).into() })
+        .collect();
+    let mut buf = std::vec![0u8; crate::model::encoded_len(&list)];
+    crate::model::encode(ModelKind::Policy, &list, &mut buf).unwrap();
+    assert_eq!(
+        load(&buf, &mut out),
+        Err(E::WrongShape { name: "conv1.bias", expected: [4, 1, 1, 1], got: [2, 2, 1, 1] })
+    );
+    // A NaN weight.
+    let mut nan = w.clone();
+    nan.mlp2_w[3][7] = f32::NAN;
+    assert_eq!(
+        load(&encode_policy(&nan, &[]), &mut out),
+        Err(E::NonFinite { name: "mlp2.weight", index: 3 * HIDDEN + 7 })
+    );
+    // A missing tensor.
+    let list: std::vec::Vec<_> = PolicyWeights::SHAPES
+        .iter()
+        .zip(w.tensors())
+        .filter(|((n, _), _)| *n != "ln2.bias")
+        .map(|((name, shape), (_, data))| crate::model::TensorOut {
+            name,
+            shape,
+            data: data.into(),
+        })
+        .collect();
+    let mut buf = std::vec![0u8; crate::model::encoded_len(&list)];
+    crate::model::encode(ModelKind::Policy, &list, &mut buf).unwrap();
+    assert_eq!(load(&buf, &mut out), Err(E::MissingTensor("ln2.bias")));
+    // A carried tensor of the wrong shape.
+    let bad_std = [0.0f32; 4];
+    let extra =
+        [crate::model::TensorOut { name: "log_std", shape: &[4], data: (&bad_std[..]).into() }];
+    assert!(matches!(
+        load(&encode_policy(&w, &extra), &mut out),
+        Err(E::WrongShape { name: "log_std", .. })
+    ));
+}
+
+#[test]
+fn shapes_and_parameter_count_match_the_spec() {
+    // ml-stack.md counts 163 868 parameters for the actor and critic heads (log-std
+    // not included); the run-time path is that minus the critic head (256 + 1).
+    assert_eq!(PolicyWeights::PARAMS + HIDDEN + 1, 163_868);
+}
+
+fn expm1_rel_error(x: f32) -> f64 {
+    let got = expm1_nonpos(x) as f64;
+    let want = libm::expm1(x as f64);
+    if want != 0.0 {
+        ((got - want) / want).abs()
+    } else {
+        got.abs()
+    }
+}
+
+#[test]
+fn elu_error_bound_against_f64() {
+    // A dense sweep of [-100, 0], then every f32 within 64 steps of each switch of the
+    // range reduction ((k + 1/2) ln 2), of 0 (tiny and subnormal values) and of the
+    // clamp at -88.
+    let mut worst = (0.0f64, 0.0f32);
+    let mut check = |x: f32| {
+        let e = expm1_rel_error(x);
+        if e > worst.0 {
+            worst = (e, x);
+        }
+    };
+    for i in 0..=1_000_000 {
+        check(-100.0 * i as f32 / 1_000_000.0);
+    }
+    let mut edges: std::vec::Vec<f32> = (0..130)
+        .map(|k| -((k as f64 + 0.5) * core::f64::consts::LN_2) as f32)
+        .chain([-0.0f32, -88.0, -f32::MIN_POSITIVE, -1e-30])
+        .collect();
+    edges.push(-f32::from_bits(1));
+    for e in edges {
+        let mut x = e;
+        for _ in 0..64 {
+            check(x);
+            x = f32::from_bits(x.to_bits() + 1).max(-1e9); // one step away from 0
+        }
+        let mut x = e;
+        for _ in 0..64 {
+            check(x);
+            x = if x == 0.0 { -f32::from_bits(1) } else { f32::from_bits(x.to_bits() - 1) };
+        }
+    }
+    assert!(worst.0 <= EXPM1_REL_BOUND, "expm1_nonpos relative error {} at {}", worst.0, worst.1);
+    // The tail is -1, the nearest f32 to e^x - 1 there.
+    assert_eq!(expm1_nonpos(-200.0), -1.0);
+    assert_eq!(expm1_nonpos(f32::NEG_INFINITY), -1.0);
+    // Positive side: identity, exact; NaN stays NaN.
+    let mut v = [0.5f32, 3.0, 1e-30, f32::NAN];
+    elu(&mut v);
+    assert_eq!(v[..3], [0.5, 3.0, 1e-30]);
+    assert!(v[3].is_nan());
+    // The bound is not loose by orders of magnitude: some input comes within 4x of it.
+    assert!(worst.0 > EXPM1_REL_BOUND / 4.0, "bound {EXPM1_REL_BOUND} vs worst {}", worst.0);
+}
+
+#[test]
+fn layer_norm_normalises() {
+    let mut x = [1.0f32, 2.0, 3.0, 4.0];
+    layer_norm(&mut x, &[1.0; 4], &[0.0; 4]);
+    let mean: f32 = x.iter().sum::<f32>() / 4.0;
+    let var: f32 = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / 4.0;
+    assert!(mean.abs() < 1e-6 && (var - 1.0).abs() < 1e-4, "{mean} {var}");
+}
+
+#[test]
+fn conv_matches_a_hand_computed_value() {
+    // One input channel of ones, one output, all-ones kernel: an interior output sums
+    // the 15 taps, a corner output only the 3 x 2 in-frame ones.
+    let input = [[[1.0f32; 6]; 36]; 1];
+    let w = [[[[1.0f32; KH]; KW]; 1]; 1];
+    let mut out = [[[0.0f32; 6]; 36]; 1];
+    conv2d_ref::<1, 1, 36, 6, 36, 6, 1, 1>(&input, &w, &[0.5], &mut out);
+    assert_eq!(out[0][10][3], 15.5);
+    assert_eq!(out[0][0][0], 6.5);
+}
