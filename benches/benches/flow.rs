@@ -10,11 +10,11 @@
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use p2m::onnx_flow::TractFlow;
 use p2m_core::dims::FRAME_QUEUE_LEN;
 use p2m_core::flow::{BlockMatcher, FlowEstimator, RawFlow};
 use p2m_core::image::GreyFrame;
 use p2m_core::qflow::{Kernels, QFlow};
+use p2m_tract::flow::TractFlow;
 
 /// A sequence of textured frames drifting in azimuth.
 fn frames(n: usize) -> Vec<GreyFrame> {

@@ -37,7 +37,7 @@ fn bench_policy(c: &mut Criterion) {
     Policy::prepare(&w, &mut p);
     g.bench_function("core", |b| b.iter(|| p.forward(black_box(&lidar), &state)));
     // The same model through tract-onnx, in the same process.
-    let t = p2m::onnx::TractPolicy::load(&p2m::onnx::export(&w)).unwrap();
+    let t = p2m_tract::policy::TractPolicy::load(&p2m_tract::policy::export(&w)).unwrap();
     let (a, b) = (p.forward(&lidar, &state), t.run(&lidar, &state).unwrap());
     assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4), "{a:?} {b:?}");
     g.bench_function("tract-onnx", |bch| bch.iter(|| t.run(black_box(&lidar), &state).unwrap()));

@@ -4,7 +4,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use p2m_fuzz::livox::wire::{self, ControlFrame};
+use p2m_proto::livox::wire::{self, ControlFrame};
 
 fn payload(d: &[u8]) {
     if let Ok(kv) = wire::kv_entries(d) {

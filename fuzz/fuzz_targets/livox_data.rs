@@ -4,8 +4,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use p2m_fuzz::livox::client::{LivoxConfig, LivoxCounters, PointStream};
-use p2m_fuzz::livox::wire::DataPacket;
+use p2m_proto::livox::client::{LivoxConfig, LivoxCounters, PointStream};
+use p2m_proto::livox::wire::DataPacket;
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(p) = DataPacket::new_checked(data) {

@@ -5,7 +5,7 @@
 
 use libfuzzer_sys::fuzz_target;
 use mavlink::dialects::common::MavMessage;
-use p2m_fuzz::px4::{Px4Config, Px4State, StateSource};
+use p2m_proto::px4::{Px4Config, Px4State, StateSource};
 
 fuzz_target!(|data: &[u8]| {
     let mut cfg = Px4Config::default();

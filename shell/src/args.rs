@@ -1,19 +1,5 @@
-//! Command-line value parsers (comma-separated finite vectors) and configuration files.
-
-/// Deserialises a TOML configuration; a bad or unknown key is `FILE: key `a.b`: message`.
-/// The caller's own checks use the same form (see [`bad_key`]).
-///
-/// # Errors
-/// The key and what is wrong with it.
-pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, file: &str) -> Result<T, String> {
-    serde_path_to_error::deserialize(toml::Deserializer::new(text))
-        .map_err(|e| bad_key(file, &e.path().to_string(), e.inner().message()))
-}
-
-/// A configuration error naming the file and the key.
-pub fn bad_key(file: &str, key: &str, message: impl std::fmt::Display) -> String {
-    format!("{file}: key `{key}`: {message}")
-}
+//! Command-line value parsers: comma-separated finite vectors. (Configuration files are
+//! read by `p2m_sim::config`.)
 
 /// Parses `a,b,c` (exactly `N` finite numbers).
 pub fn finite_vec<const N: usize>(s: &str) -> Result<[f32; N], String> {

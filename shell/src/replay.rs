@@ -1,14 +1,24 @@
-//! `p2m replay`: the pipeline on a tcpdump capture of Livox traffic, deterministic.
+//! `p2m replay`: the flight's tick step ([`Step`], the one `p2m fly` runs) on recorded
+//! inputs, deterministic. Two kinds of input:
 //!
-//! The capture (pcap or pcapng; Ethernet, Linux cooked, loopback/null or raw IPv4 links) is
-//! read in order; UDP datagrams to the configured point port go through the same acceptance
-//! as in flight (source address, header, duplicates, CRC, counters), stamped with their
-//! capture time. The state comes from a MAVLink telemetry log (`.tlog`: each frame after an
-//! 8-byte big-endian microsecond timestamp) through the PX4 link's state, or, without one,
-//! is a stationary vehicle at the origin, level, heading east (a bench capture). Ticks run
-//! every 20 ms of capture time from the first packet, through the core pipeline and the
-//! supervisor (as if in OFFBOARD); every stage's output is written as `.npy`, and the whole
-//! run as MCAP.
+//! * **A flight's own recording** (`p2m fly --record`, MCAP): every tick's inputs as the
+//!   flight had them (the batches and the autopilot state, bit for bit), run through the
+//!   same step in the same order, so every command, braking ticks included, is the one the
+//!   flight sent; the replay compares them and says so (PX4's replay of a ulog is the
+//!   model). The models and limits are the configuration's, so a changed model or setting
+//!   can be tried on a real flight.
+//! * **A tcpdump capture** of Livox traffic (pcap or pcapng; Ethernet, Linux cooked,
+//!   loopback/null or raw IPv4 links), read in order; UDP datagrams to the configured point
+//!   port go through the same acceptance as in flight (source address, header, duplicates,
+//!   CRC, counters), stamped with their capture time. The state comes from a MAVLink
+//!   telemetry log (`.tlog`: each frame after an 8-byte big-endian microsecond timestamp)
+//!   through the PX4 link's state, or, without one, is a stationary vehicle at the origin,
+//!   level, heading east (a bench capture). Ticks run every 20 ms of capture time from the
+//!   first packet, through the step (as if in OFFBOARD with the autopilot's heartbeat
+//!   fresh).
+//!
+//! Either way every stage's output is written as `.npy`, and the whole run as MCAP (itself
+//! a recording that replays).
 
 use std::net::{Ipv4Addr, SocketAddr};
 use std::path::{Path, PathBuf};
@@ -16,19 +26,16 @@ use std::path::{Path, PathBuf};
 use mavlink::dialects::common::MavMessage;
 use p2m_core::dims::{MAP_H, MAP_W};
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
-use p2m_core::frame::Pose;
+use p2m_proto::livox::client::{LidarBatch, LivoxCounters, PointStream};
+use p2m_proto::px4::{Px4Config, Px4State, PX4_MAIN_OFFBOARD};
 use pcap_file::pcap::PcapReader;
 use pcap_file::pcapng::{Block, PcapNgReader};
 use serde::Serialize;
 
 use crate::fly::config::FlyConfig;
-use crate::fly::supervisor::{Supervisor, VehicleSide};
-use crate::fly::{
-    core_batches, pose_batches, vehicle_state, AttitudeHistory, FlowChoice, PositionHistory,
-};
-use crate::livox::client::{LidarBatch, LivoxCounters, PointStream};
-use crate::px4::{Px4Config, Px4State};
-use crate::record::{tick_record, Recorder};
+use crate::fly::step::{AutopilotState, Step};
+use crate::fly::FlowChoice;
+use crate::record::{Record, Recorder};
 
 /// One UDP datagram from the capture.
 #[derive(Debug, Clone)]
@@ -201,16 +208,35 @@ pub fn read_tlog(path: &Path) -> Result<Vec<(i64, mavlink::MavHeader, MavMessage
 /// Replay options.
 #[derive(Debug, Clone)]
 pub struct ReplayOptions {
-    /// The capture.
+    /// The capture (pcap, pcapng) or a flight's recording (MCAP).
     pub capture: PathBuf,
     /// The configuration (sensor address and ports, mount, models, flight limits).
     pub config: FlyConfig,
-    /// A MAVLink telemetry log for the state.
+    /// A MAVLink telemetry log for the state (captures only).
     pub tlog: Option<PathBuf>,
-    /// The goal, m (ENU).
-    pub goal_m: [f32; 3],
+    /// The goal, m (ENU); default: a recording's own, `0,10,0` for a capture.
+    pub goal_m: Option<[f32; 3]>,
     /// Output folder.
     pub out: PathBuf,
+}
+
+/// A capture's goal when none is given, ENU m.
+pub const CAPTURE_GOAL_M: [f32; 3] = [0.0, 10.0, 0.0];
+
+/// A recording's commands against the replay's.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct RecordingCheck {
+    /// Ticks with recorded inputs.
+    pub ticks: u64,
+    /// Ticks missing from the recording (dropped by the flight's writer): the replay
+    /// diverges from the first.
+    pub missing_ticks: u64,
+    /// Ticks whose recorded command was compared.
+    pub compared: u64,
+    /// Of those, commands (acceleration or heading) that differ in any bit.
+    pub differing: u64,
+    /// The first tick that differs.
+    pub first_differing_tick: Option<u64>,
 }
 
 /// What a replay did.
@@ -232,9 +258,11 @@ pub struct ReplaySummary {
     pub policy_ticks: u64,
     /// Brake episodes and ticks by reason.
     pub failsafes: Vec<(String, u64, u64)>,
+    /// A recording's commands against the replay's (recordings only).
+    pub recording: Option<RecordingCheck>,
 }
 
-/// Replays a capture.
+/// Replays a capture or a recording.
 ///
 /// # Errors
 /// Reading the inputs, loading the models, writing the outputs.
@@ -247,10 +275,157 @@ pub fn run(o: &ReplayOptions) -> Result<ReplaySummary, String> {
     }
 }
 
+/// Whether `bytes` are MCAP (its magic).
+pub fn is_mcap(bytes: &[u8]) -> bool {
+    bytes.starts_with(b"\x89MCAP0\r\n")
+}
+
+/// The replay's outputs, tick by tick.
+struct Outputs {
+    rec: Recorder,
+    maps: Vec<f32>,
+    flows: Vec<f32>,
+    cmds: Vec<f32>,
+    flags: Vec<u32>,
+    times: Vec<i64>,
+}
+
+impl Outputs {
+    fn create(out: &Path) -> Result<Self, String> {
+        std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+        let rec = Recorder::create(&out.join("replay.mcap"))?;
+        let (maps, flows, cmds, flags, times) = Default::default();
+        Ok(Outputs { rec, maps, flows, cmds, flags, times })
+    }
+
+    fn push(&mut self, r: Record) {
+        let t = &r.tick;
+        self.maps.extend_from_slice(&t.distance_map);
+        self.flows.extend_from_slice(&t.flow);
+        self.cmds.extend_from_slice(&t.command);
+        self.flags.push(t.flags);
+        self.times.push(t.t_us);
+        // A replay is not real time: wait for the writer rather than drop.
+        self.rec.record_blocking(r);
+    }
+
+    fn finish(self, out: &Path) -> Result<(), String> {
+        self.rec.finish()?;
+        let n = self.times.len() as u64;
+        let w = |f: &str| out.join(f);
+        crate::npy::write_f32(
+            &w("distance_map.npy"),
+            &[n, MAP_W as u64, MAP_H as u64],
+            &self.maps,
+        )?;
+        crate::npy::write_f32(&w("flow.npy"), &[n, 2, MAP_W as u64, MAP_H as u64], &self.flows)?;
+        crate::npy::write_f32(&w("command.npy"), &[n, 3], &self.cmds)?;
+        crate::npy::write(&w("flags.npy"), &[n], &self.flags)?;
+        crate::npy::write(&w("time_us.npy"), &[n], &self.times)
+    }
+}
+
 fn replay_with<E: FlowEstimator>(
     o: &ReplayOptions,
     policy: &[u8],
     est: E,
+) -> Result<ReplaySummary, String> {
+    let bytes = std::fs::read(&o.capture).map_err(|e| format!("{}: {e}", o.capture.display()))?;
+    let sum = if is_mcap(&bytes) {
+        let name = o.capture.display().to_string();
+        if let Some(t) = &o.tlog {
+            return Err(format!(
+                "{}: a telemetry log is for captures; {name} is a recording, with its own state",
+                t.display()
+            ));
+        }
+        let recording = crate::record::read(&bytes, &name)?;
+        drop(bytes);
+        let goal = o.goal_m.unwrap_or(recording.inputs[0].goal_m);
+        let mut step = Step::new(&o.config, policy, est, goal)?;
+        let mut out = Outputs::create(&o.out)?;
+        let sum = replay_recording(&recording, &mut step, &mut out);
+        out.finish(&o.out)?;
+        finish(sum, &step)
+    } else {
+        drop(bytes);
+        let mut step = Step::new(&o.config, policy, est, o.goal_m.unwrap_or(CAPTURE_GOAL_M))?;
+        let mut out = Outputs::create(&o.out)?;
+        let sum = replay_capture(o, &mut step, &mut out)?;
+        out.finish(&o.out)?;
+        finish(sum, &step)
+    };
+    let j = serde_json::to_string_pretty(&sum).map_err(|e| e.to_string())?;
+    std::fs::write(o.out.join("summary.json"), j).map_err(|e| e.to_string())?;
+    Ok(sum)
+}
+
+fn finish<E: FlowEstimator>(mut sum: ReplaySummary, step: &Step<E>) -> ReplaySummary {
+    sum.ticks = step.ticks();
+    sum.policy_ticks = step.policy_ticks;
+    sum.unposed_batches = step.unposed_batches;
+    sum.failsafes =
+        step.supervisor().summary().into_iter().map(|(a, b, c)| (a.to_string(), b, c)).collect();
+    sum
+}
+
+/// A flight's recording: each recorded tick's inputs through the step, its command
+/// compared with the one the flight sent.
+fn replay_recording<E: FlowEstimator>(
+    r: &crate::record::Recording,
+    step: &mut Step<E>,
+    out: &mut Outputs,
+) -> ReplaySummary {
+    let mut check = RecordingCheck { ticks: r.inputs.len() as u64, ..Default::default() };
+    let mut sum = ReplaySummary::default();
+    let mut sent = r.ticks.iter().peekable();
+    let mut pending: Vec<LidarBatch> = Vec::with_capacity(Step::<E>::MAX_BATCHES);
+    let mut expect = r.inputs[0].tick;
+    for input in &r.inputs {
+        check.missing_ticks += input.tick.saturating_sub(expect);
+        expect = input.tick + 1;
+        pending.clear();
+        for (i, b) in input.batches.iter().enumerate() {
+            match b.batch() {
+                Ok(b) => pending.push(b),
+                Err(e) => {
+                    tracing::warn!(target: "p2m::replay", "tick {} batch {i}: {e}; left out", input.tick)
+                }
+            }
+        }
+        let mut made = None;
+        let mut hook = |rec: Record| made = Some(rec);
+        let tick = step.tick(input.t_us, &mut pending, &input.state, Some(&mut hook));
+        sum.batches += tick.batches as u64;
+        while sent.next_if(|s| s.tick < input.tick).is_some() {}
+        if let Some(s) = sent.next_if(|s| s.tick == input.tick) {
+            check.compared += 1;
+            let same = s.command.map(f32::to_bits) == tick.accel_m_s2.map(f32::to_bits)
+                && s.yaw_ned.to_bits() == tick.yaw_ned.to_bits();
+            if !same {
+                check.differing += 1;
+                check.first_differing_tick.get_or_insert(input.tick);
+            }
+        }
+        if let Some(mut rec) = made {
+            // The replay's own record keeps the flight's tick index.
+            rec.input.tick = input.tick;
+            rec.tick.tick = input.tick;
+            out.push(rec);
+        }
+    }
+    if check.missing_ticks > 0 {
+        tracing::warn!(target: "p2m::replay", "the recording misses {} ticks (dropped by the flight's writer): the replay diverges from the first", check.missing_ticks);
+    }
+    sum.recording = Some(check);
+    sum
+}
+
+/// A capture: ticks every 20 ms of capture time from its first point packet.
+fn replay_capture<E: FlowEstimator>(
+    o: &ReplayOptions,
+    step: &mut Step<E>,
+    out: &mut Outputs,
 ) -> Result<ReplaySummary, String> {
     let cfg = &o.config;
     let (grams, counts) = read_capture(&o.capture)?;
@@ -258,19 +433,11 @@ fn replay_with<E: FlowEstimator>(
         Some(p) => read_tlog(p)?,
         None => Vec::new(),
     };
-    std::fs::create_dir_all(&o.out).map_err(|e| format!("{}: {e}", o.out.display()))?;
-    let mut pipeline = crate::fly::configured_pipeline(cfg, policy, est)?;
-    let rec = Recorder::create(&o.out.join("replay.mcap"))?;
     let lc = LivoxCounters::default();
     let mut stream = PointStream::default();
     let mut sum = ReplaySummary { capture: counts, ..Default::default() };
     let px4cfg = Px4Config::default();
     let mut px4 = Px4State::default();
-    let mut pos_hist = PositionHistory::default();
-    let mut att_hist = AttitudeHistory::default();
-    let mut poses: Vec<Pose> = Vec::new();
-    let mut sup = Supervisor::default();
-    let lim = cfg.flight.limits();
     let Some(first) =
         grams.iter().find(|g| g.dst_port == cfg.lidar.host_point_port).map(|g| g.t_us)
     else {
@@ -284,9 +451,6 @@ fn replay_with<E: FlowEstimator>(
     let tick_us = p2m_core::dims::TICK_US;
     let (mut gi, mut ti) = (0usize, 0usize);
     let mut pending: Vec<LidarBatch> = Vec::new();
-    let mut last_lidar: Option<i64> = None;
-    let (mut maps, mut flows, mut cmds, mut flags, mut times) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut t = first + tick_us;
     while t <= last + 5 * tick_us {
         while ti < tlog.len() && tlog[ti].0 <= t {
@@ -305,63 +469,26 @@ fn replay_with<E: FlowEstimator>(
                 pending.push(b);
             }
         }
-        if !pending.is_empty() {
-            last_lidar = Some(t);
-        }
         if o.tlog.is_none() {
             // A bench capture: stationary at the origin, level, heading east.
             px4.position = Some((t, [0.0; 3], [0.0; 3]));
             px4.attitude = Some((t, [1.0, 0.0, 0.0, 0.0]));
         }
-        let vs = vehicle_state(&px4, &mut pos_hist, &mut att_hist);
-        sum.unposed_batches += pose_batches(&mut pending, &mut poses, &pos_hist, &att_hist);
-        let batches = core_batches(&pending, &poses);
-        let cmd = pipeline.tick(t, &batches, &vs, o.goal_m);
-        let age = t.saturating_sub(vs.time_us);
-        let side = VehicleSide {
-            offboard: true,
-            heartbeat_fresh: true,
-            position_m: vs.position_m,
-            velocity_m_s: vs.velocity_m_s,
-            state_age_us: age,
-            lidar_age_us: last_lidar.map_or(i64::MAX, |l| t - l),
+        // As if in OFFBOARD, the autopilot heard.
+        let state = AutopilotState {
+            main_mode: PX4_MAIN_OFFBOARD,
+            heartbeat_us: Some(t),
+            ..AutopilotState::of(&px4)
         };
-        let (accel, reason, _) = sup.decide(&cmd, &side, o.goal_m, &lim);
-        pipeline.commanded(accel);
-        sum.policy_ticks += u64::from(reason.is_none());
-        sum.batches += batches.len() as u64;
-        let r = tick_record(
-            t,
-            &pipeline,
-            &vs,
-            age,
-            o.goal_m,
-            &batches,
-            &cmd,
-            accel,
-            reason.map(|r| r.name()),
-        );
-        maps.extend_from_slice(&r.distance_map);
-        flows.extend_from_slice(&r.flow);
-        cmds.extend_from_slice(&accel);
-        flags.push(cmd.status.flags());
-        times.push(t);
-        // A replay is not real time: wait for the writer rather than drop.
-        rec.record_blocking(r);
-        sum.ticks += 1;
+        let mut made = None;
+        let mut hook = |rec: Record| made = Some(rec);
+        let tick = step.tick(t, &mut pending, &state, Some(&mut hook));
+        sum.batches += tick.batches as u64;
+        if let Some(rec) = made {
+            out.push(rec);
+        }
         t += tick_us;
     }
-    rec.finish()?;
-    let n = sum.ticks;
-    let w = |f: &str| o.out.join(f);
-    crate::npy::write_f32(&w("distance_map.npy"), &[n, MAP_W as u64, MAP_H as u64], &maps)?;
-    crate::npy::write_f32(&w("flow.npy"), &[n, 2, MAP_W as u64, MAP_H as u64], &flows)?;
-    crate::npy::write_f32(&w("command.npy"), &[n, 3], &cmds)?;
-    crate::npy::write(&w("flags.npy"), &[n], &flags)?;
-    crate::npy::write(&w("time_us.npy"), &[n], &times)?;
     sum.lidar = lc.snapshot().into_iter().map(|(k, v)| (k.to_string(), v)).collect();
-    sum.failsafes = sup.summary().into_iter().map(|(a, b, c)| (a.to_string(), b, c)).collect();
-    let j = serde_json::to_string_pretty(&sum).map_err(|e| e.to_string())?;
-    std::fs::write(w("summary.json"), j).map_err(|e| e.to_string())?;
     Ok(sum)
 }

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use mavlink::dialects::common::MavMessage;
-use p2m::px4::{Px4Config, Px4State};
+use p2m_proto::px4::{Px4Config, Px4State};
 use pcap_file::pcapng::{Block, PcapNgReader};
 
 /// The TCP payloads of a DLT_NULL / IPv4 / TCP capture, in order.

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use mavlink::dialects::common::{self as c, MavMessage};
-use p2m::livox::wire;
+use p2m_proto::livox::wire;
 use p2m_sim::episode::Episode;
 use p2m_sim::scenario;
 use pcap_file::pcap::{PcapHeader, PcapPacket, PcapWriter};

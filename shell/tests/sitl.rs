@@ -335,3 +335,95 @@ fn sitl_fault_packet_flood_keeps_deadlines_and_memory_flat() {
         "memory after 10 s {at10} kB, later {later:?} kB"
     );
 }
+
+/// The commands a recording says the flight sent: (tick, acceleration, reason) by tick.
+fn recorded_commands(mcap: &[u8]) -> Vec<(u64, [f32; 3], Option<String>)> {
+    let mut out: Vec<_> = mcap::MessageStream::new(mcap)
+        .expect("readable")
+        .filter_map(|m| m.ok())
+        .filter(|m| m.channel.topic == "/p2m/tick")
+        .map(|m| {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).expect("a tick record");
+            let c = &v["command"];
+            // JSON holds each f32's shortest decimal: read back through f64, it is the
+            // same f32.
+            let f = |i: usize| c[i].as_f64().expect("a number") as f32;
+            (
+                v["tick"].as_u64().expect("tick"),
+                [f(0), f(1), f(2)],
+                v["reason"].as_str().map(str::to_string),
+            )
+        })
+        .collect();
+    out.sort_by_key(|c| c.0);
+    out
+}
+
+#[test]
+fn sitl_a_fault_flights_recording_replays_to_the_same_commands_bit_for_bit() {
+    // One flight with three faults: 1 % of point packets corrupted throughout, the LiDAR
+    // lost at 2 s, the state at 3 s (the brake then runs on the dead-reckoned velocity).
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut r = rig("replay", 9);
+    let (px4, fc) = r.pty();
+    let faults = ["--fault-corrupt", "0.01", "--fault-lidar-stop", "2", "--fault-state-stop", "3"];
+    let mut args = vec![
+        "--row",
+        GOOD_ROW,
+        "--seed",
+        GOOD_SEED,
+        "--duration",
+        "4.5",
+        "--pilot-offboard-after",
+        "0",
+    ];
+    args.extend_from_slice(&faults);
+    r.sitl(Some(&px4), &fc, &args);
+    r.add_to_config(REALTIME);
+    let rec = r.dir.join("flight.mcap");
+    let o = r.fly(&["--duration", "5.5", "--record", &rec.display().to_string()], 20);
+    assert!(o.fly_ok, "{}", o.fly_log);
+    assert_eq!(o.fly["record_dropped"], 0, "every tick recorded");
+    let flown = recorded_commands(&std::fs::read(&rec).expect("the recording"));
+    assert_eq!(flown.len() as u64, o.fly["ticks"].as_u64().unwrap_or(0));
+    let braked = |why: &str| flown.iter().filter(|c| c.2.as_deref() == Some(why)).count();
+    assert!(
+        braked("LiDAR stale") > 10 && braked("state stale") > 10,
+        "the recording has braking ticks of both losses: {}",
+        o.fly["failsafes"]
+    );
+    assert!(lidar(&o.fly, "crc_mismatch") > 0, "corrupted packets were refused");
+
+    let out = r.dir.join("replay");
+    let replay = std::process::Command::new(env!("CARGO_BIN_EXE_p2m"))
+        .current_dir(root())
+        .arg("replay")
+        .arg(&rec)
+        .arg("--config")
+        .arg(r.dir.join("fly.toml"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("p2m replay");
+    let said = String::from_utf8_lossy(&replay.stdout).to_string()
+        + &String::from_utf8_lossy(&replay.stderr);
+    assert!(replay.status.success(), "{said}");
+    assert!(said.contains("every command identical to the flight's"), "{said}");
+    // The replay's commands, read from its own output, against the flight's, bit for bit.
+    let npy = std::fs::read(out.join("command.npy")).expect("command.npy");
+    let cmds: Vec<f32> = npyz::NpyFile::new(&npy[..]).expect("npy").into_vec().expect("f32");
+    assert_eq!(cmds.len(), 3 * flown.len(), "a command for every recorded tick");
+    for (c, (tick, sent, why)) in cmds.chunks_exact(3).zip(&flown) {
+        assert_eq!(
+            c.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            sent.map(f32::to_bits),
+            "tick {tick} ({why:?}): replayed {c:?}, flown {sent:?}"
+        );
+    }
+    let sum: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))
+            .expect("json");
+    assert_eq!(sum["recording"]["differing"], 0);
+    assert_eq!(sum["recording"]["missing_ticks"], 0);
+    assert_eq!(sum["recording"]["compared"].as_u64(), Some(flown.len() as u64));
+}

@@ -19,6 +19,7 @@
 //! is read only to measure controller latency, which is reported apart).
 
 pub mod bench;
+pub mod config;
 pub mod env;
 pub mod episode;
 pub mod expert;

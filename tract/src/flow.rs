@@ -20,7 +20,7 @@ use tract_onnx::pb;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::bail;
 
-use crate::onnx::{attr_int, attr_ints, model_bytes, node, tensor, value_info};
+use crate::graph::{attr_int, attr_ints, model_bytes, node, tensor, value_info};
 
 /// One float layer: weights `[out, in, k, k]` and biases.
 #[derive(Debug, Clone, PartialEq)]

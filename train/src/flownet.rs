@@ -41,7 +41,7 @@ const LAYERS: [(i64, i64, i64); 6] = [
 
 /// The core's 48 x 8 -> 36 x 6 bilinear map as a `[384, 216]` matrix.
 fn resize_matrix() -> Tensor {
-    Tensor::from_slice(&p2m::onnx_flow::resize_matrix_t())
+    Tensor::from_slice(&p2m_tract::flow::resize_matrix_t())
         .view([(QW * QH) as i64, (MAP_W * MAP_H) as i64])
 }
 
@@ -179,16 +179,16 @@ impl FlowNet {
     }
 
     /// The float weights (as trained; no quantisation) for the ONNX export.
-    pub fn float_weights(&self) -> p2m::onnx_flow::FlowFloat {
+    pub fn float_weights(&self) -> p2m_tract::flow::FlowFloat {
         let layer = |i: usize| {
             let (w, b) = &self.w[i];
             let f = |t: &Tensor| {
                 Vec::<f32>::try_from(t.detach().to_kind(Kind::Float).flatten(0, -1))
                     .unwrap_or_default()
             };
-            p2m::onnx_flow::FloatLayer { w: f(w), b: f(b) }
+            p2m_tract::flow::FloatLayer { w: f(w), b: f(b) }
         };
-        p2m::onnx_flow::FlowFloat { layers: core::array::from_fn(layer) }
+        p2m_tract::flow::FlowFloat { layers: core::array::from_fn(layer) }
     }
 
     /// The core's int8 network from the weights and the frozen scales.

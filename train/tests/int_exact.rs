@@ -102,8 +102,8 @@ fn the_float_onnx_model_through_tract_matches_tch() {
     let val = samples();
     let mut net = calibrated(&val);
     net.qat = false;
-    let onnx = p2m::onnx_flow::export_flow(&net.float_weights());
-    let mut tract = p2m::onnx_flow::TractFlow::load(&onnx).unwrap();
+    let onnx = p2m_tract::flow::export_flow(&net.float_weights());
+    let mut tract = p2m_tract::flow::TractFlow::load(&onnx).unwrap();
     let torch = torch_flows(&mut net, &val);
     let mut worst = 0f32;
     for (k, v) in val.iter().enumerate() {

@@ -121,7 +121,7 @@ pub fn controller_factory(
         /// The file and the kernels every trial runs.
         Int8(Vec<u8>, Kernels),
         /// Loaded once here; every trial's controller shares its plan.
-        Onnx(crate::onnx_flow::TractFlow),
+        Onnx(p2m_tract::flow::TractFlow),
     }
     let flow_model = if flow == "block" {
         Flow::Block
@@ -130,7 +130,7 @@ pub fn controller_factory(
     } else {
         let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
         if flow.ends_with(".onnx") {
-            Flow::Onnx(crate::onnx_flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?)
+            Flow::Onnx(p2m_tract::flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?)
         } else {
             let kernels = crate::flow_kernels::choice("auto")?;
             let probe =

@@ -5,13 +5,13 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use crate::onnx_flow::TractFlow;
 use indicatif::{ProgressBar, ProgressStyle};
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
 use p2m_core::qflow::QFlow;
 use p2m_sim::bench::trial_seed;
 use p2m_sim::flowgt::{evaluate_trial, quantile, EpeSplit, TruthStats};
 use p2m_sim::scenario::Scenario;
+use p2m_tract::flow::TractFlow;
 use serde::Serialize;
 
 /// Score the flow estimators (zero flow, core block matching, the int8 network, and the

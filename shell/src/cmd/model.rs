@@ -4,8 +4,9 @@ use std::path::{Path, PathBuf};
 
 use p2m_core::model::{ModelView, MAGIC};
 use p2m_core::nn::{Lidar, Policy, PolicyWeights, ACTION_LEN, OBS_C, STATE_LEN};
+use p2m_tract::policy as onnx;
 
-use crate::{npy, onnx};
+use crate::npy;
 
 /// Import, export and run policy models (core model files and ONNX).
 #[derive(clap::Subcommand)]

@@ -6,9 +6,9 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use crate::fly::realtime::RealtimeConfig;
-use crate::fly::supervisor::Response;
-use crate::livox::client::LivoxConfig;
-use crate::px4::Px4Config;
+use crate::fly::reckoning::Response;
+use p2m_proto::livox::client::LivoxConfig;
+use p2m_proto::px4::Px4Config;
 
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Deserialize, Default)]
@@ -163,8 +163,8 @@ impl FlyConfig {
     /// # Errors
     /// The key and what is wrong with it.
     pub fn parse(text: &str, file: &str) -> Result<FlyConfig, String> {
-        let c: FlyConfig = crate::args::parse_toml(text, file)?;
-        let bad = |k: &str, m: String| Err(crate::args::bad_key(file, k, m));
+        let c: FlyConfig = p2m_sim::config::parse_toml(text, file)?;
+        let bad = |k: &str, m: String| Err(p2m_sim::config::bad_key(file, k, m));
         let f = &c.flight;
         if let Some(g) = f.goal_m {
             if !finite(&g) {

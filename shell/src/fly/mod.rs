@@ -2,14 +2,18 @@
 //! Mid-360's batches and PX4's state and streams acceleration setpoints; the sensor and
 //! the autopilot are read on their own threads, through a bounded queue and a shared state.
 //!
-//! Every tick: drain the point queue (at most [`MAX_BATCHES_PER_TICK`]), take each batch's
-//! pose from the state history at its capture time, run the core tick, let the
-//! [`supervisor`] brake on any failsafe, tell the core what was sent, send it. Deadlines
+//! Every tick: drain the point queue (at most [`MAX_BATCHES_PER_TICK`]), run the [`step`]
+//! (the same one `p2m replay` runs: poses, the core tick, the [`supervisor`], recording)
+//! on the batches and a snapshot of PX4's state, send its setpoint. Deadlines
 //! are absolute (`epoch + k * 20 ms`): a tick that ends after the next deadline is a miss,
 //! and skipped slots are counted as misses too.
 
 pub mod config;
+pub mod poses;
 pub mod realtime;
+pub mod reckoning;
+pub mod stats;
+pub mod step;
 pub mod supervisor;
 
 use std::path::PathBuf;
@@ -19,23 +23,23 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavSeverity;
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
-use p2m_core::frame::{Mount, PointBatch, Pose, Quat};
+use p2m_core::frame::{Mount, Quat};
 use p2m_core::geometry::GeometryConfig;
-use p2m_core::pipeline::{Pipeline, VehicleState};
+use p2m_core::pipeline::Pipeline;
 use p2m_core::qflow::QFlow;
-use serde::Serialize;
+use p2m_proto::livox::client::{self, LidarBatch, Receivers};
+use p2m_proto::px4::{Link, Px4Event, Px4State};
 
-use crate::livox::client::{self, LidarBatch, Receivers};
-use crate::px4::{self, Link, Px4Event, Px4State};
+use crate::record::Record;
 use config::FlyConfig;
-use supervisor::{
-    attitude_at, position_at, Change, DeadReckoning, History, Reason, Supervisor, VehicleSide,
-};
+use stats::{rss_kb, status_kb, Every, Histogram, MemorySampler, Summary};
+use step::{AutopilotState, Step};
+use supervisor::{Change, Reason};
 
 /// Tick period.
 pub const TICK: Duration = Duration::from_micros(p2m_core::dims::TICK_US as u64);
 /// Point batches taken per tick at most (about 42 arrive); the rest wait in the queue.
-pub const MAX_BATCHES_PER_TICK: usize = 256;
+pub const MAX_BATCHES_PER_TICK: usize = Step::<p2m_core::NoFlow>::MAX_BATCHES;
 /// The distance map goes to PX4 every this many ticks (10 Hz).
 pub const OBSTACLE_EVERY: u64 = 5;
 
@@ -156,262 +160,6 @@ pub fn describe(cfg: &FlyConfig, goal: [f32; 3]) -> String {
     )
 }
 
-/// Percentiles of a sample, us.
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
-pub struct Spread {
-    /// Median.
-    pub p50_us: u64,
-    /// 99th percentile.
-    pub p99_us: u64,
-    /// Largest.
-    pub max_us: u64,
-}
-
-/// A fixed-size histogram of durations (10 us buckets up to 200 ms, the rest in the last):
-/// percentiles without memory that grows with the flight.
-pub struct Histogram {
-    counts: Vec<u32>,
-    max_us: u64,
-}
-
-impl Histogram {
-    /// Bucket width, us.
-    pub const BUCKET_US: u64 = 10;
-    /// Buckets.
-    pub const BUCKETS: usize = 20_000;
-
-    /// Empty.
-    pub fn new() -> Self {
-        Histogram { counts: vec![0; Self::BUCKETS], max_us: 0 }
-    }
-
-    /// Adds a sample.
-    pub fn add(&mut self, us: u64) {
-        let b = ((us / Self::BUCKET_US) as usize).min(Self::BUCKETS - 1);
-        self.counts[b] = self.counts[b].saturating_add(1);
-        self.max_us = self.max_us.max(us);
-    }
-
-    /// Median, 99th percentile (bucket upper edges) and the largest sample.
-    pub fn spread(&self) -> Spread {
-        let n: u64 = self.counts.iter().map(|&c| u64::from(c)).sum();
-        if n == 0 {
-            return Spread::default();
-        }
-        let at = |q: f64| {
-            let want = ((n as f64) * q).ceil().max(1.0) as u64;
-            let mut acc = 0u64;
-            for (i, &c) in self.counts.iter().enumerate() {
-                acc += u64::from(c);
-                if acc >= want {
-                    return ((i as u64 + 1) * Self::BUCKET_US).min(self.max_us);
-                }
-            }
-            self.max_us
-        };
-        Spread { p50_us: at(0.5), p99_us: at(0.99), max_us: self.max_us }
-    }
-}
-
-impl Default for Histogram {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-/// What a flight did, written at exit.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Summary {
-    /// Ticks run.
-    pub ticks: u64,
-    /// Deadlines missed (overruns and skipped slots).
-    pub deadline_misses: u64,
-    /// Wake-up lateness.
-    pub jitter: Spread,
-    /// Work per tick.
-    pub tick_cost: Spread,
-    /// Ticks whose command was the policy's.
-    pub policy_ticks: u64,
-    /// Setpoints sent.
-    pub setpoints: u64,
-    /// Brake episodes and ticks by reason.
-    pub failsafes: Vec<(String, u64, u64)>,
-    /// LiDAR receiver counters.
-    pub lidar: Vec<(String, u64)>,
-    /// Point batches the loop took but could not pose (no state yet).
-    pub unposed_batches: u64,
-    /// MAVLink messages used and ignored.
-    pub mavlink_used: u64,
-    /// MAVLink messages ignored.
-    pub mavlink_ignored: u64,
-    /// MAVLink messages dropped because the link's output queue was full.
-    pub mavlink_tx_dropped: u64,
-    /// MAVLink writes that failed.
-    pub mavlink_send_errors: u64,
-    /// Ticks the MCAP recording dropped (the disk fell behind).
-    pub record_dropped: u64,
-    /// Whether the goal was reached.
-    pub goal_reached: bool,
-    /// Last known position, ENU.
-    pub final_position_m: Option<[f32; 3]>,
-    /// Resident memory after 1 s, after 10 s and at the last tick, kB.
-    pub rss_kb: (u64, u64, u64),
-    /// Resident memory every 10 s (the first 4096 samples), kB.
-    pub rss_trace_kb: Vec<u64>,
-    /// What the loop's thread ran under (`[realtime]`), read back from the operating system.
-    pub realtime: realtime::RealtimeReport,
-    /// The int8 flow network's kernel family (`None`: another flow stage).
-    pub flow_kernels: Option<String>,
-    /// Wall time, s.
-    pub wall_s: f64,
-}
-
-/// Pose histories for deskewing (about a second at 50 Hz).
-pub type PositionHistory = History<64, [f32; 3]>;
-/// Attitude history.
-pub type AttitudeHistory = History<64, [f32; 4]>;
-
-/// The autopilot's state as the core's, its samples added to the deskew histories; with no
-/// state yet, one the core finds stale and invalid (so it brakes, with zero, velocity being
-/// unknown).
-pub fn vehicle_state(
-    s: &Px4State,
-    pos: &mut PositionHistory,
-    att: &mut AttitudeHistory,
-) -> VehicleState {
-    if let Some((t, p, _)) = s.position {
-        pos.push(t, p);
-    }
-    if let Some((t, q)) = s.attitude {
-        att.push(t, q);
-    }
-    match (s.position, s.attitude) {
-        (Some((tp, p, v)), Some((ta, q))) => VehicleState {
-            time_us: tp.min(ta),
-            position_m: p,
-            velocity_m_s: v,
-            attitude: Quat::from_wxyz(q),
-        },
-        _ => VehicleState {
-            time_us: i64::MIN / 2,
-            position_m: [0.0; 3],
-            velocity_m_s: [f32::NAN; 3],
-            attitude: Quat::IDENTITY,
-        },
-    }
-}
-
-/// Gives each pending batch the pose at its capture time; batches that cannot be posed (no
-/// state yet) are removed. Returns how many were removed.
-pub fn pose_batches(
-    pending: &mut Vec<LidarBatch>,
-    poses: &mut Vec<Pose>,
-    pos: &PositionHistory,
-    att: &AttitudeHistory,
-) -> u64 {
-    poses.clear();
-    let before = pending.len();
-    pending.retain(|b| match (position_at(pos, b.time_us), attitude_at(att, b.time_us)) {
-        (Some(p), Some(q)) => {
-            poses.push(Pose { position_m: p, attitude: Quat::from_wxyz(q) });
-            true
-        }
-        _ => false,
-    });
-    (before - pending.len()) as u64
-}
-
-/// The core's view of posed batches.
-pub fn core_batches<'a>(pending: &'a [LidarBatch], poses: &[Pose]) -> Vec<PointBatch<'a>> {
-    pending
-        .iter()
-        .zip(poses)
-        .map(|(b, pose)| PointBatch { time_us: b.time_us, pose: *pose, points: &b.points[..b.len] })
-        .collect()
-}
-
-/// Something the loop does every `period` ticks: due at the first tick index at or past each
-/// multiple of `period`. A late tick skips indices (the loop keeps to the 50 Hz clock), so
-/// `k % period == 0` could miss one: it once left the 10 s memory sample at 0 under a packet
-/// flood, and would delay a heartbeat by a second.
-#[derive(Debug)]
-struct Every {
-    period: u64,
-    next: u64,
-}
-
-impl Every {
-    const fn new(period: u64) -> Self {
-        Self { period, next: 0 }
-    }
-
-    /// Whether it is due at tick index `k` (indices only grow); once per period.
-    fn due(&mut self, k: u64) -> bool {
-        if k < self.next {
-            return false;
-        }
-        self.next = (k / self.period + 1) * self.period;
-        true
-    }
-}
-
-/// When the loop samples its resident memory: after 1 s, then every 10 s from the first tick
-/// (the trace; its second sample is the 10 s one), each at the first tick index at or past
-/// its mark (see [`Every`]).
-#[derive(Debug)]
-struct MemorySampler {
-    /// The 1 s sample is taken.
-    first: bool,
-    trace: Every,
-}
-
-impl Default for MemorySampler {
-    fn default() -> Self {
-        Self { first: false, trace: Every::new(Self::EVERY) }
-    }
-}
-
-impl MemorySampler {
-    /// Ticks between trace samples (10 s).
-    const EVERY: u64 = 500;
-    /// Trace samples kept.
-    const KEEP: usize = 4096;
-
-    /// At tick index `k`, records `read()` where a mark has been reached.
-    fn tick(&mut self, k: u64, sum: &mut Summary, read: impl Fn() -> u64) {
-        if !self.first && k >= 50 {
-            self.first = true;
-            sum.rss_kb.0 = read();
-        }
-        if self.trace.due(k) {
-            let kb = read();
-            if sum.rss_trace_kb.len() == 1 {
-                sum.rss_kb.1 = kb;
-            }
-            if sum.rss_trace_kb.len() < Self::KEEP {
-                sum.rss_trace_kb.push(kb);
-            }
-        }
-    }
-}
-
-/// Resident memory, kB (Linux; 0 elsewhere).
-pub fn rss_kb() -> u64 {
-    status_kb("VmRSS:")
-}
-
-/// A field of `/proc/self/status` in kB, such as `VmRSS:` (Linux; 0 elsewhere).
-pub fn status_kb(field: &str) -> u64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with(field))
-                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
-        })
-        .unwrap_or(0)
-}
-
 /// Flies: brings the sensor up, opens the autopilot link and runs the loop until a stop
 /// condition or a signal.
 ///
@@ -441,7 +189,7 @@ fn fly_with<E: FlowEstimator>(
     estimator: E,
     stop: Arc<AtomicBool>,
 ) -> Result<Summary, String> {
-    let mut pipeline = configured_pipeline(cfg, policy, estimator)?;
+    let mut step = Step::new(cfg, policy, estimator, goal)?;
     tracing::info!(target: "p2m::fly", "{}", describe(cfg, goal));
 
     let epoch = Instant::now();
@@ -452,7 +200,9 @@ fn fly_with<E: FlowEstimator>(
         Px4Event::Mode { main_mode, armed } => {
             tracing::info!(target: "p2m::px4", "PX4 main mode {main_mode}, armed {armed}")
         }
-        Px4Event::Ack(c, r) => tracing::info!(target: "p2m::px4", "PX4 acknowledged {c:?}: {r:?}"),
+        Px4Event::Ack(c, r) => {
+            tracing::info!(target: "p2m::px4", "PX4 acknowledged {c:?}: {r:?}")
+        }
         Px4Event::Text(t) => tracing::info!(target: "p2m::px4", "PX4 says: {t}"),
     })
     .map_err(|e| format!("px4 reader: {e}"))?;
@@ -466,8 +216,6 @@ fn fly_with<E: FlowEstimator>(
     let (tx, rx) = mpsc::sync_channel::<LidarBatch>(cfg.lidar.queue_packets);
     let receivers = Receivers::start(&cfg.lidar, epoch, tx).map_err(|e| format!("lidar: {e}"))?;
 
-    let lim = cfg.flight.limits();
-    let hb_timeout_us = i64::from(cfg.flight.heartbeat_timeout_ms) * 1000;
     let rec = match &opt.record {
         Some(p) => Some(crate::record::Recorder::create(p)?),
         None => None,
@@ -484,16 +232,10 @@ fn fly_with<E: FlowEstimator>(
             return Err(e);
         }
     };
-    let mut sup = Supervisor::default();
-    let mut pos_hist = PositionHistory::default();
-    let mut att_hist = AttitudeHistory::default();
     let mut pending: Vec<LidarBatch> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
-    let mut poses: Vec<Pose> = Vec::with_capacity(MAX_BATCHES_PER_TICK);
     let mut jitter = Histogram::new();
     let mut cost = Histogram::new();
     let mut sum = Summary { realtime, ..Summary::default() };
-    let mut last_lidar_us: Option<i64> = None;
-    let mut yaw_ned = cfg.flight.yaw_deg.map(f32::to_radians);
     let mut goal_at: Option<i64> = None;
     let mut engage_tries = 0u32;
     let mut engaged_once = false;
@@ -503,8 +245,6 @@ fn fly_with<E: FlowEstimator>(
     let mut k: u64 = 0;
     let mut memory = MemorySampler::default();
     let (mut seconds, mut obstacles) = (Every::new(50), Every::new(OBSTACLE_EVERY));
-    let mut reckon = DeadReckoning::new(cfg.flight.response());
-    let mut last_sent = [0.0f32; 3];
     tracing::info!(target: "p2m::fly", "streaming setpoints at 50 Hz; {}", if opt.engage { "will ask for OFFBOARD" } else { "the pilot switches to OFFBOARD" });
     while !stop.load(Ordering::Relaxed) {
         let deadline = start + TICK * k as u32;
@@ -516,7 +256,7 @@ fn fly_with<E: FlowEstimator>(
         jitter.add(woke.saturating_duration_since(deadline).as_micros() as u64);
         let t_us = now_us();
 
-        // Inputs.
+        // Inputs, the step, the setpoint.
         pending.clear();
         while pending.len() < MAX_BATCHES_PER_TICK {
             match rx.try_recv() {
@@ -524,59 +264,17 @@ fn fly_with<E: FlowEstimator>(
                 Err(_) => break,
             }
         }
-        if !pending.is_empty() {
-            last_lidar_us = Some(t_us);
-        }
         let s = state.lock().map(|s| s.clone()).unwrap_or_default();
-        if yaw_ned.is_none() {
-            yaw_ned = s.yaw_ned;
-        }
-        let vs = vehicle_state(&s, &mut pos_hist, &mut att_hist);
-        sum.unposed_batches += pose_batches(&mut pending, &mut poses, &pos_hist, &att_hist);
-        let batches = core_batches(&pending, &poses);
-
-        // The tick and the supervisor. While the state is stale, the brake uses the last
-        // fresh velocity advanced through the vehicle's response to what was commanded
-        // since (dead reckoning), so braking on an old velocity does not turn into flying
-        // backwards.
-        let cmd = pipeline.tick(t_us, &batches, &vs, goal);
-        let state_age_us = t_us.saturating_sub(vs.time_us);
-        let fresh = (state_age_us <= lim.state_stale_us
-            && vs.velocity_m_s.iter().all(|v| v.is_finite()))
-        .then_some(vs.velocity_m_s);
-        let v_pred = reckon.tick(last_sent, TICK.as_secs_f32(), fresh);
-        let side = VehicleSide {
-            offboard: s.main_mode == px4::PX4_MAIN_OFFBOARD,
-            heartbeat_fresh: s.heartbeat_us.is_some_and(|h| t_us - h <= hb_timeout_us),
-            position_m: vs.position_m,
-            velocity_m_s: v_pred,
-            state_age_us,
-            lidar_age_us: last_lidar_us.map_or(i64::MAX, |l| t_us - l),
+        let mut record = |r| {
+            if let Some(rec) = &rec {
+                rec.record(r);
+            }
         };
-        let (accel, reason, change) = sup.decide(&cmd, &side, goal, &lim);
-        pipeline.commanded(accel);
-        last_sent = accel;
-        if let Some(r) = &rec {
-            let name = reason.map(Reason::name);
-            r.record(crate::record::tick_record(
-                t_us,
-                &pipeline,
-                &vs,
-                state_age_us,
-                goal,
-                &batches,
-                &cmd,
-                accel,
-                name,
-            ));
-        }
-        let yaw = yaw_ned.unwrap_or(0.0);
-        link.send_setpoint((t_us / 1000) as u32, accel, yaw);
+        let hook: Option<&mut dyn FnMut(Record)> = rec.is_some().then_some(&mut record);
+        let tick = step.tick(t_us, &mut pending, &AutopilotState::of(&s), hook);
+        link.send_setpoint((t_us / 1000) as u32, tick.accel_m_s2, tick.yaw_ned);
         sum.setpoints += 1;
-        if reason.is_none() {
-            sum.policy_ticks += 1;
-        }
-        match change {
+        match tick.change {
             Some(Change::Braking(r)) => {
                 if r.tells_pilot() {
                     tracing::warn!(target: "p2m::fly", "failsafe: {}; braking to hover", r.name());
@@ -606,12 +304,12 @@ fn fly_with<E: FlowEstimator>(
         if second {
             link.send_heartbeat();
         }
-        if cfg.px4.obstacle_distance && obstacles.due(k) && !cmd.status.state_bad {
-            link.send_obstacles(t_us as u64, pipeline.geometry().distance_map());
+        if cfg.px4.obstacle_distance && obstacles.due(k) && !tick.core.status.state_bad {
+            link.send_obstacles(t_us as u64, step.pipeline().geometry().distance_map());
         }
         // --engage asks until PX4 first reaches OFFBOARD, never again: once the pilot has
         // switched away, getting back is the pilot's decision.
-        engaged_once |= side.offboard;
+        engaged_once |= tick.offboard;
         if opt.engage && !engaged_once && k >= 50 && second && engage_tries < 10 {
             engage_tries += 1;
             tracing::info!(target: "p2m::fly", "asking PX4 for OFFBOARD (attempt {engage_tries})");
@@ -667,6 +365,8 @@ fn fly_with<E: FlowEstimator>(
             Err(e) => tracing::error!(target: "p2m::fly", "recording: {e}"),
         }
     }
+    sum.policy_ticks = step.policy_ticks;
+    sum.unposed_batches = step.unposed_batches;
     sum.lidar =
         receivers.counters.snapshot().into_iter().map(|(k, v)| (k.to_string(), v)).collect();
     receivers.stop();
@@ -675,47 +375,10 @@ fn fly_with<E: FlowEstimator>(
     sum.mavlink_ignored = s.ignored;
     sum.mavlink_tx_dropped = link.dropped.load(Ordering::Relaxed);
     sum.mavlink_send_errors = link.send_errors.load(Ordering::Relaxed);
-    sum.failsafes = sup.summary().into_iter().map(|(n, e, t)| (n.to_string(), e, t)).collect();
+    sum.failsafes =
+        step.supervisor().summary().into_iter().map(|(n, e, t)| (n.to_string(), e, t)).collect();
     sum.jitter = jitter.spread();
     sum.tick_cost = cost.spread();
     sum.wall_s = start.elapsed().as_secs_f64();
     Ok(sum)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::{Every, MemorySampler, Summary};
-
-    #[test]
-    fn a_periodic_action_is_due_once_a_period_also_past_skipped_indices() {
-        let mut e = Every::new(5);
-        let due: Vec<u64> = (0..12).filter(|&k| e.due(k)).collect();
-        assert_eq!(due, [0, 5, 10]);
-        let mut e = Every::new(5);
-        let due: Vec<u64> = [0, 1, 4, 6, 7, 9, 16, 17].into_iter().filter(|&k| e.due(k)).collect();
-        assert_eq!(due, [0, 6, 16]);
-    }
-
-    /// Runs the sampler over tick indices `ks`, reading the index itself as the "memory".
-    fn sample(ks: impl IntoIterator<Item = u64>) -> Summary {
-        let (mut m, mut sum) = (MemorySampler::default(), Summary::default());
-        for k in ks {
-            m.tick(k, &mut sum, || k + 1);
-        }
-        sum
-    }
-
-    #[test]
-    fn memory_marks_are_sampled_when_a_late_tick_skips_them() {
-        // On time: every index, the marks where they fall.
-        let s = sample(0..1600);
-        assert_eq!(s.rss_kb, (51, 501, 0));
-        assert_eq!(s.rss_trace_kb, [1, 501, 1001, 1501]);
-        // Late ticks skip 50, 500, 1000 and 1500: each mark is taken at the first index past
-        // it, once.
-        let ks = (0..49).chain([52]).chain(53..499).chain([503, 504]).chain([1400, 1700]);
-        let s = sample(ks);
-        assert_eq!(s.rss_kb, (53, 504, 0));
-        assert_eq!(s.rss_trace_kb, [1, 504, 1401, 1701]);
-    }
 }

@@ -106,68 +106,6 @@ pub struct Limits {
     pub state_stale_us: i64,
 }
 
-/// How the vehicle answers an acceleration setpoint, for dead reckoning while the state is
-/// stale: the achieved acceleration follows the setpoint with a first-order lag per axis
-/// (exact discretisation, `alpha = 1 - exp(-dt / tau)`), and the velocity integrates it
-/// less linear drag. The defaults are the simulator's vehicle (`p2m_sim::vehicle`); fit them
-/// to an airframe from a flight log (`[flight] response_tau_xy_s`, ...).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Response {
-    /// Horizontal lag, s.
-    pub tau_xy_s: f32,
-    /// Vertical lag, s.
-    pub tau_z_s: f32,
-    /// Linear drag, 1/s.
-    pub drag_per_s: f32,
-}
-
-impl Default for Response {
-    fn default() -> Self {
-        Response { tau_xy_s: 0.12, tau_z_s: 0.04, drag_per_s: 0.2 }
-    }
-}
-
-/// The velocity the brake uses: the state's velocity while it is fresh, and while it is
-/// stale the last fresh one advanced through [`Response`] by the setpoints sent since. The
-/// achieved acceleration is tracked on every tick, fresh or not, so a fault in the middle
-/// of a hard acceleration carries that acceleration's lag into the estimate.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct DeadReckoning {
-    response: Response,
-    v: [f32; 3],
-    a: [f32; 3],
-}
-
-impl DeadReckoning {
-    /// Nothing known yet: the velocity is NaN (the brake on it is hover) until the first
-    /// fresh state.
-    pub fn new(response: Response) -> Self {
-        DeadReckoning { response, v: [f32::NAN; 3], a: [0.0; 3] }
-    }
-
-    /// One tick of `dt_s`: the setpoint `sent` on the previous tick has acted for `dt_s`;
-    /// `fresh` is the state's velocity when it is fresh and finite. Returns the velocity
-    /// to brake on.
-    pub fn tick(&mut self, sent: [f32; 3], dt_s: f32, fresh: Option<[f32; 3]>) -> [f32; 3] {
-        let r = &self.response;
-        for k in 0..3 {
-            let tau = if k == 2 { r.tau_z_s } else { r.tau_xy_s };
-            let alpha = 1.0 - (-dt_s / tau).exp();
-            let s = if sent[k].is_finite() { sent[k] } else { 0.0 };
-            self.a[k] += alpha * (s - self.a[k]);
-        }
-        match fresh {
-            Some(v) => self.v = v,
-            None => {
-                for k in 0..3 {
-                    self.v[k] += dt_s * (self.a[k] - r.drag_per_s * self.v[k]);
-                }
-            }
-        }
-        self.v
-    }
-}
-
 /// A change of the braking reason, to log and tell.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Change {
@@ -270,80 +208,6 @@ impl Supervisor {
     }
 }
 
-/// A timed sample: microseconds, value.
-pub type Sample<T> = (i64, T);
-
-/// A short history of the vehicle state for deskewing: each point batch takes the pose at
-/// its capture time.
-#[derive(Debug, Clone)]
-pub struct History<const N: usize, T: Copy> {
-    buf: [(i64, T); N],
-    len: usize,
-    head: usize,
-}
-
-impl<const N: usize, T: Copy + Default> Default for History<N, T> {
-    fn default() -> Self {
-        History { buf: [(i64::MIN, T::default()); N], len: 0, head: 0 }
-    }
-}
-
-impl<const N: usize, T: Copy> History<N, T> {
-    /// Adds a sample (ignored unless newer than the newest).
-    pub fn push(&mut self, t: i64, v: T) {
-        if self.newest().is_some_and(|(tn, _)| t <= tn) {
-            return;
-        }
-        self.buf[self.head] = (t, v);
-        self.head = (self.head + 1) % N;
-        self.len = (self.len + 1).min(N);
-    }
-
-    /// The newest sample.
-    pub fn newest(&self) -> Option<(i64, T)> {
-        (self.len > 0).then(|| self.buf[(self.head + N - 1) % N])
-    }
-
-    /// The two samples around `t` and the weight of the second, clamped to the range held.
-    pub fn around(&self, t: i64) -> Option<(Sample<T>, Sample<T>, f32)> {
-        if self.len == 0 {
-            return None;
-        }
-        let at = |k: usize| self.buf[(self.head + N - self.len + k) % N];
-        let (first, last) = (at(0), at(self.len - 1));
-        if t <= first.0 {
-            return Some((first, first, 0.0));
-        }
-        if t >= last.0 {
-            return Some((last, last, 0.0));
-        }
-        for k in 1..self.len {
-            let (a, b) = (at(k - 1), at(k));
-            if t <= b.0 {
-                let s = (t - a.0) as f32 / (b.0 - a.0).max(1) as f32;
-                return Some((a, b, s));
-            }
-        }
-        Some((last, last, 0.0))
-    }
-}
-
-/// Position at `t`, linear between samples.
-pub fn position_at<const N: usize>(h: &History<N, [f32; 3]>, t: i64) -> Option<[f32; 3]> {
-    let ((_, a), (_, b), s) = h.around(t)?;
-    Some(core::array::from_fn(|i| a[i] + s * (b[i] - a[i])))
-}
-
-/// Attitude at `t`, normalised linear interpolation (w, x, y, z).
-pub fn attitude_at<const N: usize>(h: &History<N, [f32; 4]>, t: i64) -> Option<[f32; 4]> {
-    let ((_, a), (_, b), s) = h.around(t)?;
-    let dot: f32 = (0..4).map(|i| a[i] * b[i]).sum();
-    let sign = if dot < 0.0 { -1.0 } else { 1.0 };
-    let q: [f32; 4] = core::array::from_fn(|i| a[i] * (1.0 - s) + sign * b[i] * s);
-    let n = q.iter().map(|x| x * x).sum::<f32>().sqrt();
-    (n > 0.0).then(|| q.map(|x| x / n))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -372,49 +236,6 @@ mod tests {
         state_stale_us: 100_000,
     };
     const GOAL: [f32; 3] = [8.0, 0.0, 2.0];
-
-    #[test]
-    fn dead_reckoning_follows_the_simulators_vehicle_through_a_hard_acceleration() {
-        use p2m_sim::vehicle::{Vehicle, VehicleParams};
-        use rand::SeedableRng;
-        let prm = VehicleParams::default();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let mut veh = Vehicle::at([0.0, 0.0, 2.0]);
-        let mut dr = DeadReckoning::new(Response::default());
-        let dt = 0.02;
-        // Accelerate hard for 1 s with the state fresh, then lose it for 0.5 s while the
-        // brake of the reckoned velocity is sent.
-        let mut sent = [0.0f32; 3];
-        let mut worst = 0.0f32;
-        let mut naive = veh.v.map(|x| x as f32);
-        for k in 0..75 {
-            veh.step(&prm, sent.map(f64::from), dt, &mut rng);
-            let truth = veh.v.map(|x| x as f32);
-            let fresh = (k < 50).then_some(truth);
-            let v = dr.tick(sent, dt as f32, fresh);
-            if k < 50 {
-                naive = truth;
-            } else {
-                naive = core::array::from_fn(|i| naive[i] + sent[i] * dt as f32);
-                worst = worst.max((0..3).map(|i| (v[i] - truth[i]).abs()).fold(0.0, f32::max));
-            }
-            sent = if k < 49 { [4.0, -3.0, 1.0] } else { brake(&v) };
-        }
-        assert!(worst < 1e-3, "reckoned velocity within 1e-3 m/s of the vehicle's: {worst}");
-        let truth = veh.v.map(|x| x as f32);
-        let off = (0..3).map(|i| (naive[i] - truth[i]).abs()).fold(0.0, f32::max);
-        assert!(off > 0.3, "ignoring the lag would be off by {off} m/s");
-    }
-
-    #[test]
-    fn dead_reckoning_is_nan_until_a_fresh_state_and_ignores_a_nan_setpoint() {
-        let mut dr = DeadReckoning::new(Response::default());
-        assert!(dr.tick([1.0; 3], 0.02, None).iter().all(|v| v.is_nan()));
-        assert_eq!(brake(&[f32::NAN; 3]), [0.0; 3], "the brake on it is hover");
-        assert_eq!(dr.tick([1.0; 3], 0.02, Some([2.0, 0.0, 0.0])), [2.0, 0.0, 0.0]);
-        let v = dr.tick([f32::NAN, 0.0, 0.0], 0.02, None);
-        assert!(v.iter().all(|x| x.is_finite()), "{v:?}");
-    }
 
     #[test]
     fn passes_the_policy_and_brakes_at_once_on_every_failsafe() {
@@ -453,23 +274,5 @@ mod tests {
         assert_eq!(s.decide(&policy([1.0; 3]), &near, GOAL, &LIM).1, Some(Reason::GoalReached));
         // Latched: drifting out of the radius keeps holding.
         assert_eq!(s.decide(&policy([1.0; 3]), &side(), GOAL, &LIM).1, Some(Reason::GoalReached));
-    }
-
-    #[test]
-    fn history_interpolates_and_clamps() {
-        let mut h: History<4, [f32; 3]> = History::default();
-        assert!(position_at(&h, 0).is_none());
-        for (t, x) in [(0, 0.0), (10, 1.0), (20, 2.0), (30, 3.0), (40, 4.0)] {
-            h.push(t, [x, 0.0, 0.0]);
-        }
-        h.push(35, [9.0; 3]); // older than the newest: ignored
-        assert_eq!(position_at(&h, 15).unwrap()[0], 1.5);
-        assert_eq!(position_at(&h, 0).unwrap()[0], 1.0, "the oldest kept (4 slots)");
-        assert_eq!(position_at(&h, 99).unwrap()[0], 4.0);
-        let mut q: History<4, [f32; 4]> = History::default();
-        q.push(0, [1.0, 0.0, 0.0, 0.0]);
-        q.push(10, [0.0, 0.0, 0.0, -1.0]); // 180 deg, sign-flipped: the short way
-        let m = attitude_at(&q, 5).unwrap();
-        assert!(((m[0] * m[0] + m[3] * m[3]) - 1.0).abs() < 1e-6 && m[0] > 0.0, "{m:?}");
     }
 }

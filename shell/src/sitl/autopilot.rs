@@ -11,7 +11,7 @@ use mavlink::dialects::common::{self as c, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 use serde::Serialize;
 
-use crate::px4::{self, enu_from_ned, ned_from_enu, quat_ned_frd_from_enu_flu};
+use p2m_proto::px4::{self, enu_from_ned, ned_from_enu, quat_ned_frd_from_enu_flu};
 
 /// Offboard loss timeout, s.
 pub const OFFBOARD_LOSS_S: f64 = 0.5;

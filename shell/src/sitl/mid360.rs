@@ -7,8 +7,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use crate::livox::client::{SENSOR_IMU_PORT, SENSOR_POINT_PORT};
-use crate::livox::wire::{self, cmd, key, ControlFrame, FrameKind, ImuSample};
+use p2m_proto::livox::client::{SENSOR_IMU_PORT, SENSOR_POINT_PORT};
+use p2m_proto::livox::wire::{self, cmd, key, ControlFrame, FrameKind, ImuSample};
 
 /// The sensor's configurable state, as the host wrote it.
 #[derive(Debug, Clone, Default)]

@@ -22,9 +22,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::livox::wire::{ImuSample, G_M_S2, POINTS_PER_PACKET};
-use crate::px4::{PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL};
 use mid360::{Delivery, OutPacket};
+use p2m_proto::livox::wire::{ImuSample, G_M_S2, POINTS_PER_PACKET};
+use p2m_proto::px4::{PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL};
 
 /// Faults, each from a time (s of simulation).
 #[derive(Debug, Clone, Default, Serialize)]
