@@ -59,3 +59,11 @@ assert stream and stream[0] == 0xFD
 out("mavlink_input", "px4-capture", stream)
 out("mavlink_input", "px4-capture-odometry", b"\x01" + stream)
 print("seeds written to", os.path.join(root, "seeds"))
+
+# The model loader: each shipped file intact (through the edit path, so every check after
+# the checksum is reached), one edit of each, and the flow file as raw bytes.
+out("model_loader", "policy-intact", b"\x01")
+out("model_loader", "flow-intact", b"\x02")
+out("model_loader", "flow-one-table-edit", b"\x02\x00" + struct.pack("<IB", 64 + 44, 7))
+out("model_loader", "flow-shuffled", b"\x03\x00" + struct.pack("<IB", 0, 3))
+out("model_loader", "flow-raw", b"\x00" + open(os.path.join(root, "..", "models", "flow.p2mm"), "rb").read())

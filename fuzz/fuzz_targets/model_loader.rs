@@ -1,17 +1,68 @@
-//! Arbitrary bytes as a model file: parsing and loading (policy and int8 flow network) never
-//! panic, a policy that loads has finite weights, and a flow network that loads has valid
+//! Model files through parsing and loading (policy and int8 flow network): never a panic, a
+//! policy that loads has finite weights, and a flow network that loads has valid
 //! multipliers and runs.
+//!
+//! Arbitrary bytes rarely get past the header (a valid file is 9 KB or 655 KB, and the
+//! checksum covers every byte after the header), so most inputs are edits of a shipped
+//! model file instead. The first byte chooses:
+//!
+//! * `% 4 == 0`: the rest of the input is the file;
+//! * `% 4 == 1` or `2`: `models/policy.p2mm` or `models/flow.p2mm`, edited. Then come
+//!   5-byte edits `(position u32 LE, value u8)`: a position with the top bit clear lands in
+//!   the header and tensor table (most checks are there), one with it set anywhere in the
+//!   file. Bit 2 of the first byte truncates the file to `len * byte1 / 256`. (The core
+//!   does not check the checksum under the fuzzer, `cfg(fuzzing)`, so the edits reach the
+//!   checks after it.)
+//! * `% 4 == 3`: like 2, on the flow file's copy with its tensor table entries shuffled by
+//!   the edits' values (a table in another order must load the same or be refused).
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 use p2m_core::flow::{FlowEstimator, RawFlow};
 use p2m_core::image::GreyFrame;
-use p2m_core::model::ModelView;
+use p2m_core::model::{ModelView, ENTRY_LEN, HEADER_LEN};
 use p2m_core::nn::PolicyWeights;
 use p2m_core::qflow::{QFlow, QFlowWeights};
 use p2m_core::qnn::valid_multiplier;
 
-fuzz_target!(|data: &[u8]| {
+static POLICY: &[u8] = include_bytes!("../../models/policy.p2mm");
+static FLOW: &[u8] = include_bytes!("../../models/flow.p2mm");
+
+/// The shipped file `base`, edited as the input says.
+fn edited(base: &[u8], mode: u8, data: &[u8], shuffle: bool) -> Vec<u8> {
+    let mut f = base.to_vec();
+    let n = usize::from(u16::from_le_bytes([f[12], f[13]])).min(64);
+    let table_end = HEADER_LEN + n * ENTRY_LEN;
+    let (trunc, edits) = match data.split_first() {
+        Some((t, e)) => (*t, e),
+        None => (0, data),
+    };
+    for e in edits.chunks_exact(5) {
+        let pos = u32::from_le_bytes([e[0], e[1], e[2], e[3]]);
+        if shuffle {
+            // Swap two table entries.
+            let (a, b) = ((pos as usize) % n.max(1), usize::from(e[4]) % n.max(1));
+            if a != b {
+                let (lo, hi) = (a.min(b), a.max(b));
+                let (x, y) = f.split_at_mut(HEADER_LEN + hi * ENTRY_LEN);
+                x[HEADER_LEN + lo * ENTRY_LEN..][..ENTRY_LEN].swap_with_slice(&mut y[..ENTRY_LEN]);
+            }
+            continue;
+        }
+        let at = if pos & 0x8000_0000 == 0 {
+            (pos as usize) % table_end
+        } else {
+            (pos as usize & 0x7fff_ffff) % f.len()
+        };
+        f[at] = e[4];
+    }
+    if mode & 4 != 0 {
+        f.truncate(f.len() * usize::from(trunc) / 256);
+    }
+    f
+}
+
+fn check(data: &[u8]) {
     if let Ok(view) = ModelView::parse(data) {
         for i in 0..view.len() {
             let _ = view.entry(i);
@@ -36,5 +87,17 @@ fuzz_target!(|data: &[u8]| {
                 assert!(out.0.iter().flatten().flatten().all(|v| v.is_finite()));
             }
         }
+    }
+}
+
+fuzz_target!(|data: &[u8]| {
+    let Some((&mode, rest)) = data.split_first() else {
+        return;
+    };
+    match mode % 4 {
+        0 => check(rest),
+        1 => check(&edited(POLICY, mode, rest, false)),
+        2 => check(&edited(FLOW, mode, rest, false)),
+        _ => check(&edited(FLOW, mode, rest, true)),
     }
 });
