@@ -29,6 +29,11 @@
 //! All sizes are named in [`dims`]; the numbers come from `p2m-reference.md`. Policy
 //! weights come from a core model file ([`model`]), read in place and checked once.
 //!
+//! Beside the paper's form, [`rangeflow`] has the change of range of each cell's point over
+//! the flow stage's pair (the motion along the line of sight the 2-D flow does not carry)
+//! by the range-flow constraint along an estimated flow: a baseline, measured in
+//! `p2m flow-eval`; the policy's input does not carry it yet.
+//!
 //! ## Determinism
 //!
 //! Only IEEE-754 basic operations (no fused multiply-add is written, and Rust never
@@ -56,6 +61,7 @@ pub mod qflow;
 pub mod qnn;
 pub mod qpair;
 pub mod queue;
+pub mod rangeflow;
 pub mod raycast;
 
 pub use flow::{BlockMatcher, FlowEstimator, FlowStage, NoFlow, PointFlow, RawFlow};

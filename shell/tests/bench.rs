@@ -262,6 +262,20 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let (net, bm) =
         (est[2]["epe_moving"].as_f64().unwrap(), est[1]["epe_moving"].as_f64().unwrap());
     assert!(net < 0.6 * bm, "int8 {net} vs block matching {bm}");
+    // Range rate (m/s): every estimator's entry has it; zero change is off by exactly the
+    // truth's own rms, which on movers is well above a walking pace's noise.
+    assert!(table.contains("Range rate, m/s"), "{table}");
+    for e in est {
+        for k in ["range_rate_rms_moving", "range_rate_rms_static"] {
+            assert!(e[k].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0), "{k}: {e}");
+        }
+    }
+    let truth_rms = t["range_rate_rms_moving"].as_f64().unwrap();
+    assert!(truth_rms > 0.5, "movers near and recede: {truth_rms}");
+    let zero_rms = est[0]["range_rate_rms_moving"].as_f64().unwrap();
+    assert!((zero_rms - truth_rms).abs() < 1e-9, "zero {zero_rms} vs truth {truth_rms}");
+    assert_eq!(est[1]["range_rate"], "baseline along its flow");
+    assert!(row["range_rate_true_flow"]["rms_moving"].as_f64().is_some_and(|v| v > 0.0));
 
     // The float network it was quantised from (models/flow.onnx through tract, unoptimised
     // in test builds: on a short flight): issue 5 asks the int8 one to be within 10 % of

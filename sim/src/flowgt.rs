@@ -11,6 +11,12 @@
 //! seen from the drone at each instant give the displacement, azimuth wrapped to
 //! (-48, 48] pixels. Cells with no in-band hit at the older instant are `Empty`; a cell is
 //! `Moving` when its point lies on a moving obstacle, else `Static` (ego motion only).
+//!
+//! The range-flow truth is the change of range of the same point over the same 0.5 s (its
+//! distance from the drone at the newer instant minus at the older, positive receding);
+//! a cell is `visible` when the newer instant's scan sees that point (in view, nothing
+//! nearer in its direction): the cells no estimator can know are the others. Errors are
+//! reported as range rates, m/s (the change over [`PAIR_S`]).
 
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FINE_W, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, FRAME_QUEUE_LEN, FRAME_W,
@@ -18,6 +24,8 @@ use p2m_core::dims::{
 };
 use p2m_core::flow::{FlowEstimator, FlowStage, RawFlow};
 use p2m_core::image::{FineGrid, FlowFrame};
+pub use p2m_core::rangeflow::PAIR_S;
+use p2m_core::rangeflow::{range_change_along, RangeChange};
 use serde::Serialize;
 use std::collections::VecDeque;
 
@@ -47,6 +55,28 @@ pub struct FlowTruth {
     pub flow: RawFlow,
     /// What each cell shows.
     pub class: [[CellClass; MAP_H]; MAP_W],
+    /// Change of range of each cell's point over the pair, m (positive: receding).
+    pub range: RangeChange,
+    /// Whether the newer instant's scan sees the cell's point.
+    pub visible: [[bool; MAP_H]; MAP_W],
+}
+
+/// How far nearer than the followed point a newer hit in its direction may be and still be
+/// that point (the scan's ray is the cell's centre, not the point's own direction), m.
+pub const VISIBLE_TOL_M: f64 = 0.25;
+
+/// Whether `scan` sees the point `q` (world, m) at range `r`: in the field of view, within
+/// `d_max`, and its direction's ray hits nothing more than [`VISIBLE_TOL_M`] nearer.
+fn sees(scan: &GridScan, q: [f64; 3], r: f64) -> bool {
+    let d = [q[0] - scan.origin[0], q[1] - scan.origin[1], q[2] - scan.origin[2]];
+    let az = d[1].atan2(d[0]).rem_euclid(std::f64::consts::TAU);
+    let el = d[2].atan2(d[0].hypot(d[1])).to_degrees();
+    let h = (az / std::f64::consts::TAU * FINE_W as f64) as usize;
+    let v = (el - FOV_EL_MIN_DEG) / (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) * FINE_H as f64;
+    if !(0.0..FINE_H as f64).contains(&v) || r >= f64::from(D_MAX_M) {
+        return false;
+    }
+    f64::from(scan.range_m[h.min(FINE_W - 1)][v as usize]) >= r - VISIBLE_TOL_M
 }
 
 /// Pixels per radian of the 96 x 16 frame, (elevation, azimuth).
@@ -132,7 +162,12 @@ impl FlowRecorder {
         }
         let old = &self.hist[1];
         let new = &self.hist[FRAME_QUEUE_LEN - 2];
-        let mut t = FlowTruth { flow: RawFlow::ZERO, class: [[CellClass::Empty; MAP_H]; MAP_W] };
+        let mut t = FlowTruth {
+            flow: RawFlow::ZERO,
+            class: [[CellClass::Empty; MAP_H]; MAP_W],
+            range: RangeChange::ZERO,
+            visible: [[false; MAP_H]; MAP_W],
+        };
         for i in 0..MAP_W {
             for j in 0..MAP_H {
                 // The hit the distance map shows: the nearest in-band one of the block.
@@ -158,12 +193,17 @@ impl FlowRecorder {
                 }
                 let o0 = old.scan.origin;
                 let o1 = new.scan.origin;
-                let d = displacement_px(
+                let (a, b) = (
                     [p[0] - o0[0], p[1] - o0[1], p[2] - o0[2]],
                     [q[0] - o1[0], q[1] - o1[1], q[2] - o1[2]],
                 );
+                let d = displacement_px(a, b);
                 t.flow.0[0][i][j] = d[0] as f32;
                 t.flow.0[1][i][j] = d[1] as f32;
+                let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                let (r0, r1) = (norm(a), norm(b));
+                t.range.0[i][j] = (r1 - r0) as f32;
+                t.visible[i][j] = sees(&new.scan, q, r1);
                 t.class[i][j] = if moving { CellClass::Moving } else { CellClass::Static };
             }
         }
@@ -232,13 +272,19 @@ impl EpeSplit {
     }
 }
 
-/// Magnitudes of true displacements, for the statistics.
+/// Magnitudes of true displacements and range rates, for the statistics.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TruthStats {
     /// |elevation| and |azimuth| displacement of static cells, pixels.
     pub static_world: (Vec<f32>, Vec<f32>),
     /// The same for moving cells.
     pub moving: (Vec<f32>, Vec<f32>),
+    /// Range rates of static cells, m/s (signed).
+    pub rate_static: Vec<f32>,
+    /// Range rates of moving cells, m/s (signed).
+    pub rate_moving: Vec<f32>,
+    /// Cells whose point the newer scan does not see, static and moving.
+    pub hidden: (u64, u64),
 }
 
 impl TruthStats {
@@ -247,10 +293,20 @@ impl TruthStats {
         for i in 0..MAP_W {
             for j in 0..MAP_H {
                 let (el, az) = (t.flow.0[0][i][j].abs(), t.flow.0[1][i][j].abs());
+                let rate = t.range.0[i][j] / PAIR_S;
+                let hidden = u64::from(!t.visible[i][j]);
                 let dst = match t.class[i][j] {
                     CellClass::Empty => continue,
-                    CellClass::Static => &mut self.static_world,
-                    CellClass::Moving => &mut self.moving,
+                    CellClass::Static => {
+                        self.rate_static.push(rate);
+                        self.hidden.0 += hidden;
+                        &mut self.static_world
+                    }
+                    CellClass::Moving => {
+                        self.rate_moving.push(rate);
+                        self.hidden.1 += hidden;
+                        &mut self.moving
+                    }
                 };
                 dst.0.push(el);
                 dst.1.push(az);
@@ -264,6 +320,91 @@ impl TruthStats {
         self.static_world.1.extend(o.static_world.1);
         self.moving.0.extend(o.moving.0);
         self.moving.1.extend(o.moving.1);
+        self.rate_static.extend(o.rate_static);
+        self.rate_moving.extend(o.rate_moving);
+        self.hidden.0 += o.hidden.0;
+        self.hidden.1 += o.hidden.1;
+    }
+}
+
+/// Squared and absolute range-rate errors, m/s.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct RateErr {
+    /// Sum of squared errors, (m/s)^2.
+    pub sq: f64,
+    /// Sum of absolute errors, m/s.
+    pub abs: f64,
+    /// Cells.
+    pub n: u64,
+}
+
+impl RateErr {
+    fn add(&mut self, e: f64) {
+        self.sq += e * e;
+        self.abs += e.abs();
+        self.n += 1;
+    }
+    /// Root mean square, m/s (0 with no cells).
+    pub fn rms(&self) -> f64 {
+        if self.n == 0 {
+            0.0
+        } else {
+            (self.sq / self.n as f64).sqrt()
+        }
+    }
+    /// Mean absolute error, m/s (0 with no cells).
+    pub fn mae(&self) -> f64 {
+        if self.n == 0 {
+            0.0
+        } else {
+            self.abs / self.n as f64
+        }
+    }
+    fn merge(&mut self, o: &RateErr) {
+        self.sq += o.sq;
+        self.abs += o.abs;
+        self.n += o.n;
+    }
+}
+
+/// Range-rate errors of one estimator, split by what the cells show, on every non-empty
+/// cell and on the cells the newer scan sees.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct RateSplit {
+    /// Static cells.
+    pub static_world: RateErr,
+    /// Moving cells.
+    pub moving: RateErr,
+    /// Static cells the newer scan sees.
+    pub static_visible: RateErr,
+    /// Moving cells the newer scan sees.
+    pub moving_visible: RateErr,
+}
+
+impl RateSplit {
+    /// Adds the errors of `est` (change of range over the pair, m) against `truth`.
+    pub fn add(&mut self, est: &RangeChange, truth: &FlowTruth) {
+        for i in 0..MAP_W {
+            for j in 0..MAP_H {
+                let e = f64::from(est.0[i][j] - truth.range.0[i][j]) / f64::from(PAIR_S);
+                let (all, seen) = match truth.class[i][j] {
+                    CellClass::Empty => continue,
+                    CellClass::Static => (&mut self.static_world, &mut self.static_visible),
+                    CellClass::Moving => (&mut self.moving, &mut self.moving_visible),
+                };
+                all.add(e);
+                if truth.visible[i][j] {
+                    seen.add(e);
+                }
+            }
+        }
+    }
+    /// Merges another.
+    pub fn merge(&mut self, o: &RateSplit) {
+        self.static_world.merge(&o.static_world);
+        self.moving.merge(&o.moving);
+        self.static_visible.merge(&o.static_visible);
+        self.moving_visible.merge(&o.moving_visible);
     }
 }
 
@@ -285,6 +426,13 @@ pub struct TrialFlow {
     pub epe: Vec<EpeSplit>,
     /// Zero flow's errors (the magnitude of the truth).
     pub zero: EpeSplit,
+    /// Per estimator, the range-rate errors of the baseline along its flow
+    /// ([`range_change_along`]).
+    pub rate: Vec<RateSplit>,
+    /// Zero range change's errors.
+    pub rate_zero: RateSplit,
+    /// The baseline along the true flow: what it gives with a perfect 2-D flow.
+    pub rate_true_flow: RateSplit,
     /// The truth's statistics.
     pub stats: TruthStats,
     /// Ticks scored.
@@ -303,6 +451,9 @@ pub fn evaluate_trial(
     let mut out = TrialFlow {
         epe: vec![EpeSplit::default(); stages.len()],
         zero: EpeSplit::default(),
+        rate: vec![RateSplit::default(); stages.len()],
+        rate_zero: RateSplit::default(),
+        rate_true_flow: RateSplit::default(),
         stats: TruthStats::default(),
         ticks: 0,
     };
@@ -313,10 +464,20 @@ pub fn evaluate_trial(
             s.tick(&frame);
         }
         if let Some(t) = rec.truth() {
+            let mut w = RangeChange::ZERO;
             for (k, s) in stages.iter().enumerate() {
                 out.epe[k].add(s.raw(), &t);
+                let (image0, image1) = s.pair();
+                range_change_along(&image0, &image1, s.raw(), &mut w);
+                out.rate[k].add(&w, &t);
             }
             out.zero.add(&RawFlow::ZERO, &t);
+            out.rate_zero.add(&RangeChange::ZERO, &t);
+            if let Some(s) = stages.first() {
+                let (image0, image1) = s.pair();
+                range_change_along(&image0, &image1, &t.flow, &mut w);
+                out.rate_true_flow.add(&w, &t);
+            }
             out.stats.add(&t);
             out.ticks += 1;
         }
@@ -418,5 +579,61 @@ mod tests {
         assert!(t.flow.0[1][4][1] > 0.3, "{}", t.flow.0[1][4][1]);
         // And its mirror image to smaller azimuth.
         assert!(t.flow.0[1][MAP_W - 5][1] < -0.3);
+        // Straight ahead the wall nears by the 1 m flown in 0.5 s: -2 m/s, seen at both.
+        let w = t.range.0[0][1];
+        assert!((w + 1.0).abs() < 0.02, "{w}");
+        assert!(t.visible[0][1]);
+    }
+
+    #[test]
+    fn a_mover_nearing_along_the_line_of_sight_has_its_range_rate() {
+        // A column 6 m ahead coming straight at the hovering drone at 2 m/s, in front of a
+        // static wall at 9 m.
+        let mut c = Obstacle::new(
+            Footprint::Cylinder { radius: 0.4 },
+            [0.0, 4.0],
+            [6.0, 0.0],
+            Motion::Static,
+        );
+        c.motion = Motion::SuddenStop {
+            velocity: [-2.0, 0.0],
+            stop_rate: 0.0,
+            stopped_for: 0.0,
+            bounds: crate::world::Rect { x: [-50.0, 50.0], y: [-50.0, 50.0] },
+        };
+        let wall = Obstacle::new(
+            Footprint::rect([0.1, 20.0], 0.0),
+            [0.0, 4.0],
+            [9.0, 0.0],
+            Motion::Static,
+        );
+        let mut w = World::new(vec![c, wall], ChaCha8Rng::seed_from_u64(0));
+        let mut rec = FlowRecorder::new();
+        for _ in 0..FRAME_QUEUE_LEN {
+            rec.record(&w, [0.0, 0.0, 2.0]);
+            w.step(0.02, [0.0, 0.0]);
+        }
+        let t = rec.truth().unwrap();
+        // The mover's cell: nearer by 1 m over the pair (-2 m/s), nearly no displacement.
+        let cells: Vec<usize> =
+            (0..MAP_W).filter(|&i| t.class[i][1] == CellClass::Moving).collect();
+        assert!(!cells.is_empty());
+        for &i in &cells {
+            let (r, az) = (t.range.0[i][1], t.flow.0[1][i][1]);
+            assert!((r + 1.0).abs() < 0.05 && az.abs() < 0.5, "cell {i}: {r} m, {az} px");
+            assert!(t.visible[i][1]);
+        }
+        // The wall is static with no range change; the stats carry the rates.
+        let mut stats = TruthStats::default();
+        stats.add(&t);
+        assert!(stats.rate_moving.iter().all(|r| (r + 2.0).abs() < 0.1), "{:?}", stats.rate_moving);
+        assert!(stats.rate_static.iter().all(|r| r.abs() < 0.05));
+        // Scored: zero change is off by the mover's own rate; the truth by nothing.
+        let mut e = RateSplit::default();
+        e.add(&RangeChange::ZERO, &t);
+        assert!((e.moving.rms() - 2.0).abs() < 0.1 && e.static_world.rms() < 0.05);
+        let mut e = RateSplit::default();
+        e.add(&t.range, &t);
+        assert_eq!((e.moving.rms(), e.static_world.rms()), (0.0, 0.0));
     }
 }

@@ -86,6 +86,7 @@ use p2m_core::dims::{
 use p2m_core::flow::FlowEstimator;
 use p2m_core::nn::{Lidar, STATE_LEN};
 use p2m_core::pipeline::FLAG_POLICY_COMMAND;
+use p2m_core::rangeflow::{range_change_along, RangeChange, PAIR_S};
 use serde::Serialize;
 
 use crate::episode::{Controller, Observation};
@@ -190,6 +191,20 @@ pub fn row_elevation(j: usize) -> f64 {
 /// The obstacles in a policy input: one disc per azimuth sector with a return.
 /// `velocity` is the drone's horizontal velocity, m/s.
 pub fn discs(prm: &MapPlannerParams, lidar: &Lidar, velocity: [f64; 2]) -> Vec<Disc> {
+    discs_with_range(prm, lidar, velocity, None)
+}
+
+/// [`discs`], and with `range` (each cell's change of range over the flow stage's pair, m)
+/// each disc's velocity along the line of sight too: the range rate of its cell, made
+/// horizontal (`/ cos` of the row's elevation), plus the drone's own velocity along the
+/// line of sight (a static point's range rate is minus that). A cell whose change is
+/// exactly 0 (the baseline's "unknown": no return in one of the frames) adds none.
+pub fn discs_with_range(
+    prm: &MapPlannerParams,
+    lidar: &Lidar,
+    velocity: [f64; 2],
+    range: Option<&RangeChange>,
+) -> Vec<Disc> {
     let d_max = f64::from(D_MAX_M);
     let sector = core::f64::consts::TAU / MAP_W as f64;
     // Azimuth flow: frame pixels over the pair spacing.
@@ -217,11 +232,17 @@ pub fn discs(prm: &MapPlannerParams, lidar: &Lidar, velocity: [f64; 2]) -> Vec<D
         // Across the line of sight: the flow's part plus the drone's own (a static
         // point's flow cancels the drone's velocity).
         let v_t = rho * omega + (-s * velocity[0] + c * velocity[1]);
+        let w = range.map_or(0.0, |r| f64::from(r.0[i][j]));
+        let v_r = if w != 0.0 && w.is_finite() {
+            w / f64::from(PAIR_S) / row_elevation(j).cos() + (c * velocity[0] + s * velocity[1])
+        } else {
+            0.0
+        };
         out.push(Disc {
             pos: [rho * c, rho * s],
-            vel: [-s * v_t, c * v_t],
+            vel: [-s * v_t + c * v_r, c * v_t + s * v_r],
             radius: prm.chord_fraction * rho * (0.5 * sector).sin(),
-            moving: v_t.abs() > prm.moving_min_m_s,
+            moving: v_t.hypot(v_r) > prm.moving_min_m_s,
         });
     }
     out
@@ -291,12 +312,35 @@ pub fn plan(
     plan_with(prm, vehicle, lidar, state, None)
 }
 
+/// [`plan`] with each disc's motion along the line of sight read from `range` (see
+/// [`discs_with_range`]).
+pub fn plan_with_range(
+    prm: &MapPlannerParams,
+    vehicle: &VehicleParams,
+    lidar: &Lidar,
+    state: &[f32; STATE_LEN],
+    range: &RangeChange,
+) -> [f64; 3] {
+    plan_inner(prm, vehicle, lidar, state, None, Some(range))
+}
+
 fn plan_with(
     prm: &MapPlannerParams,
     vehicle: &VehicleParams,
     lidar: &Lidar,
     state: &[f32; STATE_LEN],
     motion: Option<(&World, [f64; 3])>,
+) -> [f64; 3] {
+    plan_inner(prm, vehicle, lidar, state, motion, None)
+}
+
+fn plan_inner(
+    prm: &MapPlannerParams,
+    vehicle: &VehicleParams,
+    lidar: &Lidar,
+    state: &[f32; STATE_LEN],
+    motion: Option<(&World, [f64; 3])>,
+    range: Option<&RangeChange>,
 ) -> [f64; 3] {
     let st = state.map(f64::from);
     let v = [5.0 * st[3], 5.0 * st[4], 5.0 * st[5]];
@@ -305,7 +349,7 @@ fn plan_with(
     if gn.is_nan() || gn <= 1e-6 || !v.iter().all(|x| x.is_finite()) {
         return [0.0, 0.0, vertical_hold(if v[2].is_finite() { v[2] } else { 0.0 })];
     }
-    let mut obstacles = discs(prm, lidar, [v[0], v[1]]);
+    let mut obstacles = discs_with_range(prm, lidar, [v[0], v[1]], range);
     if let Some((world, position)) = motion {
         know_motion(&mut obstacles, world, position);
     }
@@ -417,12 +461,52 @@ pub struct MapExpert<E: FlowEstimator> {
     eyes: PolicyController<E>,
     /// Plans with the discs' true motion ([`plan_knowing_motion`]).
     pub knows_motion: bool,
+    /// Plans with each disc's motion along the line of sight from the core's range-flow
+    /// baseline along the pipeline's own flow ([`range_change_along`], the mean of the
+    /// last [`RANGE_MEAN_LEN`] ticks as the flow is), [`plan_with_range`].
+    ///
+    /// Measured, it flies worse than without (`p2m bench --controller map-expert-range`,
+    /// 30 trials, seed 0): 11 against 20 of t1-7d7s, 0 against 5 of t1-25d; ignoring range
+    /// rates over 4 m/s as silhouette errors, 13 and 0. The baseline is off by 2.6-4.5
+    /// m/s rms on moving cells where zero is off by 1.5-2.1 (`p2m flow-eval`, held-thrown
+    /// aside): it makes movers of static columns. This is where a learned range-rate channel plugs in.
+    pub reads_range: bool,
+    ranges: [RangeChange; RANGE_MEAN_LEN],
+    ranges_seen: usize,
 }
+
+/// Ticks of range change averaged, as the point flow is (the flow stage's mean).
+pub const RANGE_MEAN_LEN: usize = p2m_core::dims::FLOW_AVG_LEN;
 
 impl<E: FlowEstimator> MapExpert<E> {
     /// A map planner seeing through `eyes`.
     pub fn new(prm: MapPlannerParams, eyes: PolicyController<E>) -> Self {
-        MapExpert { prm, eyes, knows_motion: false }
+        MapExpert {
+            prm,
+            eyes,
+            knows_motion: false,
+            reads_range: false,
+            ranges: [RangeChange::ZERO; RANGE_MEAN_LEN],
+            ranges_seen: 0,
+        }
+    }
+
+    /// The mean change of range over the last ticks, from the eyes' flow stage.
+    fn range_mean(&mut self) -> RangeChange {
+        let stage = self.eyes.pipeline().flow();
+        let (image0, image1) = stage.pair();
+        let mut w = RangeChange::ZERO;
+        range_change_along(&image0, &image1, stage.raw(), &mut w);
+        self.ranges[self.ranges_seen % RANGE_MEAN_LEN] = w;
+        self.ranges_seen += 1;
+        let n = self.ranges_seen.min(RANGE_MEAN_LEN);
+        let mut mean = RangeChange::ZERO;
+        for r in &self.ranges[..n] {
+            for (m, x) in mean.0.iter_mut().flatten().zip(r.0.iter().flatten()) {
+                *m += x / n as f32;
+            }
+        }
+        mean
     }
 
     /// What it sees through.
@@ -433,7 +517,7 @@ impl<E: FlowEstimator> MapExpert<E> {
 
 impl<E: FlowEstimator> Controller for MapExpert<E> {
     fn name(&self) -> String {
-        "map-expert".into()
+        if self.reads_range { "map-expert-range" } else { "map-expert" }.into()
     }
 
     fn needs_lidar(&self) -> bool {
@@ -442,15 +526,19 @@ impl<E: FlowEstimator> Controller for MapExpert<E> {
 
     fn reset(&mut self) {
         self.eyes.reset();
+        self.ranges_seen = 0;
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
         let fallback = self.eyes.act(obs);
+        let range = self.reads_range.then(|| self.range_mean());
         if self.eyes.last_flags() & FLAG_POLICY_COMMAND == 0 {
             return fallback;
         }
         let p = self.eyes.pipeline();
-        let a = if self.knows_motion {
+        let a = if let Some(w) = &range {
+            plan_with_range(&self.prm, obs.vehicle, p.lidar(), p.state_input(), w)
+        } else if self.knows_motion {
             let (l, s) = (p.lidar(), p.state_input());
             plan_knowing_motion(&self.prm, obs.vehicle, l, s, obs.world, obs.position)
         } else {
@@ -476,6 +564,26 @@ mod tests {
 
     fn state(goal: [f32; 2], v: [f32; 2]) -> [f32; STATE_LEN] {
         [goal[0], goal[1], 0.0, v[0] / 5.0, v[1] / 5.0, 0.0, 0.0, 0.0, 0.0]
+    }
+
+    #[test]
+    fn the_range_rate_gives_a_disc_its_motion_along_the_line_of_sight() {
+        let prm = MapPlannerParams::default();
+        let lidar = input(0, 5.0, 0.0);
+        let theta = (5.0f64).to_radians();
+        let (c, s) = (theta.cos(), theta.sin());
+        let radial = |d: &Disc| d.vel[0] * c + d.vel[1] * s;
+        // Nearing at 2 m/s horizontally: the 3-D range shrinks by 2 cos(el) m/s.
+        let mut w = RangeChange::ZERO;
+        w.0[0][0] = (-2.0 * f64::from(PAIR_S) * row_elevation(0).cos()) as f32;
+        let d = discs_with_range(&prm, &lidar, [0.0, 0.0], Some(&w));
+        assert!((radial(&d[0]) + 2.0).abs() < 1e-3 && d[0].moving, "{:?}", d[0]);
+        // The same change seen while the drone flies at a static point at 2 m/s: no motion.
+        let d = discs_with_range(&prm, &lidar, [2.0 * c, 2.0 * s], Some(&w));
+        assert!(d[0].vel[0].hypot(d[0].vel[1]) < 1e-3 && !d[0].moving, "{:?}", d[0]);
+        // No change known (0): none added, as without a range channel.
+        let d = discs_with_range(&prm, &lidar, [0.0, 0.0], Some(&RangeChange::ZERO));
+        assert_eq!(d, discs(&prm, &lidar, [0.0, 0.0]));
     }
 
     #[test]

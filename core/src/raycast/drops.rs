@@ -6,7 +6,7 @@
 pub enum DropReason {
     /// A coordinate is NaN or infinite.
     NonFinite,
-    /// A coordinate's magnitude exceeds [`ABSURD_COORD_M`].
+    /// A coordinate's magnitude exceeds [`ABSURD_COORD_M`](crate::dims::ABSURD_COORD_M).
     Absurd,
     /// Within 1 mm of the origin (Livox reports "no return" as the origin).
     Origin,

@@ -41,12 +41,14 @@ pub struct Args {
     /// `policy` (the shipped models/policy.p2mm), `expert` (the privileged planner),
     /// `expert-visible` (the planner against only the obstacles the drone's LiDAR has seen
     /// in the last 0.5 s), `map-expert` (the planner on the policy's own input: distance map,
-    /// flow and state, through the core pipeline) or a policy model file (P2MMODEL);
+    /// flow and state, through the core pipeline), `map-expert-range` (it, with each
+    /// obstacle's motion along the line of sight from the core's range-flow baseline along
+    /// the pipeline's flow, `p2m_core::rangeflow`) or a policy model file (P2MMODEL);
     /// policies fly through the core pipeline on the emulated Mid-360.
     #[arg(
         long,
         default_value = "policy",
-        value_name = "policy|expert|expert-visible|map-expert|MODEL"
+        value_name = "policy|expert|expert-visible|map-expert|map-expert-range|MODEL"
     )]
     pub controller: String,
     /// Write every row and trial as JSON.
@@ -98,7 +100,8 @@ pub fn controller_factory(
     }
     // The map planner sees through a pipeline configured with the shipped policy (whose
     // own command it does not use).
-    let map = kind == "map-expert";
+    let map = kind == "map-expert" || kind == "map-expert-range";
+    let range = kind == "map-expert-range";
     let path = if kind == "policy" || map { Path::new(SHIPPED_POLICY) } else { Path::new(kind) };
     let bytes = std::fs::read(path).map_err(|e| {
         if kind == "policy" {
@@ -150,24 +153,27 @@ pub fn controller_factory(
             bytes: &[u8],
             lidar: &Mid360Params,
             e: E,
-            map: bool,
+            (map, range): (bool, bool),
         ) -> Result<Box<dyn Controller>, String> {
             let pc =
                 PolicyController::with_estimator(n, bytes, lidar, e).map_err(|e| e.to_string())?;
             Ok(if map {
-                Box::new(MapExpert::new(MapPlannerParams::default(), pc))
+                let mut m = MapExpert::new(MapPlannerParams::default(), pc);
+                m.reads_range = range;
+                Box::new(m)
             } else {
                 Box::new(pc)
             })
         }
+        let how = (map, range);
         match &flow_model {
-            Flow::Block => with(&n, &bytes, &lidar, p2m_core::BlockMatcher::new(), map),
-            Flow::None => with(&n, &bytes, &lidar, p2m_core::NoFlow, map),
+            Flow::Block => with(&n, &bytes, &lidar, p2m_core::BlockMatcher::new(), how),
+            Flow::None => with(&n, &bytes, &lidar, p2m_core::NoFlow, how),
             Flow::Int8(f, k) => {
                 let net = crate::flow_kernels::load(f, Some(*k))?;
-                with(&n, &bytes, &lidar, *net, map)
+                with(&n, &bytes, &lidar, *net, how)
             }
-            Flow::Onnx(t) => with(&n, &bytes, &lidar, t.share(), map),
+            Flow::Onnx(t) => with(&n, &bytes, &lidar, t.share(), how),
         }
     };
     Ok((

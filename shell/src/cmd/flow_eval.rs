@@ -1,5 +1,7 @@
 //! `p2m flow-eval`: end-point error of the flow estimators against the simulator's exact
-//! flow on held-out worlds, split into static-world and moving-obstacle cells.
+//! flow on held-out worlds, split into static-world and moving-obstacle cells, and the
+//! range-rate error of the range-flow estimators (zero, and the core's no-learning
+//! baseline along each estimator's flow) against the exact change of range.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -9,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
 use p2m_core::qflow::QFlow;
 use p2m_sim::bench::trial_seed;
-use p2m_sim::flowgt::{evaluate_trial, quantile, EpeSplit, TruthStats};
+use p2m_sim::flowgt::{evaluate_trial, quantile, EpeSplit, RateErr, RateSplit, TruthStats};
 use p2m_sim::scenario::Scenario;
 use p2m_tract::flow::TractFlow;
 use serde::Serialize;
@@ -19,6 +21,13 @@ use serde::Serialize;
 /// the expert flies held-out worlds, the grid caster images them, and each tick's raw
 /// 36 x 6 flow (96 x 16-pixel displacements over 0.5 s) is compared with the truth (see the
 /// p2m-sim crate's `flowgt` module for its definition).
+///
+/// Range flow (the motion along the line of sight): each row's range-rate error, m/s, of
+/// zero change and of the core's baseline along each estimator's flow
+/// (`p2m_core::rangeflow::range_change_along`), against the exact change of range of each
+/// cell's point over the pair, on every cell and on the cells whose point the newer scan
+/// still sees; `baseline along the true flow` is what the baseline gives with a perfect 2-D
+/// flow.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Rows (scenarios) to evaluate on; repeatable. Default (without `--row` and
@@ -63,6 +72,36 @@ struct EstimatorRow {
     estimator: String,
     epe_static: f64,
     epe_moving: f64,
+    /// How this row's range rate is estimated.
+    range_rate: &'static str,
+    range_rate_rms_static: f64,
+    range_rate_rms_moving: f64,
+    range_rate_mae_static: f64,
+    range_rate_mae_moving: f64,
+    range_rate_rms_static_visible: f64,
+    range_rate_rms_moving_visible: f64,
+}
+
+/// Range-rate errors, m/s, as the JSON has them.
+#[derive(Serialize)]
+struct RateRow {
+    rms_static: f64,
+    rms_moving: f64,
+    mae_static: f64,
+    mae_moving: f64,
+    rms_static_visible: f64,
+    rms_moving_visible: f64,
+}
+
+fn rate_row(r: &RateSplit) -> RateRow {
+    RateRow {
+        rms_static: r.static_world.rms(),
+        rms_moving: r.moving.rms(),
+        mae_static: r.static_world.mae(),
+        mae_moving: r.moving.mae(),
+        rms_static_visible: r.static_visible.rms(),
+        rms_moving_visible: r.moving_visible.rms(),
+    }
 }
 
 #[derive(Serialize)]
@@ -78,6 +117,16 @@ struct TruthRow {
     p99_el_moving: f64,
     p99_az_moving: f64,
     max_az_moving: f64,
+    /// Range rate of static and moving cells, m/s: rms, p50 and p99 of its magnitude.
+    range_rate_rms_static: f64,
+    range_rate_rms_moving: f64,
+    range_rate_p50_static: f64,
+    range_rate_p99_static: f64,
+    range_rate_p50_moving: f64,
+    range_rate_p99_moving: f64,
+    /// Fraction of static and moving cells whose point the newer scan does not see.
+    hidden_static: f64,
+    hidden_moving: f64,
 }
 
 #[derive(Serialize)]
@@ -90,10 +139,30 @@ struct Row {
     /// Ticks whose float-network inference failed (scored as zero flow).
     float_failures: usize,
     truth: TruthRow,
+    /// The range-flow baseline along the true 2-D flow.
+    range_rate_true_flow: RateRow,
+}
+
+fn rms(v: &[f32]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    (v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
 }
 
 fn truth_row(s: &TruthStats) -> TruthRow {
+    let abs = |v: &[f32]| v.iter().map(|x| x.abs()).collect::<Vec<f32>>();
+    let (rs, rm) = (abs(&s.rate_static), abs(&s.rate_moving));
+    let frac = |k: u64, n: usize| if n == 0 { 0.0 } else { k as f64 / n as f64 };
     TruthRow {
+        range_rate_rms_static: rms(&s.rate_static),
+        range_rate_rms_moving: rms(&s.rate_moving),
+        range_rate_p50_static: quantile(&rs, 0.5),
+        range_rate_p99_static: quantile(&rs, 0.99),
+        range_rate_p50_moving: quantile(&rm, 0.5),
+        range_rate_p99_moving: quantile(&rm, 0.99),
+        hidden_static: frac(s.hidden.0, s.rate_static.len()),
+        hidden_moving: frac(s.hidden.1, s.rate_moving.len()),
         cells_static: s.static_world.0.len(),
         cells_moving: s.moving.0.len(),
         p50_el_static: quantile(&s.static_world.0, 0.5),
@@ -110,6 +179,8 @@ fn truth_row(s: &TruthStats) -> TruthRow {
 
 struct Acc {
     epe: Vec<EpeSplit>,
+    rate: Vec<RateSplit>,
+    rate_true_flow: RateSplit,
     stats: TruthStats,
     ticks: u64,
 }
@@ -129,6 +200,8 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
     let failures = AtomicUsize::new(0);
     let acc = Mutex::new(Acc {
         epe: vec![EpeSplit::default(); n_est],
+        rate: vec![RateSplit::default(); n_est],
+        rate_true_flow: RateSplit::default(),
         stats: TruthStats::default(),
         ticks: 0,
     });
@@ -154,8 +227,11 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
                     let t = evaluate_trial(scn, trial_seed(a.seed, i as u64), &mut ests);
                     if let Ok(mut g) = acc.lock() {
                         g.epe[0].merge(&t.zero);
-                        for (k, e) in t.epe.iter().enumerate() {
+                        g.rate[0].merge(&t.rate_zero);
+                        g.rate_true_flow.merge(&t.rate_true_flow);
+                        for (k, (e, r)) in t.epe.iter().zip(&t.rate).enumerate() {
                             g.epe[k + 1].merge(e);
+                            g.rate[k + 1].merge(r);
                         }
                         g.stats.merge(t.stats);
                         g.ticks += t.ticks;
@@ -184,13 +260,26 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
         estimators: ESTIMATORS
             .iter()
             .zip(&acc.epe)
-            .map(|(n, e)| EstimatorRow {
-                estimator: n.to_string(),
-                epe_static: e.static_world.mean(),
-                epe_moving: e.moving.mean(),
+            .zip(&acc.rate)
+            .enumerate()
+            .map(|(k, ((n, e), r))| {
+                let v = |x: &RateErr| x.rms();
+                EstimatorRow {
+                    estimator: n.to_string(),
+                    epe_static: e.static_world.mean(),
+                    epe_moving: e.moving.mean(),
+                    range_rate: if k == 0 { "zero" } else { "baseline along its flow" },
+                    range_rate_rms_static: v(&r.static_world),
+                    range_rate_rms_moving: v(&r.moving),
+                    range_rate_mae_static: r.static_world.mae(),
+                    range_rate_mae_moving: r.moving.mae(),
+                    range_rate_rms_static_visible: v(&r.static_visible),
+                    range_rate_rms_moving_visible: v(&r.moving_visible),
+                }
             })
             .collect(),
         truth: truth_row(&acc.stats),
+        range_rate_true_flow: rate_row(&acc.rate_true_flow),
     }
 }
 
@@ -259,6 +348,30 @@ pub fn run(a: &Args) -> Result<(), String> {
             r.truth.p99_az_static,
             r.truth.p99_el_moving,
             r.truth.p99_az_moving,
+        );
+    }
+    println!();
+    println!("Range rate, m/s (zero, then the core's baseline along each estimator's flow, then along the true flow): rms on moving cells (on those the newer scan sees), rms on static cells, and the truth's rms and p99 |rate| on moving cells.");
+    println!();
+    println!("| row | rms moving: {names}, true flow | rms moving, visible | rms static | mae moving | truth moving rms, p99 | hidden moving |");
+    println!("|---|---|---|---|---|---|---|");
+    for r in &rows {
+        let f = |g: &dyn Fn(&EstimatorRow) -> f64, t: f64| {
+            let mut v: Vec<String> = r.estimators.iter().map(|e| format!("{:.2}", g(e))).collect();
+            v.push(format!("{t:.2}"));
+            v.join(", ")
+        };
+        let tf = &r.range_rate_true_flow;
+        println!(
+            "| {} | {} | {} | {} | {} | {:.2}, {:.2} | {:.0} % |",
+            r.row,
+            f(&|e| e.range_rate_rms_moving, tf.rms_moving),
+            f(&|e| e.range_rate_rms_moving_visible, tf.rms_moving_visible),
+            f(&|e| e.range_rate_rms_static, tf.rms_static),
+            f(&|e| e.range_rate_mae_moving, tf.mae_moving),
+            r.truth.range_rate_rms_moving,
+            r.truth.range_rate_p99_moving,
+            100.0 * r.truth.hidden_moving,
         );
     }
     if let Some(f) = &a.json {
