@@ -46,23 +46,41 @@ const fn window(i: usize, cells: usize, pixels: usize) -> (usize, usize) {
     (i * pixels / cells, ((i + 1) * pixels).div_ceil(cells))
 }
 
-/// The nearest point (largest grey) of `f` in the window of cell `(i, j)` shifted by `dx`
-/// pixels along azimuth (wrapping) and `dy` along elevation (rows outside the frame left
-/// out); 0 when the window holds no return.
-fn nearest_grey(f: &GreyFrame, i: usize, j: usize, dx: i32, dy: i32) -> u8 {
+/// The nearest point (largest grey) of `f` in the window of cell `(i, j)`; 0 when the
+/// window holds no return.
+fn nearest_grey(f: &GreyFrame, i: usize, j: usize) -> u8 {
     let (x0, x1) = window(i, MAP_W, FRAME_W);
     let (y0, y1) = window(j, MAP_H, FRAME_H);
     let mut g = 0u8;
-    for x in x0..x1 {
-        let xs = (x as i32 + dx).rem_euclid(FRAME_W as i32) as usize;
-        for y in y0..y1 {
-            let ys = y as i32 + dy;
-            if (0..FRAME_H as i32).contains(&ys) {
-                g = g.max(f.0[xs % FRAME_W][ys as usize % FRAME_H]);
-            }
+    for col in &f.0[x0..x1] {
+        for v in &col[y0..y1] {
+            g = g.max(*v);
         }
     }
     g
+}
+
+/// The return of `f` nearest in grey (range) to `g0` in the window of cell `(i, j)` shifted
+/// by `dx`, `dy` and widened by a pixel each way (the first on a tie); 0 when it holds no
+/// return.
+fn matched_grey(f: &GreyFrame, i: usize, j: usize, dx: i32, dy: i32, g0: u8) -> u8 {
+    let (x0, x1) = window(i, MAP_W, FRAME_W);
+    let (y0, y1) = window(j, MAP_H, FRAME_H);
+    let mut best = (u16::MAX, 0u8);
+    for x in x0 as i32 - 1..x1 as i32 + 1 {
+        let xs = (x + dx).rem_euclid(FRAME_W as i32) as usize;
+        for y in y0 as i32 - 1..y1 as i32 + 1 {
+            let ys = y + dy;
+            if (0..FRAME_H as i32).contains(&ys) {
+                let g = f.0[xs % FRAME_W][ys as usize % FRAME_H];
+                let d = (i16::from(g) - i16::from(g0)).unsigned_abs();
+                if g > 0 && d < best.0 {
+                    best = (d, g);
+                }
+            }
+        }
+    }
+    best.1
 }
 
 /// A flow component as a whole-pixel shift: rounded, non-finite as 0, at most
@@ -75,11 +93,16 @@ fn shift(v: f32) -> i32 {
     }
 }
 
-/// The baseline: per cell, the nearest range in `image1`'s middle frame in the cell's
-/// window displaced by `flow` (96 x 16-frame pixels, channel 0 elevation, 1 azimuth, as the
-/// estimators return it) minus the nearest range in `image0`'s middle frame in the cell's
-/// window. A cell whose window is empty in either frame (no return, or displaced out of
-/// view) reads 0: an empty cell must not look like a point that receded to `d_max`.
+/// The baseline: per cell, the range the cell shows in `image0`'s middle frame (its
+/// window's nearest return, as the distance map's min-pool shows it), followed into
+/// `image1`'s middle frame along `flow` (96 x 16-frame pixels, channel 0 elevation, 1
+/// azimuth, as the estimators return it): of the returns in the displaced window, widened
+/// by a pixel each way, the one nearest in range to it; the change is that one's range
+/// minus the cell's. Matching by range keeps a flow that is a pixel off from landing on the
+/// background (the window's nearest return instead measured 3.5 against 2.6 m/s rms on
+/// t1-13d13s's movers). A cell whose window is empty in either frame (no return, or
+/// displaced out of view) reads 0: an empty cell must not look like a point that receded
+/// to `d_max`.
 pub fn range_change_along(
     image0: &FrameStack<'_>,
     image1: &FrameStack<'_>,
@@ -89,8 +112,8 @@ pub fn range_change_along(
     let (f0, f1) = (image0[1], image1[1]);
     for i in 0..MAP_W {
         for j in 0..MAP_H {
-            let g0 = nearest_grey(f0, i, j, 0, 0);
-            let g1 = nearest_grey(f1, i, j, shift(flow.0[1][i][j]), shift(flow.0[0][i][j]));
+            let g0 = nearest_grey(f0, i, j);
+            let g1 = matched_grey(f1, i, j, shift(flow.0[1][i][j]), shift(flow.0[0][i][j]), g0);
             out.0[i][j] = if g0 == 0 || g1 == 0 {
                 0.0
             } else {
@@ -149,6 +172,22 @@ mod tests {
         // object here, so the same change (the baseline is exact on a uniform surface).
         range_change_along(&s0, &s1, &RawFlow::ZERO, &mut out);
         assert!((out.0[9][2] - 1.0).abs() < 0.05);
+    }
+
+    #[test]
+    fn the_followed_return_is_the_one_nearest_in_range_not_a_nearer_neighbour() {
+        let g = |d: f32| (255.0 * (D_MAX_M - d) / D_MAX_M).round() as u8;
+        // A surface at 6 m in pixels 20..30 recedes to 6.5 m; at the newer instant a nearer
+        // column (3 m) stands just beside the window.
+        let a = band(20, 30, g(6.0));
+        let mut b = band(20, 30, g(6.5));
+        b.0[27] = [g(3.0); FRAME_H];
+        let mut out = RangeChange::ZERO;
+        range_change_along(&[&a, &a, &a], &[&b, &b, &b], &RawFlow::ZERO, &mut out);
+        // Cell 9 (pixels 24..27, widened to 23..28) holds both: the receding surface is
+        // followed (+0.5 m), not the column (-3 m).
+        let w = out.0[9][2];
+        assert!((w - 0.5).abs() < 0.05, "{w}");
     }
 
     #[test]

@@ -466,10 +466,11 @@ pub struct MapExpert<E: FlowEstimator> {
     /// last [`RANGE_MEAN_LEN`] ticks as the flow is), [`plan_with_range`].
     ///
     /// Measured, it flies worse than without (`p2m bench --controller map-expert-range`,
-    /// 30 trials, seed 0): 11 against 20 of t1-7d7s, 0 against 5 of t1-25d; ignoring range
-    /// rates over 4 m/s as silhouette errors, 13 and 0. The baseline is off by 2.6-4.5
-    /// m/s rms on moving cells where zero is off by 1.5-2.1 (`p2m flow-eval`, held-thrown
-    /// aside): it makes movers of static columns. This is where a learned range-rate channel plugs in.
+    /// 30 trials, seed 0): 11 against 20 of t1-7d7s, 1 against 5 of t1-25d. Along the
+    /// int8 network's flow the baseline is off by 2.0-3.4 m/s rms on moving cells where
+    /// zero change is off by 1.5-2.1 (`p2m flow-eval`, held-thrown aside): it makes movers
+    /// of static columns and misses the movers. This is where a learned range-rate channel
+    /// plugs in.
     pub reads_range: bool,
     ranges: [RangeChange; RANGE_MEAN_LEN],
     ranges_seen: usize,
