@@ -2,8 +2,9 @@
 //! (`models/flow.p2mm`) in its steady state (a sliding queue, so image0's features come from
 //! the cache) on the family of kernels a flight would pick (`int8_network_cached`) and on
 //! every family this CPU has (`int8_network_cached_<family>`), the same network without the
-//! cache and with the reference kernels, and the peers: core block matching and the float
-//! twin (`models/flow.onnx`) through tract-onnx.
+//! cache and with the reference kernels, the range-flow network (`models/flow-range.p2mm`,
+//! a third output: `int8_range_network_cached`), and the peers: core block matching and the
+//! float twin (`models/flow.onnx`) through tract-onnx.
 //!
 //!     cargo bench -p p2m-benches --bench flow
 
@@ -68,6 +69,18 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    let range = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/flow-range.p2mm"))
+        .expect("models/flow-range.p2mm");
+    let mut rnet = Box::new(QFlow::ZERO);
+    rnet.select(net.kernels()).expect("the family the paper-form network runs");
+    rnet.load(&range).expect("a valid model");
+    g.bench_function("int8_range_network_cached", |b| {
+        b.iter(|| {
+            let q = &seq[t % 400..t % 400 + n];
+            t += 1;
+            rnet.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
+        })
+    });
     g.bench_function("int8_network_uncached", |b| {
         b.iter(|| {
             let q = &seq[t % 400..t % 400 + n];

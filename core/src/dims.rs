@@ -60,6 +60,12 @@ pub const FLOW_AVG_LEN: usize = 5;
 pub const FLOW_SCALE_EL: f32 = 3.6;
 /// Divisor of the azimuth-axis flow channel (channel 1 of the point flow).
 pub const FLOW_SCALE_AZ: f32 = 0.6;
+/// Divisor of the range-change channel (channel 2 of the point flow), m over the pair: a
+/// point nearing at 5 m/s reads -1 (beyond the paper; see `crate::rangeflow`).
+pub const FLOW_SCALE_RANGE_M: f32 = 2.5;
+/// Channels of the flow stage's output: elevation and azimuth (the paper's), then range
+/// change (zero from an estimator that does not estimate it).
+pub const FLOW_CHANNELS: usize = 3;
 
 /// Nominal control rate, Hz. The core reads no clock; this only sizes the window.
 pub const TICK_HZ: u32 = 50;

@@ -25,28 +25,33 @@ use crate::queue::PrimedRing;
 /// Three grey frames stacked as channels.
 pub type FrameStack<'a> = [&'a GreyFrame; STACK];
 
-/// An estimator's output: displacement `image0 -> image1` in 96 x 16-frame pixels,
-/// `[channel][azimuth 36][elevation 6]`, channel 0 = elevation, 1 = azimuth.
+/// An estimator's output, `[channel][azimuth 36][elevation 6]`: channel 0 and 1 the
+/// displacement `image0 -> image1` in 96 x 16-frame pixels (0 = elevation, 1 = azimuth),
+/// channel 2 the change of range of the cell's point over the pair in metres (positive:
+/// receding; see [`crate::rangeflow`]). An estimator of the 2-D flow alone leaves channel 2
+/// at zero.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RawFlow(pub [[[f32; MAP_H]; MAP_W]; 2]);
+pub struct RawFlow(pub [[[f32; MAP_H]; MAP_W]; FLOW_CHANNELS]);
 
 impl RawFlow {
     /// No motion.
-    pub const ZERO: RawFlow = RawFlow([[[0.0; MAP_H]; MAP_W]; 2]);
+    pub const ZERO: RawFlow = RawFlow([[[0.0; MAP_H]; MAP_W]; FLOW_CHANNELS]);
 }
 
-/// The stage's output, policy input channels 1 and 2: the 5-tick mean flow with channel 0
-/// (elevation) divided by [`FLOW_SCALE_EL`] and channel 1 (azimuth) by [`FLOW_SCALE_AZ`].
+/// The stage's output: the 5-tick mean flow with channel 0 (elevation) divided by
+/// [`FLOW_SCALE_EL`], channel 1 (azimuth) by [`FLOW_SCALE_AZ`] (the paper's policy input
+/// channels 1 and 2) and channel 2 (range change) by [`FLOW_SCALE_RANGE_M`].
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PointFlow(pub [[[f32; MAP_H]; MAP_W]; 2]);
+pub struct PointFlow(pub [[[f32; MAP_H]; MAP_W]; FLOW_CHANNELS]);
 
 impl PointFlow {
     /// No motion.
-    pub const ZERO: PointFlow = PointFlow([[[0.0; MAP_H]; MAP_W]; 2]);
+    pub const ZERO: PointFlow = PointFlow([[[0.0; MAP_H]; MAP_W]; FLOW_CHANNELS]);
 }
 
-/// A point-flow estimator: two frame stacks in, a [`RawFlow`] out. Must not fail or
-/// allocate; every output value must be finite.
+/// A point-flow estimator: two frame stacks in, a [`RawFlow`] out (every channel written:
+/// one it does not estimate as zero). Must not fail or allocate; every output value must
+/// be finite.
 pub trait FlowEstimator {
     /// Estimates the flow from `image0` (older) to `image1` (newer).
     fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow);
@@ -319,11 +324,12 @@ impl FlowEstimator for BlockMatcher {
         }
         FRAME_TO_MAP.apply(&self.field[0], &mut out.0[0]);
         FRAME_TO_MAP.apply(&self.field[1], &mut out.0[1]);
+        out.0[2] = [[0.0; MAP_H]; MAP_W];
     }
 }
 
-/// No flow at all: the "without flow" ablation (policy input channels 1 and 2 zero in
-/// training and in test).
+/// No flow at all: the "without flow" ablation (every flow channel of the policy input zero
+/// in training and in test).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct NoFlow;
 
@@ -404,7 +410,7 @@ impl<E: FlowEstimator> FlowStage<E> {
             }
         }
         self.flows.push(self.raw);
-        let scale = [FLOW_SCALE_EL, FLOW_SCALE_AZ];
+        let scale: [f32; FLOW_CHANNELS] = [FLOW_SCALE_EL, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M];
         for (ch, s) in scale.iter().enumerate() {
             for w in 0..MAP_W {
                 for h in 0..MAP_H {
@@ -525,7 +531,7 @@ mod tests {
     fn empty_frames_give_zero_flow() {
         let mut bm = BlockMatcher::new();
         let e = GreyFrame::EMPTY;
-        let mut out = RawFlow([[[9.0; MAP_H]; MAP_W]; 2]);
+        let mut out = RawFlow([[[9.0; MAP_H]; MAP_W]; FLOW_CHANNELS]);
         bm.estimate(&[&e, &e, &e], &[&e, &e, &e], &mut out);
         assert_eq!(out, RawFlow::ZERO);
     }
@@ -535,13 +541,15 @@ mod tests {
         struct Constant;
         impl FlowEstimator for Constant {
             fn estimate(&mut self, _: &FrameStack<'_>, _: &FrameStack<'_>, out: &mut RawFlow) {
-                *out = RawFlow([[[3.6; MAP_H]; MAP_W], [[0.6; MAP_H]; MAP_W]]);
+                *out =
+                    RawFlow([[[3.6; MAP_H]; MAP_W], [[0.6; MAP_H]; MAP_W], [[-5.0; MAP_H]; MAP_W]]);
             }
         }
         let mut st = FlowStage::new(Constant);
         let pf = *st.tick(&FlowFrame::EMPTY);
         assert!(pf.0[0].iter().flatten().all(|v| (*v - 1.0).abs() < 1e-6));
         assert!(pf.0[1].iter().flatten().all(|v| (*v - 1.0).abs() < 1e-6));
+        assert!(pf.0[2].iter().flatten().all(|v| (*v + 2.0).abs() < 1e-6), "-5 m / 2.5 m");
 
         let mut st = FlowStage::new(BlockMatcher::new());
         let mut f = FlowFrame::EMPTY;

@@ -203,7 +203,7 @@ mod tests {
         let want = -D_MAX_M * 20.0 / 255.0;
         assert!((out.0[35][0] - want).abs() < 1e-6, "{}", out.0[35][0]);
         for v in [f32::NAN, f32::INFINITY, -1e30, 1e30] {
-            flow.0 = [[[v; MAP_H]; MAP_W]; 2];
+            flow.0 = [[[v; MAP_H]; MAP_W]; crate::dims::FLOW_CHANNELS];
             range_change_along(&[&a, &a, &a], &[&b, &b, &b], &flow, &mut out);
             assert!(out.0.iter().flatten().all(|w| w.is_finite() && w.abs() <= D_MAX_M));
         }

@@ -90,13 +90,16 @@ fn whole_pipeline() {
 fn int8_flow_stage() {
     use p2m_core::qflow::Kernels;
     for k in Kernels::ALL.into_iter().filter(|k| k.available()) {
-        int8_flow_stage_on(k);
+        // The paper-form network and the range-flow one (three outputs).
+        for fixture in ["flow", "flow-range"] {
+            int8_flow_stage_on(k, fixture);
+        }
     }
 }
 
-fn int8_flow_stage_on(k: p2m_core::qflow::Kernels) {
-    let model =
-        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/flow/model.p2mm")).unwrap();
+fn int8_flow_stage_on(k: p2m_core::qflow::Kernels, fixture: &str) {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/");
+    let model = std::fs::read(format!("{dir}{fixture}/model.p2mm")).unwrap();
     let mut net = Box::new(p2m_core::qflow::QFlow::ZERO);
     net.select(k).unwrap();
     net.load(&model).unwrap();
@@ -112,7 +115,7 @@ fn int8_flow_stage_on(k: p2m_core::qflow::Kernels) {
         stage.tick(&frame);
     }
     let during = ALLOCS.load(Ordering::SeqCst) - before;
-    assert_eq!(during, 0, "{k}: {during} allocations in 200 int8 flow-stage ticks");
+    assert_eq!(during, 0, "{k}, {fixture}: {during} allocations in 200 int8 flow-stage ticks");
     assert!(stage.estimator().reused > 150, "the cache works: {}", stage.estimator().reused);
 }
 

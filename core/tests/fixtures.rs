@@ -131,17 +131,21 @@ fn flow_families() -> Vec<Kernels> {
 }
 
 fn flow_network_matches_the_recorded_core() {
-    let dir = flow_dir();
-    let pairs = bytes_len(&dir, "stacks") / (2 * FLOW_STACK);
-    assert!(pairs >= 16, "at least 16 pairs: {pairs}");
     let families = flow_families();
-    for &k in &families {
-        let (acc, raw) = run_flow(&dir, k);
-        assert_eq!(acc, i32s(&dir, "core_acc"), "{k}: d3 accumulators, bit for bit");
-        bits("flow", k.name(), &raw, &f32s(&dir, "core_raw"));
-        assert!(acc.iter().filter(|&&a| a != 0).count() > acc.len() / 2, "the network is idle");
+    for (name, _) in FLOW_FIXTURES {
+        let dir = flow_dir(name);
+        let pairs = bytes_len(&dir, "stacks") / (2 * FLOW_STACK);
+        assert!(pairs >= 16, "{name}: at least 16 pairs: {pairs}");
+        let outputs = if name == "flow" { 2 } else { 3 };
+        for &k in &families {
+            let (acc, raw) = run_flow(&dir, k);
+            assert_eq!(acc.len(), pairs * outputs * 48 * 8, "{name}: {outputs} outputs");
+            assert_eq!(acc, i32s(&dir, "core_acc"), "{name}, {k}: d3 accumulators, bit for bit");
+            bits(name, k.name(), &raw, &f32s(&dir, "core_raw"));
+            assert!(acc.iter().filter(|&&a| a != 0).count() > acc.len() / 2, "{name}: idle");
+        }
     }
-    println!("fixtures: flow network bit for bit on the {families:?} kernels");
+    println!("fixtures: flow networks (both forms) bit for bit on the {families:?} kernels");
 }
 
 fn main() {

@@ -15,6 +15,10 @@
 //!   checks after it.)
 //! * `% 4 == 3`: like 2, on the flow file's copy with its tensor table entries shuffled by
 //!   the edits' values (a table in another order must load the same or be refused).
+//!
+//! For 2 and 3, bit 3 of the first byte takes the range-flow network
+//! (`models/flow-range.p2mm`, three outputs) instead of the paper-form one; a network that
+//! loads writes zero change of range exactly when it has two outputs.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -27,6 +31,7 @@ use p2m_core::qnn::valid_multiplier;
 
 static POLICY: &[u8] = include_bytes!("../../models/policy.p2mm");
 static FLOW: &[u8] = include_bytes!("../../models/flow.p2mm");
+static FLOW_RANGE: &[u8] = include_bytes!("../../models/flow-range.p2mm");
 
 /// The shipped file `base`, edited as the input says.
 fn edited(base: &[u8], mode: u8, data: &[u8], shuffle: bool) -> Vec<u8> {
@@ -83,8 +88,12 @@ fn check(data: &[u8]) {
             if net.load(data).is_ok() {
                 let g = GreyFrame([[128; 16]; 96]);
                 let mut out = RawFlow::ZERO;
+                out.0[2] = [[1.0; 6]; 36];
                 net.estimate(&[&g, &g, &g], &[&g, &g, &g], &mut out);
                 assert!(out.0.iter().flatten().flatten().all(|v| v.is_finite()));
+                if !net.weights().range_flow {
+                    assert!(out.0[2].iter().flatten().all(|&v| v == 0.0));
+                }
             }
         }
     }
@@ -94,10 +103,11 @@ fuzz_target!(|data: &[u8]| {
     let Some((&mode, rest)) = data.split_first() else {
         return;
     };
+    let flow = if mode & 8 != 0 { FLOW_RANGE } else { FLOW };
     match mode % 4 {
         0 => check(rest),
         1 => check(&edited(POLICY, mode, rest, false)),
-        2 => check(&edited(FLOW, mode, rest, false)),
-        _ => check(&edited(FLOW, mode, rest, true)),
+        2 => check(&edited(flow, mode, rest, false)),
+        _ => check(&edited(flow, mode, rest, true)),
     }
 });

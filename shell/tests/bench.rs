@@ -240,12 +240,12 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let fast = ["--row".as_ref(), "t2-fast".as_ref()];
     let (table, a) = run("a.json", fast, "2", "none");
     assert!(table.contains("| t2-fast |"), "{table}");
-    assert!(table.contains("int8 net |") && !table.contains("float net |"), "{table}");
+    assert!(table.contains("int8 net, range net |") && !table.contains("float net"), "{table}");
     let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
     let row = &v[0];
     assert!(row["ticks"].as_u64().unwrap() > 100);
     let est = row["estimators"].as_array().unwrap();
-    assert_eq!(est.len(), 3, "no float row with --float-model none");
+    assert_eq!(est.len(), 4, "no float row with --float-model none; the range network's");
     assert_eq!(est[0]["estimator"], "zero");
     assert_eq!(est[1]["estimator"], "block_matching");
     // t2-fast is all movers: both kinds of cells are seen, and the truth moves.
@@ -276,6 +276,13 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     assert!((zero_rms - truth_rms).abs() < 1e-9, "zero {zero_rms} vs truth {truth_rms}");
     assert_eq!(est[1]["range_rate"], "baseline along its flow");
     assert!(row["range_rate_true_flow"]["rms_moving"].as_f64().is_some_and(|v| v > 0.0));
+    // The shipped range-flow network (models/flow-range.p2mm) is scored on its own third
+    // channel and beats zero change on the movers (0.95 against 1.49 m/s rms over 10
+    // trials; the flow card has the table).
+    assert_eq!(est[3]["estimator"], "range_network");
+    assert_eq!(est[3]["range_rate"], "its range channel");
+    let range_rms = est[3]["range_rate_rms_moving"].as_f64().unwrap();
+    assert!(range_rms < 0.8 * zero_rms, "range network {range_rms} vs zero {zero_rms}");
 
     // The float network it was quantised from (models/flow.onnx through tract, unoptimised
     // in test builds: on a short flight): issue 5 asks the int8 one to be within 10 % of
@@ -283,7 +290,10 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let short = short_fast_row(&d);
     let short = ["--scenario".as_ref(), short.as_os_str()];
     let (table, b) = run("b.json", short, "1", "models/flow.onnx");
-    assert!(table.contains("| t2-fast-short |") && table.contains("float net |"), "{table}");
+    assert!(
+        table.contains("| t2-fast-short |") && table.contains("float net, range net |"),
+        "{table}"
+    );
     let b: serde_json::Value = serde_json::from_slice(&b).unwrap();
     let row = &b[0];
     assert!(row["ticks"].as_u64().unwrap() > 50, "{row}");
@@ -298,10 +308,21 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     // runs are deterministic, and the float network does not disturb them).
     let (_, c) = run("c.json", short, "1", "none");
     let c: serde_json::Value = serde_json::from_slice(&c).unwrap();
-    assert_eq!(c[0]["estimators"].as_array().unwrap()[..], est[..3], "deterministic");
+    assert_eq!(c[0]["estimators"].as_array().unwrap()[..3], est[..3], "deterministic");
     for k in ["ticks", "truth", "float_failures"] {
         assert_eq!(c[0][k], row[k], "{k} deterministic");
     }
+    // A paper-form network as the range model is refused, naming the file.
+    let out = p2m()
+        .args(["flow-eval", "--row", "t2-fast", "--trials", "1", "--quiet"])
+        .args(["--float-model", "none", "--range-model", "models/flow.p2mm"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("models/flow.p2mm: a flow model of the paper's form"),
+        "{err}"
+    );
     // A float model that is not ONNX is refused by name.
     let bad = d.join("bad.onnx");
     std::fs::write(&bad, b"not a model").unwrap();

@@ -51,7 +51,8 @@ pub enum CellClass {
 /// The truth for one tick's pair.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlowTruth {
-    /// Displacement per cell, 96 x 16-frame pixels, channel 0 elevation, 1 azimuth.
+    /// Displacement per cell, 96 x 16-frame pixels, channel 0 elevation, 1 azimuth; channel 2
+    /// the change of range (as `range`), so the truth is a flow of the stage's three channels.
     pub flow: RawFlow,
     /// What each cell shows.
     pub class: [[CellClass; MAP_H]; MAP_W],
@@ -203,6 +204,7 @@ impl FlowRecorder {
                 let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                 let (r0, r1) = (norm(a), norm(b));
                 t.range.0[i][j] = (r1 - r0) as f32;
+                t.flow.0[2][i][j] = t.range.0[i][j];
                 t.visible[i][j] = sees(&new.scan, q, r1);
                 t.class[i][j] = if moving { CellClass::Moving } else { CellClass::Static };
             }
@@ -429,6 +431,9 @@ pub struct TrialFlow {
     /// Per estimator, the range-rate errors of the baseline along its flow
     /// ([`range_change_along`]).
     pub rate: Vec<RateSplit>,
+    /// Per estimator, the range-rate errors of its own range-change channel (channel 2 of
+    /// its raw flow; zero change for an estimator of the 2-D flow alone).
+    pub rate_own: Vec<RateSplit>,
     /// Zero range change's errors.
     pub rate_zero: RateSplit,
     /// The baseline along the true flow: what it gives with a perfect 2-D flow.
@@ -452,6 +457,7 @@ pub fn evaluate_trial(
         epe: vec![EpeSplit::default(); stages.len()],
         zero: EpeSplit::default(),
         rate: vec![RateSplit::default(); stages.len()],
+        rate_own: vec![RateSplit::default(); stages.len()],
         rate_zero: RateSplit::default(),
         rate_true_flow: RateSplit::default(),
         stats: TruthStats::default(),
@@ -470,6 +476,7 @@ pub fn evaluate_trial(
                 let (image0, image1) = s.pair();
                 range_change_along(&image0, &image1, s.raw(), &mut w);
                 out.rate[k].add(&w, &t);
+                out.rate_own[k].add(&RangeChange(s.raw().0[2]), &t);
             }
             out.zero.add(&RawFlow::ZERO, &t);
             out.rate_zero.add(&RangeChange::ZERO, &t);

@@ -80,8 +80,8 @@
 //! 63 / 25 / 0 / 6 / 49 / 96 / 67 / 19 % before.
 
 use p2m_core::dims::{
-    D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_W, MAP_H,
-    MAP_W, POOL, TICK_HZ,
+    D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG,
+    FRAME_W, MAP_H, MAP_W, POOL, TICK_HZ,
 };
 use p2m_core::flow::FlowEstimator;
 use p2m_core::nn::{Lidar, STATE_LEN};
@@ -469,9 +469,15 @@ pub struct MapExpert<E: FlowEstimator> {
     /// 30 trials, seed 0): 11 against 20 of t1-7d7s, 1 against 5 of t1-25d. Along the
     /// int8 network's flow the baseline is off by 2.0-3.4 m/s rms on moving cells where
     /// zero change is off by 1.5-2.1 (`p2m flow-eval`, held-thrown aside): it makes movers
-    /// of static columns and misses the movers. This is where a learned range-rate channel
-    /// plugs in.
+    /// of static columns and misses the movers. The learned range channel
+    /// ([`MapExpert::range_channel`], `models/flow-range.p2mm`, 0.95-1.8 m/s rms on moving
+    /// cells) does not make it better either: 12 and 1 of 30 against 18 and 4 for the
+    /// planner on that network's flow without it; ignoring line-of-sight speeds under 1 or
+    /// 2 m/s gave 15 and 1, 16 and 4.
     pub reads_range: bool,
+    /// With `reads_range`: take the change of range from the flow stage's own third channel
+    /// (a range-flow network's estimate, the stage's 5-tick mean) instead of the baseline.
+    pub range_channel: bool,
     ranges: [RangeChange; RANGE_MEAN_LEN],
     ranges_seen: usize,
 }
@@ -487,6 +493,7 @@ impl<E: FlowEstimator> MapExpert<E> {
             eyes,
             knows_motion: false,
             reads_range: false,
+            range_channel: false,
             ranges: [RangeChange::ZERO; RANGE_MEAN_LEN],
             ranges_seen: 0,
         }
@@ -495,6 +502,11 @@ impl<E: FlowEstimator> MapExpert<E> {
     /// The mean change of range over the last ticks, from the eyes' flow stage.
     fn range_mean(&mut self) -> RangeChange {
         let stage = self.eyes.pipeline().flow();
+        if self.range_channel {
+            let mut w = RangeChange(stage.point_flow().0[2]);
+            w.0.iter_mut().flatten().for_each(|x| *x *= FLOW_SCALE_RANGE_M);
+            return w;
+        }
         let (image0, image1) = stage.pair();
         let mut w = RangeChange::ZERO;
         range_change_along(&image0, &image1, stage.raw(), &mut w);

@@ -3,18 +3,20 @@
 //!
 //! * [`export_flow`] writes the float weights of p2m's flow network (`p2m_core::qflow`'s
 //!   architecture, before quantisation) as an opset-17 graph: inputs `image0` and `image1`
-//!   `[1, 3, 96, 16]` (grey values 0..255), output `flow` `[1, 2, 36, 6]` (96 x 16 pixels,
-//!   channel 0 elevation, 1 azimuth). Circular padding is a Concat of Slices; the
+//!   `[1, 3, 96, 16]` (grey values 0..255), output `flow` `[1, C, 36, 6]` (96 x 16 pixels,
+//!   channel 0 elevation, 1 azimuth; with range flow, C = 3, channel 2 the change of range
+//!   over the pair in metres). Circular padding is a Concat of Slices; the
 //!   correlation is 99 Slice/Mul/ReduceSum; the resize to 36 x 6 a MatMul with the core's
 //!   bilinear map.
 //! * [`TractFlow`] runs such a model, or any model with NeuFlow's contract (two
 //!   `[1, 3, 96, 16]` stacks in, `[1, 2, 96, 16]` pixel flow out, resized here to 36 x 6 with
-//!   the stage's bilinear resize), behind `p2m_core::flow::FlowEstimator`.
+//!   the stage's bilinear resize), behind `p2m_core::flow::FlowEstimator`; a third output
+//!   channel is read as the change of range.
 
 use p2m_core::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
 use p2m_core::flow::{FlowEstimator, FrameStack, RawFlow};
 use p2m_core::image::{Resize, FRAME_TO_MAP};
-use p2m_core::qflow::{CORR, DEC, ENC, OUT, QH, QW, R_AZ, R_EL};
+use p2m_core::qflow::{CORR, DEC, ENC, OUT_FLOW, OUT_RANGE, QH, QW, R_AZ, R_EL};
 use prost::Message;
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
@@ -38,14 +40,22 @@ pub struct FlowFloat {
     pub layers: [FloatLayer; 6],
 }
 
-/// `(out, in, k)` of each layer.
+impl FlowFloat {
+    /// d3's outputs (its biases): 2, or 3 with range flow.
+    pub fn outputs(&self) -> usize {
+        self.layers[5].b.len()
+    }
+}
+
+/// `(out, in, k)` of each layer in the paper's form; d3's out is the model's outputs
+/// ([`OUT_FLOW`] or [`OUT_RANGE`]).
 pub const FLOW_LAYERS: [(usize, usize, usize); 6] = [
     (ENC, STACK, 3),
     (ENC, ENC, 3),
     (ENC, ENC, 3),
     (DEC, CORR + ENC, 1),
     (DEC, DEC, 3),
-    (OUT, DEC, 3),
+    (OUT_FLOW, DEC, 3),
 ];
 
 fn tensor_i64(name: &str, v: &[i64]) -> pb::TensorProto {
@@ -143,7 +153,9 @@ pub fn resize_matrix_t() -> Vec<f32> {
 /// The float flow network as ONNX bytes.
 pub fn export_flow(w: &FlowFloat) -> Vec<u8> {
     let mut b = Builder { nodes: Vec::new(), inits: Vec::new(), n: 0 };
+    let out = w.outputs();
     for (i, (l, &(o, c, k))) in w.layers.iter().zip(&FLOW_LAYERS).enumerate() {
+        let o = if i == 5 { out } else { o };
         b.inits.push(tensor(&format!("l{i}.w"), &[o as i64, c as i64, k as i64, k as i64], &l.w));
         b.inits.push(tensor(&format!("l{i}.b"), &[o as i64], &l.b));
     }
@@ -179,10 +191,10 @@ pub fn export_flow(w: &FlowFloat) -> Vec<u8> {
     let x = b.op("Relu", &[&x], vec![]);
     let x = b.pad(&x, 1, QW as i64, 1);
     let x = b.conv(&x, 5, 1);
-    let flat = b.konst(&[OUT as i64, (QW * QH) as i64]);
+    let flat = b.konst(&[out as i64, (QW * QH) as i64]);
     let x = b.op("Reshape", &[&x, &flat], vec![]);
     let x = b.op("MatMul", &[&x, "resize_t"], vec![]);
-    let shape = b.konst(&[1, OUT as i64, MAP_W as i64, MAP_H as i64]);
+    let shape = b.konst(&[1, out as i64, MAP_W as i64, MAP_H as i64]);
     b.nodes.push(node("Reshape", "flow", &[&x, &shape], "flow", vec![]));
     let stack = [Some(1), Some(STACK as i64), Some(FRAME_W as i64), Some(FRAME_H as i64)];
     let graph = pb::GraphProto {
@@ -192,7 +204,7 @@ pub fn export_flow(w: &FlowFloat) -> Vec<u8> {
         input: vec![value_info("image0", &stack), value_info("image1", &stack)],
         output: vec![value_info(
             "flow",
-            &[Some(1), Some(OUT as i64), Some(MAP_W as i64), Some(MAP_H as i64)],
+            &[Some(1), Some(out as i64), Some(MAP_W as i64), Some(MAP_H as i64)],
         )],
         ..Default::default()
     };
@@ -203,13 +215,15 @@ pub fn export_flow(w: &FlowFloat) -> Vec<u8> {
 pub struct TractFlow {
     plan: std::sync::Arc<TypedRunnableModel>,
     full: bool,
+    channels: usize,
     /// Ticks whose inference failed (they read as zero flow).
     pub failures: u64,
 }
 
 impl TractFlow {
-    /// Loads and optimises a flow model: two `[1, 3, 96, 16]` inputs, output `[1, 2, 96, 16]`
-    /// (NeuFlow's contract) or `[1, 2, 36, 6]`.
+    /// Loads and optimises a flow model: two `[1, 3, 96, 16]` inputs, output `[1, C, 96, 16]`
+    /// (NeuFlow's contract, C = 2) or `[1, C, 36, 6]`, C = 2 or 3 (the third channel: the
+    /// change of range, m).
     ///
     /// # Errors
     /// tract's error, or an output of another shape.
@@ -220,14 +234,23 @@ impl TractFlow {
         model = model.with_input_fact(0, fact.clone())?.with_input_fact(1, fact)?;
         let typed = model.into_optimized()?;
         let out = typed.output_fact(0)?.shape.as_concrete().map(|s| s.to_vec());
-        let full = match out.as_deref() {
-            Some([1, 2, w, h]) if *w == FRAME_W && *h == FRAME_H => true,
-            Some([1, 2, w, h]) if *w == MAP_W && *h == MAP_H => false,
+        let (full, channels) = match out.as_deref() {
+            Some([1, c, w, h]) if (OUT_FLOW..=OUT_RANGE).contains(c) => match (*w, *h) {
+                (FRAME_W, FRAME_H) => (true, *c),
+                (MAP_W, MAP_H) => (false, *c),
+                _ => bail!("a flow model must output [1, 2 or 3, 96 or 36, 16 or 6], not {out:?}"),
+            },
             other => {
-                bail!("a flow model must output [1, 2, 96, 16] or [1, 2, 36, 6], not {other:?}")
+                bail!("a flow model must output [1, 2 or 3, 96, 16] or [1, 2 or 3, 36, 6], not {other:?}")
             }
         };
-        Ok(TractFlow { plan: typed.into_runnable()?, full, failures: 0 })
+        Ok(TractFlow { plan: typed.into_runnable()?, full, channels, failures: 0 })
+    }
+
+    /// Whether the model estimates the change of range (a third output channel).
+    #[must_use]
+    pub fn range_flow(&self) -> bool {
+        self.channels == OUT_RANGE
     }
 
     /// Another estimator on the same loaded plan, with its own failure count: workers and
@@ -235,7 +258,12 @@ impl TractFlow {
     /// of seconds in an unoptimised test build).
     #[must_use]
     pub fn share(&self) -> Self {
-        TractFlow { plan: std::sync::Arc::clone(&self.plan), full: self.full, failures: 0 }
+        TractFlow {
+            plan: std::sync::Arc::clone(&self.plan),
+            full: self.full,
+            channels: self.channels,
+            failures: 0,
+        }
     }
 
     fn run(
@@ -254,7 +282,8 @@ impl TractFlow {
         let res = self.plan.run(tvec!(t(image0)?, t(image1)?))?;
         let v = res[0].to_plain_array_view::<f32>()?;
         let v: Vec<f32> = v.iter().copied().collect();
-        for c in 0..2 {
+        *out = RawFlow::ZERO;
+        for c in 0..self.channels {
             if self.full {
                 let mut px = [[0f32; FRAME_H]; FRAME_W];
                 px.as_flattened_mut()

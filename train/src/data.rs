@@ -25,7 +25,8 @@ pub struct Sample {
     pub s0: Vec<u8>,
     /// image1.
     pub s1: Vec<u8>,
-    /// True flow `[channel][azimuth 36][elevation 6]`, 96 x 16 pixels.
+    /// True flow `[channel 3][azimuth 36][elevation 6]`: 96 x 16 pixels (elevation,
+    /// azimuth), then the change of range over the pair, m.
     pub flow: Vec<f32>,
     /// What each cell shows (0 empty, 1 static, 2 moving).
     pub class: Vec<u8>,
@@ -52,7 +53,7 @@ pub fn estimate(est: &mut dyn FlowEstimator, v: &Sample) -> RawFlow {
     raw
 }
 
-/// `est`'s raw flows for every sample, `[N, 2, 36, 6]` flattened.
+/// `est`'s raw flows for every sample, `[N, 3, 36, 6]` flattened.
 pub fn estimate_all(est: &mut dyn FlowEstimator, val: &[Sample]) -> Vec<f32> {
     val.iter().flat_map(|v| estimate(est, v).0.into_iter().flatten().flatten()).collect()
 }

@@ -7,9 +7,12 @@
 //! running maximum; the input is the grey value itself (scale 1/255 on g/255). The 1x1 layer
 //! reads the correlation and the features as one integer vector: its feature weights are
 //! quantised as `w * s_f / s_c` so both halves share the correlation's scale.
+//!
+//! d3 has two outputs (the paper's optical flow) or three (range flow: the third is the
+//! change of range over the pair, metres), as [`FlowNet::new`] is asked.
 
 use p2m_core::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
-use p2m_core::qflow::{QFlowWeights, CORR, DEC, ENC, OUT, QH, QW, R_AZ, R_EL};
+use p2m_core::qflow::{QFlowWeights, CORR, DEC, ENC, OUT_FLOW, OUT_RANGE, QH, QW, R_AZ, R_EL};
 use p2m_core::qnn::Requant;
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
@@ -22,21 +25,24 @@ pub struct FlowNet {
     /// The parameters.
     pub vs: nn::VarStore,
     w: Vec<(Tensor, Tensor)>,
+    /// d3's range-change row (weights, bias), in a range-flow network.
+    range_row: Option<(Tensor, Tensor)>,
     /// Running maxima of each quantisation point's activation.
     pub amax: [f64; POINTS],
     /// Fake-quantise (weights and activations) in the forward pass; the scales are frozen.
     pub qat: bool,
     resize: Tensor,
+    outputs: usize,
 }
 
-/// Layer shapes `(out, in, k)`.
+/// Layer shapes `(out, in, k)`; d3's out is the network's outputs.
 const LAYERS: [(i64, i64, i64); 6] = [
     (ENC as i64, STACK as i64, 3),
     (ENC as i64, ENC as i64, 3),
     (ENC as i64, ENC as i64, 3),
     (DEC as i64, (CORR + ENC) as i64, 1),
     (DEC as i64, DEC as i64, 3),
-    (OUT as i64, DEC as i64, 3),
+    (OUT_FLOW as i64, DEC as i64, 3),
 ];
 
 /// The core's 48 x 8 -> 36 x 6 bilinear map as a `[384, 216]` matrix.
@@ -86,12 +92,19 @@ fn correlate(f0: &Tensor, f1: &Tensor, kind: Kind) -> Tensor {
 }
 
 impl FlowNet {
-    /// A new network, initialised from `seed`.
+    /// A new network of the paper's form (two outputs), initialised from `seed`.
     pub fn new(seed: i64) -> Self {
+        Self::with_outputs(seed, false)
+    }
+
+    /// A new network, initialised from `seed`, with the range-change output if `range`.
+    /// The range output's weights are drawn after every other parameter, so a paper-form
+    /// and a range-flow network of one seed start from the same flow weights.
+    pub fn with_outputs(seed: i64, range: bool) -> Self {
         tch::manual_seed(seed);
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let root = vs.root();
-        let w = LAYERS
+        let w: Vec<(Tensor, Tensor)> = LAYERS
             .iter()
             .enumerate()
             .map(|(i, &(o, c, k))| {
@@ -106,7 +119,36 @@ impl FlowNet {
                 (w, b)
             })
             .collect();
-        FlowNet { vs, w, amax: [0.0; POINTS], qat: false, resize: resize_matrix() }
+        let range_row = range.then(|| {
+            let (_, c, k) = LAYERS[5];
+            let std = (2.0 / (c * k * k) as f64).sqrt();
+            let wr = root.var("l5r_w", &[1, c, k, k], Init::Randn { mean: 0.0, stdev: std });
+            (wr, root.var("l5r_b", &[1], Init::Const(0.0)))
+        });
+        let outputs = if range { OUT_RANGE } else { OUT_FLOW };
+        FlowNet {
+            vs,
+            w,
+            range_row,
+            amax: [0.0; POINTS],
+            qat: false,
+            resize: resize_matrix(),
+            outputs,
+        }
+    }
+
+    /// Layer `i`'s weights and biases; d3's with the range row after the flow rows.
+    fn layer(&self, i: usize) -> (Tensor, Tensor) {
+        let (w, b) = &self.w[i];
+        match (&self.range_row, i) {
+            (Some((wr, br)), 5) => (Tensor::cat(&[w, wr], 0), Tensor::cat(&[b, br], 0)),
+            _ => (w.shallow_clone(), b.shallow_clone()),
+        }
+    }
+
+    /// d3's outputs: 2, or 3 with range flow.
+    pub fn outputs(&self) -> usize {
+        self.outputs
     }
 
     fn scale(&self, i: usize) -> f64 {
@@ -126,10 +168,10 @@ impl FlowNet {
     }
 
     fn conv(&self, i: usize, x: &Tensor, stride: i64) -> Tensor {
-        let (w, b) = &self.w[i];
-        let w = if self.qat { fq_weight(w) } else { w.shallow_clone() };
+        let (w, b) = self.layer(i);
+        let w = if self.qat { fq_weight(&w) } else { w };
         let x = if LAYERS[i].2 == 3 { pad(x) } else { x.shallow_clone() };
-        x.conv2d(&w, Some(b), [stride, stride], [0, 0], [1, 1], 1)
+        x.conv2d(&w, Some(&b), [stride, stride], [0, 0], [1, 1], 1)
     }
 
     fn encode(&mut self, s: &Tensor, train: bool) -> Tensor {
@@ -141,8 +183,9 @@ impl FlowNet {
         self.point(2, x, false, train)
     }
 
-    /// Flow at 36 x 6 `[N, 2, 36, 6]` (96 x 16 pixels) from two stacks `[N, 3, 96, 16]` of
-    /// grey values divided by 255.
+    /// Flow at 36 x 6 `[N, C, 36, 6]` (96 x 16 pixels; with range flow, C = 3, channel 2
+    /// the change of range in metres) from two stacks `[N, 3, 96, 16]` of grey values
+    /// divided by 255.
     pub fn forward(&mut self, s0: &Tensor, s1: &Tensor, train: bool) -> Tensor {
         let f0 = self.encode(s0, train);
         let f1 = self.encode(s1, train);
@@ -168,11 +211,11 @@ impl FlowNet {
         let x = self.point(4, x, true, train);
         let x = self.conv(4, &x, 1).relu();
         let x = self.point(5, x, true, train);
-        let flow = self.conv(5, &x, 1); // [N, 2, 48, 8]
-        let n = flow.size()[0];
-        flow.view([n * OUT as i64, (QW * QH) as i64]).matmul(&self.resize).view([
+        let flow = self.conv(5, &x, 1); // [N, C, 48, 8]
+        let (n, c) = (flow.size()[0], self.outputs as i64);
+        flow.view([n * c, (QW * QH) as i64]).matmul(&self.resize).view([
             n,
-            OUT as i64,
+            c,
             MAP_W as i64,
             MAP_H as i64,
         ])
@@ -181,12 +224,12 @@ impl FlowNet {
     /// The float weights (as trained; no quantisation) for the ONNX export.
     pub fn float_weights(&self) -> p2m_tract::flow::FlowFloat {
         let layer = |i: usize| {
-            let (w, b) = &self.w[i];
+            let (w, b) = self.layer(i);
             let f = |t: &Tensor| {
                 Vec::<f32>::try_from(t.detach().to_kind(Kind::Float).flatten(0, -1))
                     .unwrap_or_default()
             };
-            p2m_tract::flow::FloatLayer { w: f(w), b: f(b) }
+            p2m_tract::flow::FloatLayer { w: f(&w), b: f(&b) }
         };
         p2m_tract::flow::FlowFloat { layers: core::array::from_fn(layer) }
     }
@@ -197,11 +240,12 @@ impl FlowNet {
     /// A multiplier that does not fit the kernels (a scale is degenerate).
     pub fn export(&self) -> Result<Box<QFlowWeights>, String> {
         let mut q = Box::new(QFlowWeights::ZERO);
+        q.range_flow = self.outputs == OUT_RANGE;
         let s_in = [1.0 / 255.0, self.scale(0), self.scale(1), 0.0, self.scale(3), self.scale(4)];
         let s_out =
             [self.scale(0), self.scale(1), self.scale(2), 0.0, self.scale(4), self.scale(5)];
         let weights = |i: usize, rescale_f0: Option<f64>| -> (Vec<i8>, Vec<f64>, Vec<f32>) {
-            let (w, b) = &self.w[i];
+            let (w, b) = self.layer(i);
             let mut w = w.detach().to_kind(Kind::Double);
             if let Some(r) = rescale_f0 {
                 let wc = w.narrow(1, 0, CORR as i64);
@@ -256,9 +300,10 @@ impl FlowNet {
         fill(q.d2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(), &w);
         q.d2 = rq(&s, &b, s_in[5], s_out[5])?;
         let (w, s, b) = weights(5, None);
-        fill(q.d3_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(), &w);
+        let n = self.outputs;
+        fill(q.d3_w[..n].as_flattened_mut().as_flattened_mut().as_flattened_mut(), &w);
         let s_d2 = self.scale(5);
-        for c in 0..OUT {
+        for c in 0..n {
             q.d3_b[c] = (f64::from(b[c]) / (s_d2 * s[c])).round() as i32;
             q.out_scale[c] = (s_d2 * s[c]) as f32;
         }
@@ -302,7 +347,8 @@ pub fn stacks(bytes: &[u8], n: usize) -> Tensor {
 }
 
 /// The core's integers, computed on the training side: the int8 network of `q` on stacks
-/// `[N, 3, 96, 16]` (u8), returning d3's int32 accumulators `[N, 2, 48, 8]` as i64. The
+/// `[N, 3, 96, 16]` (u8), returning d3's int32 accumulators `[N, C, 48, 8]` (C the model's
+/// outputs) as i64. The
 /// convolutions run in f64 on integer values (exact: every sum is far below 2^53), the
 /// requantisation in i64 exactly as `p2m_core::qnn`.
 pub fn forward_int(q: &QFlowWeights, s0: &Tensor, s1: &Tensor) -> Tensor {
@@ -340,9 +386,10 @@ pub fn forward_int(q: &QFlowWeights, s0: &Tensor, s1: &Tensor) -> Tensor {
     let d2w =
         t4(q.d2_w.as_flattened().as_flattened().as_flattened(), [DEC as i64, DEC as i64, 3, 3]);
     let x = requant_t(&conv(&x, &d2w, 1), &q.d2, true);
+    let n = q.outputs();
     let d3w =
-        t4(q.d3_w.as_flattened().as_flattened().as_flattened(), [OUT as i64, DEC as i64, 3, 3]);
-    let b = Tensor::from_slice(&q.d3_b).to_kind(Kind::Int64).view([1, OUT as i64, 1, 1]);
+        t4(q.d3_w[..n].as_flattened().as_flattened().as_flattened(), [n as i64, DEC as i64, 3, 3]);
+    let b = Tensor::from_slice(&q.d3_b[..n]).to_kind(Kind::Int64).view([1, n as i64, 1, 1]);
     conv(&x, &d3w, 1).round().to_kind(Kind::Int64) + b
 }
 
@@ -369,9 +416,10 @@ fn requant_t<const C: usize>(acc: &Tensor, r: &Requant<C>, relu: bool) -> Tensor
     out.clamp(if relu { 0 } else { -128 }, 127).to_kind(Kind::Double)
 }
 
-/// The flow `[N, 2, 48, 8]` in pixels from d3's accumulators.
+/// The flow `[N, C, 48, 8]` in pixels (and metres, channel 2) from d3's accumulators.
 pub fn dequantise(q: &QFlowWeights, acc: &Tensor) -> Tensor {
-    let s = Tensor::from_slice(&q.out_scale).view([1, OUT as i64, 1, 1]);
+    let n = q.outputs();
+    let s = Tensor::from_slice(&q.out_scale[..n]).view([1, n as i64, 1, 1]);
     acc.to_kind(Kind::Float) * s
 }
 

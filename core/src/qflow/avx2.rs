@@ -3,7 +3,7 @@
 //! the two entry points below, with tiles for AVX2's sixteen vector registers.
 
 use super::pairs::{self, Features, Maps, Packed};
-use super::{QFlowWeights, Stack, OUT, QH, QW};
+use super::{QFlowWeights, Stack, OUT_SLOTS, QH, QW};
 use crate::qpair::avx2::Avx2;
 use crate::qpair::V;
 
@@ -42,7 +42,7 @@ fn decode_avx2(
     p: &mut Maps,
     f0: &Features,
     f1: &Features,
-    acc: &mut [[[i32; QH]; QW]; OUT],
+    acc: &mut [[[i32; QH]; QW]; OUT_SLOTS],
 ) {
     pairs::decode::<Avx2, DEC_CB, NV, TW, CORR_CB, CORR_NV, CORR_TW>(o, w, q, p, f0, f1, acc);
 }
@@ -71,7 +71,7 @@ pub(super) fn decode(
     p: &mut Maps,
     f0: &Features,
     f1: &Features,
-    acc: &mut [[[i32; QH]; QW]; OUT],
+    acc: &mut [[[i32; QH]; QW]; OUT_SLOTS],
 ) {
     // SAFETY: as in `encode`.
     unsafe { decode_avx2(o, w, q, p, f0, f1, acc) }

@@ -9,10 +9,18 @@
 //!   -> correlation over azimuth -16..=16 (circular) x elevation -1..=1: 99 channels
 //!   -> d1: 1x1 conv over [correlation, features(image0)] (111) -> 16, ReLU
 //!   -> d2: 3x3 conv, 16 -> 16, ReLU
-//!   -> d3: 3x3 conv, 16 -> 2, int32, times the per-channel output scale: flow in 96 x 16
-//!      pixels at 48 x 8, channel 0 elevation, 1 azimuth
+//!   -> d3: 3x3 conv, 16 -> 2 or 3, int32, times the per-channel output scale: flow in
+//!      96 x 16 pixels at 48 x 8, channel 0 elevation, 1 azimuth, and where the model has
+//!      it, channel 2 the change of range over the pair in metres
 //!   -> bilinear 48 x 8 -> 36 x 6 (align_corners = False): the stage's RawFlow
 //! ```
+//!
+//! The model file declares d3's outputs ([`QFlowWeights::outputs`]): 2 ([`OUT_FLOW`], the
+//! paper's optical flow) or 3 ([`OUT_RANGE`], range flow: the third channel estimates
+//! what `crate::rangeflow`'s baseline computes from the frames, trained on the exact
+//! change of range). Every family computes [`OUT_SLOTS`] d3 channels, the slots past the
+//! model's outputs with zero weights, so both layouts run the same kernels and give the
+//! same integers on every family.
 //!
 //! The azimuth search of +-16 cells at 48 x 8 is +-32 pixels of the 96 x 16 frame: the
 //! simulator's exact flow has its 99th percentile near 25-28 pixels over the stage's 0.5 s
@@ -66,8 +74,13 @@ pub const R_EL: usize = 1;
 pub const CORR: usize = (2 * R_AZ + 1) * (2 * R_EL + 1);
 /// Decoder channels.
 pub const DEC: usize = 16;
-/// Output channels (elevation, azimuth).
-pub const OUT: usize = 2;
+/// d3's outputs in the paper's form: elevation and azimuth flow.
+pub const OUT_FLOW: usize = 2;
+/// d3's outputs with range flow: elevation, azimuth, change of range.
+pub const OUT_RANGE: usize = 3;
+/// d3 channels every kernel family computes (the pair families take output channels in
+/// pairs); slots past a model's outputs hold zero weights.
+pub const OUT_SLOTS: usize = 4;
 /// Largest bias magnitude a file may hold: with every accumulator below 2^22 in magnitude
 /// (at most 144 products of 128 x 128, or 27 of 255 x 128), bias plus sum cannot overflow
 /// i32.
@@ -77,6 +90,7 @@ pub const BIAS_MAX: i32 = 1 << 30;
 pub const CACHE: usize = crate::dims::FLOW_GAP + 1;
 
 const _: () = {
+    assert!(OUT_SLOTS >= OUT_RANGE && crate::dims::FLOW_CHANNELS == OUT_RANGE);
     assert!(FRAME_W.is_multiple_of(2) && FRAME_H.is_multiple_of(2));
     assert!(2 * R_AZ < QW && R_EL < QH);
 };
@@ -92,8 +106,8 @@ struct Scratch {
     corr: Feat<CORR>,
     d1: Feat<DEC>,
     d2: Feat<DEC>,
-    acc: [[[i32; QH]; QW]; OUT],
-    flow: [[[f32; QH]; QW]; OUT],
+    acc: [[[i32; QH]; QW]; OUT_SLOTS],
+    flow: [[[f32; QH]; QW]; OUT_SLOTS],
 }
 
 /// Bytes of one stack's encoded features, in the running family's layout.
@@ -202,7 +216,7 @@ impl Engine {
         q: &QFlowWeights,
         f0: &Features,
         f1: &Features,
-        acc: &mut [[[i32; QH]; QW]; OUT],
+        acc: &mut [[[i32; QH]; QW]; OUT_SLOTS],
     ) {
         match self {
             Engine::Pairs { ops, packed, maps } => {
@@ -308,8 +322,8 @@ impl QFlow {
             corr: [[[0; QH]; QW]; CORR],
             d1: [[[0; QH]; QW]; DEC],
             d2: [[[0; QH]; QW]; DEC],
-            acc: [[[0; QH]; QW]; OUT],
-            flow: [[[0.0; QH]; QW]; OUT],
+            acc: [[[0; QH]; QW]; OUT_SLOTS],
+            flow: [[[0.0; QH]; QW]; OUT_SLOTS],
         },
         stack0: [[[0; FRAME_H]; FRAME_W]; STACK],
         feat0: NO_FEATURES,
@@ -368,14 +382,15 @@ impl QFlow {
         &self.w
     }
 
-    /// The last d3 accumulators (for bit-exact comparisons with the trainer).
-    pub fn last_accumulators(&self) -> &[[[i32; QH]; QW]; OUT] {
-        &self.s.acc
+    /// The last d3 accumulators of the model's outputs (for bit-exact comparisons with the
+    /// trainer).
+    pub fn last_accumulators(&self) -> &[[[i32; QH]; QW]] {
+        &self.s.acc[..self.w.outputs()]
     }
 
-    /// The last flow at 48 x 8, pixels.
-    pub fn last_flow(&self) -> &[[[f32; QH]; QW]; OUT] {
-        &self.s.flow
+    /// The last outputs at 48 x 8: flow in pixels, range change in metres.
+    pub fn last_flow(&self) -> &[[[f32; QH]; QW]] {
+        &self.s.flow[..self.w.outputs()]
     }
 
     /// The decoder on two encodings with the reference kernels.
@@ -385,7 +400,7 @@ impl QFlow {
             &s.corr, f0, &w.d1_wc, &w.d1_wf, &w.d1, true, &mut s.d1,
         );
         conv3x3::<i8, DEC, QW, QH, DEC, QW, QH, 1>(&s.d1, &w.d2_w, &w.d2, true, &mut s.d2);
-        conv3x3_raw::<DEC, QW, QH, OUT>(&s.d2, &w.d3_w, &w.d3_b, &mut s.acc);
+        conv3x3_raw::<DEC, QW, QH, OUT_SLOTS>(&s.d2, &w.d3_w, &w.d3_b, &mut s.acc);
     }
 
     /// The whole network on two stacks with the reference kernels, no cache; the
@@ -439,15 +454,17 @@ impl FlowEstimator for QFlow {
             &*feat0
         };
         engine.decode(w, f0, &new.feat, &mut s.acc);
-        for c in 0..OUT {
+        let n = self.w.outputs();
+        for c in 0..n {
             for a in 0..QW {
                 for e in 0..QH {
                     self.s.flow[c][a][e] = self.s.acc[c][a][e] as f32 * self.w.out_scale[c];
                 }
             }
-        }
-        for c in 0..OUT {
             TO_MAP.apply(&self.s.flow[c], &mut out.0[c]);
+        }
+        for ch in out.0.iter_mut().skip(n) {
+            *ch = [[0.0; MAP_H]; MAP_W];
         }
     }
 }
@@ -468,10 +485,13 @@ mod tests {
         }
     }
 
-    /// Random weights (shifts to be calibrated: [`calibrate`]).
+    /// Random weights (shifts to be calibrated: [`calibrate`]); odd seeds give range-flow
+    /// models (three outputs), even seeds the paper's two.
     fn random_weights(seed: u32) -> Box<QFlowWeights> {
         let mut r = rng(seed);
         let mut w = Box::new(QFlowWeights::ZERO);
+        w.range_flow = seed % 2 == 1;
+        let n = w.outputs();
         let mut small = || ((r() % 61) as i32 - 30) as i8;
         for v in w.e1_w.as_flattened_mut().as_flattened_mut().as_flattened_mut() {
             *v = small();
@@ -491,7 +511,7 @@ mod tests {
         for v in w.d2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut() {
             *v = small();
         }
-        for v in w.d3_w.as_flattened_mut().as_flattened_mut().as_flattened_mut() {
+        for v in w.d3_w[..n].as_flattened_mut().as_flattened_mut().as_flattened_mut() {
             *v = small();
         }
         let mut r = rng(seed ^ 77);
@@ -509,8 +529,8 @@ mod tests {
         set(&mut w.d2, &mut r, 9);
         w.corr_m0 = 1 << 30;
         w.corr_shift = 9;
-        w.d3_b = [100, -100];
-        w.out_scale = [1e-3, 2e-3];
+        w.d3_b[..n].copy_from_slice(&[100, -100, 50][..n]);
+        w.out_scale[..n].copy_from_slice(&[1e-3, 2e-3, 5e-4][..n]);
         w
     }
 
@@ -602,7 +622,8 @@ mod tests {
     fn file(w: &QFlowWeights) -> std::vec::Vec<u8> {
         let mut buf = vec![0u8; QFlowWeights::FILE_LEN];
         let n = w.encode(&mut buf).unwrap();
-        assert_eq!(n, QFlowWeights::FILE_LEN);
+        assert_eq!(n, w.file_len());
+        buf.truncate(n);
         buf
     }
 
@@ -618,10 +639,54 @@ mod tests {
 
     #[test]
     fn model_file_round_trips() {
-        let w = random_weights(3);
-        let mut q = Box::new(QFlow::ZERO);
-        q.load(&file(&w)).unwrap();
-        assert_eq!(q.weights(), &*w);
+        for seed in [2, 3] {
+            let w = random_weights(seed);
+            let mut q = Box::new(QFlow::ZERO);
+            q.load(&file(&w)).unwrap();
+            assert_eq!(q.weights(), &*w);
+            assert_eq!(q.weights().outputs(), if seed == 3 { OUT_RANGE } else { OUT_FLOW });
+        }
+        assert!(QFlowWeights::ZERO.file_len() < QFlowWeights::FILE_LEN);
+    }
+
+    #[test]
+    fn the_range_output_leaves_the_flow_integers_alone_and_a_paper_model_reads_zero_change() {
+        // One range-flow model, and the same model without its third output: channels 0
+        // and 1 are the same integers; only the range-flow model writes channel 2.
+        let mut w = random_weights(7);
+        let (a, b) = (frames(20), frames(21));
+        let (a, b) = ([&a[0], &a[1], &a[2]], [&b[0], &b[1], &b[2]]);
+        calibrate(&mut w, &a, &b);
+        let mut paper = w.clone();
+        paper.range_flow = false;
+        paper.d3_w[2] = [[[0; 3]; 3]; DEC];
+        paper.d3_b[2] = 0;
+        paper.out_scale[2] = 0.0;
+        let (mut qr, mut qp) = (Box::new(QFlow::ZERO), Box::new(QFlow::ZERO));
+        qr.load(&file(&w)).unwrap();
+        qp.load(&file(&paper)).unwrap();
+        let (mut out_r, mut out_p) = (RawFlow::ZERO, RawFlow::ZERO);
+        out_p.0[2] = [[9.0; MAP_H]; MAP_W];
+        qr.estimate(&a, &b, &mut out_r);
+        qp.estimate(&a, &b, &mut out_p);
+        assert_eq!(qr.last_accumulators().len(), OUT_RANGE);
+        assert_eq!(qp.last_accumulators().len(), OUT_FLOW);
+        assert_eq!(&qr.last_accumulators()[..OUT_FLOW], qp.last_accumulators());
+        assert_eq!(out_r.0[..2], out_p.0[..2]);
+        assert!(out_p.0[2].as_flattened().iter().all(|&v| v == 0.0), "written as zero");
+        let range = out_r.0[2].as_flattened();
+        assert!(range.iter().all(|v| v.is_finite()) && range.iter().any(|&v| v != 0.0));
+        // A d3 of four outputs is neither form: named against the paper's.
+        let mut buf = vec![0u8; QFlowWeights::FILE_LEN + 1024];
+        let n = w.encode_with(OUT_SLOTS, &mut buf).unwrap();
+        assert_eq!(
+            qp.load(&buf[..n]),
+            Err(ModelError::WrongShape {
+                name: "d3.w",
+                expected: [OUT_FLOW as u32, DEC as u32, 3, 3],
+                got: [OUT_SLOTS as u32, DEC as u32, 3, 3]
+            })
+        );
     }
 
     #[test]
@@ -724,9 +789,9 @@ mod tests {
             q.load(&f).unwrap();
             q.run_reference(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
             assert_active(&q, &std::format!("seed {seed}"));
-            let want = *q.last_accumulators();
+            let want = q.last_accumulators().to_vec();
             q.run_uncached(&[&a[0], &a[1], &a[2]], &[&b[0], &b[1], &b[2]]);
-            assert_eq!(q.last_accumulators(), &want, "{k}, seed {seed}");
+            assert_eq!(q.last_accumulators(), want.as_slice(), "{k}, seed {seed}");
         }
     }
 

@@ -44,7 +44,7 @@ const PR: usize = (FRAME_H + 2) / 2;
 const PC: usize = (FRAME_W + 2) / 2;
 
 const _: () = {
-    assert!(ENC.is_multiple_of(2) && DEC.is_multiple_of(2) && OUT.is_multiple_of(2));
+    assert!(ENC.is_multiple_of(2) && DEC.is_multiple_of(2) && OUT_SLOTS.is_multiple_of(2));
     // The phase planes hold every padded cell: output (a, e) of the stride-2 layer reads
     // padded (2a + ka, 2e + ke), phase row e + ke / 2 <= QH, column a + ka / 2 <= QW.
     assert!(PR == QH + 1 && PC == QW + 1);
@@ -64,7 +64,7 @@ pub(super) struct Packed {
     e3: [[[[i16; 2]; 9]; EP]; ENC],
     d1: [[[[i16; 2]; 1]; D1P]; DEC],
     d2: [[[[i16; 2]; 9]; DP]; DEC],
-    d3: [[[[i16; 2]; 9]; DP]; OUT],
+    d3: [[[[i16; 2]; 9]; DP]; OUT_SLOTS],
     /// The requantisations of e1, e2, e3, d1, d2 (d1 and d2 have DEC channels, the encoder's
     /// layers the first ENC), and the correlation's.
     scales: [[Scale; DEC]; 5],
@@ -78,7 +78,7 @@ impl Packed {
         e3: [[[[0; 2]; 9]; EP]; ENC],
         d1: [[[[0; 2]; 1]; D1P]; DEC],
         d2: [[[[0; 2]; 9]; DP]; DEC],
-        d3: [[[[0; 2]; 9]; DP]; OUT],
+        d3: [[[[0; 2]; 9]; DP]; OUT_SLOTS],
         scales: [[Scale::new(0, 0); DEC]; 5],
         corr: Scale::new(0, 0),
     };
@@ -306,7 +306,7 @@ pub(super) fn decode<
     p: &mut Maps,
     f0: &Features,
     f1: &Features,
-    acc: &mut [[[i32; QH]; QW]; OUT],
+    acc: &mut [[[i32; QH]; QW]; OUT_SLOTS],
 ) {
     const { assert!(TW == NV * V && QW.is_multiple_of(TW) && DEC.is_multiple_of(DCB)) };
     const { assert!(CTW == CNV * V && QW.is_multiple_of(CTW) && (2 * CP).is_multiple_of(CCB)) };
@@ -368,7 +368,7 @@ pub(super) fn decode<
         &mut p.d2,
     );
     for e in 0..QH {
-        let sums = row_sums::<O, { QH + 2 }, { QW + 2 }, DP, 9, 1, OUT, { QW / V }, QW>(
+        let sums = row_sums::<O, { QH + 2 }, { QW + 2 }, DP, 9, 1, OUT_SLOTS, { QW / V }, QW>(
             o, &p.d2, &TAPS_S1, &w.d3, &q.d3_b, e, 0,
         );
         for (c, s) in sums.iter().enumerate() {
@@ -398,7 +398,7 @@ pub(super) fn decode_portable(
     p: &mut Maps,
     f0: &Features,
     f1: &Features,
-    acc: &mut [[[i32; QH]; QW]; OUT],
+    acc: &mut [[[i32; QH]; QW]; OUT_SLOTS],
 ) {
     decode::<Wide, DEC_CB, NV, TW, CORR_CB, CORR_NV, CORR_TW>(Wide, w, q, p, f0, f1, acc);
 }

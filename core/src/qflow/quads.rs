@@ -22,7 +22,7 @@
 
 use core::arch::x86_64::{__m512i, _mm512_dpbusd_epi32, _mm512_set1_epi32, _mm512_setzero_si512};
 
-use super::{QFlowWeights, CORR, DEC, ENC, OUT, QH, QW, R_AZ, R_EL};
+use super::{QFlowWeights, CORR, DEC, ENC, OUT_SLOTS, QH, QW, R_AZ, R_EL};
 use crate::dims::{FRAME_H, FRAME_W, STACK};
 use crate::qpair::{
     apply_lanes, block, phase_index, segment, wrap_columns, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2,
@@ -75,7 +75,7 @@ const CORR_CB: usize = 4;
 
 const _: () = {
     assert!(QW.is_multiple_of(VQ) && FC.is_multiple_of(VQ) && STACK <= 4);
-    assert!(ENC.is_multiple_of(ENC_CB) && DEC.is_multiple_of(DEC_CB) && OUT <= DEC_CB);
+    assert!(ENC.is_multiple_of(ENC_CB) && DEC.is_multiple_of(DEC_CB) && OUT_SLOTS <= DEC_CB);
     assert!(ENC_CB.is_multiple_of(4) && DEC_CB.is_multiple_of(4) && CORR_CB == 4);
     assert!(PR == QH + 1 && PC == QW + 1);
 };
@@ -131,7 +131,7 @@ pub struct Packed {
     /// d1's biases less 128 times the sum of its weights (its input is offset by 128).
     d1_bias: [i32; DEC],
     d2: [[[i32; 9]; DQ]; DEC],
-    d3: [[[i32; 9]; DQ]; OUT],
+    d3: [[[i32; 9]; DQ]; OUT_SLOTS],
     /// The requantisations of e1, e2, e3, d1, d2 (the encoder's layers the first ENC).
     scales: [[Scale; DEC]; 5],
     corr: Scale,
@@ -146,7 +146,7 @@ impl Packed {
         d1: [[[0; 1]; D1Q]; DEC],
         d1_bias: [0; DEC],
         d2: [[[0; 9]; DQ]; DEC],
-        d3: [[[0; 9]; DQ]; OUT],
+        d3: [[[0; 9]; DQ]; OUT_SLOTS],
         scales: [[Scale::new(0, 0); DEC]; 5],
         corr: Scale::new(0, 0),
     };
@@ -409,7 +409,7 @@ fn decode_vnni(
     m: &mut Maps,
     f0: &Features,
     f1: &Features,
-    acc: &mut [[[i32; QH]; QW]; OUT],
+    acc: &mut [[[i32; QH]; QW]; OUT_SLOTS],
 ) {
     let (corr, f0u) = m.d1in.split_at_mut(CQ);
     for k in 0..EQ {
@@ -501,8 +501,9 @@ fn decode_vnni(
         &mut m.d2,
     );
     for e in 0..QH {
-        let sums =
-            row_sums::<{ QH + 2 }, { QW + 2 }, DQ, 9, 1, OUT>(&m.d2, &TAPS_S1, &w.d3, &q.d3_b, e);
+        let sums = row_sums::<{ QH + 2 }, { QW + 2 }, DQ, 9, 1, OUT_SLOTS>(
+            &m.d2, &TAPS_S1, &w.d3, &q.d3_b, e,
+        );
         for (c, s) in sums.iter().enumerate() {
             let s: [i32; QW] = bytemuck::cast(*s);
             for (a, x) in s.iter().enumerate() {
@@ -536,7 +537,7 @@ pub fn decode(
     m: &mut Maps,
     f0: &Features,
     f1: &Features,
-    acc: &mut [[[i32; QH]; QW]; OUT],
+    acc: &mut [[[i32; QH]; QW]; OUT_SLOTS],
 ) {
     // SAFETY: as in `encode`.
     unsafe { decode_vnni(w, q, m, f0, f1, acc) }

@@ -37,8 +37,14 @@ pub mod tol {
     pub const POLICY_REL: f64 = 1e-4;
 }
 
-pub fn flow_dir() -> PathBuf {
-    fixtures_dir().join("../flow")
+/// The int8 flow network's fixtures with the shipped model each records: the paper's form
+/// (two outputs) and range flow (three).
+pub const FLOW_FIXTURES: [(&str, &str); 2] =
+    [("flow", "flow.p2mm"), ("flow-range", "flow-range.p2mm")];
+
+/// The directory of flow fixture `name`.
+pub fn flow_dir(name: &str) -> PathBuf {
+    fixtures_dir().join("..").join(name)
 }
 
 /// Bytes of one 3-frame stack.
@@ -46,7 +52,8 @@ pub const FLOW_STACK: usize = 3 * p2m_core::dims::FRAME_LEN;
 
 /// Runs the int8 flow network of `dir/model.p2mm` on every pair of `dir/stacks.bin` with
 /// the kernels `k`: d3's accumulators (without the cache) and the raw flow (through the
-/// estimator).
+/// estimator), each with as many channels as the model has outputs (two for the paper's
+/// form, three with range flow).
 pub fn run_flow(dir: &Path, k: p2m_core::qflow::Kernels) -> (Vec<i32>, Vec<f32>) {
     use p2m_core::flow::{FlowEstimator, RawFlow};
     use p2m_core::image::GreyFrame;
@@ -73,7 +80,7 @@ pub fn run_flow(dir: &Path, k: p2m_core::qflow::Kernels) -> (Vec<i32>, Vec<f32>)
         q.load(&model).unwrap();
         let mut out = RawFlow::ZERO;
         q.estimate(&[&f[0], &f[1], &f[2]], &[&f[3], &f[4], &f[5]], &mut out);
-        raw.extend(out.0.iter().flatten().flatten());
+        raw.extend(out.0[..q.weights().outputs()].iter().flatten().flatten());
     }
     (acc, raw)
 }
@@ -254,7 +261,8 @@ pub fn run_case(dir: &Path) -> Outputs {
         out.counts.extend(rep.drops.as_array().iter().map(|c| *c as i64));
         out.counts.push(rep.points_kept as i64);
         let pf = flow.tick(geo.flow_frame());
-        out.flow.extend(pf.0.iter().flatten().flatten());
+        // The paper's two channels (block matching estimates no change of range).
+        out.flow.extend(pf.0[..2].iter().flatten().flatten());
     }
     out
 }

@@ -42,8 +42,10 @@ pub struct Args {
     /// `expert-visible` (the planner against only the obstacles the drone's LiDAR has seen
     /// in the last 0.5 s), `map-expert` (the planner on the policy's own input: distance map,
     /// flow and state, through the core pipeline), `map-expert-range` (it, with each
-    /// obstacle's motion along the line of sight from the core's range-flow baseline along
-    /// the pipeline's flow, `p2m_core::rangeflow`) or a policy model file (P2MMODEL);
+    /// obstacle's motion along the line of sight from the flow stage's change of range: a
+    /// range-flow network's own channel where `--flow` is one, else the core's range-flow
+    /// baseline along the pipeline's flow, `p2m_core::rangeflow`) or a policy model file
+    /// (P2MMODEL);
     /// policies fly through the core pipeline on the emulated Mid-360.
     #[arg(
         long,
@@ -121,8 +123,8 @@ pub fn controller_factory(
     enum Flow {
         Block,
         None,
-        /// The file and the kernels every trial runs.
-        Int8(Vec<u8>, Kernels),
+        /// The file and the kernels every trial runs, and whether it is a range-flow model.
+        Int8(Vec<u8>, Kernels, bool),
         /// Loaded once here; every trial's controller shares its plan.
         Onnx(p2m_tract::flow::TractFlow),
     }
@@ -138,12 +140,18 @@ pub fn controller_factory(
             let kernels = crate::flow_kernels::choice("auto")?;
             let probe =
                 crate::flow_kernels::load(&f, kernels).map_err(|e| format!("{flow}: {e}"))?;
-            Flow::Int8(f, probe.kernels())
+            Flow::Int8(f, probe.kernels(), probe.weights().range_flow)
         }
     };
     let kernels = match &flow_model {
-        Flow::Int8(_, k) => Some(*k),
+        Flow::Int8(_, k, _) => Some(*k),
         _ => None,
+    };
+    // The change of range from the flow stage's own channel where it has one.
+    let channel = match &flow_model {
+        Flow::Int8(_, _, r) => *r,
+        Flow::Onnx(t) => t.range_flow(),
+        _ => false,
     };
     let lidar = scn.lidar;
     let n = name.clone();
@@ -153,23 +161,24 @@ pub fn controller_factory(
             bytes: &[u8],
             lidar: &Mid360Params,
             e: E,
-            (map, range): (bool, bool),
+            (map, range, channel): (bool, bool, bool),
         ) -> Result<Box<dyn Controller>, String> {
             let pc =
                 PolicyController::with_estimator(n, bytes, lidar, e).map_err(|e| e.to_string())?;
             Ok(if map {
                 let mut m = MapExpert::new(MapPlannerParams::default(), pc);
                 m.reads_range = range;
+                m.range_channel = channel;
                 Box::new(m)
             } else {
                 Box::new(pc)
             })
         }
-        let how = (map, range);
+        let how = (map, range, channel);
         match &flow_model {
             Flow::Block => with(&n, &bytes, &lidar, p2m_core::BlockMatcher::new(), how),
             Flow::None => with(&n, &bytes, &lidar, p2m_core::NoFlow, how),
-            Flow::Int8(f, k) => {
+            Flow::Int8(f, k, _) => {
                 let net = crate::flow_kernels::load(f, Some(*k))?;
                 with(&n, &bytes, &lidar, *net, how)
             }

@@ -27,7 +27,8 @@ use serde::Serialize;
 /// (`p2m_core::rangeflow::range_change_along`), against the exact change of range of each
 /// cell's point over the pair, on every cell and on the cells whose point the newer scan
 /// still sees; `baseline along the true flow` is what the baseline gives with a perfect 2-D
-/// flow.
+/// flow. A network with a range-change output (`--range-model`, or a range-flow model as
+/// `--flow-model`) is scored on its own third channel instead.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Rows (scenarios) to evaluate on; repeatable. Default (without `--row` and
@@ -58,14 +59,20 @@ pub struct Args {
     /// The float network to score beside it, as ONNX run by tract (`none`: no float row).
     #[arg(long, value_name = "FILE|none", default_value = "models/flow.onnx")]
     pub float_model: PathBuf,
+    /// An int8 range-flow network (three outputs) to score as one more row, its range rate
+    /// from its own third channel (`none`: no such row).
+    #[arg(long, value_name = "FILE|none", default_value = "models/flow-range.p2mm")]
+    pub range_model: PathBuf,
 }
 
 /// The rows flow-eval uses by default: benchmark motion and the held-out motions.
 pub const EVAL_ROWS: [&str; 6] =
     ["t1-13d13s", "t2-fast", "held-walk", "held-walk-tall", "held-stop", "held-thrown"];
 
-/// Estimator names, in the order of the JSON (the last only with a float model).
-const ESTIMATORS: [&str; 4] = ["zero", "block_matching", "int8_network", "float_network"];
+/// Estimator names, in the order of the JSON (`float_network` only with a float model,
+/// `range_network` only with a range model).
+const ESTIMATORS: [&str; 5] =
+    ["zero", "block_matching", "int8_network", "float_network", "range_network"];
 
 #[derive(Serialize)]
 struct EstimatorRow {
@@ -180,6 +187,7 @@ fn truth_row(s: &TruthStats) -> TruthRow {
 struct Acc {
     epe: Vec<EpeSplit>,
     rate: Vec<RateSplit>,
+    rate_own: Vec<RateSplit>,
     rate_true_flow: RateSplit,
     stats: TruthStats,
     ticks: u64,
@@ -192,15 +200,22 @@ struct Models {
     /// The int8 network's kernels (every family gives the same integers).
     kernels: p2m_core::qflow::Kernels,
     float: Option<TractFlow>,
+    /// The range-flow network's file, if any (checked by `run`).
+    range: Option<Vec<u8>>,
+    /// Whether each estimator's range rate is its own channel (else zero or the baseline).
+    own_range: Vec<bool>,
+    /// The estimators' names, in order.
+    names: Vec<&'static str>,
 }
 
 fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &ProgressBar) -> Row {
-    let n_est = if m.float.is_some() { 4 } else { 3 };
+    let n_est = m.names.len();
     let next = AtomicUsize::new(0);
     let failures = AtomicUsize::new(0);
     let acc = Mutex::new(Acc {
         epe: vec![EpeSplit::default(); n_est],
         rate: vec![RateSplit::default(); n_est],
+        rate_own: vec![RateSplit::default(); n_est],
         rate_true_flow: RateSplit::default(),
         stats: TruthStats::default(),
         ticks: 0,
@@ -215,6 +230,12 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
                 let _ = net.select(m.kernels);
                 let _ = net.load(&m.int8);
                 let mut float = m.float.as_ref().map(TractFlow::share);
+                let mut range = m.range.as_ref().map(|b| {
+                    let mut q = Box::new(QFlow::ZERO);
+                    let _ = q.select(m.kernels);
+                    let _ = q.load(b);
+                    q
+                });
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     if i >= a.trials {
@@ -224,14 +245,21 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
                     if let Some(f) = float.as_mut() {
                         ests.push(f);
                     }
+                    if let Some(r) = range.as_mut() {
+                        ests.push(r.as_mut());
+                    }
                     let t = evaluate_trial(scn, trial_seed(a.seed, i as u64), &mut ests);
                     if let Ok(mut g) = acc.lock() {
                         g.epe[0].merge(&t.zero);
                         g.rate[0].merge(&t.rate_zero);
+                        g.rate_own[0].merge(&t.rate_zero);
                         g.rate_true_flow.merge(&t.rate_true_flow);
-                        for (k, (e, r)) in t.epe.iter().zip(&t.rate).enumerate() {
+                        for (k, ((e, r), o)) in
+                            t.epe.iter().zip(&t.rate).zip(&t.rate_own).enumerate()
+                        {
                             g.epe[k + 1].merge(e);
                             g.rate[k + 1].merge(r);
+                            g.rate_own[k + 1].merge(o);
                         }
                         g.stats.merge(t.stats);
                         g.ticks += t.ticks;
@@ -257,18 +285,24 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
         trials: a.trials,
         seed: a.seed,
         ticks: acc.ticks,
-        estimators: ESTIMATORS
+        estimators: m
+            .names
             .iter()
             .zip(&acc.epe)
-            .zip(&acc.rate)
             .enumerate()
-            .map(|(k, ((n, e), r))| {
+            .map(|(k, (n, e))| {
                 let v = |x: &RateErr| x.rms();
+                let own = m.own_range[k];
+                let r = if own { &acc.rate_own[k] } else { &acc.rate[k] };
                 EstimatorRow {
                     estimator: n.to_string(),
                     epe_static: e.static_world.mean(),
                     epe_moving: e.moving.mean(),
-                    range_rate: if k == 0 { "zero" } else { "baseline along its flow" },
+                    range_rate: match (k, own) {
+                        (0, _) => "zero",
+                        (_, true) => "its range channel",
+                        _ => "baseline along its flow",
+                    },
                     range_rate_rms_static: v(&r.static_world),
                     range_rate_rms_moving: v(&r.moving),
                     range_rate_mae_static: r.static_world.mae(),
@@ -322,14 +356,39 @@ pub fn run(a: &Args) -> Result<(), String> {
         let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
         Some(TractFlow::load(&bytes).map_err(|e| format!("{}: {e}", f.display()))?)
     };
-    let models = Models { int8, kernels: probe.kernels(), float };
+    let range = if a.range_model.as_os_str() == "none" {
+        None
+    } else {
+        let f = &a.range_model;
+        let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+        let q = crate::flow_kernels::load(&bytes, kernels)
+            .map_err(|e| format!("{}: {e}", f.display()))?;
+        if !q.weights().range_flow {
+            return Err(format!(
+                "{}: a flow model of the paper's form (two outputs), not a range-flow one",
+                f.display()
+            ));
+        }
+        Some(bytes)
+    };
+    let mut names = vec![ESTIMATORS[0], ESTIMATORS[1], ESTIMATORS[2]];
+    let mut own_range = vec![false, false, probe.weights().range_flow];
+    if let Some(f) = &float {
+        names.push(ESTIMATORS[3]);
+        own_range.push(f.range_flow());
+    }
+    if range.is_some() {
+        names.push(ESTIMATORS[4]);
+        own_range.push(true);
+    }
+    let models = Models { int8, kernels: probe.kernels(), float, range, own_range, names };
     let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, &models, threads, &bar)).collect();
     bar.finish_and_clear();
-    let names = if models.float.is_some() {
-        "zero, block matching, int8 net, float net"
-    } else {
-        "zero, block matching, int8 net"
+    let pretty = |n: &str| match n {
+        "block_matching" => "block matching".to_string(),
+        n => n.replace("_network", " net"),
     };
+    let names = models.names.iter().map(|n| pretty(n)).collect::<Vec<_>>().join(", ");
     println!("| row | ticks | cells static / moving | EPE px static: {names} | EPE px moving: {names} | truth p99 px static el, az | truth p99 px moving el, az |");
     println!("|---|---|---|---|---|---|---|");
     let list = |f: &dyn Fn(&EstimatorRow) -> f64, r: &Row| {
@@ -351,7 +410,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         );
     }
     println!();
-    println!("Range rate, m/s (zero, then the core's baseline along each estimator's flow, then along the true flow): rms on moving cells (on those the newer scan sees), rms on static cells, and the truth's rms and p99 |rate| on moving cells.");
+    println!("Range rate, m/s (zero, then the core's baseline along each estimator's flow or, for a network with a range output, its own channel, then the baseline along the true flow): rms on moving cells (on those the newer scan sees), rms on static cells, and the truth's rms and p99 |rate| on moving cells.");
     println!();
     println!("| row | rms moving: {names}, true flow | rms moving, visible | rms static | mae moving | truth moving rms, p99 | hidden moving |");
     println!("|---|---|---|---|---|---|---|");
