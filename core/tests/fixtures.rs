@@ -132,11 +132,10 @@ fn flow_families() -> Vec<Kernels> {
 
 fn flow_network_matches_the_recorded_core() {
     let families = flow_families();
-    for (name, _) in FLOW_FIXTURES {
+    for (name, _, outputs) in FLOW_FIXTURES {
         let dir = flow_dir(name);
         let pairs = bytes_len(&dir, "stacks") / (2 * FLOW_STACK);
         assert!(pairs >= 16, "{name}: at least 16 pairs: {pairs}");
-        let outputs = if name == "flow" { 2 } else { 3 };
         for &k in &families {
             let (acc, raw) = run_flow(&dir, k);
             assert_eq!(acc.len(), pairs * outputs * 48 * 8, "{name}: {outputs} outputs");

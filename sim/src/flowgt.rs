@@ -51,15 +51,21 @@ pub enum CellClass {
 /// The truth for one tick's pair.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlowTruth {
-    /// Displacement per cell, 96 x 16-frame pixels, channel 0 elevation, 1 azimuth; channel 2
-    /// the change of range (as `range`), so the truth is a flow of the stage's three channels.
+    /// The truth of the stage's three channels per cell: displacement in 96 x 16-frame
+    /// pixels (channel 0 elevation, 1 azimuth) and the change of range of the cell's point
+    /// over the pair, m (channel 2, positive: receding; [`FlowTruth::range`]).
     pub flow: RawFlow,
     /// What each cell shows.
     pub class: [[CellClass; MAP_H]; MAP_W],
-    /// Change of range of each cell's point over the pair, m (positive: receding).
-    pub range: RangeChange,
     /// Whether the newer instant's scan sees the cell's point.
     pub visible: [[bool; MAP_H]; MAP_W],
+}
+
+impl FlowTruth {
+    /// The change of range of each cell's point over the pair, m (channel 2 of the flow).
+    pub fn range(&self) -> RangeChange {
+        RangeChange(self.flow.0[2])
+    }
 }
 
 /// How far nearer than the followed point a newer hit in its direction may be and still be
@@ -166,7 +172,6 @@ impl FlowRecorder {
         let mut t = FlowTruth {
             flow: RawFlow::ZERO,
             class: [[CellClass::Empty; MAP_H]; MAP_W],
-            range: RangeChange::ZERO,
             visible: [[false; MAP_H]; MAP_W],
         };
         for i in 0..MAP_W {
@@ -203,8 +208,7 @@ impl FlowRecorder {
                 t.flow.0[1][i][j] = d[1] as f32;
                 let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                 let (r0, r1) = (norm(a), norm(b));
-                t.range.0[i][j] = (r1 - r0) as f32;
-                t.flow.0[2][i][j] = t.range.0[i][j];
+                t.flow.0[2][i][j] = (r1 - r0) as f32;
                 t.visible[i][j] = sees(&new.scan, q, r1);
                 t.class[i][j] = if moving { CellClass::Moving } else { CellClass::Static };
             }
@@ -295,7 +299,7 @@ impl TruthStats {
         for i in 0..MAP_W {
             for j in 0..MAP_H {
                 let (el, az) = (t.flow.0[0][i][j].abs(), t.flow.0[1][i][j].abs());
-                let rate = t.range.0[i][j] / PAIR_S;
+                let rate = t.flow.0[2][i][j] / PAIR_S;
                 let hidden = u64::from(!t.visible[i][j]);
                 let dst = match t.class[i][j] {
                     CellClass::Empty => continue,
@@ -388,7 +392,7 @@ impl RateSplit {
     pub fn add(&mut self, est: &RangeChange, truth: &FlowTruth) {
         for i in 0..MAP_W {
             for j in 0..MAP_H {
-                let e = f64::from(est.0[i][j] - truth.range.0[i][j]) / f64::from(PAIR_S);
+                let e = f64::from(est.0[i][j] - truth.flow.0[2][i][j]) / f64::from(PAIR_S);
                 let (all, seen) = match truth.class[i][j] {
                     CellClass::Empty => continue,
                     CellClass::Static => (&mut self.static_world, &mut self.static_visible),
@@ -587,7 +591,7 @@ mod tests {
         // And its mirror image to smaller azimuth.
         assert!(t.flow.0[1][MAP_W - 5][1] < -0.3);
         // Straight ahead the wall nears by the 1 m flown in 0.5 s: -2 m/s, seen at both.
-        let w = t.range.0[0][1];
+        let w = t.flow.0[2][0][1];
         assert!((w + 1.0).abs() < 0.02, "{w}");
         assert!(t.visible[0][1]);
     }
@@ -626,7 +630,7 @@ mod tests {
             (0..MAP_W).filter(|&i| t.class[i][1] == CellClass::Moving).collect();
         assert!(!cells.is_empty());
         for &i in &cells {
-            let (r, az) = (t.range.0[i][1], t.flow.0[1][i][1]);
+            let (r, az) = (t.flow.0[2][i][1], t.flow.0[1][i][1]);
             assert!((r + 1.0).abs() < 0.05 && az.abs() < 0.5, "cell {i}: {r} m, {az} px");
             assert!(t.visible[i][1]);
         }
@@ -640,7 +644,7 @@ mod tests {
         e.add(&RangeChange::ZERO, &t);
         assert!((e.moving.rms() - 2.0).abs() < 0.1 && e.static_world.rms() < 0.05);
         let mut e = RateSplit::default();
-        e.add(&t.range, &t);
+        e.add(&t.range(), &t);
         assert_eq!((e.moving.rms(), e.static_world.rms()), (0.0, 0.0));
     }
 }

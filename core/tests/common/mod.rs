@@ -37,10 +37,10 @@ pub mod tol {
     pub const POLICY_REL: f64 = 1e-4;
 }
 
-/// The int8 flow network's fixtures with the shipped model each records: the paper's form
-/// (two outputs) and range flow (three).
-pub const FLOW_FIXTURES: [(&str, &str); 2] =
-    [("flow", "flow.p2mm"), ("flow-range", "flow-range.p2mm")];
+/// The int8 flow network's fixtures `(directory, shipped model it records, d3 outputs)`:
+/// the paper's form and range flow.
+pub const FLOW_FIXTURES: [(&str, &str, usize); 2] =
+    [("flow", "flow.p2mm", 2), ("flow-range", "flow-range.p2mm", 3)];
 
 /// The directory of flow fixture `name`.
 pub fn flow_dir(name: &str) -> PathBuf {

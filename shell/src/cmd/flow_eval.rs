@@ -224,18 +224,17 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
         for _ in 0..threads {
             s.spawn(|| {
                 let mut bm = BlockMatcher::new();
-                let mut net = Box::new(QFlow::ZERO);
-                // Checked by the caller (kernels included); the float network's failed
-                // ticks are counted and reported.
-                let _ = net.select(m.kernels);
-                let _ = net.load(&m.int8);
-                let mut float = m.float.as_ref().map(TractFlow::share);
-                let mut range = m.range.as_ref().map(|b| {
+                // The int8 files and kernels are checked by the caller; the float network's
+                // failed ticks are counted and reported.
+                let int8 = |bytes: &[u8]| {
                     let mut q = Box::new(QFlow::ZERO);
                     let _ = q.select(m.kernels);
-                    let _ = q.load(b);
+                    let _ = q.load(bytes);
                     q
-                });
+                };
+                let mut net = int8(&m.int8);
+                let mut float = m.float.as_ref().map(TractFlow::share);
+                let mut range = m.range.as_deref().map(int8);
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     if i >= a.trials {
