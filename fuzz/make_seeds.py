@@ -67,6 +67,10 @@ out("model_loader", "flow-intact", b"\x02")
 out("model_loader", "flow-one-table-edit", b"\x02\x00" + struct.pack("<IB", 64 + 44, 7))
 out("model_loader", "flow-shuffled", b"\x03\x00" + struct.pack("<IB", 0, 3))
 out("model_loader", "flow-raw", b"\x00" + open(os.path.join(root, "..", "models", "flow.p2mm"), "rb").read())
+# The range-flow policy (bit 3 of the mode byte, 4 input channels): intact and with conv1's
+# shape edited (its second dimension, in the first table entry).
+out("model_loader", "policy-range-intact", b"\x09")
+out("model_loader", "policy-range-conv1-shape", b"\x09\x00" + struct.pack("<IB", 64 + 48, 5))
 # The range-flow network (bit 3 of the mode byte): intact and with one table edit.
 out("model_loader", "flow-range-intact", b"\x0a")
 out("model_loader", "flow-range-one-table-edit", b"\x0a\x00" + struct.pack("<IB", 64 + 44, 7))

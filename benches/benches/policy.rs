@@ -9,8 +9,8 @@ use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use p2m_benches::Rng;
 use p2m_core::nn::*;
 
-fn weights(rng: &mut Rng) -> Box<PolicyWeights> {
-    let mut w = Box::new(PolicyWeights::ZERO);
+fn weights(rng: &mut Rng, layout: ObsLayout) -> Box<PolicyWeights> {
+    let mut w = Box::new(PolicyWeights::zero(layout));
     for (name, t) in w.tensors_mut() {
         let ln_gain = name.starts_with("ln") && name.ends_with("weight");
         for v in t.iter_mut() {
@@ -22,8 +22,8 @@ fn weights(rng: &mut Rng) -> Box<PolicyWeights> {
 
 fn bench_policy(c: &mut Criterion) {
     let mut rng = Rng::new(5);
-    let w = weights(&mut rng);
-    let mut lidar: Lidar = [[[0.0; 6]; 36]; 3];
+    let w = weights(&mut rng, ObsLayout::Paper);
+    let mut lidar: Lidar = [[[0.0; 6]; 36]; OBS_C_MAX];
     for v in lidar.as_flattened_mut().as_flattened_mut() {
         *v = rng.range(0.0, 1.0);
     }
@@ -36,6 +36,10 @@ fn bench_policy(c: &mut Criterion) {
     let mut p = Box::new(Policy::ZERO);
     Policy::prepare(&w, &mut p);
     g.bench_function("core", |b| b.iter(|| p.forward(black_box(&lidar), &state)));
+    // The range-flow layout (4 input channels): only conv1 grows.
+    let mut pr = Box::new(Policy::ZERO);
+    Policy::prepare(&weights(&mut rng, ObsLayout::RangeFlow), &mut pr);
+    g.bench_function("core-range-flow", |b| b.iter(|| pr.forward(black_box(&lidar), &state)));
     // The same model through tract-onnx, in the same process.
     let t = p2m_tract::policy::TractPolicy::load(&p2m_tract::policy::export(&w)).unwrap();
     let (a, b) = (p.forward(&lidar, &state), t.run(&lidar, &state).unwrap());

@@ -9,6 +9,14 @@
  *   p2m_pipeline_init(&p, model, model_len, 100);  // a core policy model file (.p2mm)
  *   p2m_pipeline_tick(&p, now_us, batches, n, &state, goal, &cmd);
  *
+ * p2m_pipeline_int8 is the same with the int8 flow network as the flow stage (the paper's
+ * models/flow.p2mm, or models/flow-range.p2mm for a range-flow policy, whose 4 x 36 x 6
+ * observation carries the change of range; block matching cannot give it):
+ *
+ *   static p2m_pipeline_int8 q;                    // 2 MiB
+ *   p2m_pipeline_int8_init(&q, model, model_len, flow, flow_len, 100);
+ *   p2m_pipeline_int8_tick(&q, now_us, batches, n, &state, goal, &cmd);
+ *
  * The numbers below are asserted by the Rust side at compile time and by the C test
  * (capi/tests/check.c) at run time.
  */
@@ -23,6 +31,7 @@ extern "C" {
 #endif
 
 #define P2M_PIPELINE_SIZE 1572864
+#define P2M_PIPELINE_INT8_SIZE 2097152
 #define P2M_PIPELINE_ALIGN 16
 #define P2M_MAX_BATCHES 64
 
@@ -32,6 +41,8 @@ extern "C" {
 #define P2M_ERR_MODEL (-4)   /* the model file was refused (damaged, wrong shape, NaN...) */
 #define P2M_ERR_BATCHES (-5) /* more than P2M_MAX_BATCHES batches in one tick */
 #define P2M_ERR_UNINIT (-6)  /* p2m_pipeline_init has not succeeded on this storage */
+#define P2M_ERR_LAYOUT (-7)  /* a range-flow policy (4 x 36 x 6) behind a flow stage without range change */
+#define P2M_ERR_FLOW_MODEL (-8) /* the flow model file was refused */
 
 /* p2m_command.flags */
 #define P2M_FLAG_POLICY_COMMAND (1u << 0) /* the command is the policy's; else the safe brake */
@@ -45,6 +56,10 @@ extern "C" {
 typedef struct p2m_pipeline {
     _Alignas(P2M_PIPELINE_ALIGN) unsigned char opaque[P2M_PIPELINE_SIZE];
 } p2m_pipeline;
+
+typedef struct p2m_pipeline_int8 {
+    _Alignas(P2M_PIPELINE_ALIGN) unsigned char opaque[P2M_PIPELINE_INT8_SIZE];
+} p2m_pipeline_int8;
 
 /* Sensor-frame points sharing a timestamp and the vehicle pose at capture. 56 bytes on
  * 64-bit targets. */
@@ -75,6 +90,12 @@ size_t p2m_pipeline_align(void);
 int32_t p2m_pipeline_init(p2m_pipeline *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
 int32_t p2m_pipeline_tick(p2m_pipeline *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
                           const p2m_state *state, const float goal_m[3], p2m_command *out);
+
+size_t p2m_pipeline_int8_size(void);
+int32_t p2m_pipeline_int8_init(p2m_pipeline_int8 *p, const uint8_t *model, size_t model_len, const uint8_t *flow,
+                               size_t flow_len, uint32_t window_ms);
+int32_t p2m_pipeline_int8_tick(p2m_pipeline_int8 *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
+                               const p2m_state *state, const float goal_m[3], p2m_command *out);
 
 #ifdef __cplusplus
 }

@@ -1,4 +1,7 @@
-//! C ABI of p2m: the whole point-to-motion tick behind four functions.
+//! C ABI of p2m: the whole point-to-motion tick behind a few functions, in two forms:
+//! `p2m_pipeline_*` with block matching as the flow stage, and `p2m_pipeline_int8_*` with
+//! the int8 flow network (its kernels chosen for the CPU when it loads), which also serves
+//! a range-flow policy (4 x 36 x 6) behind the range-flow network.
 //!
 //! The header is `include/p2m.h` (hand-written, committed). Every `#[repr(C)]` type here
 //! has its size and the pipeline its size and alignment asserted at compile time against
@@ -16,12 +19,19 @@
 use core::mem::{align_of, size_of};
 
 use p2m_core::geometry::GeometryConfig;
-use p2m_core::{BlockMatcher, Mount, Pipeline, PointBatch, Pose, Quat, VehicleState};
+use p2m_core::qflow::QFlow;
+use p2m_core::{
+    BlockMatcher, FlowEstimator, Mount, Pipeline, PipelineError, PointBatch, Pose, Quat,
+    VehicleState,
+};
 
 type P = Pipeline<BlockMatcher>;
+type PInt8 = Pipeline<QFlow>;
 
 /// `P2M_PIPELINE_SIZE` in the header.
 pub const PIPELINE_SIZE: usize = 1_572_864;
+/// `P2M_PIPELINE_INT8_SIZE` in the header.
+pub const PIPELINE_INT8_SIZE: usize = 2_097_152;
 /// `P2M_PIPELINE_ALIGN` in the header.
 pub const PIPELINE_ALIGN: usize = 16;
 /// `P2M_MAX_BATCHES` in the header.
@@ -30,6 +40,8 @@ pub const MAX_BATCHES: usize = 64;
 const _: () = {
     assert!(size_of::<P>() <= PIPELINE_SIZE, "grow P2M_PIPELINE_SIZE in p2m.h");
     assert!(align_of::<P>() <= PIPELINE_ALIGN, "raise P2M_PIPELINE_ALIGN in p2m.h");
+    assert!(size_of::<PInt8>() <= PIPELINE_INT8_SIZE, "grow P2M_PIPELINE_INT8_SIZE in p2m.h");
+    assert!(align_of::<PInt8>() <= PIPELINE_ALIGN, "raise P2M_PIPELINE_ALIGN in p2m.h");
     assert!(size_of::<P2mBatch>() == 40 + 2 * size_of::<usize>());
     assert!(size_of::<P2mState>() == 48);
     assert!(size_of::<P2mCommand>() == 16);
@@ -39,6 +51,12 @@ const _: () = {
 #[repr(C, align(16))]
 pub struct P2mPipeline {
     opaque: [u8; PIPELINE_SIZE],
+}
+
+/// Caller-provided storage for one pipeline with the int8 flow network.
+#[repr(C, align(16))]
+pub struct P2mPipelineInt8 {
+    opaque: [u8; PIPELINE_INT8_SIZE],
 }
 
 /// A batch of sensor-frame points with the vehicle pose at its capture.
@@ -90,17 +108,27 @@ pub const ERR_MODEL: i32 = -4;
 pub const ERR_BATCHES: i32 = -5;
 /// The pipeline was not initialised.
 pub const ERR_UNINIT: i32 = -6;
+/// The policy reads the range-flow observation (4 x 36 x 6), which the flow stage cannot
+/// give (block matching, or a flow network without the range channel).
+pub const ERR_LAYOUT: i32 = -7;
+/// The flow model file was refused.
+pub const ERR_FLOW_MODEL: i32 = -8;
 
 const MAGIC_READY: u64 = 0x5032_4d5f_5245_4144; // "P2M_READ"
 
 /// The storage: the pipeline and a marker saying it was initialised.
 #[repr(C)]
-struct Slot {
+struct Slot<E: FlowEstimator> {
     ready: u64,
-    pipeline: P,
+    pipeline: Pipeline<E>,
 }
 
-const _: () = assert!(size_of::<Slot>() <= PIPELINE_SIZE && align_of::<Slot>() <= PIPELINE_ALIGN);
+const _: () = {
+    assert!(size_of::<Slot<BlockMatcher>>() <= PIPELINE_SIZE);
+    assert!(size_of::<Slot<QFlow>>() <= PIPELINE_INT8_SIZE);
+    assert!(align_of::<Slot<BlockMatcher>>() <= PIPELINE_ALIGN);
+    assert!(align_of::<Slot<QFlow>>() <= PIPELINE_ALIGN);
+};
 
 #[cfg(not(test))]
 #[panic_handler]
@@ -128,14 +156,64 @@ pub extern "C" fn p2m_pipeline_align() -> usize {
     align_of::<P2mPipeline>()
 }
 
-fn slot_ptr(p: *mut P2mPipeline) -> Result<*mut Slot, i32> {
+/// The slot in caller storage `p` (of some `P2mPipeline*` type), checked for null and
+/// alignment.
+fn slot_ptr<T, E: FlowEstimator>(p: *mut T) -> Result<*mut Slot<E>, i32> {
     if p.is_null() {
         return Err(ERR_NULL);
     }
     if !(p as usize).is_multiple_of(PIPELINE_ALIGN) {
         return Err(ERR_ALIGN);
     }
-    Ok(p.cast::<Slot>())
+    Ok(p.cast::<Slot<E>>())
+}
+
+/// The pipeline error as a `P2M_ERR_*` code.
+fn code(e: PipelineError) -> i32 {
+    match e {
+        PipelineError::Geometry(_) => ERR_CONFIG,
+        PipelineError::NoRangeChange => ERR_LAYOUT,
+        _ => ERR_MODEL,
+    }
+}
+
+/// Builds `blank` in the slot, lets `prepare` fill its estimator, then configures it with the
+/// policy model file `model`.
+///
+/// # Safety
+/// `s` is non-null, aligned and points to enough writable bytes for a `Slot<E>`; `model`
+/// points to `model_len` readable bytes (or is null).
+unsafe fn init_in<E: FlowEstimator>(
+    s: *mut Slot<E>,
+    blank: Pipeline<E>,
+    prepare: impl FnOnce(&mut Pipeline<E>) -> Result<(), i32>,
+    model: *const u8,
+    model_len: usize,
+    window_ms: u32,
+) -> i32 {
+    if model.is_null() {
+        return ERR_NULL;
+    }
+    // SAFETY: the caller's contract on `s`.
+    unsafe {
+        core::ptr::addr_of_mut!((*s).ready).write(0);
+        core::ptr::addr_of_mut!((*s).pipeline).write(blank);
+    }
+    // SAFETY: the caller guarantees `model_len` readable bytes at `model`.
+    let bytes = unsafe { core::slice::from_raw_parts(model, model_len) };
+    // SAFETY: initialised just above.
+    let slot = unsafe { &mut *s };
+    if let Err(e) = prepare(&mut slot.pipeline) {
+        return e;
+    }
+    let cfg = GeometryConfig { window_ms, mount: Mount::IDENTITY };
+    match slot.pipeline.configure(&cfg, bytes) {
+        Ok(()) => {
+            slot.ready = MAGIC_READY;
+            0
+        }
+        Err(e) => code(e),
+    }
 }
 
 /// Builds a pipeline in `p` from a core policy model file; 0 on success, else `P2M_ERR_*`.
@@ -149,44 +227,67 @@ pub unsafe extern "C" fn p2m_pipeline_init(
     model_len: usize,
     window_ms: u32,
 ) -> i32 {
-    let s = match slot_ptr(p) {
-        Ok(s) => s,
-        Err(e) => return e,
-    };
-    if model.is_null() {
-        return ERR_NULL;
-    }
-    // SAFETY: `s` is non-null, aligned and points to PIPELINE_SIZE writable bytes (the
-    // caller's contract; the header sizes the storage), which holds a `Slot` (asserted).
-    unsafe {
-        core::ptr::addr_of_mut!((*s).ready).write(0);
-        core::ptr::addr_of_mut!((*s).pipeline).write(Pipeline::blank(BlockMatcher::new()));
-    }
-    // SAFETY: the caller guarantees `model_len` readable bytes at `model`.
-    let bytes = unsafe { core::slice::from_raw_parts(model, model_len) };
-    // SAFETY: initialised just above.
-    let slot = unsafe { &mut *s };
-    let cfg = GeometryConfig { window_ms, mount: Mount::IDENTITY };
-    match slot.pipeline.configure(&cfg, bytes) {
-        Ok(()) => {
-            slot.ready = MAGIC_READY;
-            0
-        }
-        Err(p2m_core::PipelineError::Geometry(_)) => ERR_CONFIG,
-        Err(_) => ERR_MODEL,
+    match slot_ptr::<_, BlockMatcher>(p) {
+        // SAFETY: non-null and aligned, and a `p2m_pipeline` holds a `Slot<BlockMatcher>`
+        // (asserted); the caller's contract on `model`.
+        Ok(s) => unsafe {
+            init_in(
+                s,
+                Pipeline::blank(BlockMatcher::new()),
+                |_| Ok(()),
+                model,
+                model_len,
+                window_ms,
+            )
+        },
+        Err(e) => e,
     }
 }
 
-/// Runs one tick; writes the command to `out`. 0 on success, else `P2M_ERR_*` (then `out`
-/// holds zero acceleration and no flags).
+/// `sizeof(p2m_pipeline_int8)` as Rust sees it.
+#[no_mangle]
+pub extern "C" fn p2m_pipeline_int8_size() -> usize {
+    size_of::<P2mPipelineInt8>()
+}
+
+/// Builds a pipeline with the int8 flow network in `p`: the flow model file `flow` (the
+/// paper's network or the range-flow one), then the policy model file `model`; 0 on
+/// success, else `P2M_ERR_*` (`P2M_ERR_FLOW_MODEL` for a refused flow file,
+/// `P2M_ERR_LAYOUT` for a range-flow policy behind the paper's network).
 ///
 /// # Safety
-/// `p` must have been initialised by `p2m_pipeline_init`; `batches` must point to
-/// `n_batches` batches whose `points_xyz` hold `3 * n_points` floats; `state`, `goal_m` (3
-/// floats) and `out` must be valid.
+/// `p` must point to a writable `p2m_pipeline_int8`; `model` and `flow` to `model_len` and
+/// `flow_len` readable bytes.
 #[no_mangle]
-pub unsafe extern "C" fn p2m_pipeline_tick(
-    p: *mut P2mPipeline,
+pub unsafe extern "C" fn p2m_pipeline_int8_init(
+    p: *mut P2mPipelineInt8,
+    model: *const u8,
+    model_len: usize,
+    flow: *const u8,
+    flow_len: usize,
+    window_ms: u32,
+) -> i32 {
+    let s = match slot_ptr::<_, QFlow>(p) {
+        Ok(s) => s,
+        Err(e) => return e,
+    };
+    if flow.is_null() {
+        return ERR_NULL;
+    }
+    // SAFETY: the caller guarantees `flow_len` readable bytes at `flow`.
+    let flow = unsafe { core::slice::from_raw_parts(flow, flow_len) };
+    let load = |p: &mut PInt8| p.estimator_mut().load(flow).map_err(|_| ERR_FLOW_MODEL);
+    // SAFETY: non-null and aligned, and a `p2m_pipeline_int8` holds a `Slot<QFlow>`
+    // (asserted); the caller's contract on `model`.
+    unsafe { init_in(s, Pipeline::blank(QFlow::ZERO), load, model, model_len, window_ms) }
+}
+
+/// One tick of the pipeline in `s`.
+///
+/// # Safety
+/// As [`p2m_pipeline_tick`], with `s` non-null, aligned storage of a `Slot<E>`.
+unsafe fn tick_in<E: FlowEstimator>(
+    s: *mut Slot<E>,
     now_us: i64,
     batches: *const P2mBatch,
     n_batches: usize,
@@ -194,15 +295,6 @@ pub unsafe extern "C" fn p2m_pipeline_tick(
     goal_m: *const f32,
     out: *mut P2mCommand,
 ) -> i32 {
-    if out.is_null() {
-        return ERR_NULL;
-    }
-    // SAFETY: `out` is non-null and the caller guarantees it is writable.
-    unsafe { out.write(P2mCommand { accel_m_s2: [0.0; 3], flags: 0 }) };
-    let s = match slot_ptr(p) {
-        Ok(s) => s,
-        Err(e) => return e,
-    };
     if state.is_null() || goal_m.is_null() || (batches.is_null() && n_batches > 0) {
         return ERR_NULL;
     }
@@ -242,7 +334,72 @@ pub unsafe extern "C" fn p2m_pipeline_tick(
     };
     let c = slot.pipeline.tick(now_us, &list[..n_batches], &vs, goal);
     let flags = c.status.flags();
-    // SAFETY: checked non-null above.
+    // SAFETY: checked non-null by the caller (`tick_at`).
     unsafe { out.write(P2mCommand { accel_m_s2: c.accel_m_s2, flags }) };
     0
+}
+
+/// One tick of the pipeline in caller storage `p`: `out` zeroed first, then the slot
+/// checked and ticked.
+///
+/// # Safety
+/// As [`p2m_pipeline_tick`], with `p` storage of a `Slot<E>`.
+unsafe fn tick_at<T, E: FlowEstimator>(
+    p: *mut T,
+    now_us: i64,
+    batches: *const P2mBatch,
+    n_batches: usize,
+    state: *const P2mState,
+    goal_m: *const f32,
+    out: *mut P2mCommand,
+) -> i32 {
+    if out.is_null() {
+        return ERR_NULL;
+    }
+    // SAFETY: `out` is non-null and the caller guarantees it is writable.
+    unsafe { out.write(P2mCommand { accel_m_s2: [0.0; 3], flags: 0 }) };
+    match slot_ptr::<T, E>(p) {
+        // SAFETY: the caller's contract; the slot is checked for null, alignment and `ready`.
+        Ok(s) => unsafe { tick_in(s, now_us, batches, n_batches, state, goal_m, out) },
+        Err(e) => e,
+    }
+}
+
+/// Runs one tick; writes the command to `out`. 0 on success, else `P2M_ERR_*` (then `out`
+/// holds zero acceleration and no flags).
+///
+/// # Safety
+/// `p` must have been initialised by `p2m_pipeline_init`; `batches` must point to
+/// `n_batches` batches whose `points_xyz` hold `3 * n_points` floats; `state`, `goal_m` (3
+/// floats) and `out` must be valid.
+#[no_mangle]
+pub unsafe extern "C" fn p2m_pipeline_tick(
+    p: *mut P2mPipeline,
+    now_us: i64,
+    batches: *const P2mBatch,
+    n_batches: usize,
+    state: *const P2mState,
+    goal_m: *const f32,
+    out: *mut P2mCommand,
+) -> i32 {
+    // SAFETY: the caller's contract, and a `p2m_pipeline` holds a `Slot<BlockMatcher>`.
+    unsafe { tick_at::<_, BlockMatcher>(p, now_us, batches, n_batches, state, goal_m, out) }
+}
+
+/// As [`p2m_pipeline_tick`], for a pipeline built by `p2m_pipeline_int8_init`.
+///
+/// # Safety
+/// As [`p2m_pipeline_tick`], with `p` initialised by `p2m_pipeline_int8_init`.
+#[no_mangle]
+pub unsafe extern "C" fn p2m_pipeline_int8_tick(
+    p: *mut P2mPipelineInt8,
+    now_us: i64,
+    batches: *const P2mBatch,
+    n_batches: usize,
+    state: *const P2mState,
+    goal_m: *const f32,
+    out: *mut P2mCommand,
+) -> i32 {
+    // SAFETY: the caller's contract, and a `p2m_pipeline_int8` holds a `Slot<QFlow>`.
+    unsafe { tick_at::<_, QFlow>(p, now_us, batches, n_batches, state, goal_m, out) }
 }

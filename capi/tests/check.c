@@ -1,6 +1,12 @@
 /* Runs the recorded tick sequence through libp2m_capi and checks every command bit for bit
  * against the Rust core's (fixtures/capi/expected.bin, recorded by `cargo run -p
- * p2m-fixtures`). Usage: check MODEL.p2mm TICKS.bin EXPECTED.bin */
+ * p2m-fixtures`). Usage:
+ *   check MODEL.p2mm TICKS.bin EXPECTED.bin [RANGE_MODEL.p2mm]
+ *     block matching; a range-flow policy, if given, must be refused with P2M_ERR_LAYOUT
+ *     (block matching gives no change of range);
+ *   check --int8 MODEL.p2mm FLOW.p2mm TICKS.bin EXPECTED.bin [OTHER_FLOW.p2mm]
+ *     the int8 flow network (fixtures/capi/expected_range.bin: the range-flow policy behind
+ *     the range-flow network); MODEL behind OTHER_FLOW must be refused with P2M_ERR_LAYOUT. */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -11,6 +17,7 @@ _Static_assert(sizeof(p2m_batch) == 40 + 2 * sizeof(void *), "p2m_batch layout")
 _Static_assert(sizeof(p2m_state) == 48, "p2m_state layout");
 _Static_assert(sizeof(p2m_command) == 16, "p2m_command layout");
 _Static_assert(_Alignof(p2m_pipeline) == P2M_PIPELINE_ALIGN, "p2m_pipeline alignment");
+_Static_assert(_Alignof(p2m_pipeline_int8) == P2M_PIPELINE_ALIGN, "p2m_pipeline_int8 alignment");
 
 static p2m_pipeline pipeline;
 
@@ -33,8 +40,101 @@ static void take(const unsigned char *b, size_t len, void *dst, size_t n) {
     at += n;
 }
 
+typedef int32_t (*tick_fn)(void *p, int64_t now_us, const p2m_batch *b, size_t n, const p2m_state *s,
+                           const float goal[3], p2m_command *out);
+static int32_t tick_block(void *p, int64_t now, const p2m_batch *b, size_t n, const p2m_state *s,
+                          const float g[3], p2m_command *o) {
+    return p2m_pipeline_tick((p2m_pipeline *)p, now, b, n, s, g, o);
+}
+static int32_t tick_int8(void *p, int64_t now, const p2m_batch *b, size_t n, const p2m_state *s,
+                         const float g[3], p2m_command *o) {
+    return p2m_pipeline_int8_tick((p2m_pipeline_int8 *)p, now, b, n, s, g, o);
+}
+
+/* Replays the ticks file through `tick` on `p` and compares every command with the
+ * expected file's, bit for bit; prints a summary line. */
+static int replay(const char *what, tick_fn tick, void *p, const unsigned char *ticks, size_t tlen,
+                  const unsigned char *expected, size_t elen) {
+    p2m_command cmd;
+    size_t n_ticks = elen / sizeof(p2m_command), mismatches = 0, policy = 0;
+    at = 0;
+    for (size_t k = 0; k < n_ticks; k++) {
+        int64_t now;
+        p2m_state st;
+        float goal[3];
+        uint32_t n;
+        take(ticks, tlen, &now, 8);
+        take(ticks, tlen, &st.time_us, 8);
+        take(ticks, tlen, st.position_m, 12);
+        take(ticks, tlen, st.velocity_m_s, 12);
+        take(ticks, tlen, st.attitude_wxyz, 16);
+        take(ticks, tlen, goal, 12);
+        take(ticks, tlen, &n, 4);
+        float *pts = malloc(12 * (size_t)(n ? n : 1));
+        take(ticks, tlen, pts, 12 * (size_t)n);
+        p2m_batch b = {now, {st.position_m[0], st.position_m[1], st.position_m[2]},
+                       {st.attitude_wxyz[0], st.attitude_wxyz[1], st.attitude_wxyz[2], st.attitude_wxyz[3]}, pts, n};
+        if (tick(p, now, &b, 1, &st, goal, &cmd) != 0) { fprintf(stderr, "%s: tick %zu failed\n", what, k); return 1; }
+        free(pts);
+        p2m_command want;
+        memcpy(&want, expected + k * sizeof want, sizeof want);
+        if (memcmp(&cmd, &want, sizeof cmd) != 0) {
+            if (mismatches++ < 5)
+                fprintf(stderr, "%s: tick %zu: got (%.9g %.9g %.9g) flags %u, want (%.9g %.9g %.9g) flags %u\n", what,
+                        k, cmd.accel_m_s2[0], cmd.accel_m_s2[1], cmd.accel_m_s2[2], cmd.flags, want.accel_m_s2[0],
+                        want.accel_m_s2[1], want.accel_m_s2[2], want.flags);
+        }
+        policy += (cmd.flags & P2M_FLAG_POLICY_COMMAND) != 0;
+    }
+    if (at != tlen) { fprintf(stderr, "ticks file has %zu trailing bytes\n", tlen - at); return 1; }
+    printf("%s: %zu ticks, %zu policy commands, %zu mismatches\n", what, n_ticks, policy, mismatches);
+    return mismatches ? 1 : 0;
+}
+
+static p2m_pipeline_int8 pipeline_int8;
+
+/* --int8 MODEL FLOW TICKS EXPECTED [OTHER_FLOW]: the int8 pipeline; a range-flow MODEL
+ * behind OTHER_FLOW (the paper's network) must be refused with P2M_ERR_LAYOUT. */
+static int check_int8(int argc, char **argv) {
+    if (p2m_pipeline_int8_size() != sizeof(p2m_pipeline_int8)) {
+        fprintf(stderr, "header and library disagree on p2m_pipeline_int8: %zu vs %zu\n",
+                p2m_pipeline_int8_size(), sizeof(p2m_pipeline_int8));
+        return 1;
+    }
+    size_t mlen, flen, tlen, elen;
+    unsigned char *model = slurp(argv[2], &mlen);
+    unsigned char *flow = slurp(argv[3], &flen);
+    unsigned char *ticks = slurp(argv[4], &tlen);
+    unsigned char *expected = slurp(argv[5], &elen);
+    if (p2m_pipeline_int8_init(&pipeline_int8, model, mlen, flow, flen / 2, 100) != P2M_ERR_FLOW_MODEL) return 1;
+    if (p2m_pipeline_int8_init(&pipeline_int8, model, mlen, NULL, flen, 100) != P2M_ERR_NULL) return 1;
+    if (p2m_pipeline_int8_init(&pipeline_int8, model, mlen / 2, flow, flen, 100) != P2M_ERR_MODEL) return 1;
+    if (argc == 7) {
+        size_t olen;
+        unsigned char *other = slurp(argv[6], &olen);
+        int e = p2m_pipeline_int8_init(&pipeline_int8, model, mlen, other, olen, 100);
+        free(other);
+        if (e != P2M_ERR_LAYOUT) { fprintf(stderr, "int8: behind the other flow model: %d, not P2M_ERR_LAYOUT\n", e); return 1; }
+        printf("int8: behind the other flow model: refused (P2M_ERR_LAYOUT)\n");
+    }
+    if (p2m_pipeline_int8_init(&pipeline_int8, model, mlen, flow, flen, 100) != 0) { fprintf(stderr, "int8 init failed\n"); return 1; }
+    int r = replay("int8", tick_int8, &pipeline_int8, ticks, tlen, expected, elen);
+    free(model); free(flow); free(ticks); free(expected);
+    return r;
+}
+
 int main(int argc, char **argv) {
-    if (argc != 4) { fprintf(stderr, "usage: %s MODEL TICKS EXPECTED\n", argv[0]); return 2; }
+    if (argc >= 2 && strcmp(argv[1], "--int8") == 0) {
+        if (argc != 6 && argc != 7) {
+            fprintf(stderr, "usage: %s --int8 MODEL FLOW TICKS EXPECTED [OTHER_FLOW]\n", argv[0]);
+            return 2;
+        }
+        return check_int8(argc, argv);
+    }
+    if (argc != 4 && argc != 5) {
+        fprintf(stderr, "usage: %s MODEL TICKS EXPECTED [RANGE_MODEL]\n", argv[0]);
+        return 2;
+    }
     if (p2m_pipeline_size() != sizeof(p2m_pipeline) || p2m_pipeline_align() != _Alignof(p2m_pipeline)) {
         fprintf(stderr, "header and library disagree: size %zu vs %zu, align %zu vs %zu\n",
                 p2m_pipeline_size(), sizeof(p2m_pipeline), p2m_pipeline_align(), _Alignof(p2m_pipeline));
@@ -53,39 +153,16 @@ int main(int argc, char **argv) {
     if (p2m_pipeline_init(&pipeline, model, mlen / 2, 100) != P2M_ERR_MODEL) return 1;
     if (p2m_pipeline_init(&pipeline, model, mlen, 0) != P2M_ERR_CONFIG) return 1;
     if (p2m_pipeline_init((p2m_pipeline *)((unsigned char *)&pipeline + 4), model, mlen, 100) != P2M_ERR_ALIGN) return 1;
-    if (p2m_pipeline_init(&pipeline, model, mlen, 100) != 0) { fprintf(stderr, "init failed\n"); return 1; }
-
-    size_t n_ticks = elen / sizeof(p2m_command), mismatches = 0, policy = 0;
-    for (size_t k = 0; k < n_ticks; k++) {
-        int64_t now;
-        p2m_state st;
-        float goal[3];
-        uint32_t n;
-        take(ticks, tlen, &now, 8);
-        take(ticks, tlen, &st.time_us, 8);
-        take(ticks, tlen, st.position_m, 12);
-        take(ticks, tlen, st.velocity_m_s, 12);
-        take(ticks, tlen, st.attitude_wxyz, 16);
-        take(ticks, tlen, goal, 12);
-        take(ticks, tlen, &n, 4);
-        float *pts = malloc(12 * (size_t)(n ? n : 1));
-        take(ticks, tlen, pts, 12 * (size_t)n);
-        p2m_batch b = {now, {st.position_m[0], st.position_m[1], st.position_m[2]},
-                       {st.attitude_wxyz[0], st.attitude_wxyz[1], st.attitude_wxyz[2], st.attitude_wxyz[3]}, pts, n};
-        if (p2m_pipeline_tick(&pipeline, now, &b, 1, &st, goal, &cmd) != 0) { fprintf(stderr, "tick %zu failed\n", k); return 1; }
-        free(pts);
-        p2m_command want;
-        memcpy(&want, expected + k * sizeof want, sizeof want);
-        if (memcmp(&cmd, &want, sizeof cmd) != 0) {
-            if (mismatches++ < 5)
-                fprintf(stderr, "tick %zu: got (%.9g %.9g %.9g) flags %u, want (%.9g %.9g %.9g) flags %u\n", k,
-                        cmd.accel_m_s2[0], cmd.accel_m_s2[1], cmd.accel_m_s2[2], cmd.flags,
-                        want.accel_m_s2[0], want.accel_m_s2[1], want.accel_m_s2[2], want.flags);
-        }
-        policy += (cmd.flags & P2M_FLAG_POLICY_COMMAND) != 0;
+    if (argc == 5) {
+        size_t rlen;
+        unsigned char *range = slurp(argv[4], &rlen);
+        int e = p2m_pipeline_init(&pipeline, range, rlen, 100);
+        free(range);
+        if (e != P2M_ERR_LAYOUT) { fprintf(stderr, "range-flow policy: %d, not P2M_ERR_LAYOUT\n", e); return 1; }
+        printf("range-flow policy refused (P2M_ERR_LAYOUT)\n");
     }
-    if (at != tlen) { fprintf(stderr, "ticks file has %zu trailing bytes\n", tlen - at); return 1; }
-    printf("c: %zu ticks, %zu policy commands, %zu mismatches\n", n_ticks, policy, mismatches);
+    if (p2m_pipeline_init(&pipeline, model, mlen, 100) != 0) { fprintf(stderr, "init failed\n"); return 1; }
+    int r = replay("c", tick_block, &pipeline, ticks, tlen, expected, elen);
     free(model); free(ticks); free(expected);
-    return mismatches ? 1 : 0;
+    return r;
 }

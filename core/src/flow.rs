@@ -55,6 +55,24 @@ impl PointFlow {
 pub trait FlowEstimator {
     /// Estimates the flow from `image0` (older) to `image1` (newer).
     fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow);
+
+    /// Which channels it estimates (the others it writes as zero). A pipeline refuses a
+    /// range-flow policy behind an estimator of [`FlowKind::Image`], which would feed it a
+    /// range change of zero as if nothing moved along the line of sight.
+    fn kind(&self) -> FlowKind {
+        FlowKind::Image
+    }
+}
+
+/// What a [`FlowEstimator`] fills in of a [`RawFlow`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FlowKind {
+    /// Nothing: every channel zero (the ablation without flow, [`NoFlow`]).
+    None,
+    /// The image displacement (channels 0 and 1); the range change stays zero.
+    Image,
+    /// The displacement and the change of range (channels 0, 1 and 2).
+    ImageAndRange,
 }
 
 /// Search radius of the block matcher along azimuth, pixels.
@@ -337,6 +355,10 @@ impl FlowEstimator for NoFlow {
     fn estimate(&mut self, _: &FrameStack<'_>, _: &FrameStack<'_>, out: &mut RawFlow) {
         *out = RawFlow::ZERO;
     }
+
+    fn kind(&self) -> FlowKind {
+        FlowKind::None
+    }
 }
 
 /// The oldest three frames and the newest three.
@@ -381,6 +403,12 @@ impl<E: FlowEstimator> FlowStage<E> {
     /// The estimator.
     pub fn estimator(&self) -> &E {
         &self.estimator
+    }
+
+    /// The estimator, to change in place (for example to load a flow network's weights into
+    /// a stage built where it will live); [`FlowStage::reset`] it afterwards.
+    pub fn estimator_mut(&mut self) -> &mut E {
+        &mut self.estimator
     }
 
     /// The last raw flow.

@@ -20,9 +20,10 @@
 //!    -- grey * 255, bilinear 96 x 16 (align_corners=False)  image::FlowFrame
 //!  frame queue (28), stacks 0.5 s apart                     flow::FlowStage
 //!    -- flow estimator (the int8 net, or block matching)   qflow::QFlow, flow::FlowEstimator
-//!    -- mean of 5, scaled 1/3.6, 1/0.6                      flow::PointFlow     (channels 1, 2)
-//!  lidar 3 x 36 x 6 + state 9 (goal direction, v/5, a/10)
+//!    -- mean of 5, scaled 1/3.6, 1/0.6, 1/2.5 m             flow::PointFlow     (channels 1-3)
+//!  lidar 4 x 36 x 6 + state 9 (goal direction, v/5, a/10)  nn::Lidar
 //!    -- policy: 3 convs + ELU, 432 -> 128 + LN, MLP        nn::Policy          (weights: model)
+//!       reading 3 channels (the paper's layout) or 4 (range flow), as its file declares
 //!  acceleration command, or the safe brake on bad input   pipeline::Pipeline
 //! ```
 //!
@@ -32,7 +33,9 @@
 //! Beside the paper's form, [`rangeflow`] has the change of range of each cell's point over
 //! the flow stage's pair (the motion along the line of sight the 2-D flow does not carry)
 //! by the range-flow constraint along an estimated flow: a baseline, measured in
-//! `p2m flow-eval`; the policy's input does not carry it yet.
+//! `p2m flow-eval`. The range-flow network (`qflow`, three outputs) estimates it as the
+//! flow stage's channel 2, and a policy of the range-flow layout ([`nn::ObsLayout`]) reads
+//! it as its fourth input channel.
 //!
 //! ## Determinism
 //!
@@ -64,7 +67,7 @@ pub mod queue;
 pub mod rangeflow;
 pub mod raycast;
 
-pub use flow::{BlockMatcher, FlowEstimator, FlowStage, NoFlow, PointFlow, RawFlow};
+pub use flow::{BlockMatcher, FlowEstimator, FlowKind, FlowStage, NoFlow, PointFlow, RawFlow};
 pub use frame::{Mount, PointBatch, Pose, Quat};
 pub use geometry::{ConfigError, Geometry, GeometryConfig, TickReport};
 pub use image::{DistanceMap, FineGrid, FlowFrame, GreyFrame};

@@ -13,11 +13,11 @@
 //! `a = -BRAKE_GAIN * v` clamped to [`BRAKE_LIMIT_M_S2`] (zero when the velocity is unknown).
 
 use crate::dims::{MAP_H, MAP_W};
-use crate::flow::{FlowEstimator, FlowStage, PointFlow};
+use crate::flow::{FlowEstimator, FlowKind, FlowStage, PointFlow};
 use crate::frame::{PointBatch, Quat};
 use crate::geometry::{ConfigError, Geometry, GeometryConfig, TickReport};
 use crate::model::{ModelError, ModelView};
-use crate::nn::{Lidar, Policy, ACTION_LEN, OBS_C, STATE_LEN};
+use crate::nn::{Lidar, ObsLayout, Policy, ACTION_LEN, OBS_C_MAX, STATE_LEN};
 
 /// Velocity normaliser of the state vector, m/s (`vel_max`).
 pub const V_REF_M_S: f32 = 5.0;
@@ -53,6 +53,10 @@ pub enum PipelineError {
     Geometry(ConfigError),
     /// The policy model file.
     Model(ModelError),
+    /// The policy reads the range-flow observation but the flow estimator gives no change
+    /// of range ([`FlowKind::Image`]): it would read zero, as if nothing moved along the
+    /// line of sight. Use a range-flow estimator, or none for the ablation without flow.
+    NoRangeChange,
 }
 
 impl core::fmt::Display for PipelineError {
@@ -60,6 +64,12 @@ impl core::fmt::Display for PipelineError {
         match self {
             PipelineError::Geometry(e) => write!(f, "geometry: {e}"),
             PipelineError::Model(e) => write!(f, "policy model: {e}"),
+            PipelineError::NoRangeChange => write!(
+                f,
+                "the policy reads the {} observation, but the flow estimator gives no change \
+                 of range (use a range-flow network, or no flow for the ablation)",
+                ObsLayout::RangeFlow
+            ),
         }
     }
 }
@@ -183,7 +193,7 @@ impl<E: FlowEstimator> Pipeline<E> {
             geometry: Geometry::BLANK,
             flow: FlowStage::new(estimator),
             policy: Policy::ZERO,
-            lidar: [[[0.0; MAP_H]; MAP_W]; OBS_C],
+            lidar: [[[0.0; MAP_H]; MAP_W]; OBS_C_MAX],
             last_action: [0.0; ACTION_LEN],
             state_input: [0.0; STATE_LEN],
             last_batch_us: None,
@@ -213,6 +223,11 @@ impl<E: FlowEstimator> Pipeline<E> {
         self.geometry.configure(cfg).map_err(PipelineError::Geometry)?;
         let view = ModelView::parse(policy_model).map_err(PipelineError::Model)?;
         self.policy.load(&view).map_err(PipelineError::Model)?;
+        if self.policy.layout() == ObsLayout::RangeFlow
+            && self.flow.estimator().kind() == FlowKind::Image
+        {
+            return Err(PipelineError::NoRangeChange);
+        }
         self.reset();
         self.configured = true;
         Ok(())
@@ -236,7 +251,21 @@ impl<E: FlowEstimator> Pipeline<E> {
         &self.flow
     }
 
-    /// The policy input of the last tick.
+    /// The flow estimator, to change in place (to load a flow network's weights into a
+    /// pipeline built where it lives). The pipeline is unconfigured afterwards: its ticks
+    /// brake until [`Pipeline::configure`] checks the policy against the estimator again.
+    pub fn estimator_mut(&mut self) -> &mut E {
+        self.configured = false;
+        self.flow.estimator_mut()
+    }
+
+    /// The observation layout of the configured policy (declared by its model file).
+    pub fn obs_layout(&self) -> ObsLayout {
+        self.policy.layout()
+    }
+
+    /// The policy input of the last tick, in the range-flow layout's channels (a
+    /// paper-layout policy reads the first three).
     pub fn lidar(&self) -> &Lidar {
         &self.lidar
     }
@@ -291,6 +320,7 @@ impl<E: FlowEstimator> Pipeline<E> {
             self.lidar[0] = self.geometry.distance_map().0;
             self.lidar[1] = pf.0[0];
             self.lidar[2] = pf.0[1];
+            self.lidar[3] = pf.0[2];
         }
         st.lidar_stale = self.last_batch_us.is_none_or(|t| now_us.saturating_sub(t) > STALE_US);
 

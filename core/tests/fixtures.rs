@@ -101,8 +101,14 @@ fn the_fixture_set_covers_what_it_claims() {
 }
 
 fn policy_matches_the_reference_and_the_recorded_core() {
-    let dir = policy_dir();
-    let got = run_policy(&dir);
+    for (name, layout) in POLICY_FIXTURES {
+        policy_fixture_matches(name, layout);
+    }
+}
+
+fn policy_fixture_matches(name: &str, layout: p2m_core::nn::ObsLayout) {
+    let dir = policy_fixture_dir(name);
+    let got = run_policy(&dir, layout);
     let want = f32s(&dir, "ref_action");
     assert_eq!(got.len(), want.len());
     assert!(got.len() >= 3000, "at least 1 000 observations");
@@ -110,11 +116,11 @@ fn policy_matches_the_reference_and_the_recorded_core() {
     for (i, (g, w)) in got.iter().zip(&want).enumerate() {
         let err = (*g as f64 - *w as f64).abs();
         let tol = tol::POLICY_ABS + tol::POLICY_REL * (*w as f64).abs();
-        assert!(err <= tol, "action {i}: core {g} reference {w} (tolerance {tol})");
+        assert!(err <= tol, "{name} action {i}: core {g} reference {w} (tolerance {tol})");
         worst = worst.max(err);
     }
-    println!("fixtures: policy, worst |core - reference| = {worst:.2e}");
-    bits("policy", "policy", &got, &f32s(&dir, "core_action"));
+    println!("fixtures: {name} ({layout}), worst |core - reference| = {worst:.2e}");
+    bits("policy", name, &got, &f32s(&dir, "core_action"));
 }
 
 /// Every kernel family this CPU and build have (`P2M_FLOW_KERNELS=<name>` runs just that

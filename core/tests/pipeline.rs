@@ -11,7 +11,7 @@ use p2m_core::qflow::QFlow;
 use p2m_core::{BlockMatcher, GeometryConfig, Pipeline, PointBatch, Pose, Quat, VehicleState};
 
 fn model_bytes(w: &PolicyWeights) -> Vec<u8> {
-    let mut buf = vec![0u8; PolicyWeights::FILE_LEN];
+    let mut buf = vec![0u8; w.file_len()];
     w.encode(&mut buf).unwrap();
     buf
 }
@@ -192,5 +192,44 @@ fn a_tick_with_the_int8_flow_network_fits_in_a_32_kib_stack() {
         let mut net = QFlow::ZERO;
         net.load(&model).expect("the shipped flow model loads");
         net
+    });
+}
+
+/// A range-flow policy (4 x 36 x 6, declared by its file) behind the range-flow network:
+/// the tick feeds the network's range change as the fourth channel, and the command is the
+/// policy's on exactly that input. The paper-layout policy behind the same network never
+/// reads it.
+#[test]
+fn a_range_flow_policy_reads_the_range_change_channel() {
+    let model = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/flow-range.p2mm"))
+        .expect("models/flow-range.p2mm");
+    big_stack(move || {
+        use p2m_core::nn::ObsLayout;
+        let dir = common::policy_fixture_dir("policy-range");
+        let w = common::policy_weights_of(&dir, ObsLayout::RangeFlow);
+        let mut net = QFlow::ZERO;
+        net.load(&model).unwrap();
+        let mut p = Box::new(Pipeline::blank(net));
+        p.configure(&GeometryConfig::DEFAULT, &model_bytes(&w)).unwrap();
+        assert_eq!(p.obs_layout(), ObsLayout::RangeFlow);
+        let mut check = Box::new(Policy::ZERO);
+        Policy::prepare(&w, &mut check);
+        assert_eq!(check.layout(), ObsLayout::RangeFlow);
+        let pts = points();
+        let mut moving = 0;
+        for k in 0..60i64 {
+            let t = k * TICK_US;
+            // The drone moves along y, so the range of every point changes.
+            let pos = [0.0, 0.04 * k as f32, 2.0];
+            let pose = Pose { position_m: pos, attitude: Quat::IDENTITY };
+            let b = [PointBatch { time_us: t, pose, points: &pts }];
+            let s = VehicleState { position_m: pos, ..state(t, [0.0, 2.0, 0.0]) };
+            let c = p.tick(t, &b, &s, [0.0, 30.0, 2.0]);
+            assert!(c.status.policy_command, "tick {k}: {:?}", c.status);
+            assert_eq!(p.lidar()[3], p.flow().point_flow().0[2], "tick {k}");
+            moving += p.lidar()[3].as_flattened().iter().any(|v| *v != 0.0) as u32;
+            assert_eq!(c.accel_m_s2, check.forward(p.lidar(), p.state_input()), "tick {k}");
+        }
+        assert!(moving > 20, "the range channel was zero on {} ticks of 60", 60 - moving);
     });
 }

@@ -18,18 +18,21 @@
 //!
 //! For 2 and 3, bit 3 of the first byte takes the range-flow network
 //! (`models/flow-range.p2mm`, three outputs) instead of the paper-form one; a network that
-//! loads writes zero change of range exactly when it has two outputs.
+//! loads writes zero change of range exactly when it has two outputs. For 1 it takes a
+//! range-flow policy (`fixtures/policy-range/policy.p2mm`, 4 input channels); a policy
+//! that loads has as many conv1 weights as its layout's channels need.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 use p2m_core::flow::{FlowEstimator, RawFlow};
 use p2m_core::image::GreyFrame;
 use p2m_core::model::{ModelView, ENTRY_LEN, HEADER_LEN};
-use p2m_core::nn::PolicyWeights;
+use p2m_core::nn::{PolicyWeights, C1, KH, KW};
 use p2m_core::qflow::{QFlow, QFlowWeights};
 use p2m_core::qnn::valid_multiplier;
 
 static POLICY: &[u8] = include_bytes!("../../models/policy.p2mm");
+static POLICY_RANGE: &[u8] = include_bytes!("../../fixtures/policy-range/policy.p2mm");
 static FLOW: &[u8] = include_bytes!("../../models/flow.p2mm");
 static FLOW_RANGE: &[u8] = include_bytes!("../../models/flow-range.p2mm");
 
@@ -75,6 +78,7 @@ fn check(data: &[u8]) {
         let mut w = Box::new(PolicyWeights::ZERO);
         if w.load(&view).is_ok() {
             assert!(w.tensors().iter().all(|(_, t)| t.iter().all(|v| v.is_finite())));
+            assert_eq!(w.tensors()[0].1.len(), C1 * w.layout().channels() * KW * KH);
         }
         let mut q = Box::new(QFlowWeights::ZERO);
         if q.load(&view).is_ok() {
@@ -104,9 +108,10 @@ fuzz_target!(|data: &[u8]| {
         return;
     };
     let flow = if mode & 8 != 0 { FLOW_RANGE } else { FLOW };
+    let policy = if mode & 8 != 0 { POLICY_RANGE } else { POLICY };
     match mode % 4 {
         0 => check(rest),
-        1 => check(&edited(POLICY, mode, rest, false)),
+        1 => check(&edited(policy, mode, rest, false)),
         2 => check(&edited(flow, mode, rest, false)),
         _ => check(&edited(flow, mode, rest, true)),
     }

@@ -160,7 +160,9 @@ pub struct TickRecord {
     pub state_input: [f32; 9],
     /// Distance map, `[azimuth 36][elevation 6]` flattened azimuth-major.
     pub distance_map: Vec<f32>,
-    /// Mean point flow, `[channel 2][azimuth 36][elevation 6]` flattened.
+    /// Mean point flow, `[channel 3][azimuth 36][elevation 6]` flattened: elevation,
+    /// azimuth, and the change of range / `FLOW_SCALE_RANGE_M` (the range-flow layout's
+    /// fourth input; zero from a 2-D flow estimator).
     pub flow: Vec<f32>,
 }
 
@@ -320,11 +322,11 @@ pub fn tick_record<E: p2m_core::flow::FlowEstimator>(
 ) -> TickRecord {
     let lidar = p.lidar();
     let mut map = Vec::with_capacity(MAP_W * MAP_H);
-    let mut flow = Vec::with_capacity(2 * MAP_W * MAP_H);
+    let mut flow = Vec::with_capacity(3 * MAP_W * MAP_H);
     for w in 0..MAP_W {
         map.extend_from_slice(&lidar[0][w]);
     }
-    for c in 1..3 {
+    for c in 1..4 {
         for w in 0..MAP_W {
             flow.extend_from_slice(&lidar[c][w]);
         }

@@ -318,7 +318,7 @@ impl Outputs {
             &[n, MAP_W as u64, MAP_H as u64],
             &self.maps,
         )?;
-        crate::npy::write_f32(&w("flow.npy"), &[n, 2, MAP_W as u64, MAP_H as u64], &self.flows)?;
+        crate::npy::write_f32(&w("flow.npy"), &[n, 3, MAP_W as u64, MAP_H as u64], &self.flows)?;
         crate::npy::write_f32(&w("command.npy"), &[n, 3], &self.cmds)?;
         crate::npy::write(&w("flags.npy"), &[n], &self.flags)?;
         crate::npy::write(&w("time_us.npy"), &[n], &self.times)

@@ -335,3 +335,38 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.onnx"), "{err}");
 }
+
+/// A range-flow policy (4 x 36 x 6) flies behind the range-flow network and says so; behind
+/// a flow stage without a change of range it is refused, naming `--flow`.
+#[test]
+fn a_range_flow_policy_needs_a_range_flow_stage() {
+    let d = tmp("range-layout");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let model = root.join("fixtures/policy-range/policy.p2mm");
+    let json = d.join("r.json");
+    let short = short_fast_row(&d);
+    let out = ok(p2m()
+        .args(["bench", "--trials", "1", "--quiet", "--no-timing", "--scenario"])
+        .arg(&short)
+        .args(["--flow", "models/flow-range.p2mm", "--json"])
+        .arg(&json)
+        .arg("--controller")
+        .arg(&model)
+        .output()
+        .unwrap());
+    assert!(out.contains("| t2-fast-short | policy | 1 |"), "{out}");
+    assert!(out.contains("policy: the range-flow-4x36x6 observation"), "{out}");
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(rows[0]["obs_layout"], "range-flow-4x36x6");
+    for flow in ["block", "models/flow.p2mm"] {
+        let o = p2m()
+            .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--flow", flow, "--controller"])
+            .arg(&model)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{flow}");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains("range-flow-4x36x6") && e.contains(&format!("--flow {flow}")), "{e}");
+    }
+}

@@ -35,9 +35,26 @@ fn c_program_reproduces_the_rust_pipeline() {
         .arg(fx.join("policy/policy.p2mm"))
         .arg(fx.join("capi/ticks.bin"))
         .arg(fx.join("capi/expected.bin"))
+        .arg(fx.join("policy-range/policy.p2mm"))
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     assert!(text.contains("80 ticks") && text.contains("0 mismatches"), "{text}");
+    assert!(text.contains("range-flow policy refused (P2M_ERR_LAYOUT)"), "{text}");
+    // The int8 pipeline: the range-flow policy behind the range-flow network, bit for bit,
+    // and refused behind the paper's network.
+    let out = Command::new(&exe)
+        .arg("--int8")
+        .arg(fx.join("policy-range/policy.p2mm"))
+        .arg(root.join("models/flow-range.p2mm"))
+        .arg(fx.join("capi/ticks.bin"))
+        .arg(fx.join("capi/expected_range.bin"))
+        .arg(root.join("models/flow.p2mm"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("int8: 80 ticks") && text.contains("0 mismatches"), "{text}");
+    assert!(text.contains("refused (P2M_ERR_LAYOUT)"), "{text}");
 }

@@ -124,6 +124,40 @@ fn the_dry_run_names_the_flow_kernels_and_a_bad_choice_is_refused() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The dry run names the policy's observation layout, and refuses a range-flow policy
+/// behind a flow stage that gives no change of range.
+#[test]
+fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
+    let dir = std::env::temp_dir().join(format!("p2m-flylayout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let base = "[flight]\ngoal_m = [10.0, 0.0, 2.0]\n";
+    let paper = write(&dir, "paper.toml", base);
+    let (rc, out, err) = p2m(&["fly", "--config", &paper, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("the policy reads the paper-3x36x6 observation"), "{out}");
+    let models = |flow: &str| {
+        format!(
+            "[models]\npolicy = \"fixtures/policy-range/policy.p2mm\"\nflow = \"{flow}\"\n{base}"
+        )
+    };
+    let range = write(&dir, "range.toml", &models("models/flow-range.p2mm"));
+    let (rc, out, err) = p2m(&["fly", "--config", &range, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("the policy reads the range-flow-4x36x6 observation"), "{out}");
+    for flow in ["models/flow.p2mm", "block"] {
+        let bad = write(&dir, "bad.toml", &models(flow));
+        let (rc, _, err) = p2m(&["fly", "--config", &bad, "--dry-run"]);
+        assert_eq!(rc, 2, "{flow}");
+        assert!(
+            err.contains("models.policy")
+                && err.contains("no change of range")
+                && err.contains(flow),
+            "{err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn a_model_that_fails_to_load_refuses_to_start() {
     let dir = std::env::temp_dir().join(format!("p2m-flymodel-{}", std::process::id()));

@@ -57,13 +57,24 @@ fn ok(o: &std::process::Output) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// Both observation layouts: the paper's (fixtures/policy) and range flow
+/// (fixtures/policy-range, 4 input channels).
 #[test]
 fn export_import_and_both_backends_agree() {
-    let d = tmp("agree");
-    let fx = repo().join("fixtures/policy");
+    for (name, channels) in [("policy", 3u64), ("policy-range", 4)] {
+        export_import_and_run(name, channels);
+    }
+}
+
+fn export_import_and_run(name: &str, channels: u64) {
+    let d = tmp(&format!("agree-{name}"));
+    let fx = repo().join("fixtures").join(name);
     let model = fx.join("policy.p2mm");
     let onnx = d.join("p.onnx");
-    ok(&p2m(&["model", "export", model.to_str().unwrap(), "--out", onnx.to_str().unwrap()]));
+    let o = p2m(&["model", "export", model.to_str().unwrap(), "--out", onnx.to_str().unwrap()]);
+    ok(&o);
+    let layout = if channels == 4 { "range-flow-4x36x6" } else { "paper-3x36x6" };
+    assert!(String::from_utf8_lossy(&o.stdout).contains(layout), "export names the layout");
     let back = d.join("back.p2mm");
     ok(&p2m(&["model", "import", onnx.to_str().unwrap(), "--out", back.to_str().unwrap()]));
     assert_eq!(
@@ -73,7 +84,7 @@ fn export_import_and_both_backends_agree() {
     );
 
     let (l, s) = (d.join("L.npy"), d.join("S.npy"));
-    write_npy(&l, &[1000, 3, 36, 6], &f32s(&fx.join("lidar.bin")));
+    write_npy(&l, &[1000, channels, 36, 6], &f32s(&fx.join("lidar.bin")));
     write_npy(&s, &[1000, 9], &f32s(&fx.join("state.bin")));
     let (ac, ao) = (d.join("core.npy"), d.join("onnx.npy"));
     let args = |m: &Path, out: &Path, backend: &str| {
@@ -108,6 +119,24 @@ fn export_import_and_both_backends_agree() {
     let ac2 = d.join("core2.npy");
     ok(&args(&onnx, &ac2, "core"));
     assert_eq!(read_npy(&ac2), core);
+    // Observations of the other layout are refused, naming the model's.
+    let wrong = d.join("wrong.npy");
+    let other = 7 - channels;
+    write_npy(&wrong, &[1, other, 36, 6], &vec![0.0; other as usize * 216]);
+    let o = p2m(&[
+        "model",
+        "run",
+        model.to_str().unwrap(),
+        "--lidar",
+        wrong.to_str().unwrap(),
+        "--state",
+        s.to_str().unwrap(),
+        "--out",
+        d.join("x.npy").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains(layout) && e.contains(&format!("expected [N, {channels}, 36, 6]")), "{e}");
 }
 
 fn exported() -> pb::ModelProto {

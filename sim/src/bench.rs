@@ -151,6 +151,10 @@ pub struct RowReport {
     /// fills it in; every family gives the same integers).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub flow_kernels: Option<String>,
+    /// The observation layout of the policy the controller flies or sees through
+    /// (`paper-3x36x6` or `range-flow-4x36x6`; the runner fills it in).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub obs_layout: Option<String>,
     /// Outcome counts.
     pub outcomes: Vec<(Outcome, usize)>,
     /// Every trial.
@@ -190,6 +194,7 @@ pub fn report(
         safety_distance: mean(ok.iter().map(|f| f.safety_distance_m)),
         min_clearance: ok.iter().map(|f| f.min_clearance_m).reduce(f64::min),
         flow_kernels: None,
+        obs_layout: None,
         outcomes,
         trials_detail: flights
             .iter()

@@ -510,6 +510,10 @@ impl FlowEstimator for EstimatorRef<'_, '_> {
     ) {
         self.0.estimate(image0, image1, out);
     }
+
+    fn kind(&self) -> p2m_core::flow::FlowKind {
+        self.0.kind()
+    }
 }
 
 const _: () = assert!(FINE_W == MAP_W * POOL && FINE_H == MAP_H * POOL);

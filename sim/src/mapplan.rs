@@ -565,11 +565,12 @@ impl<E: FlowEstimator> Controller for MapExpert<E> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use p2m_core::nn::OBS_C_MAX;
 
     /// A policy input with one return at range `d` in sector `i`, row 0, and azimuth flow
     /// `flow_px` (frame pixels over the pair spacing) there.
     fn input(i: usize, d: f32, flow_px: f32) -> Lidar {
-        let mut l: Lidar = [[[0.0; MAP_H]; MAP_W]; 3];
+        let mut l: Lidar = [[[0.0; MAP_H]; MAP_W]; OBS_C_MAX];
         l[0][i][0] = (D_MAX_M - d) / D_MAX_M;
         l[2][i][0] = flow_px / FLOW_SCALE_AZ;
         l
@@ -625,7 +626,7 @@ mod tests {
     fn it_flies_to_the_goal_in_the_open_and_around_what_is_ahead() {
         let prm = MapPlannerParams::default();
         let veh = VehicleParams::default();
-        let empty: Lidar = [[[0.0; MAP_H]; MAP_W]; 3];
+        let empty: Lidar = [[[0.0; MAP_H]; MAP_W]; OBS_C_MAX];
         // Goal along +y, hovering: it accelerates towards the goal.
         let a = plan(&prm, &veh, &empty, &state([0.0, 1.0], [0.0, 0.0]));
         assert!(a[1] > 4.0 && a[0].abs() < 0.5, "{a:?}");
@@ -642,7 +643,7 @@ mod tests {
         // Hovering in a half ring 1.6 m ahead (0 to 180 degrees): every fan member of the
         // expert's speeds collides within its 2 s rollout, and it holds; the creep and the
         // rollouts that stop after 0.5 s let it edge forward.
-        let mut l: Lidar = [[[0.0; MAP_H]; MAP_W]; 3];
+        let mut l: Lidar = [[[0.0; MAP_H]; MAP_W]; OBS_C_MAX];
         for i in 0..18 {
             l[0][i][0] = (D_MAX_M - 1.6) / D_MAX_M;
         }
@@ -740,7 +741,7 @@ mod tests {
         assert_eq!(ds[2].vel, [0.1, 0.2], "what no obstacle explains keeps its own: {:?}", ds[2]);
         // Planned on, the approaching column turns the planner off the line where the map
         // alone (it looks static) lets it fly on towards the goal.
-        let mut l: Lidar = [[[0.0; MAP_H]; MAP_W]; 3];
+        let mut l: Lidar = [[[0.0; MAP_H]; MAP_W]; OBS_C_MAX];
         l[0][8][0] = (D_MAX_M - 5.0) / D_MAX_M;
         let st = state([0.0, 1.0], [0.0, 2.0]);
         let veh = VehicleParams::default();

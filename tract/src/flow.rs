@@ -300,6 +300,14 @@ impl TractFlow {
 }
 
 impl FlowEstimator for TractFlow {
+    fn kind(&self) -> p2m_core::flow::FlowKind {
+        if self.range_flow() {
+            p2m_core::flow::FlowKind::ImageAndRange
+        } else {
+            p2m_core::flow::FlowKind::Image
+        }
+    }
+
     fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow) {
         if let Err(e) = self.run(image0, image1, out) {
             // Counted, logged once; the stage reads it as no motion.

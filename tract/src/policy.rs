@@ -1,12 +1,13 @@
 //! ONNX both ways for the policy, and the tract-onnx float backend.
 //!
 //! * [`export`] writes the policy as an opset-17 ONNX graph (Conv, Elu, Flatten, Gemm,
-//!   LayerNormalization, Concat, LeakyRelu), inputs `lidar` `[N, 3, 36, 6]` and `state`
-//!   `[N, 9]`, output `action` `[N, 3]`, with tract-onnx's protobuf types.
+//!   LayerNormalization, Concat, LeakyRelu), inputs `lidar` `[N, C, 36, 6]` (C = 3, the
+//!   paper's layout, or 4, range flow: [`ObsLayout`]) and `state` `[N, 9]`, output `action`
+//!   `[N, 3]`, with tract-onnx's protobuf types.
 //! * [`import`] reads an ONNX policy with the released architecture, such as what
 //!   `torch.onnx.export` writes at opset 17, matched by graph structure (the op sequence from
-//!   the 4-D input, shapes and attributes), not by names. Anything else is refused with a
-//!   message naming the node.
+//!   the 4-D input, shapes and attributes), not by names; its layout is the input channels of
+//!   its first convolution. Anything else is refused with a message naming the node.
 //! * [`TractPolicy`] runs an ONNX policy through tract-onnx (the `--backend onnx` path).
 
 use std::collections::HashMap;
@@ -23,7 +24,7 @@ use crate::graph::{attr_float, attr_int, attr_ints, model_bytes, node, tensor, v
 pub fn export(w: &PolicyWeights) -> Vec<u8> {
     let mut nodes = Vec::new();
     let mut inits = Vec::new();
-    for ((name, shape), (_, data)) in PolicyWeights::SHAPES.iter().zip(w.tensors()) {
+    for ((name, shape), (_, data)) in w.shapes().iter().zip(w.tensors()) {
         let dims: Vec<i64> = shape.iter().map(|d| *d as i64).collect();
         inits.push(tensor(name, &dims, data));
     }
@@ -87,7 +88,7 @@ pub fn export(w: &PolicyWeights) -> Vec<u8> {
         node: nodes,
         initializer: inits,
         input: vec![
-            value_info("lidar", &[None, Some(OBS_C as i64), Some(36), Some(6)]),
+            value_info("lidar", &[None, Some(w.layout().channels() as i64), Some(36), Some(6)]),
             value_info("state", &[None, Some(STATE_LEN as i64)]),
         ],
         output: vec![value_info("action", &[None, Some(ACTION_LEN as i64)])],
@@ -242,16 +243,17 @@ pub fn import(bytes: &[u8]) -> Result<Box<PolicyWeights>, ImportError> {
     let lidar = inputs
         .iter()
         .find(|v| rank(v) == Some(4))
-        .ok_or_else(|| ImportError("no 4-D graph input (lidar [N, 3, 36, 6])".into()))?;
+        .ok_or_else(|| ImportError("no 4-D graph input (lidar [N, 3 | 4, 36, 6])".into()))?;
     let state = inputs
         .iter()
         .find(|v| rank(v) == Some(2))
         .ok_or_else(|| ImportError("no 2-D graph input (state [N, 9])".into()))?;
-    let mut w = Box::new(PolicyWeights::ZERO);
+    let layout = layout_of(&graph, lidar.name.as_str())?;
+    let mut w = Box::new(PolicyWeights::zero(layout));
 
     let mut x = lidar.name.as_str();
     let conv_specs: [(&str, [i64; 4], [i64; 2]); 3] = [
-        ("conv1", [C1 as i64, OBS_C as i64, KW as i64, KH as i64], [1, 1]),
+        ("conv1", [C1 as i64, layout.channels() as i64, KW as i64, KH as i64], [1, 1]),
         ("conv2", [C2 as i64, C1 as i64, KW as i64, KH as i64], [2, 1]),
         ("conv3", [C3 as i64, C2 as i64, KW as i64, KH as i64], [2, 2]),
     ];
@@ -282,7 +284,7 @@ pub fn import(bytes: &[u8]) -> Result<Box<PolicyWeights>, ImportError> {
         )?;
         x = graph.out(e);
     }
-    copy(w.conv1_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(), &conv_w[0].0);
+    copy(w.conv1_w.as_flat_mut(), &conv_w[0].0);
     copy(&mut w.conv1_b, &conv_w[0].1);
     copy(w.conv2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut(), &conv_w[1].0);
     copy(&mut w.conv2_b, &conv_w[1].1);
@@ -394,6 +396,28 @@ pub fn import(bytes: &[u8]) -> Result<Box<PolicyWeights>, ImportError> {
     Ok(w)
 }
 
+/// The observation layout of the graph: the input channels of the first convolution's
+/// weights (3 or 4).
+fn layout_of(graph: &Graph<'_>, lidar: &str) -> Result<ObsLayout, ImportError> {
+    let i = graph.next(lidar, "Conv", "conv1")?;
+    let dims = graph.g.node[i]
+        .input
+        .get(1)
+        .and_then(|n| graph.inits.get(n.as_str()))
+        .map(|t| t.dims.clone())
+        .unwrap_or_default();
+    let channels = dims.get(1).copied().unwrap_or(0);
+    ObsLayout::from_channels(channels as usize).ok_or_else(|| {
+        ImportError(format!(
+            "{}: weights of shape {dims:?}: expected {} or {} input channels (the paper's \
+             layout or range flow)",
+            describe(i, &graph.g.node[i]),
+            OBS_C,
+            OBS_C_RANGE
+        ))
+    })
+}
+
 /// The weights of the linear layer at Gemm node `i`: transB = 1 (PyTorch), or transB = 0
 /// with `[in, out]` weights; alpha = beta = 1, transA = 0.
 fn linear_at(
@@ -427,10 +451,12 @@ fn linear_at(
 pub struct TractPolicy {
     plan: std::sync::Arc<TypedRunnableModel>,
     lidar_first: bool,
+    layout: ObsLayout,
 }
 
 impl TractPolicy {
-    /// Loads and optimises an ONNX policy (inputs: one 4-D lidar, one 2-D state).
+    /// Loads and optimises an ONNX policy (inputs: one 4-D lidar, one 2-D state), of either
+    /// layout (the first convolution's input channels).
     ///
     /// # Errors
     /// tract's error, with context.
@@ -446,14 +472,25 @@ impl TractPolicy {
                 if t.shape.as_ref().is_some_and(|s| s.dim.len() == 4))
         };
         let lidar_first = inputs.first().is_some_and(|v| is4(v));
+        let lidar = inputs
+            .iter()
+            .find(|v| is4(v))
+            .ok_or_else(|| format_err!("no 4-D graph input (lidar [N, 3 | 4, 36, 6])"))?;
+        let layout =
+            layout_of(&Graph::new(graph), lidar.name.as_str()).map_err(|e| format_err!("{e}"))?;
         let mut model = tract_onnx::onnx().model_for_proto_model(&proto)?;
-        let lidar_fact = f32::fact([1, OBS_C, 36, 6]).into();
+        let lidar_fact = f32::fact([1, layout.channels(), 36, 6]).into();
         let state_fact = f32::fact([1, STATE_LEN]).into();
         let (f0, f1) =
             if lidar_first { (lidar_fact, state_fact) } else { (state_fact, lidar_fact) };
         model = model.with_input_fact(0, f0)?.with_input_fact(1, f1)?;
         let plan = model.into_optimized()?.into_runnable()?;
-        Ok(TractPolicy { plan, lidar_first })
+        Ok(TractPolicy { plan, lidar_first, layout })
+    }
+
+    /// The observation layout the model reads.
+    pub fn layout(&self) -> ObsLayout {
+        self.layout
     }
 
     /// The action for one observation.
@@ -461,9 +498,10 @@ impl TractPolicy {
     /// # Errors
     /// tract's error.
     pub fn run(&self, lidar: &Lidar, state: &[f32; STATE_LEN]) -> TractResult<[f32; ACTION_LEN]> {
+        let c = self.layout.channels();
         let l = tract_ndarray::Array4::from_shape_vec(
-            (1, OBS_C, 36, 6),
-            lidar.as_flattened().as_flattened().to_vec(),
+            (1, c, 36, 6),
+            lidar[..c].as_flattened().as_flattened().to_vec(),
         )?;
         let s = tract_ndarray::Array2::from_shape_vec((1, STATE_LEN), state.to_vec())?;
         let (a, b): (TValue, TValue) = (l.into_tensor().into(), s.into_tensor().into());

@@ -19,8 +19,8 @@ use std::io::{Read as _, Write as _};
 use std::path::Path;
 
 use p2m_core::dims::{MAP_H, MAP_W};
-use p2m_core::flow::{FlowEstimator, FrameStack, NoFlow, RawFlow};
-use p2m_core::nn::{ACTION_LEN, OBS_C, STATE_LEN};
+use p2m_core::flow::{FlowEstimator, FlowKind, FrameStack, NoFlow, RawFlow};
+use p2m_core::nn::{ACTION_LEN, OBS_C_MAX, STATE_LEN};
 use p2m_core::pipeline::FLAG_POLICY_COMMAND;
 use p2m_core::qflow::QFlow;
 use p2m_sim::bench::par_indexed;
@@ -33,8 +33,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-/// Values of one policy input's LiDAR tensor.
-pub const LIDAR_LEN: usize = OBS_C * MAP_W * MAP_H;
+/// Values of one policy input's LiDAR tensor, as the core's pipeline gives it: every
+/// channel of the range-flow layout (a paper-layout network reads the first three).
+pub const LIDAR_LEN: usize = OBS_C_MAX * MAP_W * MAP_H;
 /// Ticks per teacher/student segment (0.5 s).
 pub const SEGMENT_TICKS: u32 = 25;
 /// Correlation time of the expert's command noise, s.
@@ -43,7 +44,8 @@ pub const NOISE_TAU_S: f64 = 0.5;
 /// Labelled policy inputs, in columns.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Dataset {
-    /// `[N, 3, 36, 6]` policy LiDAR inputs.
+    /// `[N, 4, 36, 6]` policy LiDAR inputs (distance map, elevation and azimuth flow, range
+    /// change: the core's `Lidar`).
     pub lidar: Vec<f32>,
     /// `[N, 9]` state inputs.
     pub state: Vec<f32>,
@@ -51,7 +53,8 @@ pub struct Dataset {
     pub action: Vec<f32>,
 }
 
-const MAGIC: &[u8; 8] = b"P2MIMIT1";
+/// Version 2: four LiDAR channels per sample (version 1 had the paper's three).
+const MAGIC: &[u8; 8] = b"P2MIMIT2";
 
 impl Dataset {
     /// Samples held.
@@ -128,6 +131,13 @@ impl FlowEstimator for StudentFlow {
         match self {
             StudentFlow::Int8(n) => n.estimate(image0, image1, out),
             StudentFlow::None(n) => n.estimate(image0, image1, out),
+        }
+    }
+
+    fn kind(&self) -> FlowKind {
+        match self {
+            StudentFlow::Int8(n) => n.kind(),
+            StudentFlow::None(n) => n.kind(),
         }
     }
 }

@@ -7,7 +7,8 @@
 use p2m_core::dims::{MAP_H, MAP_W};
 use p2m_core::model::{encode, encoded_len, ModelKind, TensorOut};
 use p2m_core::nn::{
-    PolicyWeights, ACTION_LEN, FEAT, HIDDEN, LEAKY_SLOPE, LN_EPS, OBS_C, PH, PW, STATE_LEN,
+    Conv1Weights, ObsLayout, PolicyWeights, ACTION_LEN, FEAT, HIDDEN, LEAKY_SLOPE, LN_EPS,
+    OBS_C_MAX, PH, PW, STATE_LEN,
 };
 use std::collections::HashMap;
 
@@ -31,6 +32,7 @@ pub struct PolicyNet {
     pub ignore_last_action: bool,
     state_mask: Tensor,
     input_scale: Tensor,
+    layout: ObsLayout,
 }
 
 /// Fixed per-channel scales applied to the LiDAR input before the first convolution in
@@ -39,14 +41,17 @@ pub struct PolicyNet {
 /// 0.15, about the inverse standard deviations of the channels in the behaviour-cloning
 /// data (0.34, 0.18, 6.8). Without them the azimuth flow's large values (up to 60) take
 /// Adam's fixed step sizes as 40x larger function changes and the network overfits them.
-pub const INPUT_SCALE: [f32; OBS_C] = [1.0, 5.0, 0.15];
+/// The range-flow layout's fourth channel (range change / 2.5 m) takes 3: a mover nearing
+/// at 1.5 m/s, the movers' rms speed along the line of sight, reads -0.3.
+pub const INPUT_SCALE: [f32; OBS_C_MAX] = [1.0, 5.0, 0.15, 3.0];
 
 /// Where the last action sits in the state input.
 pub const LAST_ACTION_AT: usize = 6;
 
 /// `(name, shape, fan_in)` of every parameter, in model-file order.
-fn params() -> Vec<(&'static str, Vec<i64>, i64)> {
-    PolicyWeights::SHAPES
+fn params(layout: ObsLayout) -> Vec<(&'static str, Vec<i64>, i64)> {
+    layout
+        .shapes()
         .iter()
         .map(|(name, shape)| {
             let s: Vec<i64> = shape.iter().map(|&d| i64::from(d)).collect();
@@ -60,12 +65,18 @@ impl PolicyNet {
     /// A new network on `device`, initialised from `seed` as PyTorch initialises conv and
     /// linear layers (uniform +-1/sqrt(fan_in)), LayerNorm at (1, 0), the mean head 100x
     /// smaller (the reference's 0.01-gain actor), log-std 0 (sigma 1 m/s^2, the reference's).
+    /// The paper's observation layout.
     pub fn new(seed: i64, device: Device) -> Self {
+        Self::with_layout(seed, device, ObsLayout::Paper)
+    }
+
+    /// As [`PolicyNet::new`], reading the observation `layout`.
+    pub fn with_layout(seed: i64, device: Device, layout: ObsLayout) -> Self {
         tch::manual_seed(seed);
         let vs = nn::VarStore::new(device);
         let root = vs.root();
         let mut fan = 0i64;
-        for (name, shape, fan_in) in params() {
+        for (name, shape, fan_in) in params(layout) {
             let (layer, what) = name.split_once('.').unwrap_or((name, ""));
             if fan_in > 0 {
                 fan = fan_in;
@@ -92,9 +103,15 @@ impl PolicyNet {
         let mask: Vec<f32> =
             (0..STATE_LEN).map(|i| if i < LAST_ACTION_AT { 1.0 } else { 0.0 }).collect();
         let state_mask = Tensor::from_slice(&mask).to_device(device);
+        let c = layout.channels();
         let input_scale =
-            Tensor::from_slice(&INPUT_SCALE).view([1, OBS_C as i64, 1, 1]).to_device(device);
-        PolicyNet { vs, vars, ignore_last_action: false, state_mask, input_scale }
+            Tensor::from_slice(&INPUT_SCALE[..c]).view([1, c as i64, 1, 1]).to_device(device);
+        PolicyNet { vs, vars, ignore_last_action: false, state_mask, input_scale, layout }
+    }
+
+    /// The observation layout it reads.
+    pub fn layout(&self) -> ObsLayout {
+        self.layout
     }
 
     fn get(&self, name: &str) -> Tensor {
@@ -104,8 +121,10 @@ impl PolicyNet {
         })
     }
 
-    /// The shared trunk's 256 features for `lidar` `[N, 3, 36, 6]` and `state` `[N, 9]`.
+    /// The shared trunk's 256 features for `lidar` `[N, 4, 36, 6]` (the core's `Lidar`, of
+    /// which it reads its layout's channels) and `state` `[N, 9]`.
     pub fn trunk(&self, lidar: &Tensor, state: &Tensor) -> Tensor {
+        let lidar = lidar.narrow(1, 0, self.layout.channels() as i64);
         let conv = |x: &Tensor, l: &str, stride: [i64; 2]| {
             x.conv2d(
                 &self.get(&format!("{l}.weight")),
@@ -143,7 +162,7 @@ impl PolicyNet {
         x.linear(&self.get(&format!("{l}.weight")), Some(&self.get(&format!("{l}.bias"))))
     }
 
-    /// The mean action for `lidar` `[N, 3, 36, 6]` and `state` `[N, 9]`: `[N, 3]`, m/s^2.
+    /// The mean action for `lidar` `[N, 4, 36, 6]` and `state` `[N, 9]`: `[N, 3]`, m/s^2.
     pub fn forward(&self, lidar: &Tensor, state: &Tensor) -> Tensor {
         self.linear(&self.trunk(lidar, state), "actor")
     }
@@ -168,7 +187,7 @@ impl PolicyNet {
     /// # Errors
     /// A tensor could not be read back.
     pub fn weights(&self) -> Result<Box<PolicyWeights>, String> {
-        let mut w = Box::new(PolicyWeights::ZERO);
+        let mut w = Box::new(PolicyWeights::zero(self.layout));
         for (name, dst) in w.tensors_mut() {
             let t = self.get(name).detach().to_device(Device::Cpu).to_kind(Kind::Float);
             let v = Vec::<f32>::try_from(t.flatten(0, -1)).map_err(|e| format!("{name}: {e}"))?;
@@ -177,12 +196,16 @@ impl PolicyNet {
             }
             dst.copy_from_slice(&v);
         }
-        for out in &mut w.conv1_w {
-            for (ch, s) in out.iter_mut().zip(INPUT_SCALE) {
-                for x in ch.as_flattened_mut() {
-                    *x *= s;
-                }
-            }
+        let fold = |ch: &mut [[f32; p2m_core::nn::KH]; p2m_core::nn::KW], s: f32| {
+            ch.as_flattened_mut().iter_mut().for_each(|x| *x *= s)
+        };
+        match &mut w.conv1_w {
+            Conv1Weights::Paper(c) => c
+                .iter_mut()
+                .for_each(|out| out.iter_mut().zip(INPUT_SCALE).for_each(|(ch, s)| fold(ch, s))),
+            Conv1Weights::RangeFlow(c) => c
+                .iter_mut()
+                .for_each(|out| out.iter_mut().zip(INPUT_SCALE).for_each(|(ch, s)| fold(ch, s))),
         }
         if self.ignore_last_action {
             for row in &mut w.mlp1_w {
@@ -210,7 +233,8 @@ impl PolicyNet {
             })
             .collect::<Result<_, _>>()?;
         let t = w.tensors();
-        let mut list: Vec<TensorOut<'_>> = PolicyWeights::SHAPES
+        let shapes = w.shapes();
+        let mut list: Vec<TensorOut<'_>> = shapes
             .iter()
             .zip(t.iter())
             .map(|((name, shape), (_, data))| TensorOut { name, shape, data: (*data).into() })
@@ -228,8 +252,8 @@ impl PolicyNet {
     }
 }
 
-/// The input sizes the forward pass assumes.
-pub const LIDAR_SHAPE: [i64; 4] = [-1, OBS_C as i64, MAP_W as i64, MAP_H as i64];
+/// The input sizes the forward pass takes (the core's `Lidar`, every channel).
+pub const LIDAR_SHAPE: [i64; 4] = [-1, OBS_C_MAX as i64, MAP_W as i64, MAP_H as i64];
 /// The state input's width.
 pub const STATE_WIDTH: i64 = STATE_LEN as i64;
 /// The action's width.

@@ -162,7 +162,8 @@ impl Env {
         let n = MAP_W * MAP_H;
         self.lidar[..n].copy_from_slice(dm.0.as_flattened());
         self.lidar[n..2 * n].copy_from_slice(pf.0[0].as_flattened());
-        self.lidar[2 * n..].copy_from_slice(pf.0[1].as_flattened());
+        self.lidar[2 * n..3 * n].copy_from_slice(pf.0[1].as_flattened());
+        self.lidar[3 * n..].copy_from_slice(pf.0[2].as_flattened());
         let f = |v: [f64; 3]| v.map(|x| x as f32);
         let (p, v, g) = (f(self.env.vehicle.p), f(self.env.vehicle.v), f(self.env.goal));
         self.state = state_input(&p, &v, &self.last, &g);

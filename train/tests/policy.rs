@@ -33,6 +33,17 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     let m = Config::parse(&mt, "policy-motion.toml").unwrap();
     assert!(m.map_teacher && m.map_teacher_knows_motion && !c.map_teacher_knows_motion);
     assert_eq!((&m.flow, &m.worlds, &m.fit, &m.stage), (&c.flow, &c.worlds, &c.fit, &c.stage));
+    // The range-flow policy: the observation, its flow network and the knowing teacher.
+    let rt = std::fs::read_to_string(root().join("train/policy-range.toml")).unwrap();
+    let r = Config::parse(&rt, "policy-range.toml").unwrap();
+    assert_eq!(r.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow));
+    assert_eq!(c.layout(), Some(p2m_core::nn::ObsLayout::Paper), "the default");
+    assert_eq!(r.flow, "models/flow-range.p2mm");
+    assert!(r.map_teacher && r.map_teacher_knows_motion);
+    assert_eq!((&r.worlds, &r.fit, &r.stage, &r.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
+    let e = Config::parse(&rt.replacen("obs = \"range-flow\"\n", "obs = \"range\"\n", 1), "p.toml")
+        .unwrap_err();
+    assert!(e.contains("key `obs`") && e.contains("\"range\""), "{e}");
 
     let e = Config::parse(&text.replacen("noise_m_s2", "noise_ms2", 1), "p.toml").unwrap_err();
     assert!(e.starts_with("p.toml: key `stage[0]") && e.contains("noise_ms2"), "{e}");
@@ -206,7 +217,7 @@ fn map_taught(
 
 /// Sample `i` of a recording: the policy's LiDAR input and state.
 fn sample(d: &Dataset, i: usize) -> (p2m_core::nn::Lidar, [f32; STATE_LEN]) {
-    let mut lidar: p2m_core::nn::Lidar = [[[0.0; 6]; 36]; 3];
+    let mut lidar: p2m_core::nn::Lidar = [[[0.0; 6]; 36]; p2m_core::nn::OBS_C_MAX];
     for (k, v) in lidar.as_flattened_mut().as_flattened_mut().iter_mut().enumerate() {
         *v = d.lidar[i * LIDAR_LEN + k];
     }
@@ -256,9 +267,19 @@ fn the_map_teacher_knowing_the_motion_labels_otherwise_among_movers() {
     assert!(differ * 20 > d.len(), "labels differ on {differ} of {} ticks", d.len());
 }
 
+/// Both observation layouts: the exported file declares the network's, and the core runs
+/// it as the network does (the range-flow one reading the fourth channel, the paper's not).
 #[test]
 fn the_exported_policy_is_the_trained_network_in_the_core() {
-    let net = PolicyNet::new(7, tch::Device::Cpu);
+    use p2m_core::nn::ObsLayout;
+    for layout in ObsLayout::ALL {
+        exported_matches_core(layout);
+    }
+}
+
+fn exported_matches_core(layout: p2m_core::nn::ObsLayout) {
+    let net = PolicyNet::with_layout(7, tch::Device::Cpu, layout);
+    assert_eq!(net.layout(), layout);
     // Make the mean head matter (it starts 100x small).
     tch::no_grad(|| {
         for (name, mut t) in net.vs.variables() {
@@ -279,12 +300,35 @@ fn the_exported_policy_is_the_trained_network_in_the_core() {
         state: (0..n * STATE_LEN).map(|_| next()).collect(),
         action: vec![0.0; n * ACTION_LEN],
     };
+    let view = p2m_core::model::ModelView::parse(&model).unwrap();
+    let mut w = Box::new(p2m_core::nn::PolicyWeights::ZERO);
+    w.load(&view).unwrap();
+    assert_eq!(w.layout(), layout, "the file declares the layout");
     let worst = core_agreement(&net, &model, &d, n).unwrap();
-    assert!(worst <= TCH_VS_CORE_M_S2, "{worst:e}");
+    assert!(worst <= TCH_VS_CORE_M_S2, "{layout}: {worst:e}");
     // And it is a real comparison: another network's file disagrees.
-    let other = PolicyNet::new(8, tch::Device::Cpu);
+    let other = PolicyNet::with_layout(8, tch::Device::Cpu, layout);
     let mismatch = core_agreement(&other, &model, &d, n).unwrap();
-    assert!(mismatch > 100.0 * TCH_VS_CORE_M_S2, "{mismatch:e}");
+    assert!(mismatch > 100.0 * TCH_VS_CORE_M_S2, "{layout}: {mismatch:e}");
+    // The fourth channel: read by the range-flow network alone, on both sides.
+    let mut zeroed = d.clone();
+    let per = 36 * 6;
+    for i in 0..n {
+        zeroed.lidar[i * LIDAR_LEN + 3 * per..(i + 1) * LIDAR_LEN].fill(0.0);
+    }
+    let a = tch::no_grad(|| {
+        let t = |d: &Dataset| {
+            let l = tch::Tensor::from_slice(&d.lidar).view(p2m_train::policynet::LIDAR_SHAPE);
+            let s = tch::Tensor::from_slice(&d.state).view([n as i64, STATE_LEN as i64]);
+            net.forward(&l, &s)
+        };
+        (t(&d) - t(&zeroed)).abs().max().double_value(&[])
+    });
+    match layout {
+        p2m_core::nn::ObsLayout::Paper => assert_eq!(a, 0.0),
+        p2m_core::nn::ObsLayout::RangeFlow => assert!(a > 1e-3, "channel 3 changes nothing"),
+    }
+    assert!(core_agreement(&net, &model, &zeroed, n).unwrap() <= TCH_VS_CORE_M_S2);
 }
 
 /// The mirror augmentation's bin map is the core raycast's: a point and its x -> -x image

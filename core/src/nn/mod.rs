@@ -35,14 +35,22 @@ const fn shape4(s: &[u32]) -> [u32; 4] {
     out
 }
 
-/// Policy input channels (distance map, elevation flow, azimuth flow).
+/// Policy input channels of the paper's layout (distance map, elevation flow, azimuth flow).
 pub const OBS_C: usize = 3;
+/// Policy input channels of the range-flow layout: the paper's three, then the change of
+/// range over the flow pair (`PointFlow` channel 2, m / [`FLOW_SCALE_RANGE_M`]).
+///
+/// [`FLOW_SCALE_RANGE_M`]: crate::dims::FLOW_SCALE_RANGE_M
+pub const OBS_C_RANGE: usize = 4;
+/// Channels of [`Lidar`]: the widest layout's. A paper-layout policy reads the first
+/// [`OBS_C`] and never the rest.
+pub const OBS_C_MAX: usize = OBS_C_RANGE;
 /// State values: unit vector to the goal (3), velocity / 5 (3), last action / 10 (3).
 pub const STATE_LEN: usize = 9;
 /// Action: world-frame acceleration command, m/s^2.
 pub const ACTION_LEN: usize = 3;
 
-/// Conv1: 3 -> 4, kernel (5, 3), stride (1, 1), pad (2, 1).
+/// Conv1: 3 (or 4, [`ObsLayout::RangeFlow`]) -> 4, kernel (5, 3), stride (1, 1), pad (2, 1).
 pub const C1: usize = 4;
 /// Conv2: 4 -> 16, stride (2, 1).
 pub const C2: usize = 16;
@@ -92,11 +100,178 @@ const _: () = {
     assert!(FLAT == 432, "spec: flatten to 432");
 };
 
+/// Which observation a policy reads, declared by its model file through the input channels
+/// of `conv1.weight` (`[4, 3 | 4, 5, 3]`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ObsLayout {
+    /// The paper's 3 x 36 x 6: distance map, elevation flow, azimuth flow.
+    Paper,
+    /// 4 x 36 x 6: the paper's channels, then the range change ([`OBS_C_RANGE`]).
+    RangeFlow,
+}
+
+impl ObsLayout {
+    /// Both layouts, the paper's first.
+    pub const ALL: [ObsLayout; 2] = [ObsLayout::Paper, ObsLayout::RangeFlow];
+
+    /// Input channels.
+    pub const fn channels(self) -> usize {
+        match self {
+            ObsLayout::Paper => OBS_C,
+            ObsLayout::RangeFlow => OBS_C_RANGE,
+        }
+    }
+
+    /// The layout with `channels` input channels, if there is one.
+    pub const fn from_channels(channels: usize) -> Option<ObsLayout> {
+        match channels {
+            OBS_C => Some(ObsLayout::Paper),
+            OBS_C_RANGE => Some(ObsLayout::RangeFlow),
+            _ => None,
+        }
+    }
+
+    /// A short name for logs and reports: `paper-3x36x6` or `range-flow-4x36x6`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            ObsLayout::Paper => "paper-3x36x6",
+            ObsLayout::RangeFlow => "range-flow-4x36x6",
+        }
+    }
+
+    /// Every tensor's model-file name and shape (PyTorch's), in file order.
+    pub const fn shapes(self) -> [(&'static str, &'static [u32]); 20] {
+        let mut s = SHAPES_PAPER;
+        if let ObsLayout::RangeFlow = self {
+            s[0].1 = &[C1 as u32, OBS_C_RANGE as u32, KW as u32, KH as u32];
+        }
+        s
+    }
+
+    /// Bytes of a policy model file of this layout as [`PolicyWeights::encode`] writes it.
+    pub const fn file_len(self) -> usize {
+        let shapes = self.shapes();
+        let mut len: usize = 0;
+        let mut i = 0;
+        while i < shapes.len() {
+            let shape = shapes[i].1;
+            let mut n = 1;
+            let mut d = 0;
+            while d < shape.len() {
+                n *= shape[d] as usize;
+                d += 1;
+            }
+            len = len.div_ceil(crate::model::TENSOR_ALIGN) * crate::model::TENSOR_ALIGN + 4 * n;
+            i += 1;
+        }
+        let table = crate::model::HEADER_LEN + shapes.len() * crate::model::ENTRY_LEN;
+        table.div_ceil(crate::model::DATA_ALIGN) * crate::model::DATA_ALIGN
+            + len.div_ceil(crate::model::TENSOR_ALIGN) * crate::model::TENSOR_ALIGN
+    }
+
+    /// Number of parameters evaluated at run time.
+    pub const fn params(self) -> usize {
+        C1 * self.channels() * KW * KH
+            + C1
+            + C2 * C1 * KW * KH
+            + C2
+            + C3 * C2 * KW * KH
+            + C3
+            + FEAT * FLAT
+            + 3 * FEAT
+            + HIDDEN * (FEAT + STATE_LEN)
+            + 3 * HIDDEN
+            + HIDDEN * HIDDEN
+            + 3 * HIDDEN
+            + ACTION_LEN * HIDDEN
+            + ACTION_LEN
+    }
+}
+
+impl core::fmt::Display for ObsLayout {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The paper layout's tensors, names and shapes, in file order.
+const SHAPES_PAPER: [(&str, &[u32]); 20] = [
+    ("conv1.weight", &[C1 as u32, OBS_C as u32, KW as u32, KH as u32]),
+    ("conv1.bias", &[C1 as u32]),
+    ("conv2.weight", &[C2 as u32, C1 as u32, KW as u32, KH as u32]),
+    ("conv2.bias", &[C2 as u32]),
+    ("conv3.weight", &[C3 as u32, C2 as u32, KW as u32, KH as u32]),
+    ("conv3.bias", &[C3 as u32]),
+    ("fc.weight", &[FEAT as u32, FLAT as u32]),
+    ("fc.bias", &[FEAT as u32]),
+    ("ln0.weight", &[FEAT as u32]),
+    ("ln0.bias", &[FEAT as u32]),
+    ("mlp1.weight", &[HIDDEN as u32, (FEAT + STATE_LEN) as u32]),
+    ("mlp1.bias", &[HIDDEN as u32]),
+    ("ln1.weight", &[HIDDEN as u32]),
+    ("ln1.bias", &[HIDDEN as u32]),
+    ("mlp2.weight", &[HIDDEN as u32, HIDDEN as u32]),
+    ("mlp2.bias", &[HIDDEN as u32]),
+    ("ln2.weight", &[HIDDEN as u32]),
+    ("ln2.bias", &[HIDDEN as u32]),
+    ("actor.weight", &[ACTION_LEN as u32, HIDDEN as u32]),
+    ("actor.bias", &[ACTION_LEN as u32]),
+];
+
+/// Conv1's weights `[co][ci][kw][kh]`, as many input channels as the layout has.
+#[derive(Clone, Debug, PartialEq)]
+// No heap in the core to box into; the 240 bytes between the variants are nothing beside
+// the policy's 1.3 MB.
+#[allow(clippy::large_enum_variant)]
+pub enum Conv1Weights {
+    /// [`ObsLayout::Paper`].
+    Paper([[[[f32; KH]; KW]; OBS_C]; C1]),
+    /// [`ObsLayout::RangeFlow`].
+    RangeFlow([[[[f32; KH]; KW]; OBS_C_RANGE]; C1]),
+}
+
+impl Conv1Weights {
+    /// All zeros, for `layout`.
+    pub const fn zero(layout: ObsLayout) -> Conv1Weights {
+        match layout {
+            ObsLayout::Paper => Conv1Weights::Paper([[[[0.0; KH]; KW]; OBS_C]; C1]),
+            ObsLayout::RangeFlow => Conv1Weights::RangeFlow([[[[0.0; KH]; KW]; OBS_C_RANGE]; C1]),
+        }
+    }
+
+    /// The layout these weights read.
+    pub const fn layout(&self) -> ObsLayout {
+        match self {
+            Conv1Weights::Paper(_) => ObsLayout::Paper,
+            Conv1Weights::RangeFlow(_) => ObsLayout::RangeFlow,
+        }
+    }
+
+    /// Flat, in the model file's order.
+    pub fn as_flat(&self) -> &[f32] {
+        match self {
+            Conv1Weights::Paper(w) => w.as_flattened().as_flattened().as_flattened(),
+            Conv1Weights::RangeFlow(w) => w.as_flattened().as_flattened().as_flattened(),
+        }
+    }
+
+    /// Flat and mutable, in the model file's order.
+    pub fn as_flat_mut(&mut self) -> &mut [f32] {
+        match self {
+            Conv1Weights::Paper(w) => w.as_flattened_mut().as_flattened_mut().as_flattened_mut(),
+            Conv1Weights::RangeFlow(w) => {
+                w.as_flattened_mut().as_flattened_mut().as_flattened_mut()
+            }
+        }
+    }
+}
+
 /// The policy's weights, in PyTorch's layouts (the names are those of the model file).
 #[derive(Clone)]
 #[allow(missing_docs)]
 pub struct PolicyWeights {
-    pub conv1_w: [[[[f32; KH]; KW]; OBS_C]; C1],
+    /// Conv1, whose input channels are the observation's layout.
+    pub conv1_w: Conv1Weights,
     pub conv1_b: [f32; C1],
     pub conv2_w: [[[[f32; KH]; KW]; C1]; C2],
     pub conv2_b: [f32; C2],
@@ -119,9 +294,23 @@ pub struct PolicyWeights {
 }
 
 impl PolicyWeights {
-    /// All zeros (fill before use).
-    pub const ZERO: PolicyWeights = PolicyWeights {
-        conv1_w: [[[[0.0; KH]; KW]; OBS_C]; C1],
+    /// All zeros, the paper's layout (fill before use).
+    pub const ZERO: PolicyWeights = PolicyWeights::zero(ObsLayout::Paper);
+
+    /// All zeros, for `layout` (fill before use).
+    pub const fn zero(layout: ObsLayout) -> PolicyWeights {
+        let mut w = PolicyWeights::ZERO_PAPER;
+        w.conv1_w = Conv1Weights::zero(layout);
+        w
+    }
+
+    /// The observation these weights read.
+    pub const fn layout(&self) -> ObsLayout {
+        self.conv1_w.layout()
+    }
+
+    const ZERO_PAPER: PolicyWeights = PolicyWeights {
+        conv1_w: Conv1Weights::zero(ObsLayout::Paper),
         conv1_b: [0.0; C1],
         conv2_w: [[[[0.0; KH]; KW]; C1]; C2],
         conv2_b: [0.0; C2],
@@ -146,7 +335,7 @@ impl PolicyWeights {
     /// Every tensor as a flat mutable slice, in model-file order (PyTorch names).
     pub fn tensors_mut(&mut self) -> [(&'static str, &mut [f32]); 20] {
         [
-            ("conv1.weight", self.conv1_w.as_flattened_mut().as_flattened_mut().as_flattened_mut()),
+            ("conv1.weight", self.conv1_w.as_flat_mut()),
             ("conv1.bias", &mut self.conv1_b),
             ("conv2.weight", self.conv2_w.as_flattened_mut().as_flattened_mut().as_flattened_mut()),
             ("conv2.bias", &mut self.conv2_b),
@@ -169,29 +358,11 @@ impl PolicyWeights {
         ]
     }
 
-    /// Every tensor's model-file name and shape (PyTorch's), in file order.
-    pub const SHAPES: [(&'static str, &'static [u32]); 20] = [
-        ("conv1.weight", &[C1 as u32, OBS_C as u32, KW as u32, KH as u32]),
-        ("conv1.bias", &[C1 as u32]),
-        ("conv2.weight", &[C2 as u32, C1 as u32, KW as u32, KH as u32]),
-        ("conv2.bias", &[C2 as u32]),
-        ("conv3.weight", &[C3 as u32, C2 as u32, KW as u32, KH as u32]),
-        ("conv3.bias", &[C3 as u32]),
-        ("fc.weight", &[FEAT as u32, FLAT as u32]),
-        ("fc.bias", &[FEAT as u32]),
-        ("ln0.weight", &[FEAT as u32]),
-        ("ln0.bias", &[FEAT as u32]),
-        ("mlp1.weight", &[HIDDEN as u32, (FEAT + STATE_LEN) as u32]),
-        ("mlp1.bias", &[HIDDEN as u32]),
-        ("ln1.weight", &[HIDDEN as u32]),
-        ("ln1.bias", &[HIDDEN as u32]),
-        ("mlp2.weight", &[HIDDEN as u32, HIDDEN as u32]),
-        ("mlp2.bias", &[HIDDEN as u32]),
-        ("ln2.weight", &[HIDDEN as u32]),
-        ("ln2.bias", &[HIDDEN as u32]),
-        ("actor.weight", &[ACTION_LEN as u32, HIDDEN as u32]),
-        ("actor.bias", &[ACTION_LEN as u32]),
-    ];
+    /// Every tensor's model-file name and shape (PyTorch's), in file order, for these
+    /// weights' layout.
+    pub const fn shapes(&self) -> [(&'static str, &'static [u32]); 20] {
+        self.layout().shapes()
+    }
 
     /// Tensors carried in a policy file but not evaluated at run time (PPO's critic head
     /// and the action log-std); checked when present.
@@ -204,7 +375,7 @@ impl PolicyWeights {
     /// Every tensor as a flat slice, in model-file order.
     pub fn tensors(&self) -> [(&'static str, &[f32]); 20] {
         [
-            ("conv1.weight", self.conv1_w.as_flattened().as_flattened().as_flattened()),
+            ("conv1.weight", self.conv1_w.as_flat()),
             ("conv1.bias", &self.conv1_b),
             ("conv2.weight", self.conv2_w.as_flattened().as_flattened().as_flattened()),
             ("conv2.bias", &self.conv2_b),
@@ -227,44 +398,33 @@ impl PolicyWeights {
         ]
     }
 
-    /// Bytes of the policy's model file as [`PolicyWeights::encode`] writes it.
-    pub const FILE_LEN: usize = {
-        let mut len: usize = 0;
-        let mut i = 0;
-        while i < Self::SHAPES.len() {
-            let shape = Self::SHAPES[i].1;
-            let mut n = 1;
-            let mut d = 0;
-            while d < shape.len() {
-                n *= shape[d] as usize;
-                d += 1;
-            }
-            len = len.div_ceil(crate::model::TENSOR_ALIGN) * crate::model::TENSOR_ALIGN + 4 * n;
-            i += 1;
-        }
-        let table = crate::model::HEADER_LEN + Self::SHAPES.len() * crate::model::ENTRY_LEN;
-        table.div_ceil(crate::model::DATA_ALIGN) * crate::model::DATA_ALIGN
-            + len.div_ceil(crate::model::TENSOR_ALIGN) * crate::model::TENSOR_ALIGN
-    };
+    /// Bytes of the largest policy model file [`PolicyWeights::encode`] writes (the
+    /// range-flow layout's): a buffer this long holds either layout.
+    pub const MAX_FILE_LEN: usize = ObsLayout::RangeFlow.file_len();
+
+    /// Bytes of these weights' model file ([`ObsLayout::file_len`]).
+    pub const fn file_len(&self) -> usize {
+        self.layout().file_len()
+    }
 
     /// Writes the weights as a core policy model file into `out` (at least
-    /// [`Self::FILE_LEN`] bytes); returns its length. No allocation.
+    /// [`Self::file_len`] bytes); returns its length. No allocation.
     ///
     /// # Errors
     /// [`EncodeError::BufferTooSmall`](crate::model::EncodeError) for a short buffer.
     pub fn encode(&self, out: &mut [u8]) -> Result<usize, crate::model::EncodeError> {
         let t = self.tensors();
-        let list: [crate::model::TensorOut<'_>; 20] =
-            core::array::from_fn(|i| crate::model::TensorOut {
-                name: Self::SHAPES[i].0,
-                shape: Self::SHAPES[i].1,
-                data: t[i].1.into(),
-            });
+        let shapes = self.shapes();
+        let list: [crate::model::TensorOut<'_>; 20] = core::array::from_fn(|i| {
+            crate::model::TensorOut { name: shapes[i].0, shape: shapes[i].1, data: t[i].1.into() }
+        });
         crate::model::encode(ModelKind::Policy, &list, out)
     }
 
-    /// Loads the weights from a checked policy file: the kind, every name and shape of
-    /// [`Self::SHAPES`] (and of [`Self::CARRIED`] where present), every value finite.
+    /// Loads the weights from a checked policy file: the kind, the layout (`conv1.weight`
+    /// with 3 or 4 input channels; any other shape is refused against the paper's), every
+    /// name and shape of [`ObsLayout::shapes`] (and of [`Self::CARRIED`] where present),
+    /// every value finite.
     ///
     /// # Errors
     /// The first problem, as a [`ModelError`]; `self` may then be partly overwritten.
@@ -280,7 +440,14 @@ impl PolicyWeights {
                 view.f32_tensor(name, shape4(shape))?;
             }
         }
-        for ((name, shape), (_, dst)) in Self::SHAPES.iter().zip(self.tensors_mut()) {
+        let layout = view
+            .find("conv1.weight")
+            .and_then(|t| ObsLayout::from_channels(t.shape[1] as usize))
+            .unwrap_or(ObsLayout::Paper);
+        if self.layout() != layout {
+            self.conv1_w = Conv1Weights::zero(layout);
+        }
+        for ((name, shape), (_, dst)) in layout.shapes().iter().zip(self.tensors_mut()) {
             let t = view.f32_tensor(name, shape4(shape))?;
             for (d, v) in dst.iter_mut().zip(t.f32s()) {
                 *d = v;
@@ -289,25 +456,19 @@ impl PolicyWeights {
         Ok(())
     }
 
-    /// Number of parameters evaluated at run time.
-    pub const PARAMS: usize = C1 * OBS_C * KW * KH
-        + C1
-        + C2 * C1 * KW * KH
-        + C2
-        + C3 * C2 * KW * KH
-        + C3
-        + FEAT * FLAT
-        + 3 * FEAT
-        + HIDDEN * (FEAT + STATE_LEN)
-        + 3 * HIDDEN
-        + HIDDEN * HIDDEN
-        + 3 * HIDDEN
-        + ACTION_LEN * HIDDEN
-        + ACTION_LEN;
+    /// Number of parameters evaluated at run time, the paper's layout
+    /// ([`ObsLayout::params`] for the other).
+    pub const PARAMS: usize = ObsLayout::Paper.params();
 }
 
-/// The policy input: `[channel][azimuth 36][elevation 6]`.
-pub type Lidar = [[[f32; MAP_H]; MAP_W]; OBS_C];
+/// The policy input: `[channel][azimuth 36][elevation 6]`, channels in the range-flow
+/// layout's order (a paper-layout policy reads the first [`OBS_C`]).
+pub type Lidar = [[[f32; MAP_H]; MAP_W]; OBS_C_MAX];
+
+/// The paper layout's channels of `lidar`.
+fn paper_channels(lidar: &Lidar) -> [[[f32; MAP_H]; MAP_W]; OBS_C] {
+    [lidar[0], lidar[1], lidar[2]]
+}
 
 /// Activations of one forward pass (no allocation; about 6 KiB).
 #[derive(Clone)]
@@ -383,7 +544,17 @@ pub fn policy_forward_ref(
     state: &[f32; STATE_LEN],
     s: &mut PolicyScratch,
 ) -> [f32; ACTION_LEN] {
-    conv2d_ref::<OBS_C, C1, MAP_W, MAP_H, W1, H1, 1, 1>(lidar, &w.conv1_w, &w.conv1_b, &mut s.a1);
+    match &w.conv1_w {
+        Conv1Weights::Paper(c) => conv2d_ref::<OBS_C, C1, MAP_W, MAP_H, W1, H1, 1, 1>(
+            &paper_channels(lidar),
+            c,
+            &w.conv1_b,
+            &mut s.a1,
+        ),
+        Conv1Weights::RangeFlow(c) => conv2d_ref::<OBS_C_RANGE, C1, MAP_W, MAP_H, W1, H1, 1, 1>(
+            lidar, c, &w.conv1_b, &mut s.a1,
+        ),
+    }
     elu3(&mut s.a1);
     conv2d_ref::<C1, C2, W1, H1, W2, H2, 2, 1>(&s.a1, &w.conv2_w, &w.conv2_b, &mut s.a2);
     elu3(&mut s.a2);
@@ -408,12 +579,20 @@ fn transpose<const I: usize, const O: usize>(w: &[[f32; I]; O], t: &mut [[f32; O
     }
 }
 
+/// Conv1's weights transposed for [`conv2d_co`], per layout.
+#[derive(Clone)]
+#[allow(clippy::large_enum_variant)] // as `Conv1Weights`
+enum Conv1T {
+    Paper([[[[f32; C1]; KH]; KW]; OBS_C]),
+    RangeFlow([[[[f32; C1]; KH]; KW]; OBS_C_RANGE]),
+}
+
 /// The policy prepared for fast inference: dense weights transposed once, kernels that give
 /// the reference's bits ([`policy_forward_ref`]) several times faster.
 #[derive(Clone)]
 pub struct Policy {
     w: PolicyWeights,
-    conv1_t: [[[[f32; C1]; KH]; KW]; OBS_C],
+    conv1_t: Conv1T,
     conv2_t: [[[[f32; C2]; KH]; KW]; C1],
     conv3_t: [[[[f32; C3]; KH]; KW]; C2],
     fc_t: [[[f32; DENSE_BLOCK]; FLAT]; FEAT / DENSE_BLOCK],
@@ -443,7 +622,18 @@ impl Policy {
 
     fn transpose_all(&mut self) {
         let w = &self.w;
-        conv_weights_t(&w.conv1_w, &mut self.conv1_t);
+        self.conv1_t = match &w.conv1_w {
+            Conv1Weights::Paper(c) => {
+                let mut t = [[[[0.0; C1]; KH]; KW]; OBS_C];
+                conv_weights_t(c, &mut t);
+                Conv1T::Paper(t)
+            }
+            Conv1Weights::RangeFlow(c) => {
+                let mut t = [[[[0.0; C1]; KH]; KW]; OBS_C_RANGE];
+                conv_weights_t(c, &mut t);
+                Conv1T::RangeFlow(t)
+            }
+        };
         conv_weights_t(&w.conv2_w, &mut self.conv2_t);
         conv_weights_t(&w.conv3_w, &mut self.conv3_t);
         block_weights(&w.fc_w, &mut self.fc_t);
@@ -455,7 +645,7 @@ impl Policy {
     /// All zeros, to be filled by [`Policy::prepare`].
     pub const ZERO: Policy = Policy {
         w: PolicyWeights::ZERO,
-        conv1_t: [[[[0.0; C1]; KH]; KW]; OBS_C],
+        conv1_t: Conv1T::Paper([[[[0.0; C1]; KH]; KW]; OBS_C]),
         conv2_t: [[[[0.0; C2]; KH]; KW]; C1],
         conv3_t: [[[[0.0; C3]; KH]; KW]; C2],
         fc_t: [[[0.0; DENSE_BLOCK]; FLAT]; FEAT / DENSE_BLOCK],
@@ -465,15 +655,25 @@ impl Policy {
         s: PolicyScratch::new(),
     };
 
+    /// The observation this policy reads.
+    pub const fn layout(&self) -> ObsLayout {
+        self.w.layout()
+    }
+
     /// The policy mean for one observation; the same bits as [`policy_forward_ref`].
     pub fn forward(&mut self, lidar: &Lidar, state: &[f32; STATE_LEN]) -> [f32; ACTION_LEN] {
         let (w, s) = (&self.w, &mut self.s);
-        conv2d_co::<OBS_C, C1, MAP_W, MAP_H, W1, H1, 1, 1>(
-            lidar,
-            &self.conv1_t,
-            &w.conv1_b,
-            &mut s.a1,
-        );
+        match &self.conv1_t {
+            Conv1T::Paper(t) => conv2d_co::<OBS_C, C1, MAP_W, MAP_H, W1, H1, 1, 1>(
+                &paper_channels(lidar),
+                t,
+                &w.conv1_b,
+                &mut s.a1,
+            ),
+            Conv1T::RangeFlow(t) => conv2d_co::<OBS_C_RANGE, C1, MAP_W, MAP_H, W1, H1, 1, 1>(
+                lidar, t, &w.conv1_b, &mut s.a1,
+            ),
+        }
         elu3(&mut s.a1);
         conv2d_co::<C1, C2, W1, H1, W2, H2, 2, 1>(&s.a1, &self.conv2_t, &w.conv2_b, &mut s.a2);
         elu3(&mut s.a2);

@@ -39,7 +39,7 @@ fn fast_kernels_are_bit_identical_to_the_reference() {
     Policy::prepare(&pw, &mut p);
     let mut s = Box::new(PolicyScratch::new());
     for _ in 0..50 {
-        let mut obs: Lidar = [[[0.0; 6]; 36]; 3];
+        let mut obs: Lidar = [[[0.0; 6]; 36]; OBS_C_MAX];
         obs.as_flattened_mut().as_flattened_mut().iter_mut().for_each(|v| *v = 2.5 * r());
         let st: [f32; STATE_LEN] = core::array::from_fn(|_| 4.0 * r());
         let want = policy_forward_ref(&pw, &obs, &st, &mut s);
@@ -60,7 +60,8 @@ fn random_weights(seed: u64) -> Box<PolicyWeights> {
 
 fn encode_policy(w: &PolicyWeights, extra: &[crate::model::TensorOut<'_>]) -> std::vec::Vec<u8> {
     use crate::model::{encode, encoded_len, TensorOut};
-    let mut list: std::vec::Vec<TensorOut<'_>> = PolicyWeights::SHAPES
+    let mut list: std::vec::Vec<TensorOut<'_>> = w
+        .shapes()
         .iter()
         .zip(w.tensors())
         .map(|((name, shape), (_, data))| TensorOut { name, shape, data: data.into() })
@@ -119,7 +120,8 @@ fn damaged_model_files_are_refused_with_typed_errors() {
     assert_eq!(load(&b, &mut out), Err(E::BadMagic));
     // Wrong shape: a user's checkpoint with an 8-channel first conv.
     let mut wrong = std::vec::Vec::new();
-    for ((name, shape), (_, data)) in PolicyWeights::SHAPES.iter().zip(w.tensors()) {
+    let shapes = w.shapes();
+    for ((name, shape), (_, data)) in shapes.iter().zip(w.tensors()) {
         wrong.push((name, if *name == "conv1.bias" { &[2u32, 2][..] } else { *shape }, data));
     }
     let list: std::vec::Vec<_> = wrong
@@ -140,7 +142,8 @@ fn damaged_model_files_are_refused_with_typed_errors() {
         Err(E::NonFinite { name: "mlp2.weight", index: 3 * HIDDEN + 7 })
     );
     // A missing tensor.
-    let list: std::vec::Vec<_> = PolicyWeights::SHAPES
+    let list: std::vec::Vec<_> = w
+        .shapes()
         .iter()
         .zip(w.tensors())
         .filter(|((n, _), _)| *n != "ln2.bias")
@@ -244,4 +247,92 @@ fn conv_matches_a_hand_computed_value() {
     conv2d_ref::<1, 1, 36, 6, 36, 6, 1, 1>(&input, &w, &[0.5], &mut out);
     assert_eq!(out[0][10][3], 15.5);
     assert_eq!(out[0][0][0], 6.5);
+}
+
+/// Both layouts: the fast pass gives the reference's bits; a paper-layout policy never
+/// reads the fourth channel, and a range-flow one does.
+#[test]
+fn each_layout_reads_its_own_channels() {
+    let mut r = seeded(21);
+    for layout in ObsLayout::ALL {
+        let mut pw = Box::new(PolicyWeights::zero(layout));
+        for (name, t) in pw.tensors_mut() {
+            let gain = name.starts_with("ln") && name.ends_with("weight");
+            t.iter_mut().for_each(|v| *v = if gain { 1.0 + r() } else { r() });
+        }
+        assert_eq!(pw.tensors()[0].1.len(), C1 * layout.channels() * KW * KH);
+        assert_eq!(pw.shapes()[0].1[1] as usize, layout.channels());
+        let mut p = Box::new(Policy::ZERO);
+        Policy::prepare(&pw, &mut p);
+        assert_eq!(p.layout(), layout);
+        let mut s = Box::new(PolicyScratch::new());
+        let mut changed = 0;
+        for _ in 0..20 {
+            let mut obs: Lidar = [[[0.0; 6]; 36]; OBS_C_MAX];
+            obs.as_flattened_mut().as_flattened_mut().iter_mut().for_each(|v| *v = 2.5 * r());
+            let st: [f32; STATE_LEN] = core::array::from_fn(|_| 4.0 * r());
+            let want = policy_forward_ref(&pw, &obs, &st, &mut s);
+            assert_eq!(p.forward(&obs, &st).map(f32::to_bits), want.map(f32::to_bits));
+            let mut other = obs;
+            other[3].as_flattened_mut().iter_mut().for_each(|v| *v = 2.5 * r());
+            let got = p.forward(&other, &st);
+            assert_eq!(
+                got.map(f32::to_bits),
+                policy_forward_ref(&pw, &other, &st, &mut s).map(f32::to_bits)
+            );
+            changed += (got != want) as u32;
+        }
+        match layout {
+            ObsLayout::Paper => assert_eq!(changed, 0, "the paper layout read channel 3"),
+            ObsLayout::RangeFlow => assert_eq!(changed, 20, "channel 3 was ignored"),
+        }
+    }
+}
+
+/// A model file declares its layout; the file round-trips it, and a layout with another
+/// channel count is refused against the paper's shape.
+#[test]
+fn the_model_file_declares_the_layout() {
+    use crate::model::ModelError as E;
+    let mut r = seeded(5);
+    for layout in ObsLayout::ALL {
+        let mut w = Box::new(PolicyWeights::zero(layout));
+        w.tensors_mut().into_iter().for_each(|(_, t)| t.iter_mut().for_each(|v| *v = r()));
+        let mut buf = std::vec![0u8; PolicyWeights::MAX_FILE_LEN];
+        let n = w.encode(&mut buf).unwrap();
+        assert_eq!(n, layout.file_len());
+        assert_eq!(n, w.file_len());
+        // Loaded into weights of the other layout: the file's wins.
+        let mut back = Box::new(PolicyWeights::zero(ObsLayout::ALL[1 - layout as usize]));
+        back.load(&ModelView::parse(&buf[..n]).unwrap()).unwrap();
+        assert_eq!(back.layout(), layout);
+        for ((_, a), (_, b)) in w.tensors().iter().zip(back.tensors()) {
+            assert_eq!(*a, b);
+        }
+    }
+    assert!(ObsLayout::Paper.file_len() < ObsLayout::RangeFlow.file_len());
+    assert_eq!(ObsLayout::RangeFlow.params() - ObsLayout::Paper.params(), C1 * KW * KH);
+    // Five input channels: refused, naming the paper's shape.
+    let w = random_weights(3);
+    let conv5 = [0.1f32; C1 * 5 * KW * KH];
+    let shape5 = [C1 as u32, 5, KW as u32, KH as u32];
+    let list: std::vec::Vec<_> = w
+        .shapes()
+        .iter()
+        .zip(w.tensors())
+        .map(|((name, shape), (_, data))| {
+            if *name == "conv1.weight" {
+                crate::model::TensorOut { name, shape: &shape5, data: (&conv5[..]).into() }
+            } else {
+                crate::model::TensorOut { name, shape, data: data.into() }
+            }
+        })
+        .collect();
+    let mut buf = std::vec![0u8; crate::model::encoded_len(&list)];
+    crate::model::encode(ModelKind::Policy, &list, &mut buf).unwrap();
+    let mut out = Box::new(PolicyWeights::ZERO);
+    assert_eq!(
+        out.load(&ModelView::parse(&buf).unwrap()),
+        Err(E::WrongShape { name: "conv1.weight", expected: [4, 3, 5, 3], got: [4, 5, 5, 3] })
+    );
 }

@@ -43,7 +43,7 @@
 //! usual layout, and the tests hold every family to the same integers.
 
 use crate::dims::{FRAME_H, FRAME_W, MAP_H, MAP_W, STACK};
-use crate::flow::{FlowEstimator, FrameStack, RawFlow};
+use crate::flow::{FlowEstimator, FlowKind, FrameStack, RawFlow};
 use crate::image::{GreyFrame, Resize};
 use crate::model::{Dtype, ModelError, ModelKind, ModelView};
 use crate::qnn::{conv1x1_cat, conv3x3, conv3x3_raw, correlate, valid_multiplier, Requant};
@@ -427,6 +427,14 @@ impl QFlow {
 }
 
 impl FlowEstimator for QFlow {
+    fn kind(&self) -> FlowKind {
+        if self.w.range_flow {
+            FlowKind::ImageAndRange
+        } else {
+            FlowKind::Image
+        }
+    }
+
     fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow) {
         // The slot of this tick, and the one written CACHE - 1 = 25 ticks ago (the tick is
         // kept modulo CACHE: no counter to overflow in a long flight).

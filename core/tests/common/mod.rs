@@ -89,10 +89,30 @@ pub fn policy_dir() -> PathBuf {
     fixtures_dir().join("../policy")
 }
 
-/// The fixture's weights, loaded in model-file order.
+/// The policy fixtures, one per observation layout: directory (beside `policy/`) and
+/// layout. `fixtures/gen_policy.py --layout paper|range` writes them.
+pub const POLICY_FIXTURES: [(&str, p2m_core::nn::ObsLayout); 2] = [
+    ("policy", p2m_core::nn::ObsLayout::Paper),
+    ("policy-range", p2m_core::nn::ObsLayout::RangeFlow),
+];
+
+/// The directory of policy fixture `name`.
+pub fn policy_fixture_dir(name: &str) -> PathBuf {
+    fixtures_dir().join("..").join(name)
+}
+
+/// The paper-layout fixture's weights, loaded in model-file order.
 pub fn policy_weights(dir: &Path) -> Box<p2m_core::nn::PolicyWeights> {
+    policy_weights_of(dir, p2m_core::nn::ObsLayout::Paper)
+}
+
+/// A fixture's weights for `layout`, loaded in model-file order.
+pub fn policy_weights_of(
+    dir: &Path,
+    layout: p2m_core::nn::ObsLayout,
+) -> Box<p2m_core::nn::PolicyWeights> {
     let flat = f32s(dir, "weights");
-    let mut w = Box::new(p2m_core::nn::PolicyWeights::ZERO);
+    let mut w = Box::new(p2m_core::nn::PolicyWeights::zero(layout));
     let mut at = 0;
     for (_, t) in w.tensors_mut() {
         t.copy_from_slice(&flat[at..at + t.len()]);
@@ -102,10 +122,11 @@ pub fn policy_weights(dir: &Path) -> Box<p2m_core::nn::PolicyWeights> {
     w
 }
 
-/// Runs the core's reference forward pass over every fixture observation.
-pub fn run_policy(dir: &Path) -> Vec<f32> {
+/// Runs the core's reference forward pass over every observation of a fixture of `layout`
+/// (its lidar.bin holds that layout's channels; the rest of the core's input stays zero).
+pub fn run_policy(dir: &Path, layout: p2m_core::nn::ObsLayout) -> Vec<f32> {
     use p2m_core::nn::*;
-    let w = policy_weights(dir);
+    let w = policy_weights_of(dir, layout);
     let lidar = f32s(dir, "lidar");
     let state = f32s(dir, "state");
     let mut policy = Box::new(Policy::ZERO);
@@ -113,10 +134,11 @@ pub fn run_policy(dir: &Path) -> Vec<f32> {
     let mut scratch = Box::new(PolicyScratch::new());
     let n = state.len() / STATE_LEN;
     let mut out = Vec::with_capacity(n * ACTION_LEN);
-    let per = OBS_C * p2m_core::dims::MAP_W * p2m_core::dims::MAP_H;
+    let per = layout.channels() * p2m_core::dims::MAP_W * p2m_core::dims::MAP_H;
     for i in 0..n {
-        let mut obs: Lidar = [[[0.0; 6]; 36]; 3];
-        obs.as_flattened_mut().as_flattened_mut().copy_from_slice(&lidar[i * per..(i + 1) * per]);
+        let mut obs: Lidar = [[[0.0; 6]; 36]; OBS_C_MAX];
+        obs.as_flattened_mut().as_flattened_mut()[..per]
+            .copy_from_slice(&lidar[i * per..(i + 1) * per]);
         let st: [f32; STATE_LEN] = state[i * STATE_LEN..(i + 1) * STATE_LEN].try_into().unwrap();
         let fast = policy.forward(&obs, &st);
         assert_eq!(fast, policy_forward_ref(&w, &obs, &st, &mut scratch), "fast != reference");

@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
+use p2m_core::nn::ObsLayout;
 use p2m_core::qflow::Kernels;
 use p2m_core::FlowEstimator;
 use p2m_sim::bench::{markdown, report, run_row, ControllerFactory, RowReport, RunOptions};
@@ -82,23 +83,33 @@ pub struct Args {
 /// The shipped int8 flow network.
 pub const SHIPPED_FLOW: &str = "models/flow.p2mm";
 
+/// The controllers of a row: their name, how to build one, and what they run.
+pub struct Controllers {
+    /// The controller's name in the report.
+    pub name: String,
+    /// Builds one per worker.
+    pub make: Box<ControllerFactory>,
+    /// The int8 flow network's kernel family, where it runs one.
+    pub kernels: Option<Kernels>,
+    /// The observation layout of the policy it flies or sees through (none for the
+    /// privileged planners).
+    pub layout: Option<ObsLayout>,
+}
+
 /// Builds controllers of the chosen kind.
-pub fn controller_factory(
-    kind: &str,
-    flow: &str,
-    scn: &Scenario,
-) -> Result<(String, Box<ControllerFactory>, Option<Kernels>), String> {
+pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Controllers, String> {
     let expert = match kind {
         "expert" => Some(ExpertParams::default()),
         "expert-visible" => Some(ExpertParams { visible_only: true, ..ExpertParams::default() }),
         _ => None,
     };
     if let Some(prm) = expert {
-        return Ok((
-            kind.into(),
-            Box::new(move || Box::new(Expert::new(prm)) as Box<dyn Controller>),
-            None,
-        ));
+        return Ok(Controllers {
+            name: kind.into(),
+            make: Box::new(move || Box::new(Expert::new(prm)) as Box<dyn Controller>),
+            kernels: None,
+            layout: None,
+        });
     }
     // The map planner sees through a pipeline configured with the shipped policy (whose
     // own command it does not use).
@@ -118,8 +129,12 @@ pub fn controller_factory(
         path.file_stem().map_or_else(|| kind.to_string(), |s| s.to_string_lossy().into_owned())
     };
     // Check the models once here, so a bad file is one clear error.
-    PolicyController::new(&name, &bytes, &scn.lidar)
-        .map_err(|e| format!("{}: {e}", path.display()))?;
+    // (behind no flow, which any layout accepts: the flow stage is checked against the
+    // layout below).
+    let layout = PolicyController::with_estimator(&name, &bytes, &scn.lidar, p2m_core::NoFlow)
+        .map_err(|e| format!("{}: {e}", path.display()))?
+        .pipeline()
+        .obs_layout();
     enum Flow {
         Block,
         None,
@@ -153,6 +168,14 @@ pub fn controller_factory(
         Flow::Onnx(t) => t.range_flow(),
         _ => false,
     };
+    if layout == ObsLayout::RangeFlow && !channel && !matches!(flow_model, Flow::None) {
+        return Err(format!(
+            "{}: the policy reads the {layout} observation, but --flow {flow} gives no change \
+             of range (name a range-flow network, such as models/flow-range.p2mm, or `none` \
+             for the ablation)",
+            path.display()
+        ));
+    }
     let lidar = scn.lidar;
     let n = name.clone();
     let build = move || -> Result<Box<dyn Controller>, String> {
@@ -185,9 +208,9 @@ pub fn controller_factory(
             Flow::Onnx(t) => with(&n, &bytes, &lidar, t.share(), how),
         }
     };
-    Ok((
+    Ok(Controllers {
         name,
-        Box::new(move || match build() {
+        make: Box::new(move || match build() {
             Ok(c) => c,
             // Checked above, so this does not happen; if it did, the row would show it as
             // a hover controller, not as the policy.
@@ -199,7 +222,8 @@ pub fn controller_factory(
             }
         }),
         kernels,
-    ))
+        layout: Some(layout),
+    })
 }
 
 /// The shipped rows `names`, then the scenario files `files`, in order.
@@ -251,7 +275,8 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
     }
     let mut reports = Vec::new();
     for scn in scns {
-        let (name, make, kernels) = controller_factory(&a.controller, &a.flow, scn)?;
+        let Controllers { name, make, kernels, layout } =
+            controller_factory(&a.controller, &a.flow, scn)?;
         bar.set_prefix(scn.name.clone());
         let opts = RunOptions {
             trials: a.trials,
@@ -262,6 +287,7 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
         let flights = run_row(scn, &opts, make.as_ref(), &|| bar.inc(1));
         let mut rep = report(&scn.name, &name, a.seed, &flights, !a.no_timing);
         rep.flow_kernels = kernels.map(|k| k.name().to_string());
+        rep.obs_layout = layout.map(|l| l.name().to_string());
         if let Some(d) = &a.plot {
             let f = d.join(format!("{}.svg", scn.name));
             std::fs::write(&f, row_svg(scn, &rep, &flights))
@@ -285,6 +311,11 @@ pub fn run(a: &Args) -> Result<(), String> {
     let scns = scenarios(a)?;
     let reports = fly_rows(a, &scns)?;
     print!("{}", markdown(&reports));
+    // Which observation the policy reads (the JSON has it per row as `obs_layout`).
+    if let Some(r) = reports.iter().find(|r| r.obs_layout.is_some()) {
+        let layout = r.obs_layout.as_deref().unwrap_or_default();
+        println!("\n{}: the {layout} observation", r.controller);
+    }
     Ok(())
 }
 

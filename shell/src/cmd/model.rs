@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use p2m_core::model::{ModelView, MAGIC};
-use p2m_core::nn::{Lidar, Policy, PolicyWeights, ACTION_LEN, OBS_C, STATE_LEN};
+use p2m_core::nn::{Lidar, ObsLayout, Policy, PolicyWeights, ACTION_LEN, OBS_C_MAX, STATE_LEN};
 use p2m_tract::policy as onnx;
 
 use crate::npy;
@@ -35,7 +35,8 @@ pub enum Cmd {
         /// A core model file or an ONNX policy.
         #[arg(value_name = "MODEL")]
         model: PathBuf,
-        /// Observations, f32 .npy of shape N x 3 x 36 x 6.
+        /// Observations, f32 .npy of shape N x C x 36 x 6, C the model's layout: 3 (the
+        /// paper's) or 4 (range flow).
         #[arg(long, value_name = "L.npy")]
         lidar: PathBuf,
         /// States, f32 .npy of shape N x 9.
@@ -82,8 +83,8 @@ pub fn load_weights(path: &Path) -> Result<Box<PolicyWeights>, String> {
 
 /// A core model file for these weights.
 pub fn model_file(w: &PolicyWeights) -> Vec<u8> {
-    let mut buf = vec![0u8; PolicyWeights::FILE_LEN];
-    w.encode(&mut buf).expect("FILE_LEN bytes always hold the policy");
+    let mut buf = vec![0u8; w.file_len()];
+    w.encode(&mut buf).expect("file_len bytes always hold the policy");
     buf
 }
 
@@ -109,39 +110,24 @@ pub fn run(cmd: &Cmd) -> Result<(), String> {
         Cmd::Import { input, out } => {
             let w = onnx::import(&read(input)?).map_err(|e| format!("{}: {e}", input.display()))?;
             write(out, &model_file(&w))?;
-            println!("imported {} into {}", input.display(), out.display());
+            println!("imported {} ({}) into {}", input.display(), w.layout(), out.display());
         }
         Cmd::Export { input, out } => {
             let w = load_weights(input)?;
             write(out, &onnx::export(&w))?;
-            println!("exported {} to {}", input.display(), out.display());
+            println!("exported {} ({}) to {}", input.display(), w.layout(), out.display());
         }
         Cmd::Run { model, lidar, state, out, backend } => {
-            let (n, l) = read_npy(lidar, &[OBS_C as u64, 36, 6])?;
-            let (m, s) = read_npy(state, &[STATE_LEN as u64])?;
-            if n != m {
-                return Err(format!(
-                    "{} has {n} observations, {} has {m}",
-                    lidar.display(),
-                    state.display()
-                ));
+            enum Runner {
+                Core(Box<Policy>),
+                Onnx(onnx::TractPolicy),
             }
-            let per = OBS_C * 36 * 6;
-            let obs = |i: usize| -> (Lidar, [f32; STATE_LEN]) {
-                let mut o: Lidar = [[[0.0; 6]; 36]; OBS_C];
-                o.as_flattened_mut().as_flattened_mut().copy_from_slice(&l[i * per..(i + 1) * per]);
-                (o, s[i * STATE_LEN..(i + 1) * STATE_LEN].try_into().expect("length checked"))
-            };
-            let mut actions = Vec::with_capacity(n * ACTION_LEN);
-            match backend {
+            let runner = match backend {
                 Backend::Core => {
                     let w = load_weights(model)?;
                     let mut p = Box::new(Policy::ZERO);
                     Policy::prepare(&w, &mut p);
-                    for i in 0..n {
-                        let (o, st) = obs(i);
-                        actions.extend(p.forward(&o, &st));
-                    }
+                    Runner::Core(p)
                 }
                 Backend::Onnx => {
                     let bytes = read(model)?;
@@ -150,8 +136,43 @@ pub fn run(cmd: &Cmd) -> Result<(), String> {
                     } else {
                         bytes
                     };
-                    let t = onnx::TractPolicy::load(&onnx_bytes)
-                        .map_err(|e| format!("{}: {e:#}", model.display()))?;
+                    Runner::Onnx(
+                        onnx::TractPolicy::load(&onnx_bytes)
+                            .map_err(|e| format!("{}: {e:#}", model.display()))?,
+                    )
+                }
+            };
+            let layout: ObsLayout = match &runner {
+                Runner::Core(p) => p.layout(),
+                Runner::Onnx(t) => t.layout(),
+            };
+            let c = layout.channels();
+            let (n, l) = read_npy(lidar, &[c as u64, 36, 6])
+                .map_err(|e| format!("{e} ({} reads the {layout} layout)", model.display()))?;
+            let (m, s) = read_npy(state, &[STATE_LEN as u64])?;
+            if n != m {
+                return Err(format!(
+                    "{} has {n} observations, {} has {m}",
+                    lidar.display(),
+                    state.display()
+                ));
+            }
+            let per = c * 36 * 6;
+            let obs = |i: usize| -> (Lidar, [f32; STATE_LEN]) {
+                let mut o: Lidar = [[[0.0; 6]; 36]; OBS_C_MAX];
+                o.as_flattened_mut().as_flattened_mut()[..per]
+                    .copy_from_slice(&l[i * per..(i + 1) * per]);
+                (o, s[i * STATE_LEN..(i + 1) * STATE_LEN].try_into().expect("length checked"))
+            };
+            let mut actions = Vec::with_capacity(n * ACTION_LEN);
+            match runner {
+                Runner::Core(mut p) => {
+                    for i in 0..n {
+                        let (o, st) = obs(i);
+                        actions.extend(p.forward(&o, &st));
+                    }
+                }
+                Runner::Onnx(t) => {
                     for i in 0..n {
                         let (o, st) = obs(i);
                         actions.extend(

@@ -15,8 +15,8 @@ use crate::replay::{self, ReplayOptions};
 /// * A tcpdump capture of Mid-360 traffic (pcap or pcapng, e.g.
 ///   `tcpdump -i eth0 -w flight.pcap udp port 56301`), with a telemetry log for the state.
 ///
-/// Writes per-stage arrays (distance_map.npy [N,36,6], flow.npy
-/// [N,2,36,6], command.npy [N,3], flags.npy [N], time_us.npy [N]), replay.mcap (open it
+/// Writes per-stage arrays (distance_map.npy [N,36,6], flow.npy [N,3,36,6]
+/// (elevation, azimuth, range change / 2.5 m), command.npy [N,3], flags.npy [N], time_us.npy [N]), replay.mcap (open it
 /// in Foxglove) and summary.json.
 #[derive(clap::Args, Debug, Clone)]
 #[command(

@@ -72,6 +72,17 @@ pub enum FlowChoice {
     None,
 }
 
+impl FlowChoice {
+    /// What the flow stage fills in (a range-flow policy needs the change of range).
+    pub fn kind(&self) -> p2m_core::FlowKind {
+        match self {
+            FlowChoice::Int8(net) => net.kind(),
+            FlowChoice::Block => p2m_core::FlowKind::Image,
+            FlowChoice::None => p2m_core::FlowKind::None,
+        }
+    }
+}
+
 /// Reads the policy model file and loads the flow stage (the policy is checked when a
 /// pipeline is configured with it: [`configured_pipeline`]).
 ///

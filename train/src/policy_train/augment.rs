@@ -66,7 +66,8 @@ pub(crate) fn mirror(t: &Tensors) -> Tensors {
     let w = p2m_core::dims::MAP_W as i64;
     let perm: Vec<i64> = (0..w as usize).map(|i| mirror_bin(i) as i64).collect();
     let perm = Tensor::from_slice(&perm).to_device(device);
-    let ch = Tensor::from_slice(&[1.0f32, 1.0, -1.0]).view([1, 3, 1, 1]).to_device(device);
+    // The range change is the same in the mirror image.
+    let ch = Tensor::from_slice(&[1.0f32, 1.0, -1.0, 1.0]).view([1, 4, 1, 1]).to_device(device);
     let st =
         Tensor::from_slice(&[-1.0f32, 1.0, 1.0, -1.0, 1.0, 1.0, -1.0, 1.0, 1.0]).to_device(device);
     let ac = Tensor::from_slice(&[-1.0f32, 1.0, 1.0]).to_device(device);
@@ -84,16 +85,17 @@ mod tests {
     fn sample(bin: usize, angle_deg: f64) -> (Tensor, Tensor, Tensor) {
         let w = p2m_core::dims::MAP_W;
         let h = p2m_core::dims::MAP_H;
-        let mut lidar = vec![0.0f32; 3 * w * h];
+        let mut lidar = vec![0.0f32; 4 * w * h];
         lidar[bin * h + 2] = 0.9; // distance map, elevation row 2
         lidar[w * h + bin * h + 2] = 0.25; // elevation flow
         lidar[2 * w * h + bin * h + 2] = -0.5; // azimuth flow
+        lidar[3 * w * h + bin * h + 2] = -0.3; // range change
         let (s, c) = angle_deg.to_radians().sin_cos();
         let (s, c) = (s as f32, c as f32);
         let state = [c, s, 0.1, 0.5 * c, 0.5 * s, -0.2, -0.3 * s, 0.3 * c, 0.05];
         let action = [2.0 * c, 2.0 * s, 0.7];
         (
-            Tensor::from_slice(&lidar).view([1, 3, w as i64, h as i64]),
+            Tensor::from_slice(&lidar).view([1, 4, w as i64, h as i64]),
             Tensor::from_slice(&state).view([1, 9]),
             Tensor::from_slice(&action).view([1, 3]),
         )

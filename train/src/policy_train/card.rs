@@ -14,10 +14,15 @@ pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport]) -> String
     );
     let _ = writeln!(
         s,
-        "Architecture: exactly the reference's (`p2m_core::nn`, spec section 6): 3 x 36 x 6 LiDAR input (distance map, \
-         point flow from {}), 9 state values, three [5, 3] convolutions with ELU, 432 -> 128 + LayerNorm, two 256-wide \
+        "Architecture: exactly the reference's (`p2m_core::nn`, spec section 6): {} LiDAR input (distance map, \
+         point flow{} from {}), 9 state values, three [5, 3] convolutions with ELU, 432 -> 128 + LayerNorm, two 256-wide \
          LeakyReLU + LayerNorm layers, the mean head: a world-frame acceleration, m/s^2. `{}` is the core model file, \
          `{}` the same weights as ONNX (tract runs it in `p2m`).\n",
+        match cfg.layout() {
+            Some(ObsLayout::RangeFlow) => "4 x 36 x 6 (`range-flow-4x36x6`)",
+            _ => "3 x 36 x 6 (`paper-3x36x6`)",
+        },
+        if cfg.layout() == Some(ObsLayout::RangeFlow) { " and change of range" } else { "" },
         if cfg.flow == "none" { "nowhere: zero, the ablation without flow".to_string() } else { format!("`{}`", cfg.flow) },
         cfg.out.display(),
         cfg.onnx.display()

@@ -66,7 +66,7 @@ pub fn core_agreement(net: &PolicyNet, model: &[u8], d: &Dataset, n: usize) -> R
         .map_err(|e| e.to_string())?;
     let mut worst = 0.0f64;
     for i in 0..n {
-        let mut lidar = [[[0.0f32; 6]; 36]; 3];
+        let mut lidar = [[[0.0f32; 6]; 36]; p2m_core::nn::OBS_C_MAX];
         lidar
             .as_flattened_mut()
             .as_flattened_mut()

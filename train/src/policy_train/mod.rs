@@ -14,7 +14,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use indicatif::ProgressBar;
-use p2m_core::nn::{Policy, ACTION_LEN, STATE_LEN};
+use p2m_core::flow::FlowEstimator as _;
+use p2m_core::nn::{ObsLayout, Policy, ACTION_LEN, STATE_LEN};
 use p2m_core::pipeline::A_REF_M_S2;
 use p2m_sim::bench::{report, run_row, trial_seed, RowReport, RunOptions};
 use p2m_sim::episode::{Controller, Outcome};
@@ -51,6 +52,11 @@ pub struct Config {
     pub threads: usize,
     /// The student's flow stage: an int8 flow model file, or "none" (flow channels zero).
     pub flow: String,
+    /// The observation the policy reads: "paper" (3 x 36 x 6, the default) or "range-flow"
+    /// (4 x 36 x 6: the paper's channels and the change of range, which needs a range-flow
+    /// `flow` model, or "none" for the ablation).
+    #[serde(default = "paper_obs")]
+    pub obs: String,
     /// Checkpoints and logs.
     pub run_dir: PathBuf,
     /// The policy model file to write.
@@ -84,6 +90,10 @@ pub struct Config {
     /// the flow is meant to show, along the line of sight too. Needs `map_teacher`.
     #[serde(default)]
     pub map_teacher_knows_motion: bool,
+}
+
+fn paper_obs() -> String {
+    "paper".into()
 }
 
 /// A training world.
@@ -225,6 +235,9 @@ impl Config {
                 return bad("ppo", "lr > 0, gamma in [0, 1), lambda in [0, 1]".into());
             }
         }
+        if c.layout().is_none() {
+            return bad("obs", format!("\"paper\" or \"range-flow\", got \"{}\"", c.obs));
+        }
         if c.map_teacher_knows_motion && !c.map_teacher {
             return bad("map_teacher_knows_motion", "needs map_teacher = true".into());
         }
@@ -262,6 +275,15 @@ impl Config {
                 s.map(|s| (s, w.weight)).map_err(|e| e.to_string())
             })
             .collect()
+    }
+
+    /// The observation layout `obs` names (`None`: neither name).
+    pub fn layout(&self) -> Option<ObsLayout> {
+        match self.obs.as_str() {
+            "paper" => Some(ObsLayout::Paper),
+            "range-flow" => Some(ObsLayout::RangeFlow),
+            _ => None,
+        }
     }
 
     /// The flow model bytes (`None` for "none").
@@ -358,16 +380,24 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
     let mut log = Log { file };
     let worlds = cfg.worlds()?;
     let flow = cfg.flow_model()?;
-    StudentFlow::load(flow.as_deref())?;
+    let layout = cfg.layout().unwrap_or(ObsLayout::Paper);
+    if layout == ObsLayout::RangeFlow
+        && StudentFlow::load(flow.as_deref())?.kind() == p2m_core::flow::FlowKind::Image
+    {
+        return Err(format!(
+            "obs = \"range-flow\" needs a flow model with a range channel (or \"none\"); {} has none",
+            cfg.flow
+        ));
+    }
     log.say(&format!(
-        "policy: config {} seed {} flow {} device {:?} threads {threads}",
+        "policy: config {} seed {} flow {} obs {layout} device {:?} threads {threads}",
         config_path.display(),
         cfg.seed,
         cfg.flow,
         device
     ));
 
-    let mut net = PolicyNet::new(cfg.seed as i64, device);
+    let mut net = PolicyNet::with_layout(cfg.seed as i64, device, layout);
     net.ignore_last_action = cfg.fit.ignore_last_action;
     let mut all = Dataset::default();
     let mut val = Dataset::default();
