@@ -114,7 +114,20 @@ pub const ERR_LAYOUT: i32 = -7;
 /// The flow model file was refused.
 pub const ERR_FLOW_MODEL: i32 = -8;
 
-const MAGIC_READY: u64 = 0x5032_4d5f_5245_4144; // "P2M_READ"
+/// Marks an initialised slot, one value per storage type: an initialised `p2m_pipeline`
+/// passed as a `p2m_pipeline_int8` (or the other way) reads as uninitialised, not as a
+/// slot of the wrong size.
+trait Ready: FlowEstimator {
+    const READY: u64;
+}
+
+impl Ready for BlockMatcher {
+    const READY: u64 = 0x5032_4d5f_5245_4144; // "P2M_READ"
+}
+
+impl Ready for QFlow {
+    const READY: u64 = 0x5032_4d5f_4938_5244; // "P2M_I8RD"
+}
 
 /// The storage: the pipeline and a marker saying it was initialised.
 #[repr(C)]
@@ -183,7 +196,7 @@ fn code(e: PipelineError) -> i32 {
 /// # Safety
 /// `s` is non-null, aligned and points to enough writable bytes for a `Slot<E>`; `model`
 /// points to `model_len` readable bytes (or is null).
-unsafe fn init_in<E: FlowEstimator>(
+unsafe fn init_in<E: Ready>(
     s: *mut Slot<E>,
     blank: Pipeline<E>,
     prepare: impl FnOnce(&mut Pipeline<E>) -> Result<(), i32>,
@@ -209,7 +222,7 @@ unsafe fn init_in<E: FlowEstimator>(
     let cfg = GeometryConfig { window_ms, mount: Mount::IDENTITY };
     match slot.pipeline.configure(&cfg, bytes) {
         Ok(()) => {
-            slot.ready = MAGIC_READY;
+            slot.ready = E::READY;
             0
         }
         Err(e) => code(e),
@@ -286,7 +299,7 @@ pub unsafe extern "C" fn p2m_pipeline_int8_init(
 ///
 /// # Safety
 /// As [`p2m_pipeline_tick`], with `s` non-null, aligned storage of a `Slot<E>`.
-unsafe fn tick_in<E: FlowEstimator>(
+unsafe fn tick_in<E: Ready>(
     s: *mut Slot<E>,
     now_us: i64,
     batches: *const P2mBatch,
@@ -303,7 +316,7 @@ unsafe fn tick_in<E: FlowEstimator>(
     }
     // SAFETY: aligned, non-null storage of a `Slot`; `ready` is read before trusting the rest.
     let slot = unsafe { &mut *s };
-    if slot.ready != MAGIC_READY {
+    if slot.ready != E::READY {
         return ERR_UNINIT;
     }
     let mut list = [PointBatch { time_us: 0, pose: Pose::IDENTITY, points: &[] }; MAX_BATCHES];
@@ -344,7 +357,7 @@ unsafe fn tick_in<E: FlowEstimator>(
 ///
 /// # Safety
 /// As [`p2m_pipeline_tick`], with `p` storage of a `Slot<E>`.
-unsafe fn tick_at<T, E: FlowEstimator>(
+unsafe fn tick_at<T, E: Ready>(
     p: *mut T,
     now_us: i64,
     batches: *const P2mBatch,

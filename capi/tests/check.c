@@ -163,6 +163,11 @@ int main(int argc, char **argv) {
     }
     if (p2m_pipeline_init(&pipeline, model, mlen, 100) != 0) { fprintf(stderr, "init failed\n"); return 1; }
     int r = replay("c", tick_block, &pipeline, ticks, tlen, expected, elen);
+    /* An initialised p2m_pipeline passed as the other storage type reads as uninitialised. */
+    if (r == 0 && tick_int8(&pipeline, 0, NULL, 0, &s0, goal0, &cmd) != P2M_ERR_UNINIT) {
+        fprintf(stderr, "a p2m_pipeline passed to p2m_pipeline_int8_tick was not refused\n");
+        return 1;
+    }
     free(model); free(ticks); free(expected);
     return r;
 }

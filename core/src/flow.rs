@@ -1,4 +1,5 @@
-//! The flow stage: frame queue in, 2 x 36 x 6 point flow out (p2m-reference.md section 4).
+//! The flow stage: frame queue in, 3 x 36 x 6 point flow out (p2m-reference.md section 4;
+//! the third channel, the change of range, is beyond the paper).
 //!
 //! # Contract
 //!
@@ -10,7 +11,8 @@
 //! resampled to 36 x 6, channel 0 along elevation, channel 1 along azimuth (increasing
 //! index). The stage averages the last 5 raw flows (queue filled with copies at start) and
 //! divides channel 0 by 3.6 and channel 1 by 0.6: the [`PointFlow`], channels 1 and 2 of the
-//! policy input.
+//! policy input (its channel 2, the change of range / 2.5 m, is the range-flow layout's
+//! channel 3).
 //!
 //! The reference averages at 96 x 16 and then resizes; the resize is linear, so averaging
 //! the resized flows is the same up to f32 rounding, and it keeps the queue small.

@@ -1,6 +1,7 @@
 //! A planner on the student's own input: the expert's fan and rollouts
 //! ([`crate::expert::rollout`]) against obstacles read from the policy's input alone, the
-//! 3 x 36 x 6 LiDAR tensor (distance map, point flow) and the 9 state values.
+//! LiDAR tensor (distance map, point flow: the paper layout's three channels, and the
+//! range change where `MapExpert::range_channel` reads it) and the 9 state values.
 //!
 //! Its command is a function of exactly what the policy network sees on the same tick,
 //! with no memory and no privileged state, so as a teacher its labels are ones a network

@@ -476,8 +476,24 @@ impl TractPolicy {
             .iter()
             .find(|v| is4(v))
             .ok_or_else(|| format_err!("no 4-D graph input (lidar [N, 3 | 4, 36, 6])"))?;
-        let layout =
-            layout_of(&Graph::new(graph), lidar.name.as_str()).map_err(|e| format_err!("{e}"))?;
+        // The input's declared channels where static, else the first convolution's.
+        let declared = match &lidar.r#type {
+            Some(pb::TypeProto { value: Some(pb::type_proto::Value::TensorType(t)), .. }) => t
+                .shape
+                .as_ref()
+                .and_then(|s| s.dim.get(1))
+                .and_then(|d| match d.value {
+                    Some(pb::tensor_shape_proto::dimension::Value::DimValue(c)) => Some(c),
+                    _ => None,
+                })
+                .and_then(|c| ObsLayout::from_channels(c as usize)),
+            _ => None,
+        };
+        let layout = match declared {
+            Some(l) => l,
+            None => layout_of(&Graph::new(graph), lidar.name.as_str())
+                .map_err(|e| format_err!("{e}"))?,
+        };
         let mut model = tract_onnx::onnx().model_for_proto_model(&proto)?;
         let lidar_fact = f32::fact([1, layout.channels(), 36, 6]).into();
         let state_fact = f32::fact([1, STATE_LEN]).into();

@@ -215,7 +215,7 @@ impl Norm {
 
 /// Imitation data on the device, for the imitation term.
 pub struct BcData {
-    /// `[N, 3, 36, 6]`.
+    /// `[N, 4, 36, 6]` (the core's `Lidar`).
     pub lidar: Tensor,
     /// `[N, 9]`.
     pub state: Tensor,
@@ -241,6 +241,7 @@ pub fn finetune(
     log: &mut dyn FnMut(&IterLog),
 ) -> Result<(), String> {
     let device = net.vs.device();
+    crate::policy_train::check_flow(net.layout(), &StudentFlow::load(flow)?, "the flow model")?;
     let (conv, w_dobs) = cfg.dobs()?;
     let weights = Terms { dobs: w_dobs, ..WEIGHTS };
     let cycle: Vec<&Scenario> =

@@ -372,6 +372,13 @@ fn ppo_fine_tuning_runs_and_logs_every_term() {
     let scn =
         p2m_sim::scenario::Scenario::load(&root().join("train/scenarios/corridor-light.toml"))
             .unwrap();
+    // A range-flow network behind the paper's flow network (no change of range) is refused.
+    let flow = std::fs::read(root().join("models/flow.p2mm")).unwrap();
+    let range = PolicyNet::with_layout(1, tch::Device::Cpu, p2m_core::nn::ObsLayout::RangeFlow);
+    let bar = indicatif::ProgressBar::hidden();
+    let e = finetune(&range, &ppo, &[(scn.clone(), 1)], Some(&flow), 3, None, 2, &bar, &mut |_| {})
+        .unwrap_err();
+    assert!(e.contains("range channel"), "{e}");
     let net = PolicyNet::new(1, tch::Device::Cpu);
     let before = net.model_file().unwrap();
     let mut logs: Vec<IterLog> = Vec::new();

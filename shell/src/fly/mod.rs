@@ -117,8 +117,13 @@ pub fn configured_pipeline<E: FlowEstimator>(
     estimator: E,
 ) -> Result<Box<Pipeline<E>>, String> {
     let mut p = Box::new(Pipeline::blank(estimator));
-    p.configure(&geometry_config(cfg), policy)
-        .map_err(|e| format!("models.policy {}: {e}", cfg.models.policy.display()))?;
+    p.configure(&geometry_config(cfg), policy).map_err(|e| {
+        let flow = match e {
+            p2m_core::PipelineError::NoRangeChange => format!(" (models.flow {})", cfg.models.flow),
+            _ => String::new(),
+        };
+        format!("models.policy {}: {e}{flow}", cfg.models.policy.display())
+    })?;
     Ok(p)
 }
 

@@ -96,6 +96,21 @@ fn paper_obs() -> String {
     "paper".into()
 }
 
+/// A range-flow policy needs a flow stage that gives the change of range (or none, the
+/// ablation): behind one that does not, its fourth channel would read zero, as if nothing
+/// moved along the line of sight.
+///
+/// # Errors
+/// The layout and the flow stage do not go together; `name` is the flow model's.
+pub fn check_flow(layout: ObsLayout, flow: &StudentFlow, name: &str) -> Result<(), String> {
+    if layout == ObsLayout::RangeFlow && flow.kind() == p2m_core::flow::FlowKind::Image {
+        return Err(format!(
+            "obs = \"range-flow\" needs a flow model with a range channel (or \"none\"); {name} has none"
+        ));
+    }
+    Ok(())
+}
+
 /// A training world.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -381,14 +396,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
     let worlds = cfg.worlds()?;
     let flow = cfg.flow_model()?;
     let layout = cfg.layout().unwrap_or(ObsLayout::Paper);
-    if layout == ObsLayout::RangeFlow
-        && StudentFlow::load(flow.as_deref())?.kind() == p2m_core::flow::FlowKind::Image
-    {
-        return Err(format!(
-            "obs = \"range-flow\" needs a flow model with a range channel (or \"none\"); {} has none",
-            cfg.flow
-        ));
-    }
+    check_flow(layout, &StudentFlow::load(flow.as_deref())?, &cfg.flow)?;
     log.say(&format!(
         "policy: config {} seed {} flow {} obs {layout} device {:?} threads {threads}",
         config_path.display(),
