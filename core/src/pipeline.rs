@@ -13,7 +13,7 @@
 //! `a = -BRAKE_GAIN * v` clamped to [`BRAKE_LIMIT_M_S2`] (zero when the velocity is unknown).
 
 use crate::dims::{MAP_H, MAP_W};
-use crate::flow::{FlowEstimator, FlowKind, FlowStage, PointFlow};
+use crate::flow::{FlowEstimator, FlowStage, PointFlow};
 use crate::frame::{PointBatch, Quat};
 use crate::geometry::{ConfigError, Geometry, GeometryConfig, TickReport};
 use crate::model::{ModelError, ModelView};
@@ -223,9 +223,7 @@ impl<E: FlowEstimator> Pipeline<E> {
         self.geometry.configure(cfg).map_err(PipelineError::Geometry)?;
         let view = ModelView::parse(policy_model).map_err(PipelineError::Model)?;
         self.policy.load(&view).map_err(PipelineError::Model)?;
-        if self.policy.layout() == ObsLayout::RangeFlow
-            && self.flow.estimator().kind() == FlowKind::Image
-        {
+        if !self.policy.layout().accepts(self.flow.estimator().kind()) {
             return Err(PipelineError::NoRangeChange);
         }
         self.reset();

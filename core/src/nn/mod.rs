@@ -22,6 +22,7 @@ pub use math::{elu, expm1_nonpos, layer_norm, leaky_relu, EXPM1_REL_BOUND};
 pub use reference::{conv2d_ref, dense_ref};
 
 use crate::dims::{MAP_H, MAP_W};
+use crate::flow::FlowKind;
 use crate::model::{ModelError, ModelKind, ModelView};
 
 /// A shape padded with ones to rank 4.
@@ -129,6 +130,13 @@ impl ObsLayout {
             OBS_C_RANGE => Some(ObsLayout::RangeFlow),
             _ => None,
         }
+    }
+
+    /// Whether a flow stage of `kind` gives what this layout reads: a range-flow policy
+    /// needs the change of range, or no flow at all (the ablation); behind a 2-D estimator
+    /// it would read zero, as if nothing moved along the line of sight.
+    pub const fn accepts(self, kind: FlowKind) -> bool {
+        !matches!((self, kind), (ObsLayout::RangeFlow, FlowKind::Image))
     }
 
     /// A short name for logs and reports: `paper-3x36x6` or `range-flow-4x36x6`.

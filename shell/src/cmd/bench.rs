@@ -168,7 +168,12 @@ pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Cont
         Flow::Onnx(t) => t.range_flow(),
         _ => false,
     };
-    if layout == ObsLayout::RangeFlow && !channel && !matches!(flow_model, Flow::None) {
+    let kind = match &flow_model {
+        Flow::None => p2m_core::FlowKind::None,
+        _ if channel => p2m_core::FlowKind::ImageAndRange,
+        _ => p2m_core::FlowKind::Image,
+    };
+    if !layout.accepts(kind) {
         return Err(format!(
             "{}: the policy reads the {layout} observation, but --flow {flow} gives no change \
              of range (name a range-flow network, such as models/flow-range.p2mm, or `none` \

@@ -73,8 +73,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         // The policy's own checks behind no flow (which any layout accepts), then its
         // layout against the flow stage, as the flight's pipeline checks it.
         let layout = fly::configured_pipeline(&cfg, &policy, p2m_core::NoFlow)?.obs_layout();
-        if layout == p2m_core::nn::ObsLayout::RangeFlow && flow.kind() == p2m_core::FlowKind::Image
-        {
+        if !layout.accepts(flow.kind()) {
             return Err(format!(
                 "models.policy {}: {} (models.flow {})",
                 cfg.models.policy.display(),

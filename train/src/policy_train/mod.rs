@@ -103,7 +103,7 @@ fn paper_obs() -> String {
 /// # Errors
 /// The layout and the flow stage do not go together; `name` is the flow model's.
 pub fn check_flow(layout: ObsLayout, flow: &StudentFlow, name: &str) -> Result<(), String> {
-    if layout == ObsLayout::RangeFlow && flow.kind() == p2m_core::flow::FlowKind::Image {
+    if !layout.accepts(flow.kind()) {
         return Err(format!(
             "obs = \"range-flow\" needs a flow model with a range channel (or \"none\"); {name} has none"
         ));
