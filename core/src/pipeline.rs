@@ -54,7 +54,7 @@ pub enum PipelineError {
     /// The policy model file.
     Model(ModelError),
     /// The policy reads the range-flow observation but the flow estimator gives no change
-    /// of range ([`FlowKind::Image`]): it would read zero, as if nothing moved along the
+    /// of range ([`FlowKind::Image`](crate::flow::FlowKind::Image)): it would read zero, as if nothing moved along the
     /// line of sight. Use a range-flow estimator, or none for the ablation without flow.
     NoRangeChange,
 }
