@@ -4,16 +4,19 @@
 //! every family this CPU has (`int8_network_cached_<family>`), the same network without the
 //! cache and with the reference kernels, the range-flow network (`models/flow-range.p2mm`,
 //! a third output: `int8_range_network_cached`), and the peers: core block matching and the
-//! float twin (`models/flow.onnx`) through tract-onnx.
+//! float twin (`models/flow.onnx`) through tract-onnx; and motion by association
+//! (`p2m_core::assoc`, `association`: each tick's fine grid and position observed, then the
+//! estimate), which reads no frames.
 //!
 //!     cargo bench -p p2m-benches --bench flow
 
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use p2m_core::dims::FRAME_QUEUE_LEN;
+use p2m_core::assoc::Associator;
+use p2m_core::dims::{FINE_H, FINE_W, FRAME_QUEUE_LEN};
 use p2m_core::flow::{BlockMatcher, FlowEstimator, RawFlow};
-use p2m_core::image::GreyFrame;
+use p2m_core::image::{FineGrid, GreyFrame};
 use p2m_core::qflow::{Kernels, QFlow};
 use p2m_tract::flow::TractFlow;
 
@@ -101,6 +104,32 @@ fn bench(c: &mut Criterion) {
             let q = &seq[t % 400..t % 400 + n];
             t += 1;
             bm.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
+        })
+    });
+    // Fine grids of a textured scene drifting in azimuth (three in four cells hit, 1-9 m),
+    // seen from a drone flying 2 m/s.
+    let grids: Vec<FineGrid> = (0..400)
+        .map(|k| {
+            let mut g = FineGrid::EMPTY;
+            for h in 0..FINE_W {
+                for v in 0..FINE_H {
+                    let x = ((h + k / 3) * 2_654_435_761 + v * 40_503) % 1_000;
+                    if x % 4 != 0 {
+                        g.0[h][v] = 1.0 + (x % 800) as f32 / 100.0;
+                    }
+                }
+            }
+            g
+        })
+        .collect();
+    let mut assoc = Box::new(Associator::DEFAULT);
+    g.bench_function("association", |b| {
+        b.iter(|| {
+            let k = t % 400;
+            t += 1;
+            assoc.observe(&grids[k], [0.04 * k as f32, 0.0, 2.0]);
+            let q = &seq[k..k + n];
+            assoc.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
         })
     });
     let onnx = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/flow.onnx"))

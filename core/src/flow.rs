@@ -21,7 +21,7 @@
 //! or a float model through the shell's ONNX backend.
 
 use crate::dims::*;
-use crate::image::{FlowFrame, GreyFrame, FRAME_TO_MAP};
+use crate::image::{FineGrid, FlowFrame, GreyFrame, FRAME_TO_MAP};
 use crate::queue::PrimedRing;
 
 /// Three grey frames stacked as channels.
@@ -63,6 +63,22 @@ pub trait FlowEstimator {
     /// range change of zero as if nothing moved along the line of sight.
     fn kind(&self) -> FlowKind {
         FlowKind::Image
+    }
+
+    /// The tick's fine grid and the drone's position (world, m), before
+    /// [`FlowEstimator::estimate`] (from [`FlowStage::tick_observed`]; the pipeline calls
+    /// that). The frame estimators ignore it; [`crate::assoc::Associator`] reads only this.
+    fn observe(&mut self, fine: &FineGrid, position_m: [f32; 3]) {
+        let _ = (fine, position_m);
+    }
+
+    /// Forgets whatever it keeps of earlier ticks ([`FlowStage::reset`] calls it).
+    fn reset(&mut self) {}
+
+    /// Whether the stage reports the mean of its last [`FLOW_AVG_LEN`] estimates (the
+    /// paper's 5-tick mean), or its last estimate alone (an estimator that smooths its own).
+    fn averaged(&self) -> bool {
+        true
     }
 }
 
@@ -395,6 +411,7 @@ impl<E: FlowEstimator> FlowStage<E> {
     pub fn reset(&mut self) {
         self.frames.reset();
         self.flows.reset();
+        self.estimator.reset();
     }
 
     /// The frame queue (index 0 oldest).
@@ -428,6 +445,18 @@ impl<E: FlowEstimator> FlowStage<E> {
         pair_of(&self.frames)
     }
 
+    /// [`FlowStage::tick`], the estimator first shown the tick's fine grid and position
+    /// ([`FlowEstimator::observe`]): what the pipeline runs.
+    pub fn tick_observed(
+        &mut self,
+        frame: &FlowFrame,
+        fine: &FineGrid,
+        position_m: [f32; 3],
+    ) -> &PointFlow {
+        self.estimator.observe(fine, position_m);
+        self.tick(frame)
+    }
+
     /// Pushes the tick's frame and returns the point flow.
     pub fn tick(&mut self, frame: &FlowFrame) -> &PointFlow {
         self.frames.push(frame.quantise());
@@ -441,14 +470,19 @@ impl<E: FlowEstimator> FlowStage<E> {
         }
         self.flows.push(self.raw);
         let scale: [f32; FLOW_CHANNELS] = [FLOW_SCALE_EL, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M];
+        let mean = self.estimator.averaged();
         for (ch, s) in scale.iter().enumerate() {
             for w in 0..MAP_W {
                 for h in 0..MAP_H {
-                    let mut sum = 0.0f32;
-                    for fl in self.flows.iter() {
-                        sum += fl.0[ch][w][h];
-                    }
-                    self.out.0[ch][w][h] = sum / FLOW_AVG_LEN as f32 / s;
+                    self.out.0[ch][w][h] = if mean {
+                        let mut sum = 0.0f32;
+                        for fl in self.flows.iter() {
+                            sum += fl.0[ch][w][h];
+                        }
+                        sum / FLOW_AVG_LEN as f32 / s
+                    } else {
+                        self.raw.0[ch][w][h] / s
+                    };
                 }
             }
         }
@@ -590,5 +624,30 @@ mod tests {
         st.reset();
         st.tick(&FlowFrame::EMPTY);
         assert!(st.frames().iter().all(|g| *g == GreyFrame::EMPTY));
+    }
+
+    #[test]
+    fn an_estimator_that_smooths_its_own_is_reported_without_the_mean() {
+        /// Reports the tick count on every channel; `mean` says whether the stage averages.
+        struct Count(f32, bool);
+        impl FlowEstimator for Count {
+            fn estimate(&mut self, _: &FrameStack<'_>, _: &FrameStack<'_>, out: &mut RawFlow) {
+                self.0 += 1.0;
+                *out = RawFlow([[[self.0; MAP_H]; MAP_W]; FLOW_CHANNELS]);
+            }
+            fn averaged(&self) -> bool {
+                self.1
+            }
+        }
+        let (mut mean, mut last) =
+            (FlowStage::new(Count(0.0, true)), FlowStage::new(Count(0.0, false)));
+        for _ in 0..10 {
+            mean.tick(&FlowFrame::EMPTY);
+            last.tick(&FlowFrame::EMPTY);
+        }
+        // Ticks 6..=10 averaged: 8; the last alone: 10 (in the scaled units).
+        assert!((mean.point_flow().0[0][0][0] * FLOW_SCALE_EL - 8.0).abs() < 1e-5);
+        assert!((last.point_flow().0[0][0][0] * FLOW_SCALE_EL - 10.0).abs() < 1e-5);
+        assert!((last.point_flow().0[2][3][1] * FLOW_SCALE_RANGE_M - 10.0).abs() < 1e-5);
     }
 }

@@ -51,6 +51,7 @@
 #[cfg(test)]
 extern crate std;
 
+pub mod assoc;
 pub mod dims;
 pub mod flow;
 pub mod frame;
@@ -67,6 +68,7 @@ pub mod queue;
 pub mod rangeflow;
 pub mod raycast;
 
+pub use assoc::{AssocConfig, Associator};
 pub use flow::{BlockMatcher, FlowEstimator, FlowKind, FlowStage, NoFlow, PointFlow, RawFlow};
 pub use frame::{Mount, PointBatch, Pose, Quat};
 pub use geometry::{ConfigError, Geometry, GeometryConfig, TickReport};

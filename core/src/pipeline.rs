@@ -314,7 +314,9 @@ impl<E: FlowEstimator> Pipeline<E> {
             if st.geometry.points_in > 0 && !st.geometry.bad_position {
                 self.last_batch_us = Some(now_us);
             }
-            let pf: PointFlow = *self.flow.tick(self.geometry.flow_frame());
+            let g = &self.geometry;
+            let pf: PointFlow =
+                *self.flow.tick_observed(g.flow_frame(), g.fine(), state.position_m);
             self.lidar[0] = self.geometry.distance_map().0;
             self.lidar[1] = pf.0[0];
             self.lidar[2] = pf.0[1];

@@ -132,6 +132,7 @@ fn geometry_and_flow() {
     }
     let mut geo = Box::new(Geometry::new(&GeometryConfig::DEFAULT).unwrap());
     let mut flow = Box::new(FlowStage::new(BlockMatcher::new()));
+    let mut assoc = Box::new(FlowStage::new(p2m_core::Associator::DEFAULT));
     let mut batches = Vec::with_capacity(42);
     let before = ALLOCS.load(Ordering::SeqCst);
     for k in 1..=1_000i64 {
@@ -148,7 +149,10 @@ fn geometry_and_flow() {
         let rep = geo.tick(now, pose.position_m, &batches);
         assert!(rep.points_kept > 0);
         flow.tick(geo.flow_frame());
+        assoc.tick_observed(geo.flow_frame(), geo.fine(), pose.position_m);
     }
     let during = ALLOCS.load(Ordering::SeqCst) - before;
     assert_eq!(during, 0, "{during} allocations in 1 000 ticks");
+    // Motion by association ran on a full history (the scene is static but for the drone).
+    assert!(assoc.raw().0[2].iter().flatten().any(|w| *w != 0.0));
 }

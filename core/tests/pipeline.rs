@@ -233,3 +233,55 @@ fn a_range_flow_policy_reads_the_range_change_channel() {
         assert!(moving > 20, "the range channel was zero on {} ticks of 60", 60 - moving);
     });
 }
+
+#[test]
+fn a_tick_with_motion_by_association_fits_in_a_32_kib_stack() {
+    ticks_in_32_kib(|| p2m_core::Associator::DEFAULT);
+}
+
+/// Motion by association behind a range-flow policy: the pipeline shows the associator each
+/// tick's fine grid and position, and the fourth channel is the change of range of a static
+/// scene as the drone flies through it (nearing ahead, receding behind), with no network.
+#[test]
+fn motion_by_association_feeds_a_range_flow_policy() {
+    big_stack(move || {
+        use p2m_core::dims::{FLOW_SCALE_RANGE_M, MAP_W};
+        use p2m_core::nn::ObsLayout;
+        let dir = common::policy_fixture_dir("policy-range");
+        let w = common::policy_weights_of(&dir, ObsLayout::RangeFlow);
+        let mut p = Box::new(Pipeline::blank(p2m_core::Associator::DEFAULT));
+        p.configure(&GeometryConfig::DEFAULT, &model_bytes(&w)).unwrap();
+        assert_eq!(p.obs_layout(), ObsLayout::RangeFlow);
+        // A static scene of columns around the start; the drone flies along +y at 2 m/s.
+        let world: Vec<[f32; 3]> = points().iter().map(|q| [q[0], q[1], q[2] + 2.0]).collect();
+        let mut rel = vec![[0.0f32; 3]; world.len()];
+        for k in 0..40i64 {
+            let t = k * TICK_US;
+            let pos = [0.0, 0.04 * k as f32, 2.0];
+            for (r, q) in rel.iter_mut().zip(&world) {
+                *r = [q[0] - pos[0], q[1] - pos[1], q[2] - pos[2]];
+            }
+            let pose = Pose { position_m: pos, attitude: Quat::IDENTITY };
+            let b = [PointBatch { time_us: t, pose, points: &rel }];
+            let s = VehicleState { position_m: pos, ..state(t, [0.0, 2.0, 0.0]) };
+            let c = p.tick(t, &b, &s, [0.0, 30.0, 2.0]);
+            assert!(c.status.policy_command, "tick {k}: {:?}", c.status);
+        }
+        // 2 m/s over the pair's 0.5 s is 1 m: -1 / 2.5 ahead (azimuth 90 degrees, sector
+        // 9), +1 / 2.5 behind (sector 27), where the sector sees a column (less in the rows
+        // that see a column's point well above or below the drone: cos of the elevation).
+        let want = 2.0 * 0.5 / FLOW_SCALE_RANGE_M;
+        let ch = &p.lidar()[3];
+        let seen = |i: usize| {
+            let mut v = ch[i].iter().copied().filter(|v| *v != 0.0).collect::<Vec<_>>();
+            v.sort_by(f32::total_cmp);
+            v
+        };
+        let (ahead, behind) = (seen(MAP_W / 4), seen(3 * MAP_W / 4));
+        assert!(!ahead.is_empty() && !behind.is_empty(), "{ch:?}");
+        assert!((ahead[ahead.len() / 2] + want).abs() < 0.05, "ahead {ahead:?}");
+        assert!((behind[behind.len() / 2] - want).abs() < 0.05, "behind {behind:?}");
+        assert!(ahead.iter().all(|v| (-want - 0.05..0.0).contains(v)), "ahead {ahead:?}");
+        assert!(behind.iter().all(|v| (0.0..want + 0.05).contains(v)), "behind {behind:?}");
+    });
+}

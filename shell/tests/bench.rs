@@ -240,12 +240,15 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let fast = ["--row".as_ref(), "t2-fast".as_ref()];
     let (table, a) = run("a.json", fast, "2", "none");
     assert!(table.contains("| t2-fast |"), "{table}");
-    assert!(table.contains("int8 net, range net |") && !table.contains("float net"), "{table}");
+    assert!(
+        table.contains("int8 net, range net, association |") && !table.contains("float net"),
+        "{table}"
+    );
     let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
     let row = &v[0];
     assert!(row["ticks"].as_u64().unwrap() > 100);
     let est = row["estimators"].as_array().unwrap();
-    assert_eq!(est.len(), 4, "no float row with --float-model none; the range network's");
+    assert_eq!(est.len(), 5, "no float row with --float-model none; range net, association");
     assert_eq!(est[0]["estimator"], "zero");
     assert_eq!(est[1]["estimator"], "block_matching");
     // t2-fast is all movers: both kinds of cells are seen, and the truth moves.
@@ -283,6 +286,15 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     assert_eq!(est[3]["range_rate"], "its range channel");
     let range_rms = est[3]["range_rate_rms_moving"].as_f64().unwrap();
     assert!(range_rms < 0.8 * zero_rms, "range network {range_rms} vs zero {zero_rms}");
+    // Motion by association (the fine grids and positions, no frames) is the last row, on
+    // its own channel; it beats the network on the movers and halves its error on static
+    // cells (0.68 and 0.42 against 0.95 and 0.90 m/s rms over 10 trials).
+    assert_eq!(est[4]["estimator"], "association");
+    assert_eq!(est[4]["range_rate"], "its range channel");
+    let rms = |k: usize, c: &str| est[k][c].as_f64().unwrap();
+    let (a_m, a_s) = (rms(4, "range_rate_rms_moving"), rms(4, "range_rate_rms_static"));
+    assert!(a_m < range_rms, "association {a_m} vs range network {range_rms}");
+    assert!(a_s < 0.7 * rms(3, "range_rate_rms_static"), "association static {a_s}");
 
     // The float network it was quantised from (models/flow.onnx through tract, unoptimised
     // in test builds: on a short flight): issue 5 asks the int8 one to be within 10 % of
@@ -291,7 +303,8 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let short = ["--scenario".as_ref(), short.as_os_str()];
     let (table, b) = run("b.json", short, "1", "models/flow.onnx");
     assert!(
-        table.contains("| t2-fast-short |") && table.contains("float net, range net |"),
+        table.contains("| t2-fast-short |")
+            && table.contains("float net, range net, association |"),
         "{table}"
     );
     let b: serde_json::Value = serde_json::from_slice(&b).unwrap();
@@ -359,6 +372,15 @@ fn a_range_flow_policy_needs_a_range_flow_stage() {
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(rows[0]["obs_layout"], "range-flow-4x36x6");
+    // Motion by association gives the change of range too.
+    let out = ok(p2m()
+        .args(["bench", "--trials", "1", "--quiet", "--no-timing", "--scenario"])
+        .arg(&short)
+        .args(["--flow", "association", "--controller"])
+        .arg(&model)
+        .output()
+        .unwrap());
+    assert!(out.contains("| t2-fast-short | policy | 1 |"), "{out}");
     for flow in ["block", "models/flow.p2mm"] {
         let o = p2m()
             .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--flow", flow, "--controller"])

@@ -23,6 +23,9 @@
 //! - `map`: the map planner itself (`p2m bench --controller map-expert`), through the core
 //!   pipeline with the shipped models (run from the repository root);
 //! - `map-motion`: it, with the discs' true motion ([`p2m_sim::mapplan::know_motion`]);
+//! - `map-motion-along`, `map-motion-across`: it, knowing only the part of the discs' true
+//!   motion along (across) the line of sight, the other part what the map's flow gives
+//!   ([`p2m_sim::mapplan::know_motion_part`]);
 //! - `map-check`: `map-motion`, and each tick compares the map's sectors with the truth
 //!   (the nearest surface 9 horizontal rays across each sector meet at the fly height):
 //!   sectors the map misses, sectors it fills with nothing there, and its range error;
@@ -54,7 +57,8 @@ use p2m_sim::bench::{run_row, RunOptions};
 use p2m_sim::episode::{Controller, Observation, Outcome};
 use p2m_sim::flowgt::{px_per_rad, CellClass, FlowRecorder};
 use p2m_sim::mapplan::{
-    discs, know_motion, plan_among, row_elevation, vertical_hold, Disc, MapExpert, MapPlannerParams,
+    discs, know_motion, plan_among, row_elevation, vertical_hold, Disc, MapExpert,
+    MapPlannerParams, MotionPart,
 };
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario;
@@ -429,8 +433,13 @@ fn main() {
     };
     let (map, motion) = match args.first().map(String::as_str) {
         Some("map" | "map-radial" | "map-radial-exact") => (true, false),
-        Some("map-motion" | "map-check") => (true, true),
+        Some("map-motion" | "map-check" | "map-motion-along" | "map-motion-across") => (true, true),
         _ => (false, false),
+    };
+    let part = match args.first().map(String::as_str) {
+        Some("map-motion-along") => MotionPart::Along,
+        Some("map-motion-across") => MotionPart::Across,
+        _ => MotionPart::All,
     };
     let variant = match args.first().map(String::as_str) {
         _ if map => Variant::Exact,
@@ -492,6 +501,7 @@ fn main() {
                 }
                 let mut m = MapExpert::new(prm, eyes);
                 m.knows_motion = motion;
+                m.known_part = part;
                 if check {
                     Box::new(Check { inner: m, prm, truth: FlowRecorder::new() })
                 } else {

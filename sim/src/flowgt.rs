@@ -18,6 +18,7 @@
 //! nearer in its direction): the cells no estimator can know are the others. Errors are
 //! reported as range rates, m/s (the change over [`PAIR_S`]).
 
+use p2m_core::assoc::{motion, AssocConfig, Scratch};
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FINE_W, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, FRAME_QUEUE_LEN, FRAME_W,
     MAP_H, MAP_W, POOL,
@@ -160,6 +161,21 @@ impl FlowRecorder {
         snap.obstacles.extend(world.obstacles.iter().map(|o| o.pos));
         self.hist.push_back(snap);
         &self.hist[self.hist.len() - 1].fine
+    }
+
+    /// Motion by association ([`p2m_core::assoc::motion`], `cfg`'s window, gate and median)
+    /// in the truth's terms: the older instant's cells followed into the newer instant's
+    /// grid, each grid placed from where the drone was; once a whole queue is recorded.
+    pub fn associated(&self, cfg: &AssocConfig, s: &mut Scratch, out: &mut RawFlow) -> bool {
+        if self.hist.len() < FRAME_QUEUE_LEN {
+            return false;
+        }
+        let (old, new) = (&self.hist[1], &self.hist[FRAME_QUEUE_LEN - 2]);
+        let pos = |o: [f64; 3]| o.map(|x| x as f32);
+        motion(&old.fine, pos(old.scan.origin), &new.fine, pos(new.scan.origin), cfg, s, out);
+        // From the newer match to the older point, negated: from the older point on.
+        out.0.iter_mut().flatten().flatten().for_each(|x| *x = -*x);
+        true
     }
 
     /// The truth for the pair of the last recorded tick, once a whole queue is recorded.
@@ -442,6 +458,10 @@ pub struct TrialFlow {
     pub rate_zero: RateSplit,
     /// The baseline along the true flow: what it gives with a perfect 2-D flow.
     pub rate_true_flow: RateSplit,
+    /// End-point errors of motion by association ([`FlowRecorder::associated`]).
+    pub epe_associated: EpeSplit,
+    /// Its range-rate errors.
+    pub rate_associated: RateSplit,
     /// The truth's statistics.
     pub stats: TruthStats,
     /// Ticks scored.
@@ -464,9 +484,13 @@ pub fn evaluate_trial(
         rate_own: vec![RateSplit::default(); stages.len()],
         rate_zero: RateSplit::default(),
         rate_true_flow: RateSplit::default(),
+        epe_associated: EpeSplit::default(),
+        rate_associated: RateSplit::default(),
         stats: TruthStats::default(),
         ticks: 0,
     };
+    let mut scratch = Scratch::ZERO;
+    let mut assoc = RawFlow::ZERO;
     let mut observe = |world: &World, veh: &Vehicle| {
         let fine = *rec.record(world, veh.p);
         let frame = FlowFrame::from_fine(&fine);
@@ -488,6 +512,10 @@ pub fn evaluate_trial(
                 let (image0, image1) = s.pair();
                 range_change_along(&image0, &image1, &t.flow, &mut w);
                 out.rate_true_flow.add(&w, &t);
+            }
+            if rec.associated(&AssocConfig::DEFAULT, &mut scratch, &mut assoc) {
+                out.epe_associated.add(&assoc, &t);
+                out.rate_associated.add(&RangeChange(assoc.0[2]), &t);
             }
             out.stats.add(&t);
             out.ticks += 1;
@@ -513,6 +541,14 @@ impl FlowEstimator for EstimatorRef<'_, '_> {
 
     fn kind(&self) -> p2m_core::flow::FlowKind {
         self.0.kind()
+    }
+
+    fn observe(&mut self, fine: &FineGrid, position_m: [f32; 3]) {
+        self.0.observe(fine, position_m);
+    }
+
+    fn reset(&mut self) {
+        self.0.reset();
     }
 }
 

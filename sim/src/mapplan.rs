@@ -79,6 +79,22 @@
 //! with both and the mover condition. Over 100 trials a row (seed 0) the planner with both
 //! flies 71 / 40 / 5 / 12 / 75 / 93 / 71 / 30 % on the eight Table I and II rows against
 //! 63 / 25 / 0 / 6 / 49 / 96 / 67 / 19 % before.
+//!
+//! Which part of the motion it lacks, measured on the real map ([`know_motion_part`],
+//! `planner_probe map-motion-along | map-motion-across | map-motion | map`, 30 trials, seed
+//! 0, t1-7d7s / t1-25d): knowing the true motion 30 / 21; only its part across the line of
+//! sight (none along it) 29 / 14; only its part along the line of sight (the network's flow
+//! across it) 26 / 3; neither 20 / 5. So the motion along the line of sight matters on 7 +
+//! 7 but the one across it matters more, and the network's azimuth flow gives it badly: read
+//! as a speed across the line of sight at each disc it was 2.2 m/s rms off on static
+//! columns and 2.4 on movers, whose true speed across it is 1.6 m/s rms (10 trials of
+//! t1-7d7s, a probe not kept in the tree). Motion
+//! by association in space ([`p2m_core::assoc`], `--flow association`: the fine grids placed
+//! in the world from the drone's positions, each cell's point matched with the nearest older
+//! hit) gives both parts from the map itself, and the planner reading its channels
+//! ([`MapExpert::range_channel`]) flies 87 / 45 / 7 / 26 / 75 / 100 / 92 / 66 % on the eight Table I and II rows (100
+//! trials, seed 0), against 71 / 40 / 5 / 12 / 75 / 93 / 71 / 30 % on the paper-form
+//! network's flow (above).
 
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG,
@@ -285,6 +301,51 @@ pub fn know_motion(discs: &mut [Disc], world: &World, position: [f64; 3]) {
     }
 }
 
+/// Which part of the true motion [`know_motion_part`] gives a disc.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MotionPart {
+    /// All of it ([`know_motion`]).
+    #[default]
+    All,
+    /// Along the line of sight only; across it, what the map's flow gives.
+    Along,
+    /// Across the line of sight only; along it, what the map gives (nothing, without a
+    /// range channel).
+    Across,
+}
+
+/// [`know_motion`], keeping of the true velocity only `part` (its component along or
+/// across the line of sight to the disc's centre) and of the discs' own the other: which of
+/// the two the planner lacks.
+pub fn know_motion_part(
+    discs: &mut [Disc],
+    world: &World,
+    position: [f64; 3],
+    part: MotionPart,
+    moving_min_m_s: f64,
+) {
+    let est: Vec<Disc> = discs.to_vec();
+    know_motion(discs, world, position);
+    if part == MotionPart::All {
+        return;
+    }
+    for (o, e) in discs.iter_mut().zip(&est) {
+        let r = o.pos[0].hypot(o.pos[1]);
+        if r <= 1e-6 {
+            continue;
+        }
+        let u = [o.pos[0] / r, o.pos[1] / r];
+        let along = |x: &Disc| x.vel[0] * u[0] + x.vel[1] * u[1];
+        let across = |x: &Disc| -x.vel[0] * u[1] + x.vel[1] * u[0];
+        let (a, t) = match part {
+            MotionPart::Along => (along(o), across(e)),
+            _ => (along(e), across(o)),
+        };
+        o.vel = [a * u[0] - t * u[1], a * u[1] + t * u[0]];
+        o.moving = o.vel[0].hypot(o.vel[1]) > moving_min_m_s;
+    }
+}
+
 /// How near an obstacle's surface must pass to a disc's arc for [`know_motion`] to take it
 /// as what the disc saw, m.
 pub const MOTION_MATCH_M: f64 = 0.4;
@@ -299,7 +360,7 @@ pub fn plan_knowing_motion(
     world: &World,
     position: [f64; 3],
 ) -> [f64; 3] {
-    plan_with(prm, vehicle, lidar, state, Some((world, position)))
+    plan_with(prm, vehicle, lidar, state, Some((world, position, MotionPart::All)))
 }
 
 /// The map planner's command for a policy input (`lidar`, `state`: the goal direction,
@@ -330,7 +391,7 @@ fn plan_with(
     vehicle: &VehicleParams,
     lidar: &Lidar,
     state: &[f32; STATE_LEN],
-    motion: Option<(&World, [f64; 3])>,
+    motion: Option<(&World, [f64; 3], MotionPart)>,
 ) -> [f64; 3] {
     plan_inner(prm, vehicle, lidar, state, motion, None)
 }
@@ -340,7 +401,7 @@ fn plan_inner(
     vehicle: &VehicleParams,
     lidar: &Lidar,
     state: &[f32; STATE_LEN],
-    motion: Option<(&World, [f64; 3])>,
+    motion: Option<(&World, [f64; 3], MotionPart)>,
     range: Option<&RangeChange>,
 ) -> [f64; 3] {
     let st = state.map(f64::from);
@@ -351,8 +412,8 @@ fn plan_inner(
         return [0.0, 0.0, vertical_hold(if v[2].is_finite() { v[2] } else { 0.0 })];
     }
     let mut obstacles = discs_with_range(prm, lidar, [v[0], v[1]], range);
-    if let Some((world, position)) = motion {
-        know_motion(&mut obstacles, world, position);
+    if let Some((world, position, part)) = motion {
+        know_motion_part(&mut obstacles, world, position, part, prm.moving_min_m_s);
     }
     plan_among(prm, vehicle, &obstacles, [g[0] / gn, g[1] / gn], v)
 }
@@ -462,6 +523,8 @@ pub struct MapExpert<E: FlowEstimator> {
     eyes: PolicyController<E>,
     /// Plans with the discs' true motion ([`plan_knowing_motion`]).
     pub knows_motion: bool,
+    /// With `knows_motion`: which part of the true motion it knows ([`MotionPart`]).
+    pub known_part: MotionPart,
     /// Plans with each disc's motion along the line of sight from the core's range-flow
     /// baseline along the pipeline's own flow ([`range_change_along`], the mean of the
     /// last [`RANGE_MEAN_LEN`] ticks as the flow is), [`plan_with_range`].
@@ -477,7 +540,11 @@ pub struct MapExpert<E: FlowEstimator> {
     /// 2 m/s gave 15 and 1, 16 and 4.
     pub reads_range: bool,
     /// With `reads_range`: take the change of range from the flow stage's own third channel
-    /// (a range-flow network's estimate, the stage's 5-tick mean) instead of the baseline.
+    /// (a range-flow network's estimate, or motion by association's,
+    /// [`p2m_core::assoc::Associator`], as the stage reports it) instead of the baseline.
+    /// Behind the associator the azimuth flow the discs' motion across the line of sight
+    /// comes from is the associator's too: the planner then reads motion by association
+    /// alone (the module's docs have the rows).
     pub range_channel: bool,
     ranges: [RangeChange; RANGE_MEAN_LEN],
     ranges_seen: usize,
@@ -493,6 +560,7 @@ impl<E: FlowEstimator> MapExpert<E> {
             prm,
             eyes,
             knows_motion: false,
+            known_part: MotionPart::All,
             reads_range: false,
             range_channel: false,
             ranges: [RangeChange::ZERO; RANGE_MEAN_LEN],
@@ -554,7 +622,8 @@ impl<E: FlowEstimator> Controller for MapExpert<E> {
             plan_with_range(&self.prm, obs.vehicle, p.lidar(), p.state_input(), w)
         } else if self.knows_motion {
             let (l, s) = (p.lidar(), p.state_input());
-            plan_knowing_motion(&self.prm, obs.vehicle, l, s, obs.world, obs.position)
+            let known = Some((obs.world, obs.position, self.known_part));
+            plan_with(&self.prm, obs.vehicle, l, s, known)
         } else {
             plan(&self.prm, obs.vehicle, p.lidar(), p.state_input())
         };

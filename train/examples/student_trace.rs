@@ -8,7 +8,7 @@
 use p2m_sim::bench::trial_seed;
 use p2m_sim::episode::{fly, Controller, Observation};
 use p2m_sim::scenario::builtin;
-use p2m_train::imitation::{StudentFlow, Teacher, LIDAR_LEN};
+use p2m_train::imitation::{FlowSpec, StudentFlow, Teacher, LIDAR_LEN};
 
 /// The teacher with beta 0 (the student flies), printing every tick.
 struct Trace {
@@ -56,18 +56,18 @@ impl Controller for Trace {
 fn main() -> Result<(), String> {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 4 {
-        return Err("usage: student_trace POLICY FLOW|none ROW [TRIALS]".into());
+        return Err("usage: student_trace POLICY FLOW|association|none ROW [TRIALS]".into());
     }
     let model = std::fs::read(&args[1]).map_err(|e| format!("{}: {e}", args[1]))?;
-    let flow = if args[2] == "none" {
-        None
-    } else {
-        Some(std::fs::read(&args[2]).map_err(|e| format!("{}: {e}", args[2]))?)
+    let flow = match args[2].as_str() {
+        "none" => FlowSpec::None,
+        "association" => FlowSpec::Association,
+        f => FlowSpec::Model(std::fs::read(f).map_err(|e| format!("{f}: {e}"))?),
     };
     let scn = builtin(&args[3]).map_err(|e| e.to_string())?;
     let trials: u64 = args.get(4).and_then(|t| t.parse().ok()).unwrap_or(1);
     for trial in 0..trials {
-        let teacher = Teacher::new(&model, StudentFlow::load(flow.as_deref())?, &scn, 0.0, 0.0, 1)?;
+        let teacher = Teacher::new(&model, StudentFlow::load(&flow)?, &scn, 0.0, 0.0, 1)?;
         let mut t = Trace { teacher, tick: 0 };
         let f = fly(&scn, trial_seed(1000, trial), &mut t, false);
         println!("trial {trial}: {:?} after {:.2} s", f.outcome, f.duration_s);

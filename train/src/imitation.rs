@@ -18,6 +18,7 @@
 use std::io::{Read as _, Write as _};
 use std::path::Path;
 
+use p2m_core::assoc::Associator;
 use p2m_core::dims::{MAP_H, MAP_W};
 use p2m_core::flow::{FlowEstimator, FlowKind, FrameStack, NoFlow, RawFlow};
 use p2m_core::nn::{ACTION_LEN, OBS_C_MAX, STATE_LEN};
@@ -118,18 +119,33 @@ impl Dataset {
     }
 }
 
-/// The student's flow stage: the int8 network or none (the "without flow" ablation).
+/// The student's flow stage: the int8 network, motion by association, or none (the
+/// "without flow" ablation).
 pub enum StudentFlow {
     /// The core int8 point-flow network.
     Int8(Box<QFlow>),
+    /// Motion by association in space (`p2m_core::assoc`).
+    Association(Box<Associator>),
     /// Flow channels zero.
     None(NoFlow),
+}
+
+/// The flow stage a training config names (`flow = "none" | "association" | FILE`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FlowSpec {
+    /// No flow (the ablation).
+    None,
+    /// Motion by association in space.
+    Association,
+    /// An int8 flow model file's bytes.
+    Model(Vec<u8>),
 }
 
 impl FlowEstimator for StudentFlow {
     fn estimate(&mut self, image0: &FrameStack<'_>, image1: &FrameStack<'_>, out: &mut RawFlow) {
         match self {
             StudentFlow::Int8(n) => n.estimate(image0, image1, out),
+            StudentFlow::Association(a) => a.estimate(image0, image1, out),
             StudentFlow::None(n) => n.estimate(image0, image1, out),
         }
     }
@@ -137,24 +153,42 @@ impl FlowEstimator for StudentFlow {
     fn kind(&self) -> FlowKind {
         match self {
             StudentFlow::Int8(n) => n.kind(),
+            StudentFlow::Association(a) => a.kind(),
             StudentFlow::None(n) => n.kind(),
+        }
+    }
+
+    fn observe(&mut self, fine: &p2m_core::FineGrid, position_m: [f32; 3]) {
+        match self {
+            StudentFlow::Int8(n) => n.observe(fine, position_m),
+            StudentFlow::Association(a) => a.observe(fine, position_m),
+            StudentFlow::None(n) => n.observe(fine, position_m),
+        }
+    }
+
+    fn reset(&mut self) {
+        match self {
+            StudentFlow::Int8(n) => FlowEstimator::reset(n.as_mut()),
+            StudentFlow::Association(a) => a.reset(),
+            StudentFlow::None(n) => n.reset(),
         }
     }
 }
 
 impl StudentFlow {
-    /// `Some(model bytes)`: the int8 network from that file; `None`: no flow.
+    /// The flow stage `spec` names.
     ///
     /// # Errors
     /// The flow model file is bad.
-    pub fn load(model: Option<&[u8]>) -> Result<StudentFlow, String> {
-        Ok(match model {
-            Some(b) => {
+    pub fn load(spec: &FlowSpec) -> Result<StudentFlow, String> {
+        Ok(match spec {
+            FlowSpec::Association => StudentFlow::Association(Box::new(Associator::DEFAULT)),
+            FlowSpec::Model(b) => {
                 let mut n = Box::new(QFlow::ZERO);
                 n.load(b).map_err(|e| format!("flow model: {e}"))?;
                 StudentFlow::Int8(n)
             }
-            None => StudentFlow::None(NoFlow),
+            FlowSpec::None => StudentFlow::None(NoFlow),
         })
     }
 }

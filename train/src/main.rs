@@ -45,7 +45,7 @@ fn train_policy(a: &PolicyArgs) -> Result<(), String> {
     use p2m_train::policy_train::{train, Config};
     let cfg = Config::load(&a.config)?;
     cfg.worlds()?;
-    p2m_train::imitation::StudentFlow::load(cfg.flow_model()?.as_deref())?;
+    p2m_train::imitation::StudentFlow::load(&cfg.flow_spec()?)?;
     if a.check {
         eprintln!(
             "{}: valid ({} worlds, {} stages)",

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
 
-use crate::imitation::{StudentFlow, LIDAR_LEN};
+use crate::imitation::{FlowSpec, StudentFlow, LIDAR_LEN};
 use crate::policynet::{PolicyNet, ACTION_WIDTH, LIDAR_SHAPE, STATE_WIDTH};
 
 /// PPO's settings.
@@ -158,7 +158,8 @@ impl Env {
     fn observe(&mut self) {
         let fine = *self.env.fine();
         let dm = DistanceMap::from_fine(&fine);
-        let pf = *self.flow.tick(&FlowFrame::from_fine(&fine));
+        let p = self.env.vehicle.p.map(|x| x as f32);
+        let pf = *self.flow.tick_observed(&FlowFrame::from_fine(&fine), &fine, p);
         let n = MAP_W * MAP_H;
         self.lidar[..n].copy_from_slice(dm.0.as_flattened());
         self.lidar[n..2 * n].copy_from_slice(pf.0[0].as_flattened());
@@ -233,7 +234,7 @@ pub fn finetune(
     net: &PolicyNet,
     cfg: &Ppo,
     worlds: &[(Scenario, u32)],
-    flow: Option<&[u8]>,
+    flow: &FlowSpec,
     seed: u64,
     bc: Option<&BcData>,
     threads: usize,

@@ -4,7 +4,7 @@
 use p2m_core::nn::{ACTION_LEN, STATE_LEN};
 use p2m_sim::episode::fly;
 use p2m_sim::scenario::builtin;
-use p2m_train::imitation::{collect, Dataset, Job, StudentFlow, Teacher, LIDAR_LEN};
+use p2m_train::imitation::{collect, Dataset, FlowSpec, Job, StudentFlow, Teacher, LIDAR_LEN};
 use p2m_train::policy_train::{core_agreement, jobs, Config};
 use p2m_train::policynet::{PolicyNet, TCH_VS_CORE_M_S2};
 use std::path::Path;
@@ -133,8 +133,16 @@ fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     let flow = std::fs::read(root().join("models/flow.p2mm")).unwrap();
     let student = PolicyNet::new(3, tch::Device::Cpu).model_file().unwrap();
     let job = Job { scenario: scn.clone(), seed: 11 };
-    let make =
-        |j: &Job| Teacher::new(&student, StudentFlow::load(Some(&flow))?, &j.scenario, 1.0, 0.0, 5);
+    let make = |j: &Job| {
+        Teacher::new(
+            &student,
+            StudentFlow::load(&FlowSpec::Model(flow.clone()))?,
+            &j.scenario,
+            1.0,
+            0.0,
+            5,
+        )
+    };
     let (d, flights) = collect(std::slice::from_ref(&job), 1, &make, &|| {}).unwrap();
     let mut expert = p2m_sim::expert::Expert::default();
     let alone = fly(&scn, 11, &mut expert, false);
@@ -167,7 +175,7 @@ fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     let (flow, student) = (&flow, &student);
     let dagger = |every: bool| {
         move |j: &Job| {
-            let flow = StudentFlow::load(Some(flow))?;
+            let flow = StudentFlow::load(&FlowSpec::Model(flow.clone()))?;
             let mut t = Teacher::new(student, flow, &j.scenario, 0.5, 1.0, 5)?;
             t.relabel_every_tick = every;
             Ok(t)
@@ -205,7 +213,7 @@ fn map_taught(
     let job = Job { scenario: scn.clone(), seed };
     let prm = p2m_sim::mapplan::MapPlannerParams::default();
     let make = |j: &Job| {
-        let flow = StudentFlow::load(Some(&flow))?;
+        let flow = StudentFlow::load(&FlowSpec::Model(flow.clone()))?;
         let mut t = Teacher::new(&student, flow, &j.scenario, 1.0, 0.0, 5)?;
         t.map = Some(prm);
         t.map_knows_motion = knows_motion;
@@ -376,15 +384,27 @@ fn ppo_fine_tuning_runs_and_logs_every_term() {
     let flow = std::fs::read(root().join("models/flow.p2mm")).unwrap();
     let range = PolicyNet::with_layout(1, tch::Device::Cpu, p2m_core::nn::ObsLayout::RangeFlow);
     let bar = indicatif::ProgressBar::hidden();
-    let e = finetune(&range, &ppo, &[(scn.clone(), 1)], Some(&flow), 3, None, 2, &bar, &mut |_| {})
-        .unwrap_err();
+    let e = finetune(
+        &range,
+        &ppo,
+        &[(scn.clone(), 1)],
+        &FlowSpec::Model(flow.clone()),
+        3,
+        None,
+        2,
+        &bar,
+        &mut |_| {},
+    )
+    .unwrap_err();
     assert!(e.contains("range channel"), "{e}");
     let net = PolicyNet::new(1, tch::Device::Cpu);
     let before = net.model_file().unwrap();
     let mut logs: Vec<IterLog> = Vec::new();
     let bar = indicatif::ProgressBar::hidden();
-    finetune(&net, &ppo, &[(scn, 1)], None, 3, None, 2, &bar, &mut |l| logs.push(l.clone()))
-        .unwrap();
+    finetune(&net, &ppo, &[(scn, 1)], &FlowSpec::None, 3, None, 2, &bar, &mut |l| {
+        logs.push(l.clone())
+    })
+    .unwrap();
     assert_eq!(logs.len(), 3, "96 frames in iterations of 2 x 16");
     assert_eq!(logs[2].frames, 96);
     for l in &logs {

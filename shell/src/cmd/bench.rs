@@ -43,9 +43,10 @@ pub struct Args {
     /// `expert-visible` (the planner against only the obstacles the drone's LiDAR has seen
     /// in the last 0.5 s), `map-expert` (the planner on the policy's own input: distance map,
     /// flow and state, through the core pipeline), `map-expert-range` (it, with each
-    /// obstacle's motion along the line of sight from the flow stage's change of range: a
-    /// range-flow network's own channel where `--flow` is one, else the core's range-flow
-    /// baseline along the pipeline's flow, `p2m_core::rangeflow`) or a policy model file
+    /// obstacle's motion along the line of sight from the flow stage's change of range: the
+    /// channel of a range-flow network or of `--flow association` where `--flow` is one, else
+    /// the core's range-flow baseline along the pipeline's flow, `p2m_core::rangeflow`) or a
+    /// policy model file
     /// (P2MMODEL);
     /// policies fly through the core pipeline on the emulated Mid-360.
     #[arg(
@@ -74,14 +75,20 @@ pub struct Args {
     pub quiet: bool,
     /// The flow stage a policy flies with: an int8 flow network file (P2MMODEL), a float
     /// ONNX flow model (`*.onnx`: two [1, 3, 96, 16] stacks in, [1, 2, 96, 16] as NeuFlow or
-    /// [1, 2, 36, 6] out; run by tract), `block` for the core's block matching, or `none`
-    /// (flow channels zero: for a policy trained without flow).
-    #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|ONNX|block|none")]
+    /// [1, 2, 36, 6] out; run by tract), `block` for the core's block matching,
+    /// `association` for motion by association in space (`p2m_core::assoc`: the fine grids
+    /// and the drone's positions, no frames, no network; it gives the change of range too)
+    /// or `none` (flow channels zero: for a policy trained without flow).
+    #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|ONNX|block|association|none")]
     pub flow: String,
 }
 
 /// The shipped int8 flow network.
 pub const SHIPPED_FLOW: &str = "models/flow.p2mm";
+
+/// `--flow association`: motion by association in space (`p2m_core::assoc`), which reads
+/// the fine grids and the drone's positions instead of the frames.
+pub const ASSOCIATION: &str = "association";
 
 /// The controllers of a row: their name, how to build one, and what they run.
 pub struct Controllers {
@@ -142,9 +149,13 @@ pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Cont
         Int8(Vec<u8>, Kernels, bool),
         /// Loaded once here; every trial's controller shares its plan.
         Onnx(p2m_tract::flow::TractFlow),
+        /// Motion by association in space (`p2m_core::assoc`).
+        Association,
     }
     let flow_model = if flow == "block" {
         Flow::Block
+    } else if flow == ASSOCIATION {
+        Flow::Association
     } else if flow == "none" {
         Flow::None
     } else {
@@ -166,6 +177,7 @@ pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Cont
     let channel = match &flow_model {
         Flow::Int8(_, _, r) => *r,
         Flow::Onnx(t) => t.range_flow(),
+        Flow::Association => true,
         _ => false,
     };
     let kind = match &flow_model {
@@ -211,6 +223,7 @@ pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Cont
                 with(&n, &bytes, &lidar, *net, how)
             }
             Flow::Onnx(t) => with(&n, &bytes, &lidar, t.share(), how),
+            Flow::Association => with(&n, &bytes, &lidar, p2m_core::Associator::DEFAULT, how),
         }
     };
     Ok(Controllers {

@@ -1,7 +1,8 @@
 //! `p2m flow-eval`: end-point error of the flow estimators against the simulator's exact
 //! flow on held-out worlds, split into static-world and moving-obstacle cells, and the
-//! range-rate error of the range-flow estimators (zero, and the core's no-learning
-//! baseline along each estimator's flow) against the exact change of range.
+//! range-rate error of the range-flow estimators (zero, the core's no-learning baseline
+//! along each estimator's flow, a range-flow network's own channel, motion by association)
+//! against the exact change of range.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -29,6 +30,10 @@ use serde::Serialize;
 /// still sees; `baseline along the true flow` is what the baseline gives with a perfect 2-D
 /// flow. A network with a range-change output (`--range-model`, or a range-flow model as
 /// `--flow-model`) is scored on its own third channel instead.
+///
+/// The last row, `association`, is motion by association in space (`p2m_core::assoc`), in
+/// the truth's terms: each older instant's cell followed into the newer instant's fine grid
+/// (the grids placed from the drone's positions), all three channels its own.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Rows (scenarios) to evaluate on; repeatable. Default (without `--row` and
@@ -70,9 +75,10 @@ pub const EVAL_ROWS: [&str; 6] =
     ["t1-13d13s", "t2-fast", "held-walk", "held-walk-tall", "held-stop", "held-thrown"];
 
 /// Estimator names, in the order of the JSON (`float_network` only with a float model,
-/// `range_network` only with a range model).
-const ESTIMATORS: [&str; 5] =
-    ["zero", "block_matching", "int8_network", "float_network", "range_network"];
+/// `range_network` only with a range model; `association`, motion by association in space
+/// (`p2m_core::assoc`, reading the fine grids and positions, not the frames), always last).
+const ESTIMATORS: [&str; 6] =
+    ["zero", "block_matching", "int8_network", "float_network", "range_network", "association"];
 
 #[derive(Serialize)]
 struct EstimatorRow {
@@ -249,6 +255,11 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
                     }
                     let t = evaluate_trial(scn, trial_seed(a.seed, i as u64), &mut ests);
                     if let Ok(mut g) = acc.lock() {
+                        // Association: the last row, its range rate its own.
+                        let last = n_est - 1;
+                        g.epe[last].merge(&t.epe_associated);
+                        g.rate[last].merge(&t.rate_associated);
+                        g.rate_own[last].merge(&t.rate_associated);
                         g.epe[0].merge(&t.zero);
                         g.rate[0].merge(&t.rate_zero);
                         g.rate_own[0].merge(&t.rate_zero);
@@ -380,6 +391,8 @@ pub fn run(a: &Args) -> Result<(), String> {
         names.push(ESTIMATORS[4]);
         own_range.push(true);
     }
+    names.push(ESTIMATORS[5]);
+    own_range.push(true);
     let models = Models { int8, kernels: probe.kernels(), float, range, own_range, names };
     let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, &models, threads, &bar)).collect();
     bar.finish_and_clear();

@@ -35,7 +35,9 @@ pub struct ModelsConfig {
     /// The policy (P2MMODEL).
     pub policy: PathBuf,
     /// The flow stage: an int8 flow network file (P2MMODEL), `"block"` (the core's block
-    /// matcher) or `"none"` (for a policy trained without flow).
+    /// matcher), `"association"` (motion by association in space, `p2m_core::assoc`: the
+    /// fine grids and the drone's positions; it gives the change of range too) or `"none"`
+    /// (for a policy trained without flow).
     pub flow: String,
     /// The int8 flow network's kernels: `"auto"` (the fastest this CPU has), or
     /// `"portable"`, `"avx2"`, `"avx512-vnni"`; `P2M_FLOW_KERNELS` overrides it.

@@ -68,6 +68,9 @@ pub enum FlowChoice {
     Int8(Box<QFlow>),
     /// The core's block matcher.
     Block,
+    /// Motion by association in space (`p2m_core::assoc`): the fine grids and the drone's
+    /// positions, no frames.
+    Association,
     /// No flow.
     None,
 }
@@ -78,6 +81,7 @@ impl FlowChoice {
         match self {
             FlowChoice::Int8(net) => net.kind(),
             FlowChoice::Block => p2m_core::FlowKind::Image,
+            FlowChoice::Association => p2m_core::FlowKind::ImageAndRange,
             FlowChoice::None => p2m_core::FlowKind::None,
         }
     }
@@ -95,6 +99,7 @@ pub fn load_models(cfg: &FlyConfig) -> Result<(Vec<u8>, FlowChoice), String> {
     let kernels = crate::flow_kernels::choice(&cfg.models.flow_kernels)?;
     let flow = match cfg.models.flow.as_str() {
         "block" => FlowChoice::Block,
+        "association" => FlowChoice::Association,
         "none" => FlowChoice::None,
         f => {
             let bytes = std::fs::read(f).map_err(|e| format!("models.flow {f}: {e}"))?;
@@ -193,6 +198,9 @@ pub fn run(cfg: &FlyConfig, opt: &FlyOptions, stop: Arc<AtomicBool>) -> Result<S
             Ok(sum)
         }
         FlowChoice::Block => fly_with(cfg, opt, goal, &policy, BlockMatcher::new(), stop),
+        FlowChoice::Association => {
+            fly_with(cfg, opt, goal, &policy, p2m_core::Associator::DEFAULT, stop)
+        }
         FlowChoice::None => fly_with(cfg, opt, goal, &policy, p2m_core::NoFlow, stop),
     }
 }

@@ -9,7 +9,7 @@ use super::*;
 /// A row or the models do not load.
 pub fn evaluate(
     model: &[u8],
-    flow: Option<&[u8]>,
+    flow: &FlowSpec,
     rows: &[String],
     trials: usize,
     seed: u64,
@@ -21,9 +21,9 @@ pub fn evaluate(
         let scn = scenario::builtin(r).map_err(|e| e.to_string())?;
         let lidar = scn.lidar;
         StudentFlow::load(flow)?;
-        let (model, flow) = (model.to_vec(), flow.map(<[u8]>::to_vec));
+        let (model, flow) = (model.to_vec(), flow.clone());
         let make = move || -> Box<dyn Controller> {
-            match StudentFlow::load(flow.as_deref()).and_then(|f| {
+            match StudentFlow::load(&flow).and_then(|f| {
                 PolicyController::with_estimator("student", &model, &lidar, f)
                     .map_err(|e| e.to_string())
             }) {
@@ -86,7 +86,7 @@ pub fn core_agreement(net: &PolicyNet, model: &[u8], d: &Dataset, n: usize) -> R
 pub(crate) fn evaluate_stage(
     net: &PolicyNet,
     cfg: &Config,
-    flow: Option<&[u8]>,
+    flow: &FlowSpec,
     threads: usize,
     model_path: &Path,
     rep: &mut StageReport,

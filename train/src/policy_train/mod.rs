@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
 
-use crate::imitation::{collect, Dataset, Job, StudentFlow, Teacher, LIDAR_LEN};
+use crate::imitation::{collect, Dataset, FlowSpec, Job, StudentFlow, Teacher, LIDAR_LEN};
 use crate::policynet::{PolicyNet, ACTION_WIDTH, LIDAR_SHAPE, STATE_WIDTH};
 
 mod augment;
@@ -305,11 +305,12 @@ impl Config {
     ///
     /// # Errors
     /// The file cannot be read.
-    pub fn flow_model(&self) -> Result<Option<Vec<u8>>, String> {
-        if self.flow == "none" {
-            return Ok(None);
+    pub fn flow_spec(&self) -> Result<FlowSpec, String> {
+        match self.flow.as_str() {
+            "none" => Ok(FlowSpec::None),
+            "association" => Ok(FlowSpec::Association),
+            f => std::fs::read(f).map(FlowSpec::Model).map_err(|e| format!("{f}: {e}")),
         }
-        std::fs::read(&self.flow).map(Some).map_err(|e| format!("{}: {e}", self.flow))
     }
 }
 
@@ -394,9 +395,9 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
         .map_err(|e| format!("{}: {e}", log_path.display()))?;
     let mut log = Log { file };
     let worlds = cfg.worlds()?;
-    let flow = cfg.flow_model()?;
+    let flow = cfg.flow_spec()?;
     let layout = cfg.layout().unwrap_or(ObsLayout::Paper);
-    check_flow(layout, &StudentFlow::load(flow.as_deref())?, &cfg.flow)?;
+    check_flow(layout, &StudentFlow::load(&flow)?, &cfg.flow)?;
     log.say(&format!(
         "policy: config {} seed {} flow {} obs {layout} device {:?} threads {threads}",
         config_path.display(),
@@ -436,7 +437,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
             let js = jobs(&worlds, cfg.seed, k, st.flights);
             let b = bar(js.len(), "flights");
             b.set_prefix(st.name.clone());
-            let flow_ref = flow.as_deref();
+            let flow_ref = &flow;
             let make = |j: &Job| {
                 let mut t = Teacher::new(
                     &student,
@@ -520,7 +521,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
         net.vs.save(&net_path).map_err(|e| format!("{}: {e}", net_path.display()))?;
 
         // Evaluate.
-        evaluate_stage(&net, cfg, flow.as_deref(), threads, &ck("p2mm"), &mut rep)?;
+        evaluate_stage(&net, cfg, &flow, threads, &ck("p2mm"), &mut rep)?;
         log.say(&format!(
             "stage {}: {} frames ({} total), flown success {:.2}, loss {:.4} val {:.4}, collect {:.0} s fit {:.0} s eval {:.0} s; eval success {:?} speed {:?} ({:.0} s since start)",
             rep.name, rep.frames, rep.frames_total, rep.flown_success, rep.loss, rep.val_loss,
@@ -559,7 +560,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
                 &net,
                 ppo,
                 &worlds,
-                flow.as_deref(),
+                &flow,
                 trial_seed(cfg.seed, 77),
                 bc.as_ref(),
                 threads,
@@ -581,14 +582,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
             rep.fit_s = t1.elapsed().as_secs_f64();
             rep.loss = last.bc_loss;
             net.vs.save(&net_path).map_err(|e| format!("{}: {e}", net_path.display()))?;
-            evaluate_stage(
-                &net,
-                cfg,
-                flow.as_deref(),
-                threads,
-                &cfg.run_dir.join("ppo.p2mm"),
-                &mut rep,
-            )?;
+            evaluate_stage(&net, cfg, &flow, threads, &cfg.run_dir.join("ppo.p2mm"), &mut rep)?;
             log.say(&format!(
                 "ppo: {} frames in {:.0} s, last reward {:.3}; eval success {:?} speed {:?} ({:.0} s since start)",
                 ppo.frames, rep.fit_s, last.reward, rep.eval, rep.eval_speed, started.elapsed().as_secs_f64()

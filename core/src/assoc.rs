@@ -1,0 +1,597 @@
+//! Motion by association in space: a [`FlowEstimator`] that reads no frames.
+//!
+//! The fine grids are world-aligned (the geometry stage deskews every point by its pose and
+//! partitions the offsets from the drone in world axes), and the tick knows where the drone
+//! was. So each cell's point can be placed in the world now and [`AssocConfig::gap_ticks`]
+//! ago, and followed: per 36 x 6 cell of the newest grid, the point the distance map shows
+//! there (the nearest hit of its 3 x 3 fine block) is matched with the hit of the older
+//! grid nearest to it in space, searched in a window around the direction the point would
+//! have been seen in from where the drone was ([`motion`]). A static point matches
+//! itself whatever the drone did, so the drone's own motion needs no estimate and no
+//! network; a mover's point matches the mover's older surface where nothing else lies
+//! nearer. Each cell's motion is then the median over the cells of the same surface around
+//! it (range within [`AssocConfig::median_tol_m`], in its own and the two neighbouring
+//! azimuth sectors), which removes the matches that landed on another surface.
+//!
+//! The output has the flow stage's three channels and units ([`RawFlow`]): the displacement
+//! in 96 x 16-frame pixels (elevation, azimuth) and the change of range (m), scaled to the
+//! stage's pair spacing ([`FLOW_GAP`] ticks, 0.5 s). Three things differ from the paper's
+//! image flow, on purpose: the cells are the *newest* grid's (the map the policy sees now,
+//! not the one of 0.5 s ago); the interval is `gap_ticks` (10 by default, 0.2 s); and the
+//! stage reports the last estimate, not the 5-tick mean ([`FlowEstimator::averaged`]; the
+//! median smooths it, and the mean of cells a mover crosses dilutes it). Each was measured
+//! with the map planner reading these channels (`p2m bench --controller map-expert-range
+//! --flow association`; `p2m_sim::mapplan` has the rows).
+//!
+//! The paper's flow stage reads grey frames, which are resized bilinearly from the fine
+//! grid and so blend a silhouette with its background; this reads the fine grid itself.
+//! Its limit is the aperture: a surface sliding across the line of sight matches its own
+//! nearest point, not the same material point, so the motion across the line of sight of a
+//! smooth mover is underestimated, and a mover faster than the gate allows (held-thrown's
+//! objects) is not followed. Like every estimator it returns zero where it knows nothing:
+//! an empty cell, a cell whose point has no match within [`AssocConfig::gate_m`], and every
+//! cell until `gap_ticks + 1` grids have been observed. A non-finite position empties the
+//! history ([`Associator::resets`] counts it).
+//!
+//! The history is `gap_ticks + 1` fine grids as millimetres in `u16` (about 4 KiB each,
+//! 101 KiB for [`MAX_GAP`]); a tick costs 216 matches over at most
+//! `(2 az_cells + 1)(2 el_cells + 1)` hits each, and the medians (`cargo bench --bench
+//! flow`, `association`).
+
+use crate::dims::{
+    D_MAX_M, FINE_H, FINE_W, FLOW_CHANNELS, FLOW_GAP, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H,
+    FRAME_W, MAP_H, MAP_W, POOL,
+};
+use crate::flow::{FlowEstimator, FlowKind, FrameStack, RawFlow};
+use crate::image::FineGrid;
+use core::f32::consts::TAU;
+
+/// The longest interval the history holds, ticks (the paper's pair spacing).
+pub const MAX_GAP: usize = FLOW_GAP;
+
+/// How [`Associator`] follows the points.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AssocConfig {
+    /// Ticks between the two grids, `1..=MAX_GAP`.
+    pub gap_ticks: u8,
+    /// Fine cells searched each way along azimuth (3.3 degrees each), `0..=16`.
+    pub az_cells: u8,
+    /// Fine cells searched each way along elevation (3.3 degrees each), `0..=8`.
+    pub el_cells: u8,
+    /// Farthest a match may lie from the point, m, in `(0, D_MAX_M]`.
+    pub gate_m: f32,
+    /// Range difference within which neighbouring cells count as the same surface for the
+    /// median, m, in `[0, D_MAX_M]` (0: no median).
+    pub median_tol_m: f32,
+}
+
+impl AssocConfig {
+    /// 10 ticks (0.2 s), +-4 fine cells along azimuth and +-2 along elevation, a 1.5 m gate
+    /// and the median within 0.5 m. Chosen with the map planner on t1-7d7s, t1-13d13s,
+    /// t1-25d19s and t1-25d (50 trials, seed 0, a probe not kept in the tree): with the
+    /// median taken per disc in the planner, 10 ticks flew 94 / 68 / 18 / 30 %, 15 ticks
+    /// 88 / 66 / 24 / 42 %, 25 ticks 82 / 44 / 12 / 24 %; as channels with this median
+    /// 92 / 62 / 10 / 22 % and without it 80 / 52 / 16 / 22 %. The window and gate
+    /// mattered little in `p2m flow-eval` (+-6 cells or a 2.5-3 m gate within 0.1 m/s).
+    pub const DEFAULT: AssocConfig =
+        AssocConfig { gap_ticks: 10, az_cells: 4, el_cells: 2, gate_m: 1.5, median_tol_m: 0.5 };
+
+    /// Whether every field is in its range.
+    pub fn is_valid(&self) -> bool {
+        (1..=MAX_GAP).contains(&usize::from(self.gap_ticks))
+            && self.az_cells <= 16
+            && self.el_cells <= 8
+            && self.gate_m > 0.0
+            && self.gate_m <= D_MAX_M
+            && (0.0..=D_MAX_M).contains(&self.median_tol_m)
+    }
+}
+
+impl Default for AssocConfig {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
+/// Unit vectors of the fine cells' centres: `(cos, sin)` of each azimuth cell's and each
+/// elevation cell's centre angle.
+struct Directions {
+    az: [[f32; 2]; FINE_W],
+    el: [[f32; 2]; FINE_H],
+}
+
+impl Directions {
+    fn new() -> Self {
+        let az = core::array::from_fn(|h| {
+            let a = (h as f32 + 0.5) * TAU / FINE_W as f32;
+            [libm::cosf(a), libm::sinf(a)]
+        });
+        let el = core::array::from_fn(|v| {
+            let e = (FOV_EL_MIN_DEG
+                + (v as f64 + 0.5) * (FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) / FINE_H as f64)
+                .to_radians() as f32;
+            [libm::cosf(e), libm::sinf(e)]
+        });
+        Directions { az, el }
+    }
+
+    /// The unit vector of fine cell `(h, v)` (indices taken modulo the grid).
+    fn of(&self, h: usize, v: usize) -> [f32; 3] {
+        let ([ca, sa], [ce, se]) = (self.az[h % FINE_W], self.el[v % FINE_H]);
+        [ce * ca, ce * sa, se]
+    }
+}
+
+/// Azimuth (radians, `[0, 2 pi)`) and elevation (radians) of `p`.
+fn angles(p: [f32; 3]) -> (f32, f32) {
+    let mut az = libm::atan2f(p[1], p[0]);
+    if az < 0.0 {
+        az += TAU;
+    }
+    (az, libm::atan2f(p[2], libm::hypotf(p[0], p[1])))
+}
+
+/// A fine grid's ranges, however held.
+pub trait Ranges {
+    /// The range of fine cell `(h, v)` (indices modulo the grid), m; `D_MAX_M` or more
+    /// where nothing is in range.
+    fn at(&self, h: usize, v: usize) -> f32;
+}
+
+impl Ranges for FineGrid {
+    fn at(&self, h: usize, v: usize) -> f32 {
+        let d = self.0[h % FINE_W][v % FINE_H];
+        // NaN and negative ranges read as nothing in range.
+        if d >= 0.0 {
+            d
+        } else {
+            D_MAX_M
+        }
+    }
+}
+
+impl Ranges for GridMm {
+    fn at(&self, h: usize, v: usize) -> f32 {
+        match self[h % FINE_W][v % FINE_H] {
+            EMPTY_MM => D_MAX_M,
+            mm => f32::from(mm) / 1000.0,
+        }
+    }
+}
+
+/// The nearest hit of cell `(i, j)`'s 3 x 3 fine block: `(range, h, v)`.
+fn nearest_hit(g: &impl Ranges, i: usize, j: usize) -> Option<(f32, usize, usize)> {
+    let mut best: Option<(f32, usize, usize)> = None;
+    for h in POOL * i..POOL * i + POOL {
+        for v in POOL * j..POOL * j + POOL {
+            let d = g.at(h, v);
+            if d < D_MAX_M && best.is_none_or(|b| d < b.0) {
+                best = Some((d, h, v));
+            }
+        }
+    }
+    best
+}
+
+/// Frame pixels per radian, (elevation, azimuth).
+fn px_per_rad() -> (f32, f32) {
+    let el = FRAME_H as f32 / ((FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) as f32).to_radians();
+    (el, FRAME_W as f32 / TAU)
+}
+
+/// Cells a median reads: the cell's own sector and its two neighbours, every row.
+const MEDIAN_MAX: usize = 3 * MAP_H;
+
+/// The median of `v` (sorted in place; insertion sort of at most [`MEDIAN_MAX`] values).
+fn median(v: &mut [f32]) -> f32 {
+    for k in 1..v.len() {
+        let mut m = k;
+        while m > 0 && v[m - 1] > v[m] {
+            v.swap(m - 1, m);
+            m -= 1;
+        }
+    }
+    v.get(v.len() / 2).copied().unwrap_or(0.0)
+}
+
+/// One channel of `raw`'s median over each found cell's same-surface neighbours (found
+/// cells of its own and the neighbouring azimuth sectors, range within `tol` of its own).
+fn median_filter(
+    raw: &RawFlow,
+    found: &[[bool; MAP_H]; MAP_W],
+    range: &[[f32; MAP_H]; MAP_W],
+    tol: f32,
+    out: &mut RawFlow,
+) {
+    *out = RawFlow::ZERO;
+    for i in 0..MAP_W {
+        for j in 0..MAP_H {
+            if !found[i][j] {
+                continue;
+            }
+            for c in 0..FLOW_CHANNELS {
+                let mut v = [0.0f32; MEDIAN_MAX];
+                let mut n = 0;
+                for i2 in [i + MAP_W - 1, i, i + 1] {
+                    let i2 = i2 % MAP_W;
+                    for j2 in 0..MAP_H {
+                        if found[i2][j2] && (range[i2][j2] - range[i][j]).abs() <= tol {
+                            if let Some(s) = v.get_mut(n) {
+                                *s = raw.0[c][i2][j2];
+                                n += 1;
+                            }
+                        }
+                    }
+                }
+                out.0[c][i][j] = median(&mut v[..n]);
+            }
+        }
+    }
+}
+
+/// [`motion`]'s intermediate maps (kept off the stack of a tick).
+#[derive(Clone)]
+pub struct Scratch {
+    raw: RawFlow,
+    found: [[bool; MAP_H]; MAP_W],
+    range: [[f32; MAP_H]; MAP_W],
+}
+
+impl Scratch {
+    /// Empty.
+    pub const ZERO: Scratch = Scratch {
+        raw: RawFlow::ZERO,
+        found: [[false; MAP_H]; MAP_W],
+        range: [[0.0; MAP_H]; MAP_W],
+    };
+}
+
+/// Per cell of `cells` (a fine grid seen from `cells_pos`), the motion from its match in
+/// `search` (seen from `search_pos`) to the cell's point: elevation and azimuth
+/// displacement in frame pixels (azimuth wrapped to (-48, 48]) and the change of range, m,
+/// over the interval between the two grids, unscaled; each cell's the median of its
+/// same-surface neighbours' (with a positive [`AssocConfig::median_tol_m`]). Cells with no
+/// match read 0. With `cells` the newer grid this is the motion up to now, what
+/// [`Associator`] reports before scaling to the pair's spacing; with it the older, the
+/// negated motion from then.
+pub fn motion(
+    cells: &impl Ranges,
+    cells_pos: [f32; 3],
+    search: &impl Ranges,
+    search_pos: [f32; 3],
+    cfg: &AssocConfig,
+    s: &mut Scratch,
+    out: &mut RawFlow,
+) {
+    *s = Scratch::ZERO;
+    *out = RawFlow::ZERO;
+    let Scratch { raw, found, range } = s;
+    let off =
+        [cells_pos[0] - search_pos[0], cells_pos[1] - search_pos[1], cells_pos[2] - search_pos[2]];
+    if !off.iter().all(|x| x.is_finite()) {
+        return;
+    }
+    let dirs = Directions::new();
+    let k_az = FINE_W as f32 / TAU;
+    let el_min = (FOV_EL_MIN_DEG as f32).to_radians();
+    let k_el = FINE_H as f32 / ((FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) as f32).to_radians();
+    let (px_el, px_az) = px_per_rad();
+    let gate2 = cfg.gate_m * cfg.gate_m;
+    let (ra, re) = (i32::from(cfg.az_cells), i32::from(cfg.el_cells));
+    for i in 0..MAP_W {
+        for j in 0..MAP_H {
+            let Some((d, h0, v0)) = nearest_hit(cells, i, j) else { continue };
+            let u = dirs.of(h0, v0);
+            let pc = [d * u[0], d * u[1], d * u[2]];
+            // The cell's point seen from the search grid's position.
+            let p = [off[0] + pc[0], off[1] + pc[1], off[2] + pc[2]];
+            let (az, el) = angles(p);
+            // Float-to-int casts saturate: any value is a valid (if far) window centre.
+            let hc = (az * k_az) as i32;
+            let vc = libm::floorf((el - el_min) * k_el) as i32;
+            let mut best: Option<(f32, [f32; 3])> = None;
+            for dh in -ra..=ra {
+                let h = hc.saturating_add(dh).rem_euclid(FINE_W as i32) as usize;
+                for dv in -re..=re {
+                    let v = vc.saturating_add(dv);
+                    if !(0..FINE_H as i32).contains(&v) {
+                        continue;
+                    }
+                    let v = v as usize;
+                    let ds = search.at(h, v);
+                    if ds >= D_MAX_M {
+                        continue;
+                    }
+                    let q = dirs.of(h, v);
+                    let m = [ds * q[0], ds * q[1], ds * q[2]];
+                    let e2 = (m[0] - p[0]) * (m[0] - p[0])
+                        + (m[1] - p[1]) * (m[1] - p[1])
+                        + (m[2] - p[2]) * (m[2] - p[2]);
+                    if e2 <= gate2 && best.is_none_or(|b| e2 < b.0) {
+                        best = Some((e2, m));
+                    }
+                }
+            }
+            let Some((_, m)) = best else { continue };
+            // From the match (seen from search_pos) to the point (seen from cells_pos).
+            let (az0, el0) = angles(m);
+            let (az1, el1) = angles(pc);
+            let mut d_az = (az1 - az0) * px_az;
+            let w = FRAME_W as f32;
+            if d_az > 0.5 * w {
+                d_az -= w;
+            } else if d_az <= -0.5 * w {
+                d_az += w;
+            }
+            let ds = libm::sqrtf(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
+            raw.0[0][i][j] = (el1 - el0) * px_el;
+            raw.0[1][i][j] = d_az;
+            raw.0[2][i][j] = d - ds;
+            found[i][j] = true;
+            range[i][j] = d;
+        }
+    }
+    if cfg.median_tol_m > 0.0 {
+        median_filter(raw, found, range, cfg.median_tol_m, out);
+    } else {
+        *out = *raw;
+    }
+}
+
+/// A fine grid as the history keeps it: millimetres, [`EMPTY_MM`] where nothing is in range.
+pub type GridMm = [[u16; FINE_H]; FINE_W];
+
+/// No hit in a [`GridMm`] cell.
+pub const EMPTY_MM: u16 = u16::MAX;
+
+fn to_mm(g: &FineGrid) -> GridMm {
+    let mut out = [[EMPTY_MM; FINE_H]; FINE_W];
+    for (o, c) in out.iter_mut().zip(g.0.iter()) {
+        for (o, &d) in o.iter_mut().zip(c.iter()) {
+            // d_max is 10 m: every range in the grid fits; NaN and the rest read empty.
+            if d >= 0.0 && d < D_MAX_M {
+                *o = libm::roundf(d * 1000.0) as u16;
+            }
+        }
+    }
+    out
+}
+
+/// Motion by association, as a flow estimator: fed each tick's fine grid and position by
+/// [`FlowEstimator::observe`] (the pipeline and [`crate::FlowStage::tick_observed`] do),
+/// it ignores the frames. About 110 KiB: keep it where the pipeline lives.
+#[derive(Clone)]
+pub struct Associator {
+    cfg: AssocConfig,
+    grids: [GridMm; MAX_GAP + 1],
+    pos: [[f32; 3]; MAX_GAP + 1],
+    /// Grids held (at most `gap_ticks + 1`).
+    len: usize,
+    /// Where the next grid goes.
+    head: usize,
+    scratch: Scratch,
+    /// Histories emptied by a non-finite position.
+    pub resets: u32,
+}
+
+impl Associator {
+    /// An associator with [`AssocConfig::DEFAULT`] and no history.
+    pub const DEFAULT: Associator = Associator {
+        cfg: AssocConfig::DEFAULT,
+        grids: [[[EMPTY_MM; FINE_H]; FINE_W]; MAX_GAP + 1],
+        pos: [[0.0; 3]; MAX_GAP + 1],
+        len: 0,
+        head: 0,
+        scratch: Scratch::ZERO,
+        resets: 0,
+    };
+
+    /// An associator with `cfg`, or `None` where a field is out of range.
+    pub fn new(cfg: AssocConfig) -> Option<Associator> {
+        cfg.is_valid().then_some(Associator { cfg, ..Self::DEFAULT })
+    }
+
+    /// How it follows the points.
+    pub fn config(&self) -> &AssocConfig {
+        &self.cfg
+    }
+
+    /// Forgets the history.
+    pub fn clear(&mut self) {
+        self.len = 0;
+        self.head = 0;
+    }
+
+    /// The slot of the grid `k` ticks ago (0: the newest), if held.
+    fn back(&self, k: usize) -> Option<usize> {
+        let n = MAX_GAP + 1;
+        (k < self.len).then(|| (self.head + n - 1 - k) % n)
+    }
+}
+
+impl FlowEstimator for Associator {
+    fn estimate(&mut self, _image0: &FrameStack<'_>, _image1: &FrameStack<'_>, out: &mut RawFlow) {
+        *out = RawFlow::ZERO;
+        let gap = usize::from(self.cfg.gap_ticks).clamp(1, MAX_GAP);
+        let (Some(now), Some(past)) = (self.back(0), self.back(gap)) else { return };
+        let (Some(g_now), Some(g_past)) = (self.grids.get(now), self.grids.get(past)) else {
+            return;
+        };
+        let s = &mut self.scratch;
+        motion(g_now, self.pos[now], g_past, self.pos[past], &self.cfg, s, out);
+        // To the stage's pair spacing, the units of every estimator's flow.
+        let k = FLOW_GAP as f32 / gap as f32;
+        out.0.iter_mut().flatten().flatten().for_each(|x| *x *= k);
+    }
+
+    fn kind(&self) -> FlowKind {
+        FlowKind::ImageAndRange
+    }
+
+    fn observe(&mut self, fine: &FineGrid, position_m: [f32; 3]) {
+        if !position_m.iter().all(|x| x.is_finite()) {
+            self.clear();
+            self.resets = self.resets.saturating_add(1);
+            return;
+        }
+        let n = MAX_GAP + 1;
+        self.grids[self.head % n] = to_mm(fine);
+        self.pos[self.head % n] = position_m;
+        self.head = (self.head + 1) % n;
+        let keep = usize::from(self.cfg.gap_ticks).clamp(1, MAX_GAP) + 1;
+        self.len = (self.len + 1).min(keep);
+    }
+
+    fn reset(&mut self) {
+        self.clear();
+    }
+
+    /// Its own median smooths it: the stage's 5-tick mean would blend the cells a mover
+    /// crosses (measured with the map planner, 50 trials: 92 / 46 / 30 / 70 / 62 % on
+    /// t1-7d7s / t1-13d13s / t1-25d / t1-44s / t2-fast without the mean, against 83 / 40 /
+    /// 21 / 55 / 60 % over 100 trials with it).
+    fn averaged(&self) -> bool {
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::flow::FrameStack;
+    use crate::image::GreyFrame;
+
+    /// A world-aligned fine grid of one vertical plane `x = x0` (every cell whose ray
+    /// meets it within d_max), seen from `pos`, plus an optional disc of radius `r` at
+    /// `c` (a column, every elevation).
+    fn grid(pos: [f32; 3], x0: f32, column: Option<([f32; 2], f32)>) -> FineGrid {
+        let dirs = Directions::new();
+        let mut g = FineGrid::EMPTY;
+        for h in 0..FINE_W {
+            for v in 0..FINE_H {
+                let u = dirs.of(h, v);
+                let mut d = D_MAX_M;
+                if u[0] > 1e-3 {
+                    let t = (x0 - pos[0]) / u[0];
+                    if t > 0.0 && t < d {
+                        d = t;
+                    }
+                }
+                if let Some((c, r)) = column {
+                    // Ray-circle intersection in the horizontal plane.
+                    let (ox, oy) = (pos[0] - c[0], pos[1] - c[1]);
+                    let hn = libm::hypotf(u[0], u[1]);
+                    let (ux, uy) = (u[0] / hn, u[1] / hn);
+                    let b = ox * ux + oy * uy;
+                    let disc = b * b - (ox * ox + oy * oy - r * r);
+                    if disc >= 0.0 {
+                        let t = (-b - libm::sqrtf(disc)) / hn;
+                        if t > 0.0 && t < d {
+                            d = t;
+                        }
+                    }
+                }
+                g.0[h][v] = d;
+            }
+        }
+        g
+    }
+
+    fn run(a: &mut Associator, g: &FineGrid, pos: [f32; 3]) -> RawFlow {
+        a.observe(g, pos);
+        let f = GreyFrame::EMPTY;
+        let s: FrameStack<'_> = [&f, &f, &f];
+        let mut out = RawFlow::ZERO;
+        a.estimate(&s, &s, &mut out);
+        out
+    }
+
+    #[test]
+    fn a_static_scene_reads_still_whatever_the_drone_does() {
+        // A wall 6 m ahead; the drone flies at it at 3 m/s for 10 ticks (0.6 m).
+        let mut a = Associator::DEFAULT;
+        let mut out = RawFlow::ZERO;
+        for t in 0..=10 {
+            let pos = [0.06 * t as f32, 0.0, 0.0];
+            out = run(&mut a, &grid(pos, 6.0, None), pos);
+        }
+        // Straight ahead (sector 0 and 35, the wall's nearest): the range shrank by the
+        // drone's own motion, 0.6 m over 0.2 s, 1.5 m over the pair's 0.5 s.
+        let w = out.0[2][0][0];
+        assert!((w + 1.5).abs() < 0.1, "{w}");
+    }
+
+    #[test]
+    fn a_column_nearing_along_the_line_of_sight_gives_its_range_rate() {
+        // A column 5 m ahead nearing at 2 m/s while the drone hovers.
+        let mut a = Associator::DEFAULT;
+        let mut out = RawFlow::ZERO;
+        for t in 0..=10 {
+            let c = [5.0 - 0.04 * t as f32, 0.1];
+            out = run(&mut a, &grid([0.0; 3], 9.5, Some((c, 0.4))), [0.0; 3]);
+        }
+        // Sector 0 (0-10 degrees) sees it: -2 m/s is -1 m over the pair's 0.5 s.
+        let (w, az) = (out.0[2][0][0], out.0[1][0][0]);
+        assert!((w + 1.0).abs() < 0.1, "{w}");
+        assert!(az.abs() < 1.0, "{az}");
+    }
+
+    #[test]
+    fn nothing_is_known_until_the_history_spans_the_gap_nor_after_a_bad_position() {
+        let mut a = Associator::DEFAULT;
+        let g = grid([0.0; 3], 4.0, None);
+        for _ in 0..10 {
+            let out = run(&mut a, &g, [0.0; 3]);
+            assert!(out.0.iter().flatten().flatten().all(|x| *x == 0.0));
+        }
+        let out = run(&mut a, &g, [0.0; 3]);
+        // Now a static wall: known and still.
+        assert!(out.0[2][0][0].abs() < 1e-3);
+        for bad in [f32::NAN, f32::INFINITY] {
+            let out = run(&mut a, &g, [bad, 0.0, 0.0]);
+            assert!(out.0.iter().flatten().flatten().all(|x| *x == 0.0));
+        }
+        assert_eq!(a.resets, 2);
+        a.reset();
+        assert_eq!(a.len, 0);
+    }
+
+    #[test]
+    fn any_grid_or_position_gives_finite_motion() {
+        let mut a = Associator::new(AssocConfig { gap_ticks: 1, ..AssocConfig::DEFAULT })
+            .unwrap_or(Associator::DEFAULT);
+        let mut g = FineGrid::EMPTY;
+        for (k, v) in [f32::NAN, -1.0, 0.0, 1e-6, 9.999, f32::INFINITY, -0.0].iter().enumerate() {
+            for h in 0..FINE_W {
+                g.0[h][k % FINE_H] = *v;
+            }
+        }
+        for pos in [[0.0; 3], [1e30, -1e30, 0.0], [0.5, 0.5, 0.5]] {
+            let out = run(&mut a, &g, pos);
+            assert!(out.0.iter().flatten().flatten().all(|x| x.is_finite()));
+        }
+    }
+
+    #[test]
+    fn configs_out_of_range_are_refused() {
+        assert!(AssocConfig::DEFAULT.is_valid());
+        for c in [
+            AssocConfig { gap_ticks: 0, ..AssocConfig::DEFAULT },
+            AssocConfig { gap_ticks: 26, ..AssocConfig::DEFAULT },
+            AssocConfig { gate_m: 0.0, ..AssocConfig::DEFAULT },
+            AssocConfig { gate_m: f32::NAN, ..AssocConfig::DEFAULT },
+            AssocConfig { median_tol_m: -1.0, ..AssocConfig::DEFAULT },
+            AssocConfig { az_cells: 17, ..AssocConfig::DEFAULT },
+        ] {
+            assert!(!c.is_valid(), "{c:?}");
+            assert!(Associator::new(c).is_none());
+        }
+    }
+
+    #[test]
+    fn the_median_of_few_values() {
+        assert_eq!(median(&mut []), 0.0);
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [4.0, 1.0]), 4.0);
+    }
+}
