@@ -324,11 +324,12 @@ pub fn know_motion_part(
     part: MotionPart,
     moving_min_m_s: f64,
 ) {
-    let est: Vec<Disc> = discs.to_vec();
-    know_motion(discs, world, position);
     if part == MotionPart::All {
+        know_motion(discs, world, position);
         return;
     }
+    let est: Vec<Disc> = discs.to_vec();
+    know_motion(discs, world, position);
     for (o, e) in discs.iter_mut().zip(&est) {
         let r = o.pos[0].hypot(o.pos[1]);
         if r <= 1e-6 {
