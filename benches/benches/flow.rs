@@ -42,6 +42,15 @@ fn frames(n: usize) -> Vec<GreyFrame> {
 }
 
 fn bench(c: &mut Criterion) {
+    // What std detects on aarch64 (the dot-product family), as the shell tells the core.
+    #[cfg(target_arch = "aarch64")]
+    if std::arch::is_aarch64_feature_detected!("dotprod") {
+        // SAFETY: std asked the operating system.
+        #[allow(unsafe_code)]
+        unsafe {
+            p2m_core::qflow::declare_dotprod()
+        }
+    }
     let model = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/flow.p2mm"))
         .expect("models/flow.p2mm");
     let seq = frames(FRAME_QUEUE_LEN + 400);

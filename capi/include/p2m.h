@@ -97,6 +97,12 @@ int32_t p2m_pipeline_int8_init(p2m_pipeline_int8 *p, const uint8_t *model, size_
 int32_t p2m_pipeline_int8_tick(p2m_pipeline_int8 *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
                                const p2m_state *state, const float goal_m[3], p2m_command *out);
 
+/* aarch64: the CPU has the dot-product instructions (FEAT_DotProd; on Linux
+ * getauxval(AT_HWCAP) & HWCAP_ASIMDDP), which a no_std library cannot ask the OS. Call it
+ * before p2m_pipeline_int8_init and the int8 network runs its sdot kernels; never call it on
+ * a core without them (an undefined instruction). Does nothing on other targets. */
+void p2m_declare_dotprod(void);
+
 #ifdef __cplusplus
 }
 #endif

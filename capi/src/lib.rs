@@ -257,6 +257,18 @@ pub unsafe extern "C" fn p2m_pipeline_init(
     }
 }
 
+/// Tells the library that the CPU has the aarch64 dot-product instructions, so that a
+/// `p2m_pipeline_int8` built afterwards runs the `neon-dotprod` kernels
+/// ([`p2m_core::qflow::declare_dotprod`]); nothing on other targets.
+///
+/// # Safety
+/// The CPU has FEAT_DotProd.
+#[no_mangle]
+pub unsafe extern "C" fn p2m_declare_dotprod() {
+    // SAFETY: the caller's promise, passed on.
+    unsafe { p2m_core::qflow::declare_dotprod() }
+}
+
 /// `sizeof(p2m_pipeline_int8)` as Rust sees it.
 #[no_mangle]
 pub extern "C" fn p2m_pipeline_int8_size() -> usize {

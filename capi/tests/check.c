@@ -101,6 +101,9 @@ static int check_int8(int argc, char **argv) {
                 p2m_pipeline_int8_size(), sizeof(p2m_pipeline_int8));
         return 1;
     }
+#if !defined(__aarch64__)
+    p2m_declare_dotprod(); /* links, and does nothing off aarch64: the same integers follow */
+#endif
     size_t mlen, flen, tlen, elen;
     unsigned char *model = slurp(argv[2], &mlen);
     unsigned char *flow = slurp(argv[3], &flen);

@@ -89,6 +89,11 @@ fn whole_pipeline() {
 
 fn int8_flow_stage() {
     use p2m_core::qflow::Kernels;
+    #[cfg(target_arch = "aarch64")]
+    if std::arch::is_aarch64_feature_detected!("dotprod") {
+        // SAFETY: std asked the operating system.
+        unsafe { p2m_core::qflow::declare_dotprod() }
+    }
     for k in Kernels::ALL.into_iter().filter(|k| k.available()) {
         // The paper-form network and the range-flow one (three outputs).
         for fixture in ["flow", "flow-range"] {

@@ -154,6 +154,7 @@ fn flow_network_matches_the_recorded_core() {
 }
 
 fn main() {
+    declare_what_std_detects();
     let checks: [(&str, fn()); 4] = [
         ("flow_network_matches_the_recorded_core", flow_network_matches_the_recorded_core),
         (

@@ -33,6 +33,20 @@ pub fn choice(configured: &str) -> Result<Option<Kernels>, String> {
     }
 }
 
+/// Tells the core what this CPU has that a `no_std` core cannot ask the operating system
+/// for itself (on aarch64 the dot-product instructions, for the `neon-dotprod` family):
+/// called once at start, before any flow stage is built.
+pub fn declare_cpu() {
+    #[cfg(target_arch = "aarch64")]
+    if std::arch::is_aarch64_feature_detected!("dotprod") {
+        // SAFETY: std asked the operating system (HWCAP_ASIMDDP on Linux).
+        #[allow(unsafe_code)]
+        unsafe {
+            p2m_core::qflow::declare_dotprod()
+        }
+    }
+}
+
 /// The flow network of `bytes` on the kernels `kernels` asks for (`None`: the fastest).
 ///
 /// # Errors

@@ -15,6 +15,33 @@ pub enum Kernels {
     /// Channel quads of bytes on 512-bit vectors (`vpdpbusd`): x86_64 CPUs with AVX-512 F,
     /// BW and VNNI.
     Avx512Vnni,
+    /// Channel quads of bytes on 128-bit NEON vectors (`sdot`): aarch64 cores with the
+    /// dot-product extension (FEAT_DotProd; Cortex-A55, A75 and later, the Jetson Orin's
+    /// A78AE), where [`declare_dotprod`] said so or the build targets such a core.
+    NeonDotprod,
+}
+
+/// Tells the core that the CPU running the flow stage has the aarch64 dot-product
+/// instructions (FEAT_DotProd), which a `no_std` core cannot ask the operating system:
+/// the shell calls it with what std detects, firmware with what it knows of its core.
+/// From then on [`Kernels::NeonDotprod`] is available (and [`Kernels::best`]). Does nothing
+/// on other targets or with `P2M_PORTABLE_KERNELS=1`.
+///
+/// ```
+/// #[cfg(target_arch = "aarch64")]
+/// if std::arch::is_aarch64_feature_detected!("dotprod") {
+///     // SAFETY: std asked the operating system.
+///     unsafe { p2m_core::qflow::declare_dotprod() }
+/// }
+/// ```
+///
+/// # Safety
+/// The CPU has FEAT_DotProd: a flow stage built after the call runs `sdot`, which is an
+/// undefined instruction on a core without it.
+#[allow(unsafe_code)]
+pub unsafe fn declare_dotprod() {
+    #[cfg(p2m_fast_arm)]
+    super::sdot::Dotprod::declare();
 }
 
 /// A family this build or CPU cannot run.
@@ -28,15 +55,17 @@ impl fmt::Display for Unavailable {
 }
 
 impl Kernels {
-    /// Every family, slowest first.
-    pub const ALL: [Kernels; 3] = [Kernels::Portable, Kernels::Avx2, Kernels::Avx512Vnni];
+    /// Every family, slowest first among those of one architecture.
+    pub const ALL: [Kernels; 4] =
+        [Kernels::Portable, Kernels::Avx2, Kernels::Avx512Vnni, Kernels::NeonDotprod];
 
-    /// The family's name: `portable`, `avx2`, `avx512-vnni`.
+    /// The family's name: `portable`, `avx2`, `avx512-vnni`, `neon-dotprod`.
     pub const fn name(self) -> &'static str {
         match self {
             Kernels::Portable => "portable",
             Kernels::Avx2 => "avx2",
             Kernels::Avx512Vnni => "avx512-vnni",
+            Kernels::NeonDotprod => "neon-dotprod",
         }
     }
 
@@ -45,8 +74,8 @@ impl Kernels {
         Kernels::ALL.into_iter().find(|k| k.name() == name)
     }
 
-    /// Whether this build has the family and this CPU runs it (CPUID once per family,
-    /// then a cached answer).
+    /// Whether this build has the family and this CPU runs it (on x86_64 CPUID once per
+    /// family, then a cached answer; on aarch64 what [`declare_dotprod`] or the build said).
     pub fn available(self) -> bool {
         match self {
             Kernels::Portable => true,
@@ -54,7 +83,9 @@ impl Kernels {
             Kernels::Avx2 => crate::qpair::avx2::Avx2::detect().is_some(),
             #[cfg(p2m_fast_x86)]
             Kernels::Avx512Vnni => super::quads::Vnni::detect().is_some(),
-            #[cfg(not(p2m_fast_x86))]
+            #[cfg(p2m_fast_arm)]
+            Kernels::NeonDotprod => super::sdot::Dotprod::detect().is_some(),
+            #[allow(unreachable_patterns)]
             _ => false,
         }
     }
@@ -92,5 +123,18 @@ mod tests {
         assert_eq!(Kernels::Avx2.available(), has!("avx2"));
         let vnni = has!("avx512f") && has!("avx512bw") && has!("avx512vnni");
         assert_eq!(Kernels::Avx512Vnni.available(), vnni);
+    }
+
+    #[cfg(p2m_fast_arm)]
+    #[test]
+    fn availability_is_what_the_build_or_the_declaration_says() {
+        let built = cfg!(target_feature = "dotprod");
+        let has = std::arch::is_aarch64_feature_detected!("dotprod");
+        assert!(!built || has, "a dotprod build runs on a dotprod CPU");
+        assert_eq!(Kernels::NeonDotprod.available(), built || super::super::sdot::declared());
+        super::super::tests::declare_what_std_detects();
+        assert_eq!(Kernels::NeonDotprod.available(), has);
+        assert_eq!(Kernels::best(), if has { Kernels::NeonDotprod } else { Kernels::Portable });
+        assert!(!Kernels::Avx2.available() && !Kernels::Avx512Vnni.available());
     }
 }

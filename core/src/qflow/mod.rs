@@ -35,10 +35,12 @@
 //! loaded (the fastest this CPU has, or the one [`QFlow::select`] asked for) and kept in the
 //! estimator: on x86_64 with AVX-512 VNNI the quad kernels (`qflow/quads.rs`: maps as
 //! channel quads of bytes, `vpdpbusd`), with AVX2 the pair kernels on 256-bit vectors
-//! (`qflow/avx2.rs`), elsewhere the portable pair kernels of [`crate::qpair`] (maps as
-//! channel pairs, rows along elevation, the cached features as int8 pairs;
-//! `qflow/pairs.rs`; NEON on aarch64). `P2M_PORTABLE_KERNELS=1` at build time pins the
-//! portable family (no x86 family is compiled: firmware that wants no CPUID).
+//! (`qflow/avx2.rs`), on aarch64 with the dot-product instructions the quad kernels on
+//! NEON (`qflow/sdot.rs`, `sdot`; [`declare_dotprod`] says the CPU has them, or a build for
+//! such a CPU), elsewhere the portable pair kernels of [`crate::qpair`] (maps as channel
+//! pairs, rows along elevation, the cached features as int8 pairs; `qflow/pairs.rs`; plain
+//! NEON on aarch64). `P2M_PORTABLE_KERNELS=1` at build time pins the portable family (no
+//! fast family is compiled: firmware that wants one code path).
 //! [`QFlow::run_reference`] runs the reference kernels of [`crate::qnn`] on the core's
 //! usual layout, and the tests hold every family to the same integers.
 
@@ -53,11 +55,15 @@ use crate::qpair::Scale;
 mod avx2;
 mod kernels;
 mod pairs;
+#[cfg(any(p2m_fast_x86, p2m_fast_arm))]
+mod quadmaps;
 #[cfg(p2m_fast_x86)]
 mod quads;
+#[cfg(p2m_fast_arm)]
+mod sdot;
 mod weights;
 
-pub use kernels::{Kernels, Unavailable};
+pub use kernels::{declare_dotprod, Kernels, Unavailable};
 pub use weights::{QFlowWeights, QFLOW_TENSORS};
 
 /// Feature map width (azimuth).
@@ -123,6 +129,8 @@ const _: () = {
     assert!(core::mem::size_of::<pairs::Features>() == FEATURE_BYTES);
     #[cfg(p2m_fast_x86)]
     assert!(core::mem::size_of::<quads::Features>() == FEATURE_BYTES);
+    #[cfg(p2m_fast_arm)]
+    assert!(core::mem::size_of::<sdot::Features>() == FEATURE_BYTES);
 };
 
 /// The fast kernels of one family with their packed weights and maps.
@@ -136,6 +144,9 @@ enum Engine {
     /// The quad family (AVX-512 VNNI).
     #[cfg(p2m_fast_x86)]
     Quads { vnni: quads::Vnni, packed: quads::Packed, maps: quads::Maps },
+    /// The quad family on aarch64 (NEON with the dot-product instructions).
+    #[cfg(p2m_fast_arm)]
+    Sdot { dot: sdot::Dotprod, packed: sdot::Packed, maps: sdot::Maps },
 }
 
 /// Which instructions run the pair kernels (a token for the ones that need the CPU's word).
@@ -169,7 +180,13 @@ impl Engine {
                 packed: quads::Packed::ZERO,
                 maps: quads::Maps::ZERO,
             }),
-            #[cfg(not(p2m_fast_x86))]
+            #[cfg(p2m_fast_arm)]
+            Kernels::NeonDotprod => sdot::Dotprod::detect().map(|dot| Engine::Sdot {
+                dot,
+                packed: sdot::Packed::ZERO,
+                maps: sdot::Maps::ZERO,
+            }),
+            #[allow(unreachable_patterns)]
             _ => None,
         }
     }
@@ -181,6 +198,8 @@ impl Engine {
             Engine::Pairs { ops: PairFamily::Avx2(_), .. } => Kernels::Avx2,
             #[cfg(p2m_fast_x86)]
             Engine::Quads { .. } => Kernels::Avx512Vnni,
+            #[cfg(p2m_fast_arm)]
+            Engine::Sdot { .. } => Kernels::NeonDotprod,
         }
     }
 
@@ -189,6 +208,8 @@ impl Engine {
             Engine::Pairs { packed, .. } => packed.pack(w),
             #[cfg(p2m_fast_x86)]
             Engine::Quads { packed, .. } => packed.pack(w),
+            #[cfg(p2m_fast_arm)]
+            Engine::Sdot { packed, .. } => packed.pack(w),
         }
     }
 
@@ -206,6 +227,10 @@ impl Engine {
             #[cfg(p2m_fast_x86)]
             Engine::Quads { vnni, packed, maps } => {
                 quads::encode(*vnni, packed, q, maps, stack, bytemuck::cast_mut(out))
+            }
+            #[cfg(p2m_fast_arm)]
+            Engine::Sdot { dot, packed, maps } => {
+                sdot::encode(*dot, packed, q, maps, stack, bytemuck::cast_mut(out))
             }
         }
     }
@@ -232,6 +257,11 @@ impl Engine {
                 let (f0, f1) = (bytemuck::cast_ref(f0), bytemuck::cast_ref(f1));
                 quads::decode(*vnni, packed, q, maps, f0, f1, acc)
             }
+            #[cfg(p2m_fast_arm)]
+            Engine::Sdot { dot, packed, maps } => {
+                let (f0, f1) = (bytemuck::cast_ref(f0), bytemuck::cast_ref(f1));
+                sdot::decode(*dot, packed, q, maps, f0, f1, acc)
+            }
         }
     }
 
@@ -242,6 +272,8 @@ impl Engine {
             Engine::Pairs { .. } => bytemuck::cast(pairs::features_from(f)),
             #[cfg(p2m_fast_x86)]
             Engine::Quads { .. } => bytemuck::cast(quads::features_from(f)),
+            #[cfg(p2m_fast_arm)]
+            Engine::Sdot { .. } => bytemuck::cast(sdot::features_from(f)),
         }
     }
 }
@@ -754,12 +786,26 @@ mod tests {
         assert_eq!(q.weights(), &QFlowWeights::ZERO);
     }
 
-    /// The families this CPU runs (the portable one always).
+    /// The families this CPU runs (the portable one always), with what std detects on
+    /// aarch64 declared.
     fn families() -> std::vec::Vec<Kernels> {
+        declare_what_std_detects();
         let k: std::vec::Vec<Kernels> =
             Kernels::ALL.into_iter().filter(|k| k.available()).collect();
         std::eprintln!("qflow: testing the {k:?} kernels (the others are not on this CPU)");
         k
+    }
+
+    /// On aarch64, tells the core what std detects (as the shell does).
+    pub(crate) fn declare_what_std_detects() {
+        #[cfg(target_arch = "aarch64")]
+        if std::arch::is_aarch64_feature_detected!("dotprod") {
+            // SAFETY: std asked the operating system.
+            #[allow(unsafe_code)]
+            unsafe {
+                declare_dotprod()
+            }
+        }
     }
 
     #[test]

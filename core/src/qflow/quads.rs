@@ -22,10 +22,14 @@
 
 use core::arch::x86_64::{__m512i, _mm512_dpbusd_epi32, _mm512_set1_epi32, _mm512_setzero_si512};
 
-use super::{QFlowWeights, CORR, DEC, ENC, OUT_SLOTS, QH, QW, R_AZ, R_EL};
+#[cfg(test)]
+pub use super::quadmaps::features_from;
+pub use super::quadmaps::Features;
+use super::quadmaps::{fill_phases, pad_features, Padded, Quads, CQ, D1Q, DQ, EQ, FC, FR, PC, PR};
+use super::{QFlowWeights, CORR, DEC, ENC, OUT_SLOTS, QH, QW, R_EL};
 use crate::dims::{FRAME_H, FRAME_W, STACK};
 use crate::qpair::{
-    apply_lanes, block, phase_index, segment, wrap_columns, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2,
+    apply_lanes, block, segment, wrap_columns, Scale, Tap, TAPS_1X1, TAPS_S1, TAPS_S2,
 };
 
 cpufeatures::new!(cpuid_vnni, "avx512f", "avx512bw", "avx512vnni");
@@ -47,26 +51,6 @@ const VQ: usize = 16;
 /// Vectors per output row (every kernel computes whole rows).
 const NV: usize = QW / VQ;
 
-/// One plane of channel quads: `R` rows by `C` columns.
-pub type Quads<const R: usize, const C: usize> = [[[u8; 4]; C]; R];
-
-/// Quads of the encoder's maps.
-const EQ: usize = ENC.div_ceil(4);
-/// Quads of the decoder's maps.
-const DQ: usize = DEC.div_ceil(4);
-/// Quads of the correlation.
-const CQ: usize = CORR.div_ceil(4);
-/// Quads of d1's input: the correlation's, then image0's features.
-const D1Q: usize = CQ + EQ;
-/// Rows and columns of the stride-2 layer's phase planes.
-const PR: usize = (FRAME_H + 2) / 2;
-/// See [`PR`].
-const PC: usize = (FRAME_W + 2) / 2;
-/// Rows and columns of image1's features padded by the correlation's radii.
-const FR: usize = QH + 2 * R_EL;
-/// See [`FR`].
-const FC: usize = QW + 2 * R_AZ;
-
 // Output channels per block: the encoder's layers 4 x 3 vectors, d1 and d2 8 x 3, the
 // correlation 4 displacements x 3 (every sum in a register; 32 vector registers).
 const ENC_CB: usize = 4;
@@ -77,28 +61,7 @@ const _: () = {
     assert!(QW.is_multiple_of(VQ) && FC.is_multiple_of(VQ) && STACK <= 4);
     assert!(ENC.is_multiple_of(ENC_CB) && DEC.is_multiple_of(DEC_CB) && OUT_SLOTS <= DEC_CB);
     assert!(ENC_CB.is_multiple_of(4) && DEC_CB.is_multiple_of(4) && CORR_CB == 4);
-    assert!(PR == QH + 1 && PC == QW + 1);
 };
-
-/// A map padded by one cell each side.
-type Padded = Quads<{ QH + 2 }, { QW + 2 }>;
-
-/// Encoded features as the cache keeps them: channel quads, int8 bit patterns.
-pub type Features = [Quads<QH, QW>; EQ];
-
-/// Reference-layout features (`[channel][azimuth][elevation]`) as the cache keeps them.
-#[cfg(test)]
-pub fn features_from(f: &[[[i8; QH]; QW]; ENC]) -> Features {
-    let mut out: Features = [[[[0; 4]; QW]; QH]; EQ];
-    for (c, fc) in f.iter().enumerate() {
-        for (a, col) in fc.iter().enumerate() {
-            for (e, &x) in col.iter().enumerate() {
-                out[c / 4][e][a][c % 4] = x as u8;
-            }
-        }
-    }
-    out
-}
 
 /// Four weights as the word `vpdpbusd` reads (their bytes in memory order).
 fn word(w: [i8; 4]) -> i32 {
@@ -354,21 +317,8 @@ fn encode_vnni(
     stack: &[[[u8; FRAME_H]; FRAME_W]; STACK],
     out: &mut Features,
 ) {
-    // The padded stack's phases: padded column pa = a + 1 (circular), row pe = e + 1 (the
-    // zero rows are never written); frame c is byte c of the quad, the fourth stays zero.
-    for (c, frame) in stack.iter().enumerate() {
-        for pa in 0..FRAME_W + 2 {
-            let col = &frame[(pa + FRAME_W - 1) % FRAME_W];
-            for (e, &x) in col.iter().enumerate() {
-                let pe = e + 1;
-                if let Some(cell) =
-                    m.phases[phase_index(pa, pe)].get_mut(pe / 2).and_then(|r| r.get_mut(pa / 2))
-                {
-                    cell[c] = x;
-                }
-            }
-        }
-    }
+    // The frames as they are (unsigned bytes); the padding rows and the fourth byte zero.
+    fill_phases(stack, &mut m.phases, 0);
     conv_padded::<PR, PC, 1, 9, 4, ENC, ENC_CB>(
         &m.phases,
         &TAPS_S2,
@@ -420,14 +370,9 @@ fn decode_vnni(
                     *d = s.map(|b| b ^ 0x80);
                 }
             }
-            // Padded column pa holds azimuth (pa - R_AZ) mod QW, in three runs.
-            let row = &mut m.f1p[k][e + R_EL];
-            let src = &f1[k][e];
-            row[..R_AZ].copy_from_slice(&src[QW - R_AZ..]);
-            row[R_AZ..R_AZ + QW].copy_from_slice(src);
-            row[R_AZ + QW..].copy_from_slice(&src[..R_AZ]);
         }
     }
+    pad_features(f1, &mut m.f1p);
     // The starts, 16 cells at once: 128 (an unsigned byte) times each of image1's bytes.
     let k128 = _mm512_set1_epi32(0x8080_8080_u32 as i32);
     for (r, start) in m.f1_start.iter_mut().enumerate() {

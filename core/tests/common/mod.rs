@@ -288,3 +288,16 @@ pub fn run_case(dir: &Path) -> Outputs {
     }
     out
 }
+
+/// Tells the core what std detects on aarch64 (as the shell does), so that the
+/// dot-product family runs where the CPU has it.
+pub fn declare_what_std_detects() {
+    #[cfg(target_arch = "aarch64")]
+    if std::arch::is_aarch64_feature_detected!("dotprod") {
+        // SAFETY: std asked the operating system.
+        #[allow(unsafe_code)]
+        unsafe {
+            p2m_core::qflow::declare_dotprod()
+        }
+    }
+}

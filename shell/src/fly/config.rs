@@ -40,7 +40,7 @@ pub struct ModelsConfig {
     /// (for a policy trained without flow).
     pub flow: String,
     /// The int8 flow network's kernels: `"auto"` (the fastest this CPU has), or
-    /// `"portable"`, `"avx2"`, `"avx512-vnni"`; `P2M_FLOW_KERNELS` overrides it.
+    /// `"portable"`, `"avx2"`, `"avx512-vnni"`, `"neon-dotprod"`; `P2M_FLOW_KERNELS` overrides it.
     pub flow_kernels: String,
 }
 
