@@ -36,7 +36,11 @@
 //! The history is `gap_ticks + 1` fine grids as millimetres in `u16` (about 4 KiB each,
 //! 101 KiB for [`MAX_GAP`]); a tick costs 216 matches over at most
 //! `(2 az_cells + 1)(2 el_cells + 1)` hits each, and the medians (`cargo bench --bench
-//! flow`, `association`).
+//! flow`, `association`). The fine cells' directions are computed once, the search grid is
+//! read into metres once per tick, and a match's displacement is its cell offset (point
+//! and match both lie on their cells' centres), so a match costs one `atan2` pair, not
+//! three: 25 % fewer instructions a tick than the first version (callgrind, 400 ticks of
+//! the bench's scene), the same outputs within 6e-5.
 
 use crate::dims::{
     D_MAX_M, FINE_H, FINE_W, FLOW_CHANNELS, FLOW_GAP, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H,
@@ -95,12 +99,15 @@ impl Default for AssocConfig {
 
 /// Unit vectors of the fine cells' centres: `(cos, sin)` of each azimuth cell's and each
 /// elevation cell's centre angle.
+#[derive(Clone)]
 struct Directions {
     az: [[f32; 2]; FINE_W],
     el: [[f32; 2]; FINE_H],
 }
 
 impl Directions {
+    const ZERO: Directions = Directions { az: [[0.0; 2]; FINE_W], el: [[0.0; 2]; FINE_H] };
+
     fn new() -> Self {
         let az = core::array::from_fn(|h| {
             let a = (h as f32 + 0.5) * TAU / FINE_W as f32;
@@ -173,16 +180,15 @@ fn nearest_hit(g: &impl Ranges, i: usize, j: usize) -> Option<(f32, usize, usize
     best
 }
 
-/// Frame pixels per radian, (elevation, azimuth).
-fn px_per_rad() -> (f32, f32) {
-    let el = FRAME_H as f32 / ((FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) as f32).to_radians();
-    (el, FRAME_W as f32 / TAU)
-}
+/// Frame pixels per fine cell, (elevation, azimuth): a point and its match are both at
+/// fine cells' centres, so their displacement is a whole number of cells.
+const PX_PER_CELL: (f32, f32) = (FRAME_H as f32 / FINE_H as f32, FRAME_W as f32 / FINE_W as f32);
 
 /// Cells a median reads: the cell's own sector and its two neighbours, every row.
 const MEDIAN_MAX: usize = 3 * MAP_H;
 
-/// The median of `v` (sorted in place; insertion sort of at most [`MEDIAN_MAX`] values).
+/// The median of `v` (sorted in place; insertion sort of at most [`MEDIAN_MAX`] values:
+/// fewer instructions than `select_nth_unstable` at these lengths, measured with callgrind).
 fn median(v: &mut [f32]) -> f32 {
     for k in 1..v.len() {
         let mut m = k;
@@ -209,32 +215,43 @@ fn median_filter(
             if !found[i][j] {
                 continue;
             }
-            for c in 0..FLOW_CHANNELS {
-                let mut v = [0.0f32; MEDIAN_MAX];
-                let mut n = 0;
-                for i2 in [i + MAP_W - 1, i, i + 1] {
-                    let i2 = i2 % MAP_W;
-                    for j2 in 0..MAP_H {
-                        if found[i2][j2] && (range[i2][j2] - range[i][j]).abs() <= tol {
-                            if let Some(s) = v.get_mut(n) {
-                                *s = raw.0[c][i2][j2];
-                                n += 1;
-                            }
+            // The same-surface neighbours, once for the three channels.
+            let mut at = [(0usize, 0usize); MEDIAN_MAX];
+            let mut n = 0;
+            for i2 in [i + MAP_W - 1, i, i + 1] {
+                let i2 = i2 % MAP_W;
+                for j2 in 0..MAP_H {
+                    if found[i2][j2] && (range[i2][j2] - range[i][j]).abs() <= tol {
+                        if let Some(s) = at.get_mut(n) {
+                            *s = (i2, j2);
+                            n += 1;
                         }
                     }
                 }
-                out.0[c][i][j] = median(&mut v[..n]);
+            }
+            let at = &at[..n];
+            for c in 0..FLOW_CHANNELS {
+                let mut v = [0.0f32; MEDIAN_MAX];
+                for (v, &(i2, j2)) in v.iter_mut().zip(at) {
+                    *v = raw.0[c][i2][j2];
+                }
+                out.0[c][i][j] = median(&mut v[..at.len()]);
             }
         }
     }
 }
 
-/// [`motion`]'s intermediate maps (kept off the stack of a tick).
+/// [`motion`]'s intermediate maps (kept off the stack of a tick) and the fine cells'
+/// directions (computed by the first call).
 #[derive(Clone)]
 pub struct Scratch {
     raw: RawFlow,
     found: [[bool; MAP_H]; MAP_W],
     range: [[f32; MAP_H]; MAP_W],
+    /// The search grid's ranges, read once per call (the window reads each up to 45 times).
+    search: [[f32; FINE_H]; FINE_W],
+    dirs: Directions,
+    have_dirs: bool,
 }
 
 impl Scratch {
@@ -243,6 +260,9 @@ impl Scratch {
         raw: RawFlow::ZERO,
         found: [[false; MAP_H]; MAP_W],
         range: [[0.0; MAP_H]; MAP_W],
+        search: [[D_MAX_M; FINE_H]; FINE_W],
+        dirs: Directions::ZERO,
+        have_dirs: false,
     };
 }
 
@@ -263,19 +283,28 @@ pub fn motion(
     s: &mut Scratch,
     out: &mut RawFlow,
 ) {
-    *s = Scratch::ZERO;
     *out = RawFlow::ZERO;
-    let Scratch { raw, found, range } = s;
+    if !s.have_dirs {
+        s.dirs = Directions::new();
+        s.have_dirs = true;
+    }
+    let Scratch { raw, found, range, search: sg, dirs, .. } = s;
+    *raw = RawFlow::ZERO;
+    *found = [[false; MAP_H]; MAP_W];
+    for (h, col) in sg.iter_mut().enumerate() {
+        for (v, d) in col.iter_mut().enumerate() {
+            *d = search.at(h, v);
+        }
+    }
     let off =
         [cells_pos[0] - search_pos[0], cells_pos[1] - search_pos[1], cells_pos[2] - search_pos[2]];
     if !off.iter().all(|x| x.is_finite()) {
         return;
     }
-    let dirs = Directions::new();
     let k_az = FINE_W as f32 / TAU;
     let el_min = (FOV_EL_MIN_DEG as f32).to_radians();
     let k_el = FINE_H as f32 / ((FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) as f32).to_radians();
-    let (px_el, px_az) = px_per_rad();
+    let (px_el, px_az) = PX_PER_CELL;
     let gate2 = cfg.gate_m * cfg.gate_m;
     let (ra, re) = (i32::from(cfg.az_cells), i32::from(cfg.el_cells));
     for i in 0..MAP_W {
@@ -289,42 +318,43 @@ pub fn motion(
             // Float-to-int casts saturate: any value is a valid (if far) window centre.
             let hc = (az * k_az) as i32;
             let vc = libm::floorf((el - el_min) * k_el) as i32;
-            let mut best: Option<(f32, [f32; 3])> = None;
+            let mut best: Option<(f32, f32, usize, usize)> = None;
+            // The window's rows within the grid (none where the centre is far off it).
+            let lo = vc.saturating_sub(re).clamp(0, FINE_H as i32);
+            let rows = lo as usize..vc.saturating_add(re + 1).clamp(lo, FINE_H as i32) as usize;
             for dh in -ra..=ra {
                 let h = hc.saturating_add(dh).rem_euclid(FINE_W as i32) as usize;
-                for dv in -re..=re {
-                    let v = vc.saturating_add(dv);
-                    if !(0..FINE_H as i32).contains(&v) {
+                let (Some(col), Some(&[ca, sa])) = (sg.get(h), dirs.az.get(h)) else { continue };
+                for v in rows.clone() {
+                    let (Some(&ds), Some(&[ce, se])) = (col.get(v), dirs.el.get(v)) else {
                         continue;
-                    }
-                    let v = v as usize;
-                    let ds = search.at(h, v);
+                    };
                     if ds >= D_MAX_M {
                         continue;
                     }
-                    let q = dirs.of(h, v);
+                    // `Directions::of(h, v)`.
+                    let q = [ce * ca, ce * sa, se];
                     let m = [ds * q[0], ds * q[1], ds * q[2]];
                     let e2 = (m[0] - p[0]) * (m[0] - p[0])
                         + (m[1] - p[1]) * (m[1] - p[1])
                         + (m[2] - p[2]) * (m[2] - p[2]);
                     if e2 <= gate2 && best.is_none_or(|b| e2 < b.0) {
-                        best = Some((e2, m));
+                        best = Some((e2, ds, h, v));
                     }
                 }
             }
-            let Some((_, m)) = best else { continue };
-            // From the match (seen from search_pos) to the point (seen from cells_pos).
-            let (az0, el0) = angles(m);
-            let (az1, el1) = angles(pc);
-            let mut d_az = (az1 - az0) * px_az;
-            let w = FRAME_W as f32;
-            if d_az > 0.5 * w {
-                d_az -= w;
-            } else if d_az <= -0.5 * w {
-                d_az += w;
+            let Some((_, ds, h, v)) = best else { continue };
+            // From the match (fine cell (h, v) seen from search_pos) to the point (cell
+            // (h0, v0) seen from cells_pos): both at their cells' centres.
+            let mut dh = h0 as i32 - h as i32;
+            let half = FINE_W as i32 / 2;
+            if dh > half {
+                dh -= FINE_W as i32;
+            } else if dh <= -half {
+                dh += FINE_W as i32;
             }
-            let ds = libm::sqrtf(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
-            raw.0[0][i][j] = (el1 - el0) * px_el;
+            let d_az = dh as f32 * px_az;
+            raw.0[0][i][j] = (v0 as f32 - v as f32) * px_el;
             raw.0[1][i][j] = d_az;
             raw.0[2][i][j] = d - ds;
             found[i][j] = true;
@@ -350,7 +380,8 @@ fn to_mm(g: &FineGrid) -> GridMm {
         for (o, &d) in o.iter_mut().zip(c.iter()) {
             // d_max is 10 m: every range in the grid fits; NaN and the rest read empty.
             if d >= 0.0 && d < D_MAX_M {
-                *o = libm::roundf(d * 1000.0) as u16;
+                // `roundf` for a non-negative value below 2^22 (adding 0.5 is exact there).
+                *o = (d * 1000.0 + 0.5) as u16;
             }
         }
     }
