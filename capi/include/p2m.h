@@ -17,6 +17,15 @@
  *   p2m_pipeline_int8_init(&q, model, model_len, flow, flow_len, 100);
  *   p2m_pipeline_int8_tick(&q, now_us, batches, n, &state, goal, &cmd);
  *
+ * p2m_pipeline_assoc has motion by association as the flow stage (no flow model: each
+ * cell's point is matched with the nearest hit of the fine grid 0.2 s older, placed in the
+ * world by the drone's positions; all three channels, the change of range included), for a
+ * policy of either layout:
+ *
+ *   static p2m_pipeline_assoc a;                   // 2 MiB
+ *   p2m_pipeline_assoc_init(&a, model, model_len, 100);
+ *   p2m_pipeline_assoc_tick(&a, now_us, batches, n, &state, goal, &cmd);
+ *
  * The numbers below are asserted by the Rust side at compile time and by the C test
  * (capi/tests/check.c) at run time.
  */
@@ -32,6 +41,7 @@ extern "C" {
 
 #define P2M_PIPELINE_SIZE 1572864
 #define P2M_PIPELINE_INT8_SIZE 2097152
+#define P2M_PIPELINE_ASSOC_SIZE 2097152
 #define P2M_PIPELINE_ALIGN 16
 #define P2M_MAX_BATCHES 64
 
@@ -60,6 +70,10 @@ typedef struct p2m_pipeline {
 typedef struct p2m_pipeline_int8 {
     _Alignas(P2M_PIPELINE_ALIGN) unsigned char opaque[P2M_PIPELINE_INT8_SIZE];
 } p2m_pipeline_int8;
+
+typedef struct p2m_pipeline_assoc {
+    _Alignas(P2M_PIPELINE_ALIGN) unsigned char opaque[P2M_PIPELINE_ASSOC_SIZE];
+} p2m_pipeline_assoc;
 
 /* Sensor-frame points sharing a timestamp and the vehicle pose at capture. 56 bytes on
  * 64-bit targets. */
@@ -96,6 +110,11 @@ int32_t p2m_pipeline_int8_init(p2m_pipeline_int8 *p, const uint8_t *model, size_
                                size_t flow_len, uint32_t window_ms);
 int32_t p2m_pipeline_int8_tick(p2m_pipeline_int8 *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
                                const p2m_state *state, const float goal_m[3], p2m_command *out);
+
+size_t p2m_pipeline_assoc_size(void);
+int32_t p2m_pipeline_assoc_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
+int32_t p2m_pipeline_assoc_tick(p2m_pipeline_assoc *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
+                                const p2m_state *state, const float goal_m[3], p2m_command *out);
 
 /* aarch64: the CPU has the dot-product instructions (FEAT_DotProd; on Linux
  * getauxval(AT_HWCAP) & HWCAP_ASIMDDP), which a no_std library cannot ask the OS. Call it

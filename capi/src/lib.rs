@@ -1,7 +1,9 @@
 //! C ABI of p2m: the whole point-to-motion tick behind a few functions, in two forms:
 //! `p2m_pipeline_*` with block matching as the flow stage, and `p2m_pipeline_int8_*` with
 //! the int8 flow network (its kernels chosen for the CPU when it loads), which also serves
-//! a range-flow policy (4 x 36 x 6) behind the range-flow network.
+//! a range-flow policy (4 x 36 x 6) behind the range-flow network, and `p2m_pipeline_assoc_*`
+//! with motion by association ([`p2m_core::assoc`]: no flow model, all three flow channels
+//! from the fine grids and the drone's positions), for either layout.
 //!
 //! The header is `include/p2m.h` (hand-written, committed). Every `#[repr(C)]` type here
 //! has its size and the pipeline its size and alignment asserted at compile time against
@@ -18,6 +20,7 @@
 
 use core::mem::{align_of, size_of};
 
+use p2m_core::assoc::Associator;
 use p2m_core::geometry::GeometryConfig;
 use p2m_core::qflow::QFlow;
 use p2m_core::{
@@ -27,11 +30,14 @@ use p2m_core::{
 
 type P = Pipeline<BlockMatcher>;
 type PInt8 = Pipeline<QFlow>;
+type PAssoc = Pipeline<Associator>;
 
 /// `P2M_PIPELINE_SIZE` in the header.
 pub const PIPELINE_SIZE: usize = 1_572_864;
 /// `P2M_PIPELINE_INT8_SIZE` in the header.
 pub const PIPELINE_INT8_SIZE: usize = 2_097_152;
+/// `P2M_PIPELINE_ASSOC_SIZE` in the header.
+pub const PIPELINE_ASSOC_SIZE: usize = 2_097_152;
 /// `P2M_PIPELINE_ALIGN` in the header.
 pub const PIPELINE_ALIGN: usize = 16;
 /// `P2M_MAX_BATCHES` in the header.
@@ -42,6 +48,8 @@ const _: () = {
     assert!(align_of::<P>() <= PIPELINE_ALIGN, "raise P2M_PIPELINE_ALIGN in p2m.h");
     assert!(size_of::<PInt8>() <= PIPELINE_INT8_SIZE, "grow P2M_PIPELINE_INT8_SIZE in p2m.h");
     assert!(align_of::<PInt8>() <= PIPELINE_ALIGN, "raise P2M_PIPELINE_ALIGN in p2m.h");
+    assert!(size_of::<PAssoc>() <= PIPELINE_ASSOC_SIZE, "grow P2M_PIPELINE_ASSOC_SIZE in p2m.h");
+    assert!(align_of::<PAssoc>() <= PIPELINE_ALIGN, "raise P2M_PIPELINE_ALIGN in p2m.h");
     assert!(size_of::<P2mBatch>() == 40 + 2 * size_of::<usize>());
     assert!(size_of::<P2mState>() == 48);
     assert!(size_of::<P2mCommand>() == 16);
@@ -57,6 +65,12 @@ pub struct P2mPipeline {
 #[repr(C, align(16))]
 pub struct P2mPipelineInt8 {
     opaque: [u8; PIPELINE_INT8_SIZE],
+}
+
+/// Caller-provided storage for one pipeline with motion by association.
+#[repr(C, align(16))]
+pub struct P2mPipelineAssoc {
+    opaque: [u8; PIPELINE_ASSOC_SIZE],
 }
 
 /// A batch of sensor-frame points with the vehicle pose at its capture.
@@ -129,6 +143,10 @@ impl Ready for QFlow {
     const READY: u64 = 0x5032_4d5f_4938_5244; // "P2M_I8RD"
 }
 
+impl Ready for Associator {
+    const READY: u64 = 0x5032_4d5f_4153_5244; // "P2M_ASRD"
+}
+
 /// The storage: the pipeline and a marker saying it was initialised.
 #[repr(C)]
 struct Slot<E: FlowEstimator> {
@@ -139,8 +157,10 @@ struct Slot<E: FlowEstimator> {
 const _: () = {
     assert!(size_of::<Slot<BlockMatcher>>() <= PIPELINE_SIZE);
     assert!(size_of::<Slot<QFlow>>() <= PIPELINE_INT8_SIZE);
+    assert!(size_of::<Slot<Associator>>() <= PIPELINE_ASSOC_SIZE);
     assert!(align_of::<Slot<BlockMatcher>>() <= PIPELINE_ALIGN);
     assert!(align_of::<Slot<QFlow>>() <= PIPELINE_ALIGN);
+    assert!(align_of::<Slot<Associator>>() <= PIPELINE_ALIGN);
 };
 
 #[cfg(not(test))]
@@ -229,6 +249,27 @@ unsafe fn init_in<E: Ready>(
     }
 }
 
+/// Builds `blank`, whose estimator needs no model, in caller storage `p` (of some
+/// `P2mPipeline*` type) and configures it with the policy model file `model`.
+///
+/// # Safety
+/// `p` points to writable storage of a `Slot<E>` (or is null); `model` to `model_len`
+/// readable bytes (or is null).
+unsafe fn init_at<T, E: Ready>(
+    p: *mut T,
+    blank: Pipeline<E>,
+    model: *const u8,
+    model_len: usize,
+    window_ms: u32,
+) -> i32 {
+    match slot_ptr::<T, E>(p) {
+        // SAFETY: non-null and aligned (checked), writable storage of a `Slot<E>` (the
+        // caller's contract, as is `model`).
+        Ok(s) => unsafe { init_in(s, blank, |_| Ok(()), model, model_len, window_ms) },
+        Err(e) => e,
+    }
+}
+
 /// Builds a pipeline in `p` from a core policy model file; 0 on success, else `P2M_ERR_*`.
 ///
 /// # Safety
@@ -240,21 +281,8 @@ pub unsafe extern "C" fn p2m_pipeline_init(
     model_len: usize,
     window_ms: u32,
 ) -> i32 {
-    match slot_ptr::<_, BlockMatcher>(p) {
-        // SAFETY: non-null and aligned, and a `p2m_pipeline` holds a `Slot<BlockMatcher>`
-        // (asserted); the caller's contract on `model`.
-        Ok(s) => unsafe {
-            init_in(
-                s,
-                Pipeline::blank(BlockMatcher::new()),
-                |_| Ok(()),
-                model,
-                model_len,
-                window_ms,
-            )
-        },
-        Err(e) => e,
-    }
+    // SAFETY: the caller's contract, and a `p2m_pipeline` holds a `Slot<BlockMatcher>`.
+    unsafe { init_at(p, Pipeline::blank(BlockMatcher::new()), model, model_len, window_ms) }
 }
 
 /// Tells the library that the CPU has the aarch64 dot-product instructions, so that a
@@ -305,6 +333,30 @@ pub unsafe extern "C" fn p2m_pipeline_int8_init(
     // SAFETY: non-null and aligned, and a `p2m_pipeline_int8` holds a `Slot<QFlow>`
     // (asserted); the caller's contract on `model`.
     unsafe { init_in(s, Pipeline::blank(QFlow::ZERO), load, model, model_len, window_ms) }
+}
+
+/// `sizeof(p2m_pipeline_assoc)` as Rust sees it.
+#[no_mangle]
+pub extern "C" fn p2m_pipeline_assoc_size() -> usize {
+    size_of::<P2mPipelineAssoc>()
+}
+
+/// Builds a pipeline with motion by association as its flow stage in `p`
+/// ([`p2m_core::assoc::AssocConfig::DEFAULT`]: 0.2 s between the grids, the window, gate
+/// and median the shell flies), then configures it with the policy model file `model`,
+/// paper layout or range-flow; 0 on success, else `P2M_ERR_*`.
+///
+/// # Safety
+/// `p` must point to a writable `p2m_pipeline_assoc`; `model` to `model_len` readable bytes.
+#[no_mangle]
+pub unsafe extern "C" fn p2m_pipeline_assoc_init(
+    p: *mut P2mPipelineAssoc,
+    model: *const u8,
+    model_len: usize,
+    window_ms: u32,
+) -> i32 {
+    // SAFETY: the caller's contract, and a `p2m_pipeline_assoc` holds a `Slot<Associator>`.
+    unsafe { init_at(p, Pipeline::blank(Associator::DEFAULT), model, model_len, window_ms) }
 }
 
 /// One tick of the pipeline in `s`.
@@ -427,4 +479,22 @@ pub unsafe extern "C" fn p2m_pipeline_int8_tick(
 ) -> i32 {
     // SAFETY: the caller's contract, and a `p2m_pipeline_int8` holds a `Slot<QFlow>`.
     unsafe { tick_at::<_, QFlow>(p, now_us, batches, n_batches, state, goal_m, out) }
+}
+
+/// As [`p2m_pipeline_tick`], for a pipeline built by `p2m_pipeline_assoc_init`.
+///
+/// # Safety
+/// As [`p2m_pipeline_tick`], with `p` initialised by `p2m_pipeline_assoc_init`.
+#[no_mangle]
+pub unsafe extern "C" fn p2m_pipeline_assoc_tick(
+    p: *mut P2mPipelineAssoc,
+    now_us: i64,
+    batches: *const P2mBatch,
+    n_batches: usize,
+    state: *const P2mState,
+    goal_m: *const f32,
+    out: *mut P2mCommand,
+) -> i32 {
+    // SAFETY: the caller's contract, and a `p2m_pipeline_assoc` holds a `Slot<Associator>`.
+    unsafe { tick_at::<_, Associator>(p, now_us, batches, n_batches, state, goal_m, out) }
 }

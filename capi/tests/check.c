@@ -6,7 +6,10 @@
  *     (block matching gives no change of range);
  *   check --int8 MODEL.p2mm FLOW.p2mm TICKS.bin EXPECTED.bin [OTHER_FLOW.p2mm]
  *     the int8 flow network (fixtures/capi/expected_range.bin: the range-flow policy behind
- *     the range-flow network); MODEL behind OTHER_FLOW must be refused with P2M_ERR_LAYOUT. */
+ *     the range-flow network); MODEL behind OTHER_FLOW must be refused with P2M_ERR_LAYOUT;
+ *   check --assoc MODEL.p2mm TICKS.bin EXPECTED.bin
+ *     motion by association, for a policy of either layout (fixtures/capi/expected_assoc.bin:
+ *     the range-flow policy; expected_assoc_paper.bin: the paper-layout one). */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -18,6 +21,7 @@ _Static_assert(sizeof(p2m_state) == 48, "p2m_state layout");
 _Static_assert(sizeof(p2m_command) == 16, "p2m_command layout");
 _Static_assert(_Alignof(p2m_pipeline) == P2M_PIPELINE_ALIGN, "p2m_pipeline alignment");
 _Static_assert(_Alignof(p2m_pipeline_int8) == P2M_PIPELINE_ALIGN, "p2m_pipeline_int8 alignment");
+_Static_assert(_Alignof(p2m_pipeline_assoc) == P2M_PIPELINE_ALIGN, "p2m_pipeline_assoc alignment");
 
 static p2m_pipeline pipeline;
 
@@ -49,6 +53,11 @@ static int32_t tick_block(void *p, int64_t now, const p2m_batch *b, size_t n, co
 static int32_t tick_int8(void *p, int64_t now, const p2m_batch *b, size_t n, const p2m_state *s,
                          const float g[3], p2m_command *o) {
     return p2m_pipeline_int8_tick((p2m_pipeline_int8 *)p, now, b, n, s, g, o);
+}
+
+static int32_t tick_assoc(void *p, int64_t now, const p2m_batch *b, size_t n, const p2m_state *s,
+                          const float g[3], p2m_command *o) {
+    return p2m_pipeline_assoc_tick((p2m_pipeline_assoc *)p, now, b, n, s, g, o);
 }
 
 /* Replays the ticks file through `tick` on `p` and compares every command with the
@@ -126,7 +135,45 @@ static int check_int8(int argc, char **argv) {
     return r;
 }
 
+static p2m_pipeline_assoc pipeline_assoc;
+
+/* --assoc MODEL TICKS EXPECTED: the pipeline with motion by association. */
+static int check_assoc(char **argv) {
+    if (p2m_pipeline_assoc_size() != sizeof(p2m_pipeline_assoc)) {
+        fprintf(stderr, "header and library disagree on p2m_pipeline_assoc: %zu vs %zu\n",
+                p2m_pipeline_assoc_size(), sizeof(p2m_pipeline_assoc));
+        return 1;
+    }
+    size_t mlen, tlen, elen;
+    unsigned char *model = slurp(argv[2], &mlen);
+    unsigned char *ticks = slurp(argv[3], &tlen);
+    unsigned char *expected = slurp(argv[4], &elen);
+    p2m_command cmd;
+    float goal0[3] = {0, 0, 0};
+    p2m_state s0 = {0};
+    if (p2m_pipeline_assoc_tick(&pipeline_assoc, 0, NULL, 0, &s0, goal0, &cmd) != P2M_ERR_UNINIT) return 1;
+    if (p2m_pipeline_assoc_init(&pipeline_assoc, NULL, mlen, 100) != P2M_ERR_NULL) return 1;
+    if (p2m_pipeline_assoc_init(&pipeline_assoc, model, mlen / 2, 100) != P2M_ERR_MODEL) return 1;
+    if (p2m_pipeline_assoc_init(&pipeline_assoc, model, mlen, 0) != P2M_ERR_CONFIG) return 1;
+    if (p2m_pipeline_assoc_init(&pipeline_assoc, model, mlen, 100) != 0) { fprintf(stderr, "assoc init failed\n"); return 1; }
+    int r = replay("assoc", tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
+    /* An initialised p2m_pipeline_assoc passed as another storage type reads as uninitialised. */
+    if (r == 0 && tick_int8(&pipeline_assoc, 0, NULL, 0, &s0, goal0, &cmd) != P2M_ERR_UNINIT) {
+        fprintf(stderr, "a p2m_pipeline_assoc passed to p2m_pipeline_int8_tick was not refused\n");
+        return 1;
+    }
+    free(model); free(ticks); free(expected);
+    return r;
+}
+
 int main(int argc, char **argv) {
+    if (argc >= 2 && strcmp(argv[1], "--assoc") == 0) {
+        if (argc != 5) {
+            fprintf(stderr, "usage: %s --assoc MODEL TICKS EXPECTED\n", argv[0]);
+            return 2;
+        }
+        return check_assoc(argv);
+    }
     if (argc >= 2 && strcmp(argv[1], "--int8") == 0) {
         if (argc != 6 && argc != 7) {
             fprintf(stderr, "usage: %s --int8 MODEL FLOW TICKS EXPECTED [OTHER_FLOW]\n", argv[0]);

@@ -153,9 +153,107 @@ fn flow_network_matches_the_recorded_core() {
     println!("fixtures: flow networks (both forms) bit for bit on the {families:?} kernels");
 }
 
+/// One tick of `fixtures/capi/ticks.bin` (written by `fixtures/record`'s `capi_ticks`).
+struct CapiTick {
+    now_us: i64,
+    state: p2m_core::VehicleState,
+    goal: [f32; 3],
+    points: Vec<[f32; 3]>,
+}
+
+fn capi_ticks() -> Vec<CapiTick> {
+    let b =
+        std::fs::read(fixtures_dir().join("../capi/ticks.bin")).expect("fixtures/capi/ticks.bin");
+    let mut rest: &[u8] = &b;
+    let mut take = |n: usize| {
+        let (s, r) = rest.split_at(n);
+        rest = r;
+        s
+    };
+    let mut ticks = Vec::new();
+    for _ in 0..80 {
+        let now_us = i64::from_le_bytes(take(8).try_into().unwrap());
+        let time_us = i64::from_le_bytes(take(8).try_into().unwrap());
+        let f: Vec<f32> =
+            (0..13).map(|_| f32::from_le_bytes(take(4).try_into().unwrap())).collect();
+        let n = u32::from_le_bytes(take(4).try_into().unwrap()) as usize;
+        let points = (0..n)
+            .map(|_| core::array::from_fn(|_| f32::from_le_bytes(take(4).try_into().unwrap())))
+            .collect();
+        let state = p2m_core::VehicleState {
+            time_us,
+            position_m: [f[0], f[1], f[2]],
+            velocity_m_s: [f[3], f[4], f[5]],
+            attitude: p2m_core::Quat::from_wxyz([f[6], f[7], f[8], f[9]]),
+        };
+        ticks.push(CapiTick { now_us, state, goal: [f[10], f[11], f[12]], points });
+    }
+    assert!(rest.is_empty(), "fixtures/capi/ticks.bin: {} bytes after 80 ticks", rest.len());
+    ticks
+}
+
+/// The recorded ticks through `p`: each command's bytes as the C ABI writes them.
+fn replay_capi<E: p2m_core::FlowEstimator>(
+    p: &mut p2m_core::Pipeline<E>,
+    ticks: &[CapiTick],
+) -> (Vec<u8>, usize) {
+    let (mut out, mut policy) = (Vec::new(), 0);
+    for t in ticks {
+        let b = [p2m_core::PointBatch {
+            time_us: t.now_us,
+            pose: p2m_core::Pose { position_m: t.state.position_m, attitude: t.state.attitude },
+            points: &t.points,
+        }];
+        let c = p.tick(t.now_us, &b, &t.state, t.goal);
+        let flags = c.status.flags();
+        policy += usize::from(flags & 1 != 0);
+        c.accel_m_s2.iter().for_each(|v| out.extend(v.to_le_bytes()));
+        out.extend(flags.to_le_bytes());
+    }
+    (out, policy)
+}
+
+/// The whole tick on the C ABI fixture's sequence, for each flow stage: block matching, the
+/// range-flow network, and motion by association behind either layout, bit for bit against
+/// the commands recorded on x86_64 (`fixtures/capi/expected*.bin`).
+fn pipeline_ticks_match_the_recorded_commands() {
+    std::thread::Builder::new()
+        .stack_size(64 << 20)
+        .spawn(|| {
+            use p2m_core::{BlockMatcher, GeometryConfig, Pipeline};
+            let ticks = capi_ticks();
+            let read = |p: &str| std::fs::read(fixtures_dir().join("..").join(p)).expect(p);
+            let (paper, range) = (read("policy/policy.p2mm"), read("policy-range/policy.p2mm"));
+            let cfg = GeometryConfig::DEFAULT;
+            let check = |what: &str, (got, policy): (Vec<u8>, usize), file: &str| {
+                assert!(got == read(file), "{what}: the commands differ from {file}");
+                assert!(policy >= 40, "{what}: {policy} policy commands in 80 ticks");
+                println!("fixtures: pipeline tick, {what}: 80 ticks ({policy} policy commands) bit for bit");
+            };
+            let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+            p.configure(&cfg, &paper).unwrap();
+            check("block matching", replay_capi(&mut p, &ticks), "capi/expected.bin");
+            let mut q = Box::new(Pipeline::blank(p2m_core::qflow::QFlow::ZERO));
+            q.estimator_mut().load(&read("../models/flow-range.p2mm")).unwrap();
+            q.configure(&cfg, &range).unwrap();
+            check("range-flow network", replay_capi(&mut q, &ticks), "capi/expected_range.bin");
+            for (policy, file) in
+                [(&range, "capi/expected_assoc.bin"), (&paper, "capi/expected_assoc_paper.bin")]
+            {
+                let mut a = Box::new(Pipeline::blank(p2m_core::assoc::Associator::DEFAULT));
+                a.configure(&cfg, policy).unwrap();
+                check(&format!("association, {file}"), replay_capi(&mut a, &ticks), file);
+            }
+        })
+        .unwrap()
+        .join()
+        .unwrap();
+}
+
 fn main() {
     declare_what_std_detects();
-    let checks: [(&str, fn()); 4] = [
+    let checks: [(&str, fn()); 5] = [
+        ("pipeline_ticks_match_the_recorded_commands", pipeline_ticks_match_the_recorded_commands),
         ("flow_network_matches_the_recorded_core", flow_network_matches_the_recorded_core),
         (
             "policy_matches_the_reference_and_the_recorded_core",

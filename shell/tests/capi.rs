@@ -1,7 +1,8 @@
 //! The C ABI end to end: builds `capi/` (a no_std staticlib, its own workspace), compiles
 //! `capi/tests/check.c` with gcc against `capi/include/p2m.h`, and runs it on the recorded
 //! tick sequence: every command must equal the Rust pipeline's bit for bit, and the header's
-//! sizes must equal the library's.
+//! sizes must equal the library's, for each storage type (block matching, the int8 flow
+//! network, motion by association).
 
 use std::path::Path;
 use std::process::Command;
@@ -57,4 +58,20 @@ fn c_program_reproduces_the_rust_pipeline() {
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     assert!(text.contains("int8: 80 ticks") && text.contains("0 mismatches"), "{text}");
     assert!(text.contains("refused (P2M_ERR_LAYOUT)"), "{text}");
+    // Motion by association, behind a policy of either layout.
+    for (model, expected) in [
+        ("policy-range/policy.p2mm", "capi/expected_assoc.bin"),
+        ("policy/policy.p2mm", "capi/expected_assoc_paper.bin"),
+    ] {
+        let out = Command::new(&exe)
+            .arg("--assoc")
+            .arg(fx.join(model))
+            .arg(fx.join("capi/ticks.bin"))
+            .arg(fx.join(expected))
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{model}: {text}{}", String::from_utf8_lossy(&out.stderr));
+        assert!(text.contains("assoc: 80 ticks") && text.contains("0 mismatches"), "{text}");
+    }
 }
