@@ -106,7 +106,7 @@ pub fn run_row(
 }
 
 /// One trial in the JSON report.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct TrialDetail {
     /// Its seed (`p2m bench --trial-seed` replays it).
     pub seed: u64,
@@ -125,7 +125,7 @@ pub struct TrialDetail {
 }
 
 /// One row of the report.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct RowReport {
     /// The row (scenario name).
     pub row: String,
@@ -251,4 +251,123 @@ pub fn markdown(rows: &[RowReport]) -> String {
         );
     }
     s
+}
+
+/// The paper's P2M on its Table I and II rows (spec section 10): the row's name here,
+/// success %, average speed m/s.
+#[allow(clippy::approx_constant)] // 3.14 m/s is the paper's speed on 7 + 7, not pi.
+pub const PAPER_P2M: [(&str, f64, f64); 8] = [
+    ("t1-7d7s", 95.0, 3.14),
+    ("t1-13d13s", 65.0, 2.55),
+    ("t1-25d19s", 40.0, 2.29),
+    ("t1-25d", 50.0, 2.92),
+    ("t1-44s", 60.0, 2.15),
+    ("t2-slow", 90.0, 3.09),
+    ("t2-medium", 80.0, 3.08),
+    ("t2-fast", 60.0, 2.92),
+];
+
+/// Runs side by side: one column per run (its label and its reports, as `p2m bench --json`
+/// writes them), one line per row in the order the rows first appear, each cell the success
+/// rate and, in brackets, the mean speed of the successes; then the paper's P2M where the row
+/// is one of its (20 trials a row in the paper). A row a run did not fly reads `-`.
+pub fn beside_markdown(runs: &[(String, Vec<RowReport>)]) -> String {
+    let mut rows: Vec<&str> = Vec::new();
+    for r in runs.iter().flat_map(|(_, reps)| reps) {
+        if !rows.contains(&r.row.as_str()) {
+            rows.push(&r.row);
+        }
+    }
+    let paper = |row: &str| PAPER_P2M.iter().find(|p| p.0 == row);
+    let with_paper = rows.iter().any(|r| paper(r).is_some());
+    let mut s = String::from("| row |");
+    for (label, reps) in runs {
+        let trials: Vec<usize> = reps.iter().map(|r| r.trials).collect();
+        let t = match (trials.iter().min(), trials.iter().max()) {
+            (Some(a), Some(b)) if a == b => format!(" ({a} trials)"),
+            _ => String::new(),
+        };
+        let _ = write!(s, " {label}{t} |");
+    }
+    if with_paper {
+        s.push_str(" paper's P2M |");
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(runs.len() + usize::from(with_paper)));
+    s.push('\n');
+    for row in rows {
+        let _ = write!(s, "| {row} |");
+        for (_, reps) in runs {
+            match reps.iter().find(|r| r.row == row) {
+                Some(r) => match r.avg_speed {
+                    Some(v) => {
+                        let _ = write!(s, " {:.0} % ({v:.2} m/s) |", 100.0 * r.success_rate);
+                    }
+                    None => {
+                        let _ = write!(s, " {:.0} % |", 100.0 * r.success_rate);
+                    }
+                },
+                None => s.push_str(" - |"),
+            }
+        }
+        if with_paper {
+            match paper(row) {
+                Some(&(_, eta, v)) => {
+                    let _ = write!(s, " {eta:.0} % ({v:.2} m/s) |");
+                }
+                None => s.push_str(" - |"),
+            }
+        }
+        s.push('\n');
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(row: &str, controller: &str, success_rate: f64, avg_speed: Option<f64>) -> RowReport {
+        RowReport {
+            row: row.into(),
+            controller: controller.into(),
+            trials: 100,
+            seed: 0,
+            success_rate,
+            avg_speed,
+            t_p_ms: None,
+            path_ratio: None,
+            safety_distance: None,
+            min_clearance: None,
+            flow_kernels: None,
+            obs_layout: None,
+            outcomes: vec![(Outcome::Success, (100.0 * success_rate) as usize)],
+            trials_detail: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn runs_side_by_side_from_their_json() {
+        let a = vec![
+            row("t1-7d7s", "policy-assoc", 0.65, Some(2.52)),
+            row("held-walk", "x", 0.09, Some(2.7)),
+        ];
+        // Through the JSON `p2m bench --json` writes, as `--beside` reads it.
+        let b: Vec<RowReport> = serde_json::from_str(
+            &serde_json::to_string(&[
+                row("t1-7d7s", "policy", 0.63, Some(2.02)),
+                row("t2-fast", "policy", 0.0, None),
+            ])
+            .unwrap(),
+        )
+        .unwrap();
+        let t = beside_markdown(&[("assoc".into(), a), ("paper".into(), b)]);
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(lines[0], "| row | assoc (100 trials) | paper (100 trials) | paper's P2M |");
+        assert_eq!(lines[1], "|---|---|---|---|");
+        assert_eq!(lines[2], "| t1-7d7s | 65 % (2.52 m/s) | 63 % (2.02 m/s) | 95 % (3.14 m/s) |");
+        assert_eq!(lines[3], "| held-walk | 9 % (2.70 m/s) | - | - |");
+        assert_eq!(lines[4], "| t2-fast | - | 0 % | 60 % (2.92 m/s) |");
+        assert_eq!(lines.len(), 5);
+    }
 }

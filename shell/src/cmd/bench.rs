@@ -81,6 +81,11 @@ pub struct Args {
     /// or `none` (flow channels zero: for a policy trained without flow).
     #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|ONNX|block|association|none")]
     pub flow: String,
+    /// Fly nothing: print earlier runs' JSON (`--json`) side by side, one column per file
+    /// (success and the mean speed of the successes, with the paper's P2M on its rows);
+    /// `LABEL=FILE` names the column, else the file's stem does; repeatable.
+    #[arg(long, value_name = "[LABEL=]FILE")]
+    pub beside: Vec<String>,
 }
 
 /// The shipped int8 flow network.
@@ -324,8 +329,33 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
     Ok(reports)
 }
 
+/// The `--beside` table of the runs `specs` names (`[LABEL=]FILE`).
+pub fn beside(specs: &[String]) -> Result<String, String> {
+    let mut runs = Vec::new();
+    for spec in specs {
+        let (label, file) = match spec.split_once('=') {
+            Some((l, f)) => (l.to_string(), PathBuf::from(f)),
+            None => {
+                let f = PathBuf::from(spec);
+                let stem = f.file_stem().map(|s| s.to_string_lossy().into_owned());
+                (stem.unwrap_or_else(|| spec.clone()), f)
+            }
+        };
+        let text =
+            std::fs::read_to_string(&file).map_err(|e| format!("{}: {e}", file.display()))?;
+        let reps: Vec<RowReport> = serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not a `p2m bench --json` report: {e}", file.display()))?;
+        runs.push((label, reps));
+    }
+    Ok(p2m_sim::bench::beside_markdown(&runs))
+}
+
 /// Runs the command.
 pub fn run(a: &Args) -> Result<(), String> {
+    if !a.beside.is_empty() {
+        print!("{}", beside(&a.beside)?);
+        return Ok(());
+    }
     let scns = scenarios(a)?;
     let reports = fly_rows(a, &scns)?;
     print!("{}", markdown(&reports));

@@ -54,6 +54,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         no_timing: false,
         quiet: false,
         flow: bench::SHIPPED_FLOW.to_string(),
+        beside: Vec::new(),
     };
     let scns = bench::scenarios(&args)?;
     let reports = bench::fly_rows(&args, &scns)?;
