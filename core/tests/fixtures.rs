@@ -217,37 +217,36 @@ fn replay_capi<E: p2m_core::FlowEstimator>(
 /// range-flow network, and motion by association behind either layout, bit for bit against
 /// the commands recorded on x86_64 (`fixtures/capi/expected*.bin`).
 fn pipeline_ticks_match_the_recorded_commands() {
-    std::thread::Builder::new()
-        .stack_size(64 << 20)
-        .spawn(|| {
-            use p2m_core::{BlockMatcher, GeometryConfig, Pipeline};
-            let ticks = capi_ticks();
-            let read = |p: &str| std::fs::read(fixtures_dir().join("..").join(p)).expect(p);
-            let (paper, range) = (read("policy/policy.p2mm"), read("policy-range/policy.p2mm"));
-            let cfg = GeometryConfig::DEFAULT;
-            let check = |what: &str, (got, policy): (Vec<u8>, usize), file: &str| {
-                assert!(got == read(file), "{what}: the commands differ from {file}");
-                assert!(policy >= 40, "{what}: {policy} policy commands in 80 ticks");
-                println!("fixtures: pipeline tick, {what}: 80 ticks ({policy} policy commands) bit for bit");
-            };
-            let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
-            p.configure(&cfg, &paper).unwrap();
-            check("block matching", replay_capi(&mut p, &ticks), "capi/expected.bin");
-            let mut q = Box::new(Pipeline::blank(p2m_core::qflow::QFlow::ZERO));
-            q.estimator_mut().load(&read("../models/flow-range.p2mm")).unwrap();
-            q.configure(&cfg, &range).unwrap();
-            check("range-flow network", replay_capi(&mut q, &ticks), "capi/expected_range.bin");
-            for (policy, file) in
-                [(&range, "capi/expected_assoc.bin"), (&paper, "capi/expected_assoc_paper.bin")]
-            {
-                let mut a = Box::new(Pipeline::blank(p2m_core::assoc::Associator::DEFAULT));
-                a.configure(&cfg, policy).unwrap();
-                check(&format!("association, {file}"), replay_capi(&mut a, &ticks), file);
-            }
-        })
-        .unwrap()
-        .join()
-        .unwrap();
+    // On the main thread (8 MiB of stack for the pipelines on their way into their boxes):
+    // a spawned thread never starts under Debian's qemu-aarch64 7.2 (as libtest's do not).
+    use p2m_core::{BlockMatcher, GeometryConfig, Pipeline};
+    let ticks = capi_ticks();
+    let read = |p: &str| std::fs::read(fixtures_dir().join("..").join(p)).expect(p);
+    let (paper, range) = (read("policy/policy.p2mm"), read("policy-range/policy.p2mm"));
+    let cfg = GeometryConfig::DEFAULT;
+    let check = |what: &str, (got, policy): (Vec<u8>, usize), file: &str| {
+        assert!(got == read(file), "{what}: the commands differ from {file}");
+        assert!(policy >= 40, "{what}: {policy} policy commands in 80 ticks");
+        println!(
+            "fixtures: pipeline tick, {what}: 80 ticks ({policy} policy commands) bit for bit"
+        );
+    };
+    let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+    p.configure(&cfg, &paper).unwrap();
+    check("block matching", replay_capi(&mut p, &ticks), "capi/expected.bin");
+    drop(p);
+    let mut q = Box::new(Pipeline::blank(p2m_core::qflow::QFlow::ZERO));
+    q.estimator_mut().load(&read("../models/flow-range.p2mm")).unwrap();
+    q.configure(&cfg, &range).unwrap();
+    check("range-flow network", replay_capi(&mut q, &ticks), "capi/expected_range.bin");
+    drop(q);
+    for (policy, file) in
+        [(&range, "capi/expected_assoc.bin"), (&paper, "capi/expected_assoc_paper.bin")]
+    {
+        let mut a = Box::new(Pipeline::blank(p2m_core::assoc::Associator::DEFAULT));
+        a.configure(&cfg, policy).unwrap();
+        check(&format!("association, {file}"), replay_capi(&mut a, &ticks), file);
+    }
 }
 
 fn main() {
