@@ -83,7 +83,8 @@ pub struct Args {
     pub flow: String,
     /// Fly nothing: print earlier runs' JSON (`--json`) side by side, one column per file
     /// (success and the mean speed of the successes, with the paper's P2M on its rows);
-    /// `LABEL=FILE` names the column, else the file's stem does; repeatable.
+    /// `LABEL=FILE` names the column, else the file's stem does; repeatable (a label given
+    /// again adds the file's rows to its column).
     #[arg(long, value_name = "[LABEL=]FILE")]
     pub beside: Vec<String>,
 }
@@ -331,7 +332,7 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
 
 /// The `--beside` table of the runs `specs` names (`[LABEL=]FILE`).
 pub fn beside(specs: &[String]) -> Result<String, String> {
-    let mut runs = Vec::new();
+    let mut runs: Vec<(String, Vec<RowReport>)> = Vec::new();
     for spec in specs {
         let (label, file) = match spec.split_once('=') {
             Some((l, f)) => (l.to_string(), PathBuf::from(f)),
@@ -345,7 +346,11 @@ pub fn beside(specs: &[String]) -> Result<String, String> {
             std::fs::read_to_string(&file).map_err(|e| format!("{}: {e}", file.display()))?;
         let reps: Vec<RowReport> = serde_json::from_str(&text)
             .map_err(|e| format!("{}: not a `p2m bench --json` report: {e}", file.display()))?;
-        runs.push((label, reps));
+        // A label given again adds its rows to its column (a run's held-out rows, say).
+        match runs.iter_mut().find(|(l, _)| *l == label) {
+            Some((_, r)) => r.extend(reps),
+            None => runs.push((label, reps)),
+        }
     }
     Ok(p2m_sim::bench::beside_markdown(&runs))
 }
@@ -391,5 +396,32 @@ mod tests {
         assert_eq!(more.len(), ROWS.len() + 1);
         assert_eq!(more.last().map(String::as_str), Some("held-walk"));
         assert_eq!(rows(&["--row", "t2-fast"]), ["t2-fast"]);
+    }
+
+    #[test]
+    fn beside_reads_runs_and_joins_a_label_given_twice() {
+        let dir = std::env::temp_dir().join(format!("p2m-beside-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let write = |file: &str, row: &str, controller: &str| {
+            let rep = vec![report(row, controller, 0, &[], false)];
+            let f = dir.join(file);
+            std::fs::write(&f, serde_json::to_string(&rep).unwrap()).unwrap();
+            f.display().to_string()
+        };
+        let (a, held, b) = (
+            write("a.json", "t1-7d7s", "x"),
+            write("a-held.json", "held-walk", "x"),
+            write("b.json", "t1-7d7s", "y"),
+        );
+        let t = beside(&[format!("A={a}"), format!("A={held}"), b]).unwrap();
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(lines[0], "| row | A (0 trials) | b (0 trials) | paper's P2M |");
+        assert_eq!(lines[2], "| t1-7d7s | 0 % | 0 % | 95 % (3.14 m/s) |");
+        assert_eq!(lines[3], "| held-walk | 0 % | - | - |");
+        let bad = dir.join("bad.json");
+        std::fs::write(&bad, "| row |").unwrap();
+        let e = beside(&[bad.display().to_string()]).unwrap_err();
+        assert!(e.contains("not a `p2m bench --json` report"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
