@@ -41,6 +41,15 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     assert_eq!(r.flow, "models/flow-range.p2mm");
     assert!(r.map_teacher && r.map_teacher_knows_motion);
     assert_eq!((&r.worlds, &r.fit, &r.stage, &r.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
+    // The association policy: that observation and teacher on motion by association, the
+    // range-flow policy's stages and more of DAgger.
+    let at = std::fs::read_to_string(root().join("train/policy-assoc.toml")).unwrap();
+    let a = Config::parse(&at, "policy-assoc.toml").unwrap();
+    assert_eq!(a.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow));
+    assert_eq!(a.flow, "association");
+    assert!(a.map_teacher && a.map_teacher_knows_motion);
+    assert_eq!((&a.worlds, &a.fit, &a.eval), (&c.worlds, &c.fit, &c.eval));
+    assert!(a.stage.len() > r.stage.len() && a.stage[..r.stage.len()] == r.stage[..]);
     let e = Config::parse(&rt.replacen("obs = \"range-flow\"\n", "obs = \"range\"\n", 1), "p.toml")
         .unwrap_err();
     assert!(e.contains("key `obs`") && e.contains("\"range\""), "{e}");
