@@ -206,7 +206,7 @@ fn replay_capi<E: p2m_core::FlowEstimator>(
         }];
         let c = p.tick(t.now_us, &b, &t.state, t.goal);
         let flags = c.status.flags();
-        policy += usize::from(flags & 1 != 0);
+        policy += usize::from(flags & p2m_core::pipeline::FLAG_POLICY_COMMAND != 0);
         c.accel_m_s2.iter().for_each(|v| out.extend(v.to_le_bytes()));
         out.extend(flags.to_le_bytes());
     }

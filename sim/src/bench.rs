@@ -267,6 +267,15 @@ pub const PAPER_P2M: [(&str, f64, f64); 8] = [
     ("t2-fast", 60.0, 2.92),
 ];
 
+/// A `beside_markdown` cell: success % and the successes' mean speed, `-` for no row.
+fn success_cell(c: Option<(f64, Option<f64>)>) -> String {
+    match c {
+        Some((eta, Some(v))) => format!(" {eta:.0} % ({v:.2} m/s) |"),
+        Some((eta, None)) => format!(" {eta:.0} % |"),
+        None => " - |".to_string(),
+    }
+}
+
 /// Runs side by side: one column per run (its label and its reports, as `p2m bench --json`
 /// writes them), one line per row in the order the rows first appear, each cell the success
 /// rate and, in brackets, the mean speed of the successes; then the paper's P2M where the row
@@ -282,11 +291,9 @@ pub fn beside_markdown(runs: &[(String, Vec<RowReport>)]) -> String {
     let with_paper = rows.iter().any(|r| paper(r).is_some());
     let mut s = String::from("| row |");
     for (label, reps) in runs {
-        let trials: Vec<usize> = reps.iter().map(|r| r.trials).collect();
-        let t = match (trials.iter().min(), trials.iter().max()) {
-            (Some(a), Some(b)) if a == b => format!(" ({a} trials)"),
-            _ => String::new(),
-        };
+        // The trials a row where every row of the run has as many.
+        let n = reps.first().map(|r| r.trials).filter(|&n| reps.iter().all(|r| r.trials == n));
+        let t = n.map_or_else(String::new, |n| format!(" ({n} trials)"));
         let _ = write!(s, " {label}{t} |");
     }
     if with_paper {
@@ -298,25 +305,11 @@ pub fn beside_markdown(runs: &[(String, Vec<RowReport>)]) -> String {
     for row in rows {
         let _ = write!(s, "| {row} |");
         for (_, reps) in runs {
-            match reps.iter().find(|r| r.row == row) {
-                Some(r) => match r.avg_speed {
-                    Some(v) => {
-                        let _ = write!(s, " {:.0} % ({v:.2} m/s) |", 100.0 * r.success_rate);
-                    }
-                    None => {
-                        let _ = write!(s, " {:.0} % |", 100.0 * r.success_rate);
-                    }
-                },
-                None => s.push_str(" - |"),
-            }
+            let r = reps.iter().find(|r| r.row == row);
+            s.push_str(&success_cell(r.map(|r| (100.0 * r.success_rate, r.avg_speed))));
         }
         if with_paper {
-            match paper(row) {
-                Some(&(_, eta, v)) => {
-                    let _ = write!(s, " {eta:.0} % ({v:.2} m/s) |");
-                }
-                None => s.push_str(" - |"),
-            }
+            s.push_str(&success_cell(paper(row).map(|&(_, eta, v)| (eta, Some(v)))));
         }
         s.push('\n');
     }
