@@ -6,7 +6,7 @@
 # on the CPU), keeps the JSON as out/bench/NAME.json and out/bench/NAME-held.json, and
 # prints both tables and then the rows beside the other runs given as LABEL=JSON (earlier
 # `p2m bench --json` reports, e.g. out/bench/paper.json and out/bench/paper-held.json from
-# this script run for models/policy.p2mm; a label given twice is one column) and the
+# this script run for models/paper/policy.p2mm; a label given twice is one column) and the
 # paper's P2M. The prose around the tables is the card's own.
 set -euo pipefail
 cd "$(dirname "$0")/.."

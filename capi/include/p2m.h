@@ -20,7 +20,9 @@
  * p2m_pipeline_assoc has motion by association as the flow stage (no flow model: each
  * cell's point is matched with the nearest hit of the fine grid 0.2 s older, placed in the
  * world by the drone's positions; all three channels, the change of range included), for a
- * policy of either layout:
+ * policy of either layout. The shipped policy (models/policy.p2mm, the range-flow layout)
+ * flies on it; the paper-layout policy (models/paper/policy.p2mm) on p2m_pipeline_int8
+ * with models/flow.p2mm:
  *
  *   static p2m_pipeline_assoc a;                   // 2 MiB
  *   p2m_pipeline_assoc_init(&a, model, model_len, 100);

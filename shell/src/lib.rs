@@ -13,4 +13,5 @@ pub mod pcd;
 pub mod picture;
 pub mod record;
 pub mod replay;
+pub mod shipped;
 pub mod sitl;

@@ -267,7 +267,7 @@ pub struct ReplaySummary {
 /// # Errors
 /// Reading the inputs, loading the models, writing the outputs.
 pub fn run(o: &ReplayOptions) -> Result<ReplaySummary, String> {
-    let (policy, flow) = crate::fly::load_models(&o.config)?;
+    let crate::fly::Models { policy, flow, .. } = crate::fly::load_models(&o.config)?;
     match flow {
         FlowChoice::Int8(net) => replay_with(o, &policy, *net),
         FlowChoice::Block => replay_with(o, &policy, BlockMatcher::new()),

@@ -89,26 +89,44 @@ fn the_same_row_and_seed_give_identical_json() {
 #[test]
 fn the_shipped_policy_flies_by_default_deterministically() {
     let d = tmp("policy");
-    let run = |threads: &str, f: &str| {
+    let run = |threads: &str, f: &str, extra: &[&str]| {
         let t = ok(p2m()
             .args(["bench", "--row", "t1-7d7s", "--trials", "3", "--no-timing", "--quiet"])
+            .args(extra)
             .args(["--threads", threads, "--json"])
             .arg(d.join(f))
             .output()
             .unwrap());
-        (t, std::fs::read(d.join(f)).unwrap())
+        let json = std::fs::read(d.join(f)).unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&json).unwrap();
+        (t, json, v)
     };
-    let (table, a) = run("2", "a.json");
+    // The shipped policy reads the range-flow observation, on motion by association where
+    // no flow stage is named.
+    let (table, a, v) = run("2", "a.json", &[]);
     assert!(table.contains("| t1-7d7s | policy | 3 |"), "{table}");
-    let (_, b) = run("1", "b.json");
+    assert!(table.contains("the range-flow-4x36x6 observation, flow stage association"), "{table}");
+    assert_eq!(v[0]["obs_layout"], "range-flow-4x36x6", "{}", v[0]);
+    assert_eq!(v[0]["flow"], "association", "{}", v[0]);
+    assert!(v[0].get("flow_kernels").is_none(), "no int8 network: {}", v[0]);
+    let (_, b, _) = run("1", "b.json", &[]);
     assert_eq!(a, b, "the policy's trials are byte-identical across thread counts");
-    // The int8 flow network's kernels are named, and the portable ones, forced, fly the
-    // same trials bit for bit.
-    let mut v: serde_json::Value = serde_json::from_slice(&a).unwrap();
+    let (_, named, _) = run("2", "named.json", &["--flow", "association"]);
+    assert_eq!(a, named, "association is the default flow stage");
+    // Without flow it is another policy input, so other flights.
+    let (t, c, _) = run("2", "c.json", &["--flow", "none"]);
+    assert!(t.contains("| t1-7d7s | policy | 3 |"), "{t}");
+    assert_ne!(a, c);
+    // The paper-layout policy flies the int8 flow network by default; its kernels are
+    // named, and the portable ones, forced, fly the same trials bit for bit.
+    let paper = ["--controller", "models/paper/policy.p2mm"];
+    let (table, _, mut v) = run("2", "paper.json", &paper);
+    assert!(table.contains("the paper-3x36x6 observation, flow stage models/flow.p2mm"), "{table}");
     let best = p2m_core::qflow::Kernels::best().name();
     assert_eq!(v[0]["flow_kernels"], best, "{}", v[0]);
     ok(p2m()
         .args(["bench", "--row", "t1-7d7s", "--trials", "3", "--no-timing", "--quiet"])
+        .args(paper)
         .args(["--threads", "2", "--json"])
         .arg(d.join("portable.json"))
         .env("P2M_FLOW_KERNELS", "portable")
@@ -120,15 +138,6 @@ fn the_shipped_policy_flies_by_default_deterministically() {
     v[0]["flow_kernels"] = serde_json::Value::Null;
     w[0]["flow_kernels"] = serde_json::Value::Null;
     assert_eq!(v, w, "every kernel family flies the same trials");
-    // Without flow it is another policy input, so other flights.
-    let t = ok(p2m()
-        .args(["bench", "--row", "t1-7d7s", "--trials", "3", "--no-timing", "--quiet"])
-        .args(["--flow", "none", "--json"])
-        .arg(d.join("c.json"))
-        .output()
-        .unwrap());
-    assert!(t.contains("| t1-7d7s | policy | 3 |"), "{t}");
-    assert_ne!(a, std::fs::read(d.join("c.json")).unwrap());
 }
 
 #[test]
@@ -381,6 +390,24 @@ fn a_range_flow_policy_needs_a_range_flow_stage() {
         .output()
         .unwrap());
     assert!(out.contains("| t2-fast-short | policy | 1 |"), "{out}");
+    // The map planner sees through the shipped range-flow policy's pipeline on association
+    // by default, and through the paper-layout one's behind a flow stage without range.
+    for (flow, layout) in [(None, "range-flow-4x36x6"), (Some("models/flow.p2mm"), "paper-3x36x6")]
+    {
+        let mut c = p2m();
+        c.args(["bench", "--trials", "1", "--quiet", "--no-timing", "--scenario"])
+            .arg(&short)
+            .args(["--controller", "map-expert"]);
+        if let Some(f) = flow {
+            c.args(["--flow", f]);
+        }
+        let out = ok(c.output().unwrap());
+        let stage = flow.unwrap_or("association");
+        assert!(
+            out.contains(&format!("map-expert: the {layout} observation, flow stage {stage}")),
+            "{flow:?}: {out}"
+        );
+    }
     for flow in ["block", "models/flow.p2mm"] {
         let o = p2m()
             .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--flow", flow, "--controller"])

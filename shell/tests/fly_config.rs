@@ -94,8 +94,15 @@ fn the_dry_run_names_the_flow_kernels_and_a_bad_choice_is_refused() {
     use p2m_core::qflow::Kernels;
     let dir = std::env::temp_dir().join(format!("p2m-flykernels-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let base = "[flight]\ngoal_m = [10.0, 0.0, 2.0]\n";
-    let auto = write(&dir, "auto.toml", base);
+    // The paper-layout policy, whose flow stage is the int8 network where `models.flow` is
+    // unset.
+    let base = |kernels: &str| {
+        format!(
+            "[models]\npolicy = \"models/paper/policy.p2mm\"\n{kernels}\
+             [flight]\ngoal_m = [10.0, 0.0, 2.0]\n"
+        )
+    };
+    let auto = write(&dir, "auto.toml", &base(""));
     let (rc, out, err) = p2m(&["fly", "--config", &auto, "--dry-run"]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains(&format!("flow kernels {} (available here: ", Kernels::best())), "{out}");
@@ -103,12 +110,16 @@ fn the_dry_run_names_the_flow_kernels_and_a_bad_choice_is_refused() {
     let (rc, out, err) = p2m_with(&["fly", "--config", &auto, "--dry-run"], Some("portable"));
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("flow kernels portable ("), "{out}");
-    let pinned =
-        write(&dir, "pinned.toml", &format!("[models]\nflow_kernels = \"portable\"\n{base}"));
+    let pinned = write(&dir, "pinned.toml", &base("flow_kernels = \"portable\"\n"));
     let (rc, out, _) = p2m(&["fly", "--config", &pinned, "--dry-run"]);
     assert_eq!(rc, 0);
     assert!(out.contains("flow kernels portable ("), "{out}");
-    let typo = write(&dir, "typo.toml", &format!("[models]\nflow_kernels = \"avx3\"\n{base}"));
+    // A typo is refused whatever the flow stage: here the shipped policy's, association.
+    let typo = write(
+        &dir,
+        "typo.toml",
+        "[models]\nflow_kernels = \"avx3\"\n[flight]\ngoal_m = [10.0, 0.0, 2.0]\n",
+    );
     let (rc, _, err) = p2m(&["fly", "--config", &typo, "--dry-run"]);
     assert_eq!(rc, 2);
     assert!(err.contains("models.flow_kernels") && err.contains("\"avx3\""), "{err}");
@@ -124,17 +135,28 @@ fn the_dry_run_names_the_flow_kernels_and_a_bad_choice_is_refused() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The dry run names the policy's observation layout, and refuses a range-flow policy
-/// behind a flow stage that gives no change of range.
+/// The dry run names the policy's observation layout and flow stage (the shipped range-flow
+/// policy on association by default, a paper-layout policy on the int8 network), and
+/// refuses a range-flow policy behind a flow stage that gives no change of range.
 #[test]
 fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
     let dir = std::env::temp_dir().join(format!("p2m-flylayout-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let base = "[flight]\ngoal_m = [10.0, 0.0, 2.0]\n";
-    let paper = write(&dir, "paper.toml", base);
+    let shipped = write(&dir, "shipped.toml", base);
+    let (rc, out, err) = p2m(&["fly", "--config", &shipped, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("the policy reads the range-flow-4x36x6 observation"), "{out}");
+    assert!(out.contains("policy models/policy.p2mm, flow association;"), "{out}");
+    let paper = write(
+        &dir,
+        "paper.toml",
+        &format!("[models]\npolicy = \"models/paper/policy.p2mm\"\n{base}"),
+    );
     let (rc, out, err) = p2m(&["fly", "--config", &paper, "--dry-run"]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("the policy reads the paper-3x36x6 observation"), "{out}");
+    assert!(out.contains("flow models/flow.p2mm;"), "{out}");
     let models = |flow: &str| {
         format!(
             "[models]\npolicy = \"fixtures/policy-range/policy.p2mm\"\nflow = \"{flow}\"\n{base}"

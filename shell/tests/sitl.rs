@@ -55,12 +55,16 @@ fn good_flight_with(name: &str, n: u16, faults: &[&str], extra: Option<&str>) ->
 }
 
 fn fault_flight(name: &str, n: u16, fault: &[&str]) -> Outcome {
-    fault_flight_with(name, n, fault, false)
+    fault_flight_with(name, n, fault, false, "")
 }
 
+/// The paper-layout policy on the int8 flow network, as a flight configuration names it.
+const PAPER_MODELS: &str = "\n[models]\npolicy = \"models/paper/policy.p2mm\"\n";
+
 /// A short flight with a fault; `engage`: `p2m fly --engage` asks for OFFBOARD (after 1 s
-/// of setpoints) instead of the SITL's pilot switching at once.
-fn fault_flight_with(name: &str, n: u16, fault: &[&str], engage: bool) -> Outcome {
+/// of setpoints) instead of the SITL's pilot switching at once; `extra` is added to the
+/// configuration.
+fn fault_flight_with(name: &str, n: u16, fault: &[&str], engage: bool, extra: &str) -> Outcome {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let mut r = rig(name, n);
     let (px4, fc) = r.pty();
@@ -70,7 +74,7 @@ fn fault_flight_with(name: &str, n: u16, fault: &[&str], engage: bool) -> Outcom
     }
     args.extend_from_slice(fault);
     r.sitl(Some(&px4), &fc, &args);
-    r.add_to_config(REALTIME);
+    r.add_to_config(&format!("{REALTIME}{extra}"));
     let mut fly = vec!["--duration", "5.5"];
     if engage {
         fly.push("--engage");
@@ -136,11 +140,10 @@ fn sitl_flies_a_benchmark_trial_to_the_goal() {
     );
     assert_clean_flight(&o);
     assert_eq!(o.fly["goal_reached"], true);
-    // The flight names the int8 flow network's kernels, in its summary and its log.
-    let k =
-        p2m::flow_kernels::choice("auto").unwrap().unwrap_or_else(p2m_core::qflow::Kernels::best);
-    assert_eq!(o.fly["flow_kernels"], k.name(), "{}", o.fly);
-    assert!(o.fly_log.contains(&format!("runs the {k} kernels")), "{}", o.fly_log);
+    // The shipped policy flies on motion by association (no int8 network), and says so.
+    assert_eq!(o.fly["flow"], "association", "{}", o.fly);
+    assert!(o.fly["flow_kernels"].is_null(), "{}", o.fly);
+    assert!(o.fly_log.contains("the flow stage is association"), "{}", o.fly_log);
     let ap = &o.sitl["autopilot"];
     assert!(ap["onboard_heartbeats"].as_u64().unwrap_or(0) >= 5, "1 Hz heartbeats");
     assert!(ap["obstacle_messages"].as_u64().unwrap_or(0) >= 50, "OBSTACLE_DISTANCE at 10 Hz");
@@ -213,8 +216,17 @@ fn sitl_a_required_realtime_setting_that_is_refused_stops_before_the_first_setpo
 
 #[test]
 fn sitl_fault_lidar_stream_stops() {
-    let o = fault_flight("lidar-stop", 1, &["--fault-lidar-stop", &FAULT_AT_S.to_string()]);
+    // Flown with the paper-layout policy on the int8 flow network, whose kernels the
+    // flight names in its summary and its log (the other flights fly the shipped policy on
+    // association).
+    let fault = ["--fault-lidar-stop", &FAULT_AT_S.to_string()];
+    let o = fault_flight_with("lidar-stop", 1, &fault, false, PAPER_MODELS);
     assert!(o.fly_ok, "p2m fly kept running and stopped cleanly:\n{}", o.fly_log);
+    assert_eq!(o.fly["flow"], "models/flow.p2mm", "{}", o.fly);
+    let k =
+        p2m::flow_kernels::choice("auto").unwrap().unwrap_or_else(p2m_core::qflow::Kernels::best);
+    assert_eq!(o.fly["flow_kernels"], k.name(), "{}", o.fly);
+    assert!(o.fly_log.contains(&format!("runs the {k} kernels")), "{}", o.fly_log);
     assert_brakes_after(&o, BRAKE_BY_S, FAULT_AT_S);
     assert_told(&o, "LiDAR stale");
     assert!(
@@ -258,6 +270,7 @@ fn sitl_fault_pilot_leaves_offboard() {
         3,
         &["--fault-leave-offboard", &FAULT_AT_S.to_string()],
         true,
+        "",
     );
     assert!(o.fly_ok, "{}", o.fly_log);
     assert_brakes_after(&o, FAULT_AT_S + 0.04, FAULT_AT_S);

@@ -20,8 +20,9 @@
 //! - `sector-disc-fill`: `sector-disc` with every sector an obstacle's surface reaches
 //!   filled, as in the map, not only the sector of its centre;
 //! - `sector-disc-tangential`: as the map planner sees a perfect flow;
-//! - `map`: the map planner itself (`p2m bench --controller map-expert`), through the core
-//!   pipeline with the shipped models (run from the repository root);
+//! - `map`: the map planner itself (`p2m bench --controller map-expert --flow
+//!   models/flow.p2mm`), through the core pipeline with the paper-layout models (run from
+//!   the repository root);
 //! - `map-motion`: it, with the discs' true motion ([`p2m_sim::mapplan::know_motion`]);
 //! - `map-motion-along`, `map-motion-across`: it, knowing only the part of the discs' true
 //!   motion along (across) the line of sight, the other part what the map's flow gives
@@ -486,7 +487,7 @@ fn main() {
     env("MOVING_MARGIN_M", &mut prm.plan.moving_margin_m);
     let models = map.then(|| {
         let read = |f: &str| std::fs::read(f).unwrap_or_else(|e| panic!("{f}: {e}"));
-        (read("models/policy.p2mm"), read("models/flow.p2mm"))
+        (read("models/paper/policy.p2mm"), read("models/flow.p2mm"))
     });
     let lidar = scn.lidar;
     let make = move || -> Box<dyn Controller> {

@@ -155,6 +155,10 @@ pub struct RowReport {
     /// (`paper-3x36x6` or `range-flow-4x36x6`; the runner fills it in).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub obs_layout: Option<String>,
+    /// The flow stage the policy flies with or the map planner sees through, as `p2m bench
+    /// --flow` names it (the runner fills it in).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub flow: Option<String>,
     /// Outcome counts.
     pub outcomes: Vec<(Outcome, usize)>,
     /// Every trial.
@@ -195,6 +199,7 @@ pub fn report(
         min_clearance: ok.iter().map(|f| f.min_clearance_m).reduce(f64::min),
         flow_kernels: None,
         obs_layout: None,
+        flow: None,
         outcomes,
         trials_detail: flights
             .iter()
@@ -334,6 +339,7 @@ mod tests {
             min_clearance: None,
             flow_kernels: None,
             obs_layout: None,
+            flow: None,
             outcomes: vec![(Outcome::Success, (100.0 * success_rate) as usize)],
             trials_detail: Vec::new(),
         }

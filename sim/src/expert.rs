@@ -16,7 +16,7 @@
 //! within reach, also those the drone's LiDAR cannot see behind nearer ones;
 //! [`ExpertParams::visible_only`] restricts it to the obstacles a scan from the drone has hit
 //! lately (measured: the same success, and a student taught by it no better; see
-//! models/policy.md).
+//! models/paper/policy.md).
 
 use serde::Serialize;
 

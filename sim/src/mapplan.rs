@@ -530,8 +530,8 @@ pub struct MapExpert<E: FlowEstimator> {
     /// baseline along the pipeline's own flow ([`range_change_along`], the mean of the
     /// last [`RANGE_MEAN_LEN`] ticks as the flow is), [`plan_with_range`].
     ///
-    /// Measured, it flies worse than without (`p2m bench --controller map-expert-range`,
-    /// 30 trials, seed 0): 11 against 20 of t1-7d7s, 1 against 5 of t1-25d. Along the
+    /// Measured, it flies worse than without (`p2m bench --controller map-expert-range --flow
+    /// models/flow.p2mm`, 30 trials, seed 0): 11 against 20 of t1-7d7s, 1 against 5 of t1-25d. Along the
     /// int8 network's flow the baseline is off by 2.0-3.4 m/s rms on moving cells where
     /// zero change is off by 1.5-2.1 (`p2m flow-eval`, held-thrown aside): it makes movers
     /// of static columns and misses the movers. The learned range channel

@@ -20,36 +20,45 @@ fn shipped_config() -> String {
 #[test]
 fn the_shipped_configurations_parse_and_typos_name_their_key() {
     let text = shipped_config();
-    let c = Config::parse(&text, "policy.toml").unwrap();
+    let read = |f: &str| std::fs::read_to_string(root().join(f)).unwrap();
+    let parse = |f: &str| Config::parse(&read(f), f).unwrap();
+    let c = parse("train/paper/policy.toml");
     assert!(c.stage.len() >= 2 && c.stage[0].beta == 1.0);
-    let nf = std::fs::read_to_string(root().join("train/policy-noflow.toml")).unwrap();
-    let n = Config::parse(&nf, "policy-noflow.toml").unwrap();
+    assert_eq!(c.layout(), Some(p2m_core::nn::ObsLayout::Paper), "the paper's observation");
+    assert_eq!(c.flow, "models/flow.p2mm");
+    let n = parse("train/paper/policy-noflow.toml");
     assert_eq!(n.flow, "none");
-    // The ablation differs from the shipped policy in the flow and the outputs only.
+    // The ablation differs from the paper-layout policy in the flow and the outputs only.
     assert_eq!((&n.worlds, &n.fit, &n.stage, &n.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
     assert_eq!((n.map_teacher, n.map_teacher_knows_motion), (c.map_teacher, false));
     // The experiment with a teacher knowing the motion differs in that and the outputs.
-    let mt = std::fs::read_to_string(root().join("train/policy-motion.toml")).unwrap();
-    let m = Config::parse(&mt, "policy-motion.toml").unwrap();
+    let m = parse("train/policy-motion.toml");
     assert!(m.map_teacher && m.map_teacher_knows_motion && !c.map_teacher_knows_motion);
     assert_eq!((&m.flow, &m.worlds, &m.fit, &m.stage), (&c.flow, &c.worlds, &c.fit, &c.stage));
     // The range-flow policy: the observation, its flow network and the knowing teacher.
-    let rt = std::fs::read_to_string(root().join("train/policy-range.toml")).unwrap();
+    let rt = read("train/policy-range.toml");
     let r = Config::parse(&rt, "policy-range.toml").unwrap();
     assert_eq!(r.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow));
-    assert_eq!(c.layout(), Some(p2m_core::nn::ObsLayout::Paper), "the default");
     assert_eq!(r.flow, "models/flow-range.p2mm");
     assert!(r.map_teacher && r.map_teacher_knows_motion);
     assert_eq!((&r.worlds, &r.fit, &r.stage, &r.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
-    // The association policy: that observation and teacher on motion by association, the
-    // range-flow policy's stages and more of DAgger.
-    let at = std::fs::read_to_string(root().join("train/policy-assoc.toml")).unwrap();
-    let a = Config::parse(&at, "policy-assoc.toml").unwrap();
-    assert_eq!(a.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow));
+    // The shipped policy (the default): that observation and teacher on motion by
+    // association, the range-flow policy's stages and more of DAgger.
+    let a = Config::parse(&text, "policy.toml").unwrap();
+    assert_eq!(a.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow), "the default");
     assert_eq!(a.flow, "association");
     assert!(a.map_teacher && a.map_teacher_knows_motion);
     assert_eq!((&a.worlds, &a.fit, &a.eval), (&c.worlds, &c.fit, &c.eval));
     assert!(a.stage.len() > r.stage.len() && a.stage[..r.stage.len()] == r.stage[..]);
+    assert_eq!(a.out, Path::new("models/policy.p2mm"));
+    // Its ablation without flow differs in the flow and the outputs only.
+    let an = parse("train/policy-noflow.toml");
+    assert_eq!(an.flow, "none");
+    assert_eq!(an.layout(), a.layout());
+    assert_eq!(
+        (&an.worlds, &an.fit, &an.stage, &an.eval, an.map_teacher, an.map_teacher_knows_motion),
+        (&a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
+    );
     let e = Config::parse(&rt.replacen("obs = \"range-flow\"\n", "obs = \"range\"\n", 1), "p.toml")
         .unwrap_err();
     assert!(e.contains("key `obs`") && e.contains("\"range\""), "{e}");
@@ -77,12 +86,13 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     let no_map = format!("map_teacher_knows_motion = true\n{no_map}");
     let e = Config::parse(&no_map, "p.toml").unwrap_err();
     assert!(e.contains("key `map_teacher_knows_motion`"), "{e}");
-    // The r_dobs ablations (train/dobs-ablation.sh): the shipped configuration and the PPO
-    // section, with each convention the script writes into it.
-    let ppo = std::fs::read_to_string(root().join("train/ppo-section.toml")).unwrap();
+    // The r_dobs ablations (train/dobs-ablation.sh): the paper-layout configuration and the
+    // PPO section, with each convention the script writes into it.
+    let ppo = read("train/ppo-section.toml");
+    let paper = read("train/paper/policy.toml");
     for dobs in ["paper", "off", "release"] {
         let section = ppo.replace("dobs = \"paper\"", &format!("dobs = \"{dobs}\""));
-        let a = Config::parse(&format!("{text}\n{section}"), "ppo.toml").unwrap();
+        let a = Config::parse(&format!("{paper}\n{section}"), "ppo.toml").unwrap();
         let p = a.ppo.as_ref().unwrap();
         assert_eq!(p.dobs, dobs);
         assert!(p.dobs().is_ok());

@@ -15,8 +15,7 @@ use p2m_sim::plot::row_svg;
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario::{self, Scenario, ROWS};
 
-/// Where `--controller policy` finds the shipped policy.
-pub const SHIPPED_POLICY: &str = "models/policy.p2mm";
+use crate::shipped::{default_flow, ASSOCIATION, PAPER_POLICY, SHIPPED_POLICY};
 
 /// Run benchmark rows: N seeded trials each, in parallel on all cores, and report per row
 /// the success rate, average speed, tick latency, path ratio, safety distance and minimum
@@ -39,7 +38,8 @@ pub struct Args {
     /// Row seed: trial i flies with a seed derived from it and i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// `policy` (the shipped models/policy.p2mm), `expert` (the privileged planner),
+    /// `policy` (the shipped models/policy.p2mm: the range-flow observation on motion by
+    /// association), `expert` (the privileged planner),
     /// `expert-visible` (the planner against only the obstacles the drone's LiDAR has seen
     /// in the last 0.5 s), `map-expert` (the planner on the policy's own input: distance map,
     /// flow and state, through the core pipeline), `map-expert-range` (it, with each
@@ -78,9 +78,12 @@ pub struct Args {
     /// [1, 2, 36, 6] out; run by tract), `block` for the core's block matching,
     /// `association` for motion by association in space (`p2m_core::assoc`: the fine grids
     /// and the drone's positions, no frames, no network; it gives the change of range too)
-    /// or `none` (flow channels zero: for a policy trained without flow).
-    #[arg(long, default_value = SHIPPED_FLOW, value_name = "MODEL|ONNX|block|association|none")]
-    pub flow: String,
+    /// or `none` (flow channels zero: for a policy trained without flow). Default: the
+    /// policy's own, `association` for a range-flow policy (the shipped one) and the int8
+    /// network models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm); for the
+    /// map planners, `association`.
+    #[arg(long, value_name = "MODEL|ONNX|block|association|none")]
+    pub flow: Option<String>,
     /// Fly nothing: print earlier runs' JSON (`--json`) side by side, one column per file
     /// (success and the mean speed of the successes, with the paper's P2M on its rows);
     /// `LABEL=FILE` names the column, else the file's stem does; repeatable (a label given
@@ -89,12 +92,60 @@ pub struct Args {
     pub beside: Vec<String>,
 }
 
-/// The shipped int8 flow network.
-pub const SHIPPED_FLOW: &str = "models/flow.p2mm";
+/// A flow stage as `--flow` names it, loaded once per row.
+enum Flow {
+    Block,
+    None,
+    /// The file and the kernels every trial runs, and whether it is a range-flow model.
+    Int8(Vec<u8>, Kernels, bool),
+    /// Loaded once here; every trial's controller shares its plan.
+    Onnx(p2m_tract::flow::TractFlow),
+    /// Motion by association in space (`p2m_core::assoc`).
+    Association,
+}
 
-/// `--flow association`: motion by association in space (`p2m_core::assoc`), which reads
-/// the fine grids and the drone's positions instead of the frames.
-pub const ASSOCIATION: &str = "association";
+impl Flow {
+    /// Whether it gives the change of range from a channel of its own.
+    fn range_channel(&self) -> bool {
+        match self {
+            Flow::Int8(_, _, r) => *r,
+            Flow::Onnx(t) => t.range_flow(),
+            Flow::Association => true,
+            Flow::Block | Flow::None => false,
+        }
+    }
+
+    /// What it gives the observation.
+    fn kind(&self) -> p2m_core::FlowKind {
+        match self {
+            Flow::None => p2m_core::FlowKind::None,
+            _ if self.range_channel() => p2m_core::FlowKind::ImageAndRange,
+            _ => p2m_core::FlowKind::Image,
+        }
+    }
+}
+
+/// Loads the flow stage `flow` names (as `--flow`).
+fn load_flow(flow: &str) -> Result<Flow, String> {
+    Ok(match flow {
+        "block" => Flow::Block,
+        ASSOCIATION => Flow::Association,
+        "none" => Flow::None,
+        _ => {
+            let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
+            if flow.ends_with(".onnx") {
+                Flow::Onnx(
+                    p2m_tract::flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?,
+                )
+            } else {
+                let kernels = crate::flow_kernels::choice("auto")?;
+                let probe =
+                    crate::flow_kernels::load(&f, kernels).map_err(|e| format!("{flow}: {e}"))?;
+                Flow::Int8(f, probe.kernels(), probe.weights().range_flow)
+            }
+        }
+    })
+}
 
 /// The controllers of a row: their name, how to build one, and what they run.
 pub struct Controllers {
@@ -107,10 +158,16 @@ pub struct Controllers {
     /// The observation layout of the policy it flies or sees through (none for the
     /// privileged planners).
     pub layout: Option<ObsLayout>,
+    /// The flow stage, as `--flow` names it (none for the privileged planners).
+    pub flow: Option<String>,
 }
 
 /// Builds controllers of the chosen kind.
-pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Controllers, String> {
+pub fn controller_factory(
+    kind: &str,
+    flow: Option<&str>,
+    scn: &Scenario,
+) -> Result<Controllers, String> {
     let expert = match kind {
         "expert" => Some(ExpertParams::default()),
         "expert-visible" => Some(ExpertParams { visible_only: true, ..ExpertParams::default() }),
@@ -122,16 +179,24 @@ pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Cont
             make: Box::new(move || Box::new(Expert::new(prm)) as Box<dyn Controller>),
             kernels: None,
             layout: None,
+            flow: None,
         });
     }
-    // The map planner sees through a pipeline configured with the shipped policy (whose
-    // own command it does not use).
+    // The map planner sees through a pipeline configured with a shipped policy (whose own
+    // command it does not use): the range-flow one, or the paper-layout one where the flow
+    // stage gives no change of range.
     let map = kind == "map-expert" || kind == "map-expert-range";
     let range = kind == "map-expert-range";
-    let path = if kind == "policy" || map { Path::new(SHIPPED_POLICY) } else { Path::new(kind) };
+    let map_flow = if map { Some(load_flow(flow.unwrap_or(ASSOCIATION))?) } else { None };
+    let path = match &map_flow {
+        Some(f) if f.kind() == p2m_core::FlowKind::Image => Path::new(PAPER_POLICY),
+        Some(_) => Path::new(SHIPPED_POLICY),
+        None if kind == "policy" => Path::new(SHIPPED_POLICY),
+        None => Path::new(kind),
+    };
     let bytes = std::fs::read(path).map_err(|e| {
-        if kind == "policy" {
-            format!("{SHIPPED_POLICY}: {e} (run from the repository root, or name a model file or --controller expert)")
+        if kind == "policy" || map {
+            format!("{}: {e} (run from the repository root, or name a model file or --controller expert)", path.display())
         } else {
             format!("{}: {e}", path.display())
         }
@@ -148,49 +213,17 @@ pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Cont
         .map_err(|e| format!("{}: {e}", path.display()))?
         .pipeline()
         .obs_layout();
-    enum Flow {
-        Block,
-        None,
-        /// The file and the kernels every trial runs, and whether it is a range-flow model.
-        Int8(Vec<u8>, Kernels, bool),
-        /// Loaded once here; every trial's controller shares its plan.
-        Onnx(p2m_tract::flow::TractFlow),
-        /// Motion by association in space (`p2m_core::assoc`).
-        Association,
-    }
-    let flow_model = if flow == "block" {
-        Flow::Block
-    } else if flow == ASSOCIATION {
-        Flow::Association
-    } else if flow == "none" {
-        Flow::None
-    } else {
-        let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
-        if flow.ends_with(".onnx") {
-            Flow::Onnx(p2m_tract::flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?)
-        } else {
-            let kernels = crate::flow_kernels::choice("auto")?;
-            let probe =
-                crate::flow_kernels::load(&f, kernels).map_err(|e| format!("{flow}: {e}"))?;
-            Flow::Int8(f, probe.kernels(), probe.weights().range_flow)
-        }
+    let flow = flow.unwrap_or(default_flow(layout));
+    let flow_model = match map_flow {
+        Some(f) => f,
+        None => load_flow(flow)?,
     };
     let kernels = match &flow_model {
         Flow::Int8(_, k, _) => Some(*k),
         _ => None,
     };
-    // The change of range from the flow stage's own channel where it has one.
-    let channel = match &flow_model {
-        Flow::Int8(_, _, r) => *r,
-        Flow::Onnx(t) => t.range_flow(),
-        Flow::Association => true,
-        _ => false,
-    };
-    let kind = match &flow_model {
-        Flow::None => p2m_core::FlowKind::None,
-        _ if channel => p2m_core::FlowKind::ImageAndRange,
-        _ => p2m_core::FlowKind::Image,
-    };
+    let channel = flow_model.range_channel();
+    let kind = flow_model.kind();
     if !layout.accepts(kind) {
         return Err(format!(
             "{}: the policy reads the {layout} observation, but --flow {flow} gives no change \
@@ -247,6 +280,7 @@ pub fn controller_factory(kind: &str, flow: &str, scn: &Scenario) -> Result<Cont
         }),
         kernels,
         layout: Some(layout),
+        flow: Some(flow.to_string()),
     })
 }
 
@@ -299,8 +333,8 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
     }
     let mut reports = Vec::new();
     for scn in scns {
-        let Controllers { name, make, kernels, layout } =
-            controller_factory(&a.controller, &a.flow, scn)?;
+        let Controllers { name, make, kernels, layout, flow } =
+            controller_factory(&a.controller, a.flow.as_deref(), scn)?;
         bar.set_prefix(scn.name.clone());
         let opts = RunOptions {
             trials: a.trials,
@@ -312,6 +346,7 @@ pub fn fly_rows(a: &Args, scns: &[Scenario]) -> Result<Vec<RowReport>, String> {
         let mut rep = report(&scn.name, &name, a.seed, &flights, !a.no_timing);
         rep.flow_kernels = kernels.map(|k| k.name().to_string());
         rep.obs_layout = layout.map(|l| l.name().to_string());
+        rep.flow = flow;
         if let Some(d) = &a.plot {
             let f = d.join(format!("{}.svg", scn.name));
             std::fs::write(&f, row_svg(scn, &rep, &flights))
@@ -364,10 +399,12 @@ pub fn run(a: &Args) -> Result<(), String> {
     let scns = scenarios(a)?;
     let reports = fly_rows(a, &scns)?;
     print!("{}", markdown(&reports));
-    // Which observation the policy reads (the JSON has it per row as `obs_layout`).
+    // Which observation the policy reads and which flow stage fills it (the JSON has them
+    // per row as `obs_layout` and `flow`).
     if let Some(r) = reports.iter().find(|r| r.obs_layout.is_some()) {
         let layout = r.obs_layout.as_deref().unwrap_or_default();
-        println!("\n{}: the {layout} observation", r.controller);
+        let flow = r.flow.as_deref().unwrap_or_default();
+        println!("\n{}: the {layout} observation, flow stage {flow}", r.controller);
     }
     Ok(())
 }

@@ -5,7 +5,8 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::cmd::bench::{self, SHIPPED_POLICY};
+use crate::cmd::bench;
+use crate::shipped::SHIPPED_POLICY;
 
 /// Fly a few benchmark trials with the shipped models (or, where they are missing, the expert),
 /// print the metrics table and write a top-down plot per row.
@@ -32,7 +33,7 @@ pub const DEMO_ROWS: [&str; 3] = ["t1-7d7s", "t1-25d19s", "t2-fast"];
 pub fn run(a: &Args) -> Result<(), String> {
     let shipped = Path::new(SHIPPED_POLICY).is_file();
     let controller = if shipped {
-        println!("p2m demo: flying the shipped policy ({SHIPPED_POLICY}) through the core pipeline on the emulated Mid-360");
+        println!("p2m demo: flying the shipped policy ({SHIPPED_POLICY}, on motion by association) through the core pipeline on the emulated Mid-360");
         "policy".to_string()
     } else {
         println!(
@@ -53,7 +54,7 @@ pub fn run(a: &Args) -> Result<(), String> {
         threads: a.threads,
         no_timing: false,
         quiet: false,
-        flow: bench::SHIPPED_FLOW.to_string(),
+        flow: None,
         beside: Vec::new(),
     };
     let scns = bench::scenarios(&args)?;

@@ -69,20 +69,22 @@ pub fn run(a: &Args) -> Result<(), String> {
     };
     let goal = fly::goal(&cfg, &opt)?;
     if a.dry_run {
-        let (policy, flow) = fly::load_models(&cfg)?;
-        // The policy's own checks behind no flow (which any layout accepts), then its
-        // layout against the flow stage, as the flight's pipeline checks it.
-        let layout = fly::configured_pipeline(&cfg, &policy, p2m_core::NoFlow)?.obs_layout();
+        // The policy's own checks (behind no flow, which any layout accepts) and the flow
+        // stage, then the layout against the flow stage, as the flight's pipeline checks it.
+        let fly::Models { flow, flow_name, layout, .. } = fly::load_models(&cfg)?;
         if !layout.accepts(flow.kind()) {
             return Err(format!(
-                "models.policy {}: {} (models.flow {})",
+                "models.policy {}: {} (models.flow {flow_name})",
                 cfg.models.policy.display(),
                 p2m_core::PipelineError::NoRangeChange,
-                cfg.models.flow
             ));
         }
         let refused = fly::realtime::probe(&cfg.realtime)?;
-        println!("{}: valid; would connect: {}", a.config.display(), fly::describe(&cfg, goal));
+        println!(
+            "{}: valid; would connect: {}",
+            a.config.display(),
+            fly::describe(&cfg, goal, layout)
+        );
         println!("the policy reads the {layout} observation");
         if let fly::FlowChoice::Int8(net) = &flow {
             println!("{}", crate::flow_kernels::describe(net.kernels()));

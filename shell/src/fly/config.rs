@@ -7,6 +7,7 @@ use serde::Deserialize;
 
 use crate::fly::realtime::RealtimeConfig;
 use crate::fly::reckoning::Response;
+use p2m_core::nn::ObsLayout;
 use p2m_proto::livox::client::LivoxConfig;
 use p2m_proto::px4::Px4Config;
 
@@ -37,18 +38,28 @@ pub struct ModelsConfig {
     /// The flow stage: an int8 flow network file (P2MMODEL), `"block"` (the core's block
     /// matcher), `"association"` (motion by association in space, `p2m_core::assoc`: the
     /// fine grids and the drone's positions; it gives the change of range too) or `"none"`
-    /// (for a policy trained without flow).
-    pub flow: String,
+    /// (for a policy trained without flow). Unset: the policy's own
+    /// ([`ModelsConfig::flow_for`]).
+    pub flow: Option<String>,
     /// The int8 flow network's kernels: `"auto"` (the fastest this CPU has), or
     /// `"portable"`, `"avx2"`, `"avx512-vnni"`, `"neon-dotprod"`; `P2M_FLOW_KERNELS` overrides it.
     pub flow_kernels: String,
+}
+
+impl ModelsConfig {
+    /// The flow stage a policy of `layout` flies with: `flow` where it is set, else
+    /// `"association"` for a range-flow policy (the shipped one) and the int8 network
+    /// models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm).
+    pub fn flow_for(&self, layout: ObsLayout) -> &str {
+        self.flow.as_deref().unwrap_or(crate::shipped::default_flow(layout))
+    }
 }
 
 impl Default for ModelsConfig {
     fn default() -> Self {
         ModelsConfig {
             policy: "models/policy.p2mm".into(),
-            flow: "models/flow.p2mm".into(),
+            flow: None,
             flow_kernels: "auto".into(),
         }
     }

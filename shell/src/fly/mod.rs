@@ -25,6 +25,7 @@ use mavlink::dialects::common::MavSeverity;
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
 use p2m_core::frame::{Mount, Quat};
 use p2m_core::geometry::GeometryConfig;
+use p2m_core::nn::ObsLayout;
 use p2m_core::pipeline::Pipeline;
 use p2m_core::qflow::QFlow;
 use p2m_proto::livox::client::{self, LidarBatch, Receivers};
@@ -92,12 +93,16 @@ impl FlowChoice {
 ///
 /// # Errors
 /// The file and what is wrong with it.
-pub fn load_models(cfg: &FlyConfig) -> Result<(Vec<u8>, FlowChoice), String> {
+pub fn load_models(cfg: &FlyConfig) -> Result<Models, String> {
     let p = &cfg.models.policy;
     let policy = std::fs::read(p).map_err(|e| format!("models.policy {}: {e}", p.display()))?;
     // Checked whatever the flow stage, so a typo is an error even where it would not matter.
     let kernels = crate::flow_kernels::choice(&cfg.models.flow_kernels)?;
-    let flow = match cfg.models.flow.as_str() {
+    // The policy's own checks behind no flow (which any layout accepts), for the layout
+    // that picks the flow stage where `models.flow` is unset.
+    let layout = configured_pipeline(cfg, &policy, p2m_core::NoFlow)?.obs_layout();
+    let flow_name = cfg.models.flow_for(layout).to_string();
+    let flow = match flow_name.as_str() {
         "block" => FlowChoice::Block,
         "association" => FlowChoice::Association,
         "none" => FlowChoice::None,
@@ -108,7 +113,19 @@ pub fn load_models(cfg: &FlyConfig) -> Result<(Vec<u8>, FlowChoice), String> {
             FlowChoice::Int8(net)
         }
     };
-    Ok((policy, flow))
+    Ok(Models { policy, flow, flow_name, layout })
+}
+
+/// The models a flight configuration names, loaded ([`load_models`]).
+pub struct Models {
+    /// The policy model file's bytes.
+    pub policy: Vec<u8>,
+    /// The flow stage.
+    pub flow: FlowChoice,
+    /// The flow stage's name: `models.flow`, or the policy's own where it is unset.
+    pub flow_name: String,
+    /// The policy's observation layout.
+    pub layout: ObsLayout,
 }
 
 /// A pipeline around `estimator` configured with this configuration's mount and window and
@@ -124,7 +141,9 @@ pub fn configured_pipeline<E: FlowEstimator>(
     let mut p = Box::new(Pipeline::blank(estimator));
     p.configure(&geometry_config(cfg), policy).map_err(|e| {
         let flow = match e {
-            p2m_core::PipelineError::NoRangeChange => format!(" (models.flow {})", cfg.models.flow),
+            p2m_core::PipelineError::NoRangeChange => {
+                format!(" (models.flow {})", cfg.models.flow.as_deref().unwrap_or("unset"))
+            }
             _ => String::new(),
         };
         format!("models.policy {}: {e}{flow}", cfg.models.policy.display())
@@ -154,7 +173,7 @@ pub fn goal(cfg: &FlyConfig, opt: &FlyOptions) -> Result<[f32; 3], String> {
 }
 
 /// What it would connect to (for `--dry-run` and the first log line).
-pub fn describe(cfg: &FlyConfig, goal: [f32; 3]) -> String {
+pub fn describe(cfg: &FlyConfig, goal: [f32; 3], layout: ObsLayout) -> String {
     let l = &cfg.lidar;
     format!(
         "Mid-360 at {}:{} (discovery {}), streams to {}:{{points {}, IMU {}, push {}}}; PX4 at {} (we are {}/{}, it is {}/{}, state from {:?}); policy {}, flow {}; goal ENU {:?} m within {} m; geofence {:?}..{:?} m; loop under {}",
@@ -172,7 +191,7 @@ pub fn describe(cfg: &FlyConfig, goal: [f32; 3]) -> String {
         cfg.px4.target_component,
         cfg.px4.state,
         cfg.models.policy.display(),
-        cfg.models.flow,
+        cfg.models.flow_for(layout),
         goal,
         cfg.flight.goal_radius_m,
         cfg.flight.geofence_min_m,
@@ -188,21 +207,24 @@ pub fn describe(cfg: &FlyConfig, goal: [f32; 3]) -> String {
 /// What failed before the loop started (models, sensor bring-up, the link).
 pub fn run(cfg: &FlyConfig, opt: &FlyOptions, stop: Arc<AtomicBool>) -> Result<Summary, String> {
     let goal = goal(cfg, opt)?;
-    let (policy, flow) = load_models(cfg)?;
-    match flow {
+    let Models { policy, flow, flow_name, .. } = load_models(cfg)?;
+    tracing::info!(target: "p2m::fly", "the flow stage is {flow_name}");
+    let mut sum = match flow {
         FlowChoice::Int8(net) => {
             let k = net.kernels();
             tracing::info!(target: "p2m::fly", "the int8 flow network runs the {k} kernels");
             let mut sum = fly_with(cfg, opt, goal, &policy, *net, stop)?;
             sum.flow_kernels = Some(k.name().to_string());
-            Ok(sum)
+            sum
         }
-        FlowChoice::Block => fly_with(cfg, opt, goal, &policy, BlockMatcher::new(), stop),
+        FlowChoice::Block => fly_with(cfg, opt, goal, &policy, BlockMatcher::new(), stop)?,
         FlowChoice::Association => {
-            fly_with(cfg, opt, goal, &policy, p2m_core::Associator::DEFAULT, stop)
+            fly_with(cfg, opt, goal, &policy, p2m_core::Associator::DEFAULT, stop)?
         }
-        FlowChoice::None => fly_with(cfg, opt, goal, &policy, p2m_core::NoFlow, stop),
-    }
+        FlowChoice::None => fly_with(cfg, opt, goal, &policy, p2m_core::NoFlow, stop)?,
+    };
+    sum.flow = flow_name;
+    Ok(sum)
 }
 
 fn fly_with<E: FlowEstimator>(
@@ -214,7 +236,7 @@ fn fly_with<E: FlowEstimator>(
     stop: Arc<AtomicBool>,
 ) -> Result<Summary, String> {
     let mut step = Step::new(cfg, policy, estimator, goal)?;
-    tracing::info!(target: "p2m::fly", "{}", describe(cfg, goal));
+    tracing::info!(target: "p2m::fly", "{}", describe(cfg, goal, step.pipeline().obs_layout()));
 
     let epoch = Instant::now();
     let now_us = || epoch.elapsed().as_micros() as i64;

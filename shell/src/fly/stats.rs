@@ -109,6 +109,8 @@ pub struct Summary {
     pub rss_trace_kb: Vec<u64>,
     /// What the loop's thread ran under (`[realtime]`), read back from the operating system.
     pub realtime: realtime::RealtimeReport,
+    /// The flow stage: `models.flow`, or the policy's own where it is unset.
+    pub flow: String,
     /// The int8 flow network's kernel family (`None`: another flow stage).
     pub flow_kernels: Option<String>,
     /// Wall time, s.
