@@ -187,17 +187,28 @@ const PX_PER_CELL: (f32, f32) = (FRAME_H as f32 / FINE_H as f32, FRAME_W as f32 
 /// Cells a median reads: the cell's own sector and its two neighbours, every row.
 const MEDIAN_MAX: usize = 3 * MAP_H;
 
-/// The median of `v` (sorted in place; insertion sort of at most [`MEDIAN_MAX`] values:
-/// fewer instructions than `select_nth_unstable` at these lengths, measured with callgrind).
-fn median(v: &mut [f32]) -> f32 {
-    for k in 1..v.len() {
-        let mut m = k;
-        while m > 0 && v[m - 1] > v[m] {
-            v.swap(m - 1, m);
-            m -= 1;
+/// The median of `v`: the value at index `len / 2` of `v` sorted (0 for none), found by
+/// rank rather than by sorting. At most [`MEDIAN_MAX`] values: counting, branch-free, the
+/// values below and up to each candidate took the association tick from 136 to 104 us in
+/// back-to-back runs (`cargo bench -p p2m-benches --bench flow -- association`, a 2-vCPU
+/// AMD EPYC, Zen 3), where an insertion sort's dependent swaps had been 40 % of it (perf).
+/// The values `motion` takes medians of are finite and never -0 (differences of equal
+/// values are +0), so the value found is the sorted one bit for bit; a test compares the
+/// two, and the recorded pipeline ticks (`fixtures/capi/expected_assoc*.bin`) and 1 200
+/// benchmark trials flew the same before and after.
+fn median(v: &[f32]) -> f32 {
+    let m = v.len() / 2;
+    for &x in v {
+        let (mut below, mut up_to) = (0usize, 0usize);
+        for &y in v {
+            below += usize::from(y < x);
+            up_to += usize::from(y <= x);
+        }
+        if below <= m && m < up_to {
+            return x;
         }
     }
-    v.get(v.len() / 2).copied().unwrap_or(0.0)
+    0.0
 }
 
 /// One channel of `raw`'s median over each found cell's same-surface neighbours (found
@@ -235,7 +246,7 @@ fn median_filter(
                 for (v, &(i2, j2)) in v.iter_mut().zip(at) {
                     *v = raw.0[c][i2][j2];
                 }
-                out.0[c][i][j] = median(&mut v[..at.len()]);
+                out.0[c][i][j] = median(&v[..at.len()]);
             }
         }
     }
@@ -621,8 +632,36 @@ mod tests {
 
     #[test]
     fn the_median_of_few_values() {
-        assert_eq!(median(&mut []), 0.0);
-        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(&mut [4.0, 1.0]), 4.0);
+        assert_eq!(median(&[]), 0.0);
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0]), 4.0);
+        assert_eq!(median(&[2.0, 2.0, 1.0, 2.0]), 2.0);
+    }
+
+    /// By rank is the sorted value at `len / 2`, bit for bit, on every length up to
+    /// [`MEDIAN_MAX`], with ties (values on a coarse lattice, as the displacement channels
+    /// are) and without.
+    #[test]
+    fn the_median_by_rank_is_the_sorted_one() {
+        for n in 0..=MEDIAN_MAX {
+            for lattice in [true, false] {
+                for trial in 0..50usize {
+                    let mut v = [0.0f32; MEDIAN_MAX];
+                    for (k, x) in v[..n].iter_mut().enumerate() {
+                        // Scrambled by multiplying by large primes, modulo the range.
+                        let r = (k * 7_919 + trial * 104_729 + n * 15_485_863) as u64;
+                        *x = if lattice {
+                            ((r % 9) as f32 - 4.0) * PX_PER_CELL.1
+                        } else {
+                            (r * 2_654_435_761 % 20_001) as f32 / 1000.0 - 10.0
+                        };
+                    }
+                    let mut sorted = v;
+                    sorted[..n].sort_by(f32::total_cmp);
+                    let want = sorted.get(n / 2).filter(|_| n > 0).copied().unwrap_or(0.0);
+                    assert_eq!(median(&v[..n]).to_bits(), want.to_bits(), "{:?}", &v[..n]);
+                }
+            }
+        }
     }
 }
