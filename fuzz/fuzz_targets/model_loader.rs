@@ -7,7 +7,7 @@
 //! model file instead. The first byte chooses:
 //!
 //! * `% 4 == 0`: the rest of the input is the file;
-//! * `% 4 == 1` or `2`: `models/policy.p2mm` or `models/flow.p2mm`, edited. Then come
+//! * `% 4 == 1` or `2`: `models/paper/policy.p2mm` or `models/flow.p2mm`, edited. Then come
 //!   5-byte edits `(position u32 LE, value u8)`: a position with the top bit clear lands in
 //!   the header and tensor table (most checks are there), one with it set anywhere in the
 //!   file. Bit 2 of the first byte truncates the file to `len * byte1 / 256`. (The core
@@ -31,7 +31,7 @@ use p2m_core::nn::{PolicyWeights, C1, KH, KW};
 use p2m_core::qflow::{QFlow, QFlowWeights};
 use p2m_core::qnn::valid_multiplier;
 
-static POLICY: &[u8] = include_bytes!("../../models/policy.p2mm");
+static POLICY: &[u8] = include_bytes!("../../models/paper/policy.p2mm");
 static POLICY_RANGE: &[u8] = include_bytes!("../../fixtures/policy-range/policy.p2mm");
 static FLOW: &[u8] = include_bytes!("../../models/flow.p2mm");
 static FLOW_RANGE: &[u8] = include_bytes!("../../models/flow-range.p2mm");
