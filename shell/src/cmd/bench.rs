@@ -187,9 +187,12 @@ pub fn controller_factory(
     // stage gives no change of range.
     let map = kind == "map-expert" || kind == "map-expert-range";
     let range = kind == "map-expert-range";
-    let map_flow = if map { Some(load_flow(flow.unwrap_or(ASSOCIATION))?) } else { None };
+    let map_flow = match flow.unwrap_or(ASSOCIATION) {
+        f if map => Some((f, load_flow(f)?)),
+        _ => None,
+    };
     let path = match &map_flow {
-        Some(f) if f.kind() == p2m_core::FlowKind::Image => Path::new(PAPER_POLICY),
+        Some((_, f)) if f.kind() == p2m_core::FlowKind::Image => Path::new(PAPER_POLICY),
         Some(_) => Path::new(SHIPPED_POLICY),
         None if kind == "policy" => Path::new(SHIPPED_POLICY),
         None => Path::new(kind),
@@ -213,10 +216,12 @@ pub fn controller_factory(
         .map_err(|e| format!("{}: {e}", path.display()))?
         .pipeline()
         .obs_layout();
-    let flow = flow.unwrap_or(default_flow(layout));
-    let flow_model = match map_flow {
-        Some(f) => f,
-        None => load_flow(flow)?,
+    let (flow, flow_model) = match map_flow {
+        Some(named) => named,
+        None => {
+            let f = flow.unwrap_or(default_flow(layout));
+            (f, load_flow(f)?)
+        }
     };
     let kernels = match &flow_model {
         Flow::Int8(_, k, _) => Some(*k),

@@ -104,7 +104,7 @@ pub fn load_models(cfg: &FlyConfig) -> Result<Models, String> {
     let flow_name = cfg.models.flow_for(layout).to_string();
     let flow = match flow_name.as_str() {
         "block" => FlowChoice::Block,
-        "association" => FlowChoice::Association,
+        crate::shipped::ASSOCIATION => FlowChoice::Association,
         "none" => FlowChoice::None,
         f => {
             let bytes = std::fs::read(f).map_err(|e| format!("models.flow {f}: {e}"))?;
