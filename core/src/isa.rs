@@ -15,12 +15,16 @@
 //! written, and Rust never contracts them into fused multiply-adds or reorders them, so a
 //! wider vector computes the same lanes.
 
-/// Runs `f` compiled for AVX2 where this CPU has it (the check is a cached CPUID answer),
-/// else as the build compiled it. `f` and everything it calls with `#[inline(always)]`
-/// is compiled into the AVX2 copy: a stage passes its body as an `#[inline(always)]`
-/// closure.
+/// Runs `f` compiled for AVX-512 (x86-64-v4: F, BW, CD, DQ, VL) where this CPU has it,
+/// else for AVX2 where it has that (each check a cached CPUID answer), else as the build
+/// compiled it. `f` and everything it calls with `#[inline(always)]` is compiled into each
+/// copy: a stage passes its body as an `#[inline(always)]` closure.
 #[inline(always)]
 pub(crate) fn vectorised<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(p2m_fast_x86)]
+    if let Some(a) = Avx512::detect() {
+        return a.run(f);
+    }
     #[cfg(p2m_fast_x86)]
     if let Some(a) = crate::qpair::avx2::Avx2::detect() {
         return a.run(f);
@@ -34,4 +38,67 @@ pub(crate) fn vectorised<R>(f: impl FnOnce() -> R) -> R {
 #[inline(never)]
 fn baseline<R>(f: impl FnOnce() -> R) -> R {
     f()
+}
+
+#[cfg(p2m_fast_x86)]
+cpufeatures::new!(
+    cpuid_avx512,
+    "avx512f",
+    "avx512bw",
+    "avx512cd",
+    "avx512dq",
+    "avx512vl",
+    "avx2",
+    "bmi1",
+    "bmi2",
+    "fma",
+    "lzcnt",
+    "movbe",
+    "f16c"
+);
+
+/// The right to run x86-64-v4's AVX-512 instructions: this CPU has them.
+#[cfg(p2m_fast_x86)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Avx512(());
+
+#[cfg(p2m_fast_x86)]
+impl Avx512 {
+    /// The token, where this CPU has AVX-512 F, BW, CD, DQ and VL and the rest of
+    /// x86-64-v3, with the OS saving their state (CPUID once, then a cached answer).
+    pub(crate) fn detect() -> Option<Avx512> {
+        cpuid_avx512::get().then_some(Avx512(()))
+    }
+
+    /// `f`, compiled for x86-64-v4.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    fn run<R>(self, f: impl FnOnce() -> R) -> R {
+        // SAFETY: `self` exists, so this CPU has the features `run_avx512` is compiled for.
+        unsafe { run_avx512(f) }
+    }
+}
+
+/// A copy of its own, as [`baseline`]'s.
+#[cfg(p2m_fast_x86)]
+#[inline(never)]
+#[target_feature(
+    enable = "avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,bmi1,bmi2,fma,lzcnt,movbe,f16c"
+)]
+fn run_avx512<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+#[cfg(all(test, p2m_fast_x86))]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_avx512_token_exists_exactly_where_std_detects_x86_64_v4() {
+        use std::is_x86_feature_detected as has;
+        let v4 = has!("avx512f") && has!("avx512bw") && has!("avx512cd") && has!("avx512dq");
+        let v3 = has!("avx2") && has!("bmi1") && has!("bmi2") && has!("fma") && has!("lzcnt");
+        let v3 = v3 && has!("movbe") && has!("f16c");
+        assert_eq!(Avx512::detect().is_some(), v4 && has!("avx512vl") && v3);
+    }
 }

@@ -77,8 +77,12 @@ mod tests {
         assert_eq!(parse("auto"), Ok(None));
         assert_eq!(parse("portable"), Ok(Some(Kernels::Portable)));
         assert_eq!(parse("avx512-vnni"), Ok(Some(Kernels::Avx512Vnni)));
+        assert_eq!(parse("avx-vnni"), Ok(Some(Kernels::AvxVnni)));
         let e = parse("avx3").unwrap_err();
-        assert!(e.contains("\"avx3\"") && e.contains("portable, avx2, avx512-vnni"), "{e}");
+        assert!(
+            e.contains("\"avx3\"") && e.contains("portable, avx2, avx-vnni, avx512-vnni"),
+            "{e}"
+        );
     }
 
     #[test]

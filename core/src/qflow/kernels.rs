@@ -12,6 +12,9 @@ pub enum Kernels {
     /// Channel pairs on 256-bit AVX2 vectors (`vpmaddwd`): x86_64 CPUs with AVX2 and the
     /// rest of x86-64-v3 (Haswell, Zen and later).
     Avx2,
+    /// Channel quads of bytes on 256-bit vectors (`vpdpbusd` in its VEX form): x86_64 CPUs
+    /// with AVX-VNNI and AVX2 (Alder Lake and later, which have no AVX-512).
+    AvxVnni,
     /// Channel quads of bytes on 512-bit vectors (`vpdpbusd`): x86_64 CPUs with AVX-512 F,
     /// BW and VNNI.
     Avx512Vnni,
@@ -56,14 +59,20 @@ impl fmt::Display for Unavailable {
 
 impl Kernels {
     /// Every family, slowest first among those of one architecture.
-    pub const ALL: [Kernels; 4] =
-        [Kernels::Portable, Kernels::Avx2, Kernels::Avx512Vnni, Kernels::NeonDotprod];
+    pub const ALL: [Kernels; 5] = [
+        Kernels::Portable,
+        Kernels::Avx2,
+        Kernels::AvxVnni,
+        Kernels::Avx512Vnni,
+        Kernels::NeonDotprod,
+    ];
 
-    /// The family's name: `portable`, `avx2`, `avx512-vnni`, `neon-dotprod`.
+    /// The family's name: `portable`, `avx2`, `avx-vnni`, `avx512-vnni`, `neon-dotprod`.
     pub const fn name(self) -> &'static str {
         match self {
             Kernels::Portable => "portable",
             Kernels::Avx2 => "avx2",
+            Kernels::AvxVnni => "avx-vnni",
             Kernels::Avx512Vnni => "avx512-vnni",
             Kernels::NeonDotprod => "neon-dotprod",
         }
@@ -81,6 +90,8 @@ impl Kernels {
             Kernels::Portable => true,
             #[cfg(p2m_fast_x86)]
             Kernels::Avx2 => crate::qpair::avx2::Avx2::detect().is_some(),
+            #[cfg(p2m_fast_x86)]
+            Kernels::AvxVnni => super::quads::AvxVnni::detect().is_some(),
             #[cfg(p2m_fast_x86)]
             Kernels::Avx512Vnni => super::quads::Vnni::detect().is_some(),
             #[cfg(p2m_fast_arm)]
@@ -123,6 +134,7 @@ mod tests {
         assert_eq!(Kernels::Avx2.available(), has!("avx2"));
         let vnni = has!("avx512f") && has!("avx512bw") && has!("avx512vnni");
         assert_eq!(Kernels::Avx512Vnni.available(), vnni);
+        assert_eq!(Kernels::AvxVnni.available(), has!("avxvnni") && Kernels::Avx2.available());
     }
 
     #[cfg(p2m_fast_arm)]
@@ -136,5 +148,6 @@ mod tests {
         assert_eq!(Kernels::NeonDotprod.available(), has);
         assert_eq!(Kernels::best(), if has { Kernels::NeonDotprod } else { Kernels::Portable });
         assert!(!Kernels::Avx2.available() && !Kernels::Avx512Vnni.available());
+        assert!(!Kernels::AvxVnni.available());
     }
 }

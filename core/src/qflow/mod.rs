@@ -34,7 +34,8 @@
 //! The estimator runs one family of fast kernels ([`Kernels`]), chosen once when a model is
 //! loaded (the fastest this CPU has, or the one [`QFlow::select`] asked for) and kept in the
 //! estimator: on x86_64 with AVX-512 VNNI the quad kernels (`qflow/quads.rs`: maps as
-//! channel quads of bytes, `vpdpbusd`), with AVX2 the pair kernels on 256-bit vectors
+//! channel quads of bytes, `vpdpbusd` on 512 bits), with AVX-VNNI but no AVX-512 the same
+//! kernels on 256 bits, with AVX2 alone the pair kernels on 256-bit vectors
 //! (`qflow/avx2.rs`), on aarch64 with the dot-product instructions the quad kernels on
 //! NEON (`qflow/sdot.rs`, `sdot`; [`declare_dotprod`] says the CPU has them, or a build for
 //! such a CPU), elsewhere the portable pair kernels of [`crate::qpair`] (maps as channel
@@ -141,9 +142,9 @@ const _: () = {
 enum Engine {
     /// The pair families (portable and AVX2 share layouts, packing and glue).
     Pairs { ops: PairFamily, packed: pairs::Packed, maps: pairs::Maps },
-    /// The quad family (AVX-512 VNNI).
+    /// The quad families (AVX-512 VNNI, AVX-VNNI: one layout, packing and glue).
     #[cfg(p2m_fast_x86)]
-    Quads { vnni: quads::Vnni, packed: quads::Packed, maps: quads::Maps },
+    Quads { isa: quads::Quad, packed: quads::Packed, maps: quads::Maps },
     /// The quad family on aarch64 (NEON with the dot-product instructions).
     #[cfg(p2m_fast_arm)]
     Sdot { dot: sdot::Dotprod, packed: sdot::Packed, maps: sdot::Maps },
@@ -175,8 +176,14 @@ impl Engine {
                 maps: pairs::Maps::ZERO,
             }),
             #[cfg(p2m_fast_x86)]
-            Kernels::Avx512Vnni => quads::Vnni::detect().map(|vnni| Engine::Quads {
-                vnni,
+            Kernels::AvxVnni => quads::AvxVnni::detect().map(|o| Engine::Quads {
+                isa: quads::Quad::Avx(o),
+                packed: quads::Packed::ZERO,
+                maps: quads::Maps::ZERO,
+            }),
+            #[cfg(p2m_fast_x86)]
+            Kernels::Avx512Vnni => quads::Vnni::detect().map(|o| Engine::Quads {
+                isa: quads::Quad::Avx512(o),
                 packed: quads::Packed::ZERO,
                 maps: quads::Maps::ZERO,
             }),
@@ -197,7 +204,9 @@ impl Engine {
             #[cfg(p2m_fast_x86)]
             Engine::Pairs { ops: PairFamily::Avx2(_), .. } => Kernels::Avx2,
             #[cfg(p2m_fast_x86)]
-            Engine::Quads { .. } => Kernels::Avx512Vnni,
+            Engine::Quads { isa: quads::Quad::Avx(_), .. } => Kernels::AvxVnni,
+            #[cfg(p2m_fast_x86)]
+            Engine::Quads { isa: quads::Quad::Avx512(_), .. } => Kernels::Avx512Vnni,
             #[cfg(p2m_fast_arm)]
             Engine::Sdot { .. } => Kernels::NeonDotprod,
         }
@@ -225,8 +234,8 @@ impl Engine {
                 }
             }
             #[cfg(p2m_fast_x86)]
-            Engine::Quads { vnni, packed, maps } => {
-                quads::encode(*vnni, packed, q, maps, stack, bytemuck::cast_mut(out))
+            Engine::Quads { isa, packed, maps } => {
+                quads::encode(*isa, packed, q, maps, stack, bytemuck::cast_mut(out))
             }
             #[cfg(p2m_fast_arm)]
             Engine::Sdot { dot, packed, maps } => {
@@ -253,9 +262,9 @@ impl Engine {
                 }
             }
             #[cfg(p2m_fast_x86)]
-            Engine::Quads { vnni, packed, maps } => {
+            Engine::Quads { isa, packed, maps } => {
                 let (f0, f1) = (bytemuck::cast_ref(f0), bytemuck::cast_ref(f1));
-                quads::decode(*vnni, packed, q, maps, f0, f1, acc)
+                quads::decode(*isa, packed, q, maps, f0, f1, acc)
             }
             #[cfg(p2m_fast_arm)]
             Engine::Sdot { dot, packed, maps } => {
