@@ -59,27 +59,12 @@ fn conv2d_co_on<
                 // CONV_BLOCK positions at once: their sums are independent chains (one
                 // position's sums alone would wait on the adder's latency at every tap),
                 // each in the reference's order.
-                let block = |kh_lo: usize, kh_hi: usize| {
-                    let mut acc = [*b; CONV_BLOCK];
-                    for ci in 0..CI {
-                        for kw in 0..KW {
-                            let wk = &wt[ci][kw];
-                            for kh in kh_lo..kh_hi {
-                                let ih = oh * SH + kh - PH;
-                                for (p, acc_p) in acc.iter_mut().enumerate() {
-                                    let x = input[ci][(ow + p) * SW + kw - PW][ih];
-                                    for (a, w) in acc_p.iter_mut().zip(wk[kh].iter()) {
-                                        *a += *w * x;
-                                    }
-                                }
-                            }
-                        }
-                    }
-                    acc
+                // Interior rows with a fixed trip count (a constant range), which unrolls.
+                let acc = if kh_lo == 0 && kh_hi == KH {
+                    conv_block::<CI, CO, IW, IH, SW, SH>(input, wt, b, ow, oh, 0, KH)
+                } else {
+                    conv_block::<CI, CO, IW, IH, SW, SH>(input, wt, b, ow, oh, kh_lo, kh_hi)
                 };
-                // Interior rows with a fixed trip count, which unrolls.
-                let acc =
-                    if kh_lo == 0 && kh_hi == KH { block(0, KH) } else { block(kh_lo, kh_hi) };
                 for (p, a) in acc.iter().enumerate() {
                     for co in 0..CO {
                         out[co][ow + p][oh] = a[co];
@@ -113,6 +98,47 @@ fn conv2d_co_on<
 
 /// Output positions [`conv2d_co`] computes together.
 const CONV_BLOCK: usize = 8;
+
+/// The sums of [`CONV_BLOCK`] interior positions from column `ow` of output row `oh`, over
+/// the kernel rows `kh_lo..kh_hi`. A function, not a closure: a closure is left to the
+/// inliner, which kept this one a function of its own, compiled for the build's baseline
+/// rather than for the copy's vectors (the policy 17.8 against 14.5 us for a native build,
+/// on a Zen 5 with the AVX-512 copy).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn conv_block<
+    const CI: usize,
+    const CO: usize,
+    const IW: usize,
+    const IH: usize,
+    const SW: usize,
+    const SH: usize,
+>(
+    input: &[[[f32; IH]; IW]; CI],
+    wt: &[[[[f32; CO]; KH]; KW]; CI],
+    b: &[f32; CO],
+    ow: usize,
+    oh: usize,
+    kh_lo: usize,
+    kh_hi: usize,
+) -> [[f32; CO]; CONV_BLOCK] {
+    let mut acc = [*b; CONV_BLOCK];
+    for ci in 0..CI {
+        for kw in 0..KW {
+            let wk = &wt[ci][kw];
+            for kh in kh_lo..kh_hi {
+                let ih = oh * SH + kh - PH;
+                for (p, acc_p) in acc.iter_mut().enumerate() {
+                    let x = input[ci][(ow + p) * SW + kw - PW][ih];
+                    for (a, w) in acc_p.iter_mut().zip(wk[kh].iter()) {
+                        *a += *w * x;
+                    }
+                }
+            }
+        }
+    }
+    acc
+}
 
 /// Transposes conv weights `[co][ci][kw][kh]` to `[ci][kw][kh][co]` for [`conv2d_co`].
 pub fn conv_weights_t<const CI: usize, const CO: usize>(
