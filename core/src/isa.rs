@@ -11,7 +11,11 @@
 //! (x86-64-v2) gives them 128-bit SSE; [`vectorised`] runs such a stage compiled a second
 //! time for AVX2 where CPUID reports it (measured on a Zen 3: raycast of 4 000 points 67 us
 //! on SSE against 43 us with AVX2, the geometry tick 218 against 149 us, block matching 61
-//! against 34 us). The bits are the same on either path: only IEEE basic operations are
+//! against 34 us), and compiled a third time for AVX-512 (x86-64-v4) where CPUID reports
+//! that (measured on a Zen 5, criterion, consecutive runs: the geometry tick 103 us on the
+//! AVX2 copy against 61 us on the AVX-512 one, a raycast of 4 000 points 30 against 20 us,
+//! block matching 22 against 16 us; level with a build for the native CPU). The bits are
+//! the same on every path: only IEEE basic operations are
 //! written, and Rust never contracts them into fused multiply-adds or reorders them, so a
 //! wider vector computes the same lanes.
 
