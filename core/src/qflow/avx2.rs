@@ -14,18 +14,26 @@ use crate::qpair::V;
 // (6, 4, 2; 4, 3) 105.6, (2, 4, 3; 4, 3) 107.4, (4, 4, 3; 2, 3) 107.0, (4, 4, 3; 4, 2) 107.7,
 // (4, 4, 3; 2, 6) 109.6 (18 sums: spills), (4, 8, 2; 4, 3) 128.6, (4, 4, 3; 10, 1) 183.3.
 // Within noise of each other but the last two: the tile is not what bounds this family.
+// Later, with the AVX2 requantisation, `perf` showed (4, 4, 3; 4, 3)'s decoder loop
+// spilling sums to the stack (12 sums, 3 inputs and a weight fill all sixteen registers),
+// and on a Zen 5 EPYC (2 vCPUs, the family forced; a timing loop, the binaries in turn
+// twice): (4, 4, 3; 4, 3) 76.0 and 75.4 us, (6, 4, 2; 4, 2) 64.3 and 63.5, (6, 4, 2; 4, 3)
+// 68.2 and 68.6, (6, 2, 3; 4, 3) 67.1 and 65.5, (4, 2, 3; 4, 3) 67.9 and 67.9,
+// (4, 4, 2; 4, 3) 68.2 and 67.5, (4, 4, 3; 2, 3) 71.4 and 70.7. So (6, 4, 2; 4, 2), which
+// leaves registers to spare: as fast as the others on the Zen 3 by the figures above (not
+// measured there itself), faster on the Zen 5.
 /// Output channels per tile of the encoder's layers.
-const ENC_CB: usize = 4;
+const ENC_CB: usize = 6;
 /// Output channels per tile of d1 and d2.
 const DEC_CB: usize = 4;
 /// Vectors per tile of the convolutions.
-const NV: usize = 3;
+const NV: usize = 2;
 /// Columns per tile of the convolutions.
 const TW: usize = NV * V;
 /// Displacements per tile of the correlation.
 const CORR_CB: usize = 4;
 /// Vectors per tile of the correlation.
-const CORR_NV: usize = 3;
+const CORR_NV: usize = 2;
 /// Columns per tile of the correlation.
 const CORR_TW: usize = CORR_NV * V;
 
