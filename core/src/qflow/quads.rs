@@ -429,14 +429,13 @@ fn requant_quads<O: QuadOps, const CB: usize, const NT: usize>(
 ) {
     for j in 0..CB / 4 {
         let mut q = [[0i32; QW]; 4];
-        let mut n = QW;
         for (i, q) in q.iter_mut().enumerate() {
-            let a = lanes(&acc[4 * j + i]);
-            n = n.min(a.len());
-            o.requant(a, scales[4 * j + i], relu, q);
+            o.requant(lanes(&acc[4 * j + i]), scales[4 * j + i], relu, q);
         }
+        // The tile's columns only (half a row for AVX-VNNI).
+        let n = (NT * O::VQ).min(QW);
         let mut words = [[0u8; 4]; QW];
-        for (l, wd) in words.iter_mut().enumerate() {
+        for (l, wd) in words[..n].iter_mut().enumerate() {
             let b = |i: usize| ((q[i][l] + off) & 0xff) as u8;
             *wd = [b(0), b(1), b(2), b(3)];
         }
