@@ -13,7 +13,7 @@
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use p2m_core::assoc::Associator;
+use p2m_core::assoc::{AssocConfig, Associator};
 use p2m_core::dims::{FINE_H, FINE_W, FRAME_QUEUE_LEN};
 use p2m_core::flow::{BlockMatcher, FlowEstimator, RawFlow};
 use p2m_core::image::{FineGrid, GreyFrame};
@@ -131,16 +131,23 @@ fn bench(c: &mut Criterion) {
             g
         })
         .collect();
-    let mut assoc = Box::new(Associator::DEFAULT);
-    g.bench_function("association", |b| {
-        b.iter(|| {
-            let k = t % 400;
-            t += 1;
-            assoc.observe(&grids[k], [0.04 * k as f32, 0.0, 2.0]);
-            let q = &seq[k..k + n];
-            assoc.estimate(&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]], &mut out);
-        })
-    });
+    // The shipped policy's (nearest matches), then with each compact surface moved as one
+    // body (`Motion::Rigid`: both grids segmented every tick).
+    for (name, cfg) in
+        [("association", AssocConfig::DEFAULT), ("association_rigid", AssocConfig::RIGID)]
+    {
+        let mut assoc = Box::new(Associator::new(cfg).expect("a valid config"));
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                let k = t % 400;
+                t += 1;
+                assoc.observe(&grids[k], [0.04 * k as f32, 0.0, 2.0]);
+                let q = &seq[k..k + n];
+                let (i0, i1) = (&[&q[0], &q[1], &q[2]], &[&q[n - 3], &q[n - 2], &q[n - 1]]);
+                assoc.estimate(i0, i1, &mut out);
+            })
+        });
+    }
     let onnx = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/flow.onnx"))
         .expect("models/flow.onnx");
     let mut float = TractFlow::load(&onnx).expect("a valid ONNX flow model");

@@ -28,7 +28,9 @@
 //! Its limit is the aperture: a surface sliding across the line of sight matches its own
 //! nearest point, not the same material point, so the motion across the line of sight of a
 //! smooth mover is underestimated, and a mover faster than the gate allows (held-thrown's
-//! objects) is not followed. Like every estimator it returns zero where it knows nothing:
+//! objects) is not followed. [`Motion::Rigid`] ([`AssocConfig::RIGID`]) answers the first:
+//! each compact surface (a column, a walker) moves as one body, by the shift of its
+//! centroid or, where something nearer hides one side, of its other end. Like every estimator it returns zero where it knows nothing:
 //! an empty cell, a cell whose point has no match within [`AssocConfig::gate_m`], and every
 //! cell until `gap_ticks + 1` grids have been observed. A non-finite position empties the
 //! history ([`Associator::resets`] counts it).
@@ -67,6 +69,26 @@ pub struct AssocConfig {
     /// Range difference within which neighbouring cells count as the same surface for the
     /// median, m, in `[0, D_MAX_M]` (0: no median).
     pub median_tol_m: f32,
+    /// How each cell's motion is formed from its match.
+    pub motion: Motion,
+}
+
+/// How [`motion`] turns each cell's match into its motion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Motion {
+    /// From the match to the point: their fine cells' offset and the difference of their
+    /// ranges, then the median over the cell's surface. The aperture limits it: a column
+    /// sliding across the line of sight matches its own nearest point, so its motion
+    /// across reads near zero ([`AssocConfig::DEFAULT`], the shipped policy's).
+    Nearest,
+    /// Each compact surface (one no wider than 1.5 m: a column, a walker) moved as one
+    /// body, its horizontal motion the shift of its points' centroid from the older surface
+    /// it matched; where one side of either is hidden behind something nearer, the shift
+    /// of its other end gives the motion across the line of sight and the median of the
+    /// matches the motion along it. Every other cell takes its surface's median motion
+    /// (point less match), undone from the point, so its displacement is not whole cells.
+    /// ([`AssocConfig::RIGID`].)
+    Rigid,
 }
 
 impl AssocConfig {
@@ -77,8 +99,28 @@ impl AssocConfig {
     /// 88 / 66 / 24 / 42 %, 25 ticks 82 / 44 / 12 / 24 %; as channels with this median
     /// 92 / 62 / 10 / 22 % and without it 80 / 52 / 16 / 22 %. The window and gate
     /// mattered little in `p2m flow-eval` (+-6 cells or a 2.5-3 m gate within 0.1 m/s).
-    pub const DEFAULT: AssocConfig =
-        AssocConfig { gap_ticks: 10, az_cells: 4, el_cells: 2, gate_m: 1.5, median_tol_m: 0.5 };
+    pub const DEFAULT: AssocConfig = AssocConfig {
+        gap_ticks: 10,
+        az_cells: 4,
+        el_cells: 2,
+        gate_m: 1.5,
+        median_tol_m: 0.5,
+        motion: Motion::Nearest,
+    };
+
+    /// [`AssocConfig::DEFAULT`] with [`Motion::Rigid`]. The map planner reading its
+    /// channels (`p2m bench --all --trials 100 --controller map-expert-range --flow
+    /// association-rigid`, seed 0) flew 89 / 57 / 16 / 33 / 76 % on Table I and 99 / 97 / 64
+    /// % on Table II against 87 / 43 / 11 / 29 / 73 % and 100 / 92 / 66 % on the default's;
+    /// on 10 trials of t1-25d the speed across the line of sight it gave the discs of movers
+    /// within 6 m was 0.9 m/s rms off where a surface moved as one body (64 % of those
+    /// discs; 1.6 m/s where none did, about what reading none would be), against 1.44 for
+    /// the default's on every such disc (the movers' own: 1.5-1.6 m/s rms; a probe not kept
+    /// in the tree). In `p2m flow-eval` its displacement error on movers is 10-23 % lower
+    /// on every held-out row but the thrown objects, its change of range within 0.03 m/s.
+    /// It costs about twice the default's tick: 193 against 100 us (`cargo bench --bench
+    /// flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids segmented every tick.
+    pub const RIGID: AssocConfig = AssocConfig { motion: Motion::Rigid, ..Self::DEFAULT };
 
     /// Whether every field is in its range.
     pub fn is_valid(&self) -> bool {
@@ -252,15 +294,227 @@ fn median_filter(
     }
 }
 
+/// Fine cells in a grid.
+const CELLS: usize = FINE_W * FINE_H;
+
+/// The surfaces [`Segments`] describes; a grid's further surfaces (rare: each needs a
+/// return and a range step around it) read as not compact.
+const SURFACES: usize = 255;
+
+/// No surface: an empty fine cell, or one beyond [`SURFACES`].
+const NO_SURFACE: u8 = u8::MAX;
+
+/// The widest surface [`Motion::Rigid`] moves as one body, m (a column of the benchmark is
+/// at most 1 m across, a walker less).
+const COMPACT_MAX_M: f32 = 1.5;
+
+/// One surface of a grid: its cells' count and sums, in the grid's own frame.
+#[derive(Clone, Copy)]
+struct Surface {
+    /// Cells, and the sums of their points' x and y (m) and of their ranges.
+    n: u16,
+    sum: [f32; 2],
+    range_sum: f32,
+    /// Its first and last azimuth cell.
+    h_lo: u8,
+    h_hi: u8,
+    /// Per side (lower, higher azimuth): some row's end cell there has a neighbour outside
+    /// it as near or nearer (something in front may hide part of it, or the grid's seam
+    /// cuts it); the sums of the end column's points (x, y) and their count.
+    side_hidden: [bool; 2],
+    side_sum: [[f32; 2]; 2],
+    side_n: [u16; 2],
+}
+
+impl Surface {
+    const ZERO: Surface = Surface {
+        n: 0,
+        sum: [0.0; 2],
+        range_sum: 0.0,
+        h_lo: 0,
+        h_hi: 0,
+        side_hidden: [false; 2],
+        side_sum: [[0.0; 2]; 2],
+        side_n: [0; 2],
+    };
+}
+
+/// A fine grid's surfaces: fine cells joined where azimuth or elevation neighbours' ranges
+/// differ by no more than a tolerance (union-find over the 1 944 cells, about 15 KiB).
+#[derive(Clone)]
+struct Segments {
+    /// Union-find parents (cell indices `h * FINE_H + v`).
+    parent: [u16; CELLS],
+    /// Each cell's surface, or [`NO_SURFACE`].
+    id: [u8; CELLS],
+    surfaces: [Surface; SURFACES],
+}
+
+impl Segments {
+    const ZERO: Segments = Segments {
+        parent: [0; CELLS],
+        id: [NO_SURFACE; CELLS],
+        surfaces: [Surface::ZERO; SURFACES],
+    };
+
+    /// The root of cell `k`, halving the path on the way.
+    fn find(&mut self, mut k: usize) -> usize {
+        while let Some(&p) = self.parent.get(k) {
+            let p = usize::from(p);
+            if p == k {
+                break;
+            }
+            let gp = self.parent.get(p).copied().unwrap_or(p as u16);
+            self.parent[k] = gp;
+            k = p;
+        }
+        k
+    }
+
+    fn join(&mut self, a: usize, b: usize) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if let Some(x) = self.parent.get_mut(ra.max(rb)) {
+            *x = ra.min(rb) as u16;
+        }
+    }
+
+    /// Segments `g` (ranges, `D_MAX_M` where empty), joining neighbours within `tol`.
+    fn build(&mut self, g: &[[f32; FINE_H]; FINE_W], dirs: &Directions, tol: f32) {
+        for (k, p) in self.parent.iter_mut().enumerate() {
+            *p = k as u16;
+        }
+        for h in 0..FINE_W {
+            for v in 0..FINE_H {
+                let d = g[h][v];
+                if d >= D_MAX_M {
+                    continue;
+                }
+                // Not across the seam (h = 0 against FINE_W - 1): a surface there is cut
+                // in two, and each half reads as hidden on that side.
+                if h > 0 && (g[h - 1][v] - d).abs() <= tol {
+                    self.join(h * FINE_H + v, (h - 1) * FINE_H + v);
+                }
+                if v > 0 && (g[h][v - 1] - d).abs() <= tol {
+                    self.join(h * FINE_H + v, h * FINE_H + v - 1);
+                }
+            }
+        }
+        // Surfaces numbered in the order of their first cells.
+        let mut next = 0usize;
+        for h in 0..FINE_W {
+            for v in 0..FINE_H {
+                let (k, d) = (h * FINE_H + v, g[h][v]);
+                self.id[k] = NO_SURFACE;
+                if d >= D_MAX_M {
+                    continue;
+                }
+                let r = self.find(k);
+                if r == k {
+                    if next < SURFACES {
+                        self.id[k] = next as u8;
+                        self.surfaces[next] =
+                            Surface { h_lo: h as u8, h_hi: h as u8, ..Surface::ZERO };
+                        next += 1;
+                    }
+                } else {
+                    // The root comes first in this order, so it is numbered already.
+                    self.id[k] = self.id[r];
+                }
+                let Some(s) = self.surfaces.get_mut(usize::from(self.id[k])) else { continue };
+                let u = dirs.of(h, v);
+                s.n = s.n.saturating_add(1);
+                s.sum[0] += d * u[0];
+                s.sum[1] += d * u[1];
+                s.range_sum += d;
+                s.h_hi = s.h_hi.max(h as u8);
+            }
+        }
+        for h in 0..FINE_W {
+            for v in 0..FINE_H {
+                let d = g[h][v];
+                let id = self.id[h * FINE_H + v];
+                let Some(s) = self.surfaces.get_mut(usize::from(id)) else { continue };
+                for (side, h2) in
+                    [(h + FINE_W - 1) % FINE_W, (h + 1) % FINE_W].into_iter().enumerate()
+                {
+                    if g[h2][v] < d + tol && self.id[h2 * FINE_H + v] != id {
+                        s.side_hidden[side] = true;
+                    }
+                }
+                let u = dirs.of(h, v);
+                for (side, end) in [s.h_lo, s.h_hi].into_iter().enumerate() {
+                    if usize::from(end) == h {
+                        s.side_sum[side][0] += d * u[0];
+                        s.side_sum[side][1] += d * u[1];
+                        s.side_n[side] = s.side_n[side].saturating_add(1);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Cell `(h, v)`'s surface where it is compact (no wider than [`COMPACT_MAX_M`] across
+    /// its columns at its mean range).
+    fn compact(&self, h: usize, v: usize) -> Option<&Surface> {
+        let id = *self.id.get(h.checked_mul(FINE_H)?.checked_add(v)?)?;
+        let s = self.surfaces.get(usize::from(id))?;
+        let n = f32::from(s.n);
+        let cols = f32::from(s.h_hi) - f32::from(s.h_lo) + 1.0;
+        (n >= 1.0 && cols * TAU / FINE_W as f32 * s.range_sum / n <= COMPACT_MAX_M).then_some(s)
+    }
+}
+
+impl Surface {
+    /// Its horizontal centroid, m, where neither side is hidden.
+    fn centroid(&self) -> Option<[f32; 2]> {
+        let n = f32::from(self.n);
+        (n >= 1.0 && self.side_hidden == [false; 2]).then(|| [self.sum[0] / n, self.sum[1] / n])
+    }
+
+    /// The mean point of its end column on `side` (0: lower azimuth), m, where no row's
+    /// end on that side is hidden.
+    fn end(&self, side: usize) -> Option<[f32; 2]> {
+        let n = f32::from(*self.side_n.get(side)?);
+        (n >= 1.0 && !self.side_hidden[side])
+            .then(|| [self.side_sum[side][0] / n, self.side_sum[side][1] / n])
+    }
+}
+
+/// A cell's point (fine cell `(h0, v0)`, range `d`, m) and its match's fine cell `(h, v)`.
+#[derive(Clone, Copy)]
+struct Pair {
+    h0: u8,
+    v0: u8,
+    d: f32,
+    h: u8,
+    v: u8,
+}
+
+impl Pair {
+    const ZERO: Pair = Pair { h0: 0, v0: 0, d: 0.0, h: 0, v: 0 };
+}
+
 /// [`motion`]'s intermediate maps (kept off the stack of a tick) and the fine cells'
 /// directions (computed by the first call).
 #[derive(Clone)]
 pub struct Scratch {
     raw: RawFlow,
+    /// Each found cell's motion in the world (point less match), m, x, y and z.
+    world: RawFlow,
+    /// Its surface's (the median of `world`, or the centroids').
+    shift: RawFlow,
+    /// Each found cell's point and match.
+    pts: [[Pair; MAP_H]; MAP_W],
     found: [[bool; MAP_H]; MAP_W],
+    /// The found cells [`Motion::Rigid`] moved as part of a body.
+    rigid: [[bool; MAP_H]; MAP_W],
     range: [[f32; MAP_H]; MAP_W],
     /// The search grid's ranges, read once per call (the window reads each up to 45 times).
     search: [[f32; FINE_H]; FINE_W],
+    /// The cells grid's, for [`Motion::Rigid`].
+    cells: [[f32; FINE_H]; FINE_W],
+    seg_cells: Segments,
+    seg_search: Segments,
     dirs: Directions,
     have_dirs: bool,
 }
@@ -269,9 +523,16 @@ impl Scratch {
     /// Empty.
     pub const ZERO: Scratch = Scratch {
         raw: RawFlow::ZERO,
+        world: RawFlow::ZERO,
+        shift: RawFlow::ZERO,
+        pts: [[Pair::ZERO; MAP_H]; MAP_W],
         found: [[false; MAP_H]; MAP_W],
+        rigid: [[false; MAP_H]; MAP_W],
         range: [[0.0; MAP_H]; MAP_W],
         search: [[D_MAX_M; FINE_H]; FINE_W],
+        cells: [[D_MAX_M; FINE_H]; FINE_W],
+        seg_cells: Segments::ZERO,
+        seg_search: Segments::ZERO,
         dirs: Directions::ZERO,
         have_dirs: false,
     };
@@ -281,10 +542,10 @@ impl Scratch {
 /// `search` (seen from `search_pos`) to the cell's point: elevation and azimuth
 /// displacement in frame pixels (azimuth wrapped to (-48, 48]) and the change of range, m,
 /// over the interval between the two grids, unscaled; each cell's the median of its
-/// same-surface neighbours' (with a positive [`AssocConfig::median_tol_m`]). Cells with no
-/// match read 0. With `cells` the newer grid this is the motion up to now, what
-/// [`Associator`] reports before scaling to the pair's spacing; with it the older, the
-/// negated motion from then.
+/// same-surface neighbours' (with a positive [`AssocConfig::median_tol_m`]), or with
+/// [`Motion::Rigid`] its body's. Cells with no match read 0. With `cells` the newer grid
+/// this is the motion up to now, what [`Associator`] reports before scaling to the pair's
+/// spacing; with it the older, the negated motion from then.
 pub fn motion(
     cells: &impl Ranges,
     cells_pos: [f32; 3],
@@ -299,10 +560,10 @@ pub fn motion(
         s.dirs = Directions::new();
         s.have_dirs = true;
     }
-    let Scratch { raw, found, range, search: sg, dirs, .. } = s;
-    *raw = RawFlow::ZERO;
-    *found = [[false; MAP_H]; MAP_W];
-    for (h, col) in sg.iter_mut().enumerate() {
+    s.raw = RawFlow::ZERO;
+    s.found = [[false; MAP_H]; MAP_W];
+    s.rigid = [[false; MAP_H]; MAP_W];
+    for (h, col) in s.search.iter_mut().enumerate() {
         for (v, d) in col.iter_mut().enumerate() {
             *d = search.at(h, v);
         }
@@ -312,9 +573,42 @@ pub fn motion(
     if !off.iter().all(|x| x.is_finite()) {
         return;
     }
+    nearest_matches(cells, off, cfg, s);
+    if cfg.motion == Motion::Rigid {
+        rigid_motion(cells, off, cfg, s);
+    }
+    let Scratch { raw, found, range, rigid, .. } = s;
+    if cfg.median_tol_m > 0.0 {
+        median_filter(raw, found, range, cfg.median_tol_m, out);
+    } else {
+        *out = *raw;
+    }
+    // A body's motion is its own: no median across it.
+    for i in 0..MAP_W {
+        for j in 0..MAP_H {
+            if rigid[i][j] {
+                for c in 0..FLOW_CHANNELS {
+                    out.0[c][i][j] = raw.0[c][i][j];
+                }
+            }
+        }
+    }
+}
+
+/// Radians per fine cell along azimuth and elevation, inverted, and the lowest elevation.
+fn cell_scale() -> (f32, f32, f32) {
     let k_az = FINE_W as f32 / TAU;
     let el_min = (FOV_EL_MIN_DEG as f32).to_radians();
     let k_el = FINE_H as f32 / ((FOV_EL_MAX_DEG - FOV_EL_MIN_DEG) as f32).to_radians();
+    (k_az, k_el, el_min)
+}
+
+/// Each cell's point (the nearest hit of its block in `cells`, `off` from the search grid's
+/// position) matched with the nearest hit of `s.search` in the window and gate: `s.raw` the
+/// [`Motion::Nearest`] channels, `s.world` the point less the match, `s.pts` both.
+fn nearest_matches(cells: &impl Ranges, off: [f32; 3], cfg: &AssocConfig, s: &mut Scratch) {
+    let Scratch { raw, world, pts, found, range, search: sg, dirs, .. } = s;
+    let (k_az, k_el, el_min) = cell_scale();
     let (px_el, px_az) = PX_PER_CELL;
     let gate2 = cfg.gate_m * cfg.gate_m;
     let (ra, re) = (i32::from(cfg.az_cells), i32::from(cfg.el_cells));
@@ -329,7 +623,7 @@ pub fn motion(
             // Float-to-int casts saturate: any value is a valid (if far) window centre.
             let hc = (az * k_az) as i32;
             let vc = libm::floorf((el - el_min) * k_el) as i32;
-            let mut best: Option<(f32, f32, usize, usize)> = None;
+            let mut best: Option<(f32, f32, usize, usize, [f32; 3])> = None;
             // The window's rows within the grid (none where the centre is far off it).
             let lo = vc.saturating_sub(re).clamp(0, FINE_H as i32);
             let rows = lo as usize..vc.saturating_add(re + 1).clamp(lo, FINE_H as i32) as usize;
@@ -350,11 +644,11 @@ pub fn motion(
                         + (m[1] - p[1]) * (m[1] - p[1])
                         + (m[2] - p[2]) * (m[2] - p[2]);
                     if e2 <= gate2 && best.is_none_or(|b| e2 < b.0) {
-                        best = Some((e2, ds, h, v));
+                        best = Some((e2, ds, h, v, m));
                     }
                 }
             }
-            let Some((_, ds, h, v)) = best else { continue };
+            let Some((_, ds, h, v, m)) = best else { continue };
             // From the match (fine cell (h, v) seen from search_pos) to the point (cell
             // (h0, v0) seen from cells_pos): both at their cells' centres.
             let mut dh = h0 as i32 - h as i32;
@@ -368,15 +662,112 @@ pub fn motion(
             raw.0[0][i][j] = (v0 as f32 - v as f32) * px_el;
             raw.0[1][i][j] = d_az;
             raw.0[2][i][j] = d - ds;
+            for c in 0..3 {
+                world.0[c][i][j] = p[c] - m[c];
+            }
+            pts[i][j] = Pair { h0: h0 as u8, v0: v0 as u8, d, h: h as u8, v: v as u8 };
             found[i][j] = true;
             range[i][j] = d;
         }
     }
+}
+
+/// [`Motion::Rigid`]: each found cell's world motion from its body (or its surface's
+/// median), undone from its point, written to `s.raw`; `s.rigid` marks the cells a body
+/// moved.
+fn rigid_motion(cells: &impl Ranges, off: [f32; 3], cfg: &AssocConfig, s: &mut Scratch) {
+    let Scratch {
+        raw,
+        world,
+        shift,
+        pts,
+        found,
+        range,
+        rigid,
+        search: sg,
+        cells: cg,
+        seg_cells,
+        seg_search,
+        dirs,
+        ..
+    } = s;
     if cfg.median_tol_m > 0.0 {
-        median_filter(raw, found, range, cfg.median_tol_m, out);
+        median_filter(world, found, range, cfg.median_tol_m, shift);
     } else {
-        *out = *raw;
+        *shift = *world;
     }
+    for (h, col) in cg.iter_mut().enumerate() {
+        for (v, d) in col.iter_mut().enumerate() {
+            *d = cells.at(h, v);
+        }
+    }
+    seg_cells.build(cg, dirs, cfg.median_tol_m);
+    seg_search.build(sg, dirs, cfg.median_tol_m);
+    let (k_az, k_el, el_min) = cell_scale();
+    let (px_el, px_az) = PX_PER_CELL;
+    let gate2 = cfg.gate_m * cfg.gate_m;
+    for i in 0..MAP_W {
+        for j in 0..MAP_H {
+            if !found[i][j] {
+                continue;
+            }
+            let Pair { h0, v0, d, h, v } = pts[i][j];
+            let (h0, v0, h, v) = (usize::from(h0), usize::from(v0), usize::from(h), usize::from(v));
+            let mut w = [shift.0[0][i][j], shift.0[1][i][j], shift.0[2][i][j]];
+            let u = dirs.of(h0, v0);
+            if let Some(b) = body_motion(seg_cells, (h0, v0), seg_search, (h, v), off, u, w) {
+                if b[0] * b[0] + b[1] * b[1] + w[2] * w[2] <= gate2 {
+                    (w[0], w[1]) = (b[0], b[1]);
+                    rigid[i][j] = true;
+                }
+            }
+            // Where the point was, seen from the search grid's position.
+            let q = [off[0] + d * u[0] - w[0], off[1] + d * u[1] - w[1], off[2] + d * u[2] - w[2]];
+            let (az, el) = angles(q);
+            let mut d_az = (h0 as f32 + 0.5) / k_az - az;
+            if d_az > TAU / 2.0 {
+                d_az -= TAU;
+            } else if d_az <= -TAU / 2.0 {
+                d_az += TAU;
+            }
+            let d_el = el_min + (v0 as f32 + 0.5) / k_el - el;
+            raw.0[0][i][j] = d_el * k_el * px_el;
+            raw.0[1][i][j] = d_az * k_az * px_az;
+            raw.0[2][i][j] = d - libm::sqrtf(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]);
+        }
+    }
+}
+
+/// The horizontal motion, m, of the body that fine cell `now` of `a` shows, from the body
+/// of `b` that its match `then` lies on (`off` from `b`'s position to `a`'s, `u` the
+/// point's direction, `w` the median motion of its surface): the shift of their centroids
+/// where both are whole, else across the line of sight the shift of an end seen whole in
+/// both and along it `w`'s; `None` where neither is compact or no end is.
+fn body_motion(
+    a: &Segments,
+    now: (usize, usize),
+    b: &Segments,
+    then: (usize, usize),
+    off: [f32; 3],
+    u: [f32; 3],
+    w: [f32; 3],
+) -> Option<[f32; 2]> {
+    let (sa, sb) = (a.compact(now.0, now.1)?, b.compact(then.0, then.1)?);
+    let shift = |p: [f32; 2], q: [f32; 2]| [off[0] + p[0] - q[0], off[1] + p[1] - q[1]];
+    if let (Some(p), Some(q)) = (sa.centroid(), sb.centroid()) {
+        return Some(shift(p, q));
+    }
+    let (p, q) = (0..2).find_map(|k| Some((sa.end(k)?, sb.end(k)?)))?;
+    let c = shift(p, q);
+    let hn = libm::hypotf(u[0], u[1]);
+    if hn.is_nan() || hn <= 1e-6 {
+        return None;
+    }
+    // Along and across the line of sight, horizontally.
+    let (l, t) = ([u[0] / hn, u[1] / hn], [-u[1] / hn, u[0] / hn]);
+    let across = c[0] * t[0] + c[1] * t[1];
+    let along = w[0] * l[0] + w[1] * l[1];
+    Some([along * l[0] + across * t[0], along * l[1] + across * t[1]])
 }
 
 /// A fine grid as the history keeps it: millimetres, [`EMPTY_MM`] where nothing is in range.
@@ -401,7 +792,8 @@ fn to_mm(g: &FineGrid) -> GridMm {
 
 /// Motion by association, as a flow estimator: fed each tick's fine grid and position by
 /// [`FlowEstimator::observe`] (the pipeline and [`crate::FlowStage::tick_observed`] do),
-/// it ignores the frames. About 110 KiB: keep it where the pipeline lives.
+/// it ignores the frames. About 157 KiB (111 KiB of it the history, 31 KiB the two grids'
+/// surfaces that [`Motion::Rigid`] reads): keep it where the pipeline lives.
 #[derive(Clone)]
 pub struct Associator {
     cfg: AssocConfig,
@@ -578,6 +970,101 @@ mod tests {
         assert!(az.abs() < 1.0, "{az}");
     }
 
+    /// A column of radius 0.45 m at `range` m, bearing 45 degrees (clear of the grid's
+    /// seam), sliding across the line of sight at `across` m/s for 0.2 s while the drone
+    /// hovers, with a wall `wall` m away behind (none within range when far); its
+    /// sector's azimuth flow, frame pixels over the pair's 0.5 s, and the expected one.
+    fn sliding_column(cfg: AssocConfig, range: f32, across: f32, wall: f32) -> ([f32; 6], f32) {
+        let mut a = Associator::new(cfg).unwrap_or(Associator::DEFAULT);
+        let r = core::f32::consts::FRAC_1_SQRT_2;
+        let at = |t: f32| [range * r - across * t * r, range * r + across * t * r];
+        let mut out = RawFlow::ZERO;
+        for t in 0..=10 {
+            out = run(&mut a, &grid([0.0; 3], wall, Some((at(0.02 * t as f32), 0.45))), [0.0; 3]);
+        }
+        let c = at(0.2);
+        let i = (libm::atan2f(c[1], c[0]) / TAU * MAP_W as f32) as usize % MAP_W;
+        let want = across / range * 0.5 * FRAME_W as f32 / TAU;
+        (core::array::from_fn(|j| out.0[1][i][j]), want)
+    }
+
+    #[test]
+    fn a_column_sliding_across_the_line_of_sight_moves_as_one_body() {
+        // At 5 m, 1.5 m/s happens to be a whole fine cell's shift, which the nearest matches
+        // find; the others are not.
+        for (range, across, aperture) in
+            [(3.0, 1.5, true), (5.0, 1.5, false), (3.0, -1.0, true), (4.0, 2.5, true)]
+        {
+            let (rigid, want) = sliding_column(AssocConfig::RIGID, range, across, 30.0);
+            let (nearest, _) = sliding_column(AssocConfig::DEFAULT, range, across, 30.0);
+            // Within a fine cell's worth at the pair's scale (2.2 px), every row; the
+            // nearest matches (the aperture) read less than half of it on most rows.
+            for x in rigid {
+                assert!(
+                    (x - want).abs() < 1.2,
+                    "{range} m, {across} m/s: {rigid:?} against {want}"
+                );
+            }
+            let short = nearest.iter().filter(|x| x.abs() < 0.5 * want.abs()).count();
+            assert_eq!(short >= 3, aperture, "{range} m, {across} m/s: {nearest:?} against {want}");
+        }
+    }
+
+    #[test]
+    fn rigid_bodies_leave_a_static_scene_still() {
+        // The wall and a column both static, the drone flying past at 2 m/s: each cell's
+        // motion against what its point's does, seen from the two positions (over the
+        // pair's 0.5 s), for both kinds of motion.
+        let (k_az, k_el, _) = cell_scale();
+        let (px_el, px_az) = PX_PER_CELL;
+        let pos = |t: usize| [0.0, 0.04 * t as f32, 0.0];
+        let g = |t: usize| grid(pos(t), 6.0, Some(([3.0, 2.0], 0.45)));
+        let mut rms = [[0.0f32; FLOW_CHANNELS]; 2];
+        let mut n = [0.0f32; 2];
+        for (k, cfg) in [AssocConfig::DEFAULT, AssocConfig::RIGID].into_iter().enumerate() {
+            let mut a = Associator::new(cfg).unwrap_or(Associator::DEFAULT);
+            let mut out = RawFlow::ZERO;
+            for t in 0..=10 {
+                out = run(&mut a, &g(t), pos(t));
+            }
+            let dirs = Directions::new();
+            let now = g(10);
+            for i in 0..MAP_W {
+                for j in 0..MAP_H {
+                    let Some((d, h0, v0)) = nearest_hit(&now, i, j) else { continue };
+                    let u = dirs.of(h0, v0);
+                    let q = [d * u[0], d * u[1] + 0.4, d * u[2]];
+                    let (az, el) = angles(q);
+                    let (az0, el0) = angles(u);
+                    let mut d_az = az0 - az;
+                    if d_az > TAU / 2.0 {
+                        d_az -= TAU;
+                    }
+                    let truth = [
+                        (el0 - el) * k_el * px_el,
+                        d_az * k_az * px_az,
+                        d - libm::sqrtf(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]),
+                    ];
+                    for c in 0..FLOW_CHANNELS {
+                        let e = out.0[c][i][j] - 2.5 * truth[c];
+                        rms[k][c] += e * e;
+                    }
+                    n[k] += 1.0;
+                }
+            }
+        }
+        // Measured: 0.39 / 0.54 px and 0.34 m rms for the nearest matches, 0.30 / 0.67 px
+        // and 0.33 m for the bodies (the errors are the silhouettes', where the block's
+        // nearest hit changes surface between the grids).
+        assert_eq!(n[0], n[1]);
+        assert!(n[0] > 30.0, "{n:?}");
+        for c in 0..FLOW_CHANNELS {
+            let [near, body] = [0, 1].map(|k| libm::sqrtf(rms[k][c] / n[k]));
+            assert!(body <= 1.3 * near + 0.05, "channel {c}: {body} against {near}");
+            assert!(body < [0.5, 1.0, 0.4][c], "channel {c}: {body}");
+        }
+    }
+
     #[test]
     fn nothing_is_known_until_the_history_spans_the_gap_nor_after_a_bad_position() {
         let mut a = Associator::DEFAULT;
@@ -600,8 +1087,14 @@ mod tests {
 
     #[test]
     fn any_grid_or_position_gives_finite_motion() {
-        let mut a = Associator::new(AssocConfig { gap_ticks: 1, ..AssocConfig::DEFAULT })
-            .unwrap_or(Associator::DEFAULT);
+        for cfg in [AssocConfig::DEFAULT, AssocConfig::RIGID] {
+            any_grid_or_position_gives_finite_motion_with(cfg);
+        }
+    }
+
+    fn any_grid_or_position_gives_finite_motion_with(cfg: AssocConfig) {
+        let mut a =
+            Associator::new(AssocConfig { gap_ticks: 1, ..cfg }).unwrap_or(Associator::DEFAULT);
         let mut g = FineGrid::EMPTY;
         for (k, v) in [f32::NAN, -1.0, 0.0, 1e-6, 9.999, f32::INFINITY, -0.0].iter().enumerate() {
             for h in 0..FINE_W {

@@ -18,6 +18,10 @@ pub const SHIPPED_FLOW: &str = "models/flow.p2mm";
 /// drone's positions instead of the frames; as a flow stage's name (`--flow`, `models.flow`).
 pub const ASSOCIATION: &str = "association";
 
+/// `--flow`'s name for motion by association with each compact surface moved as one body
+/// (`p2m_core::assoc::AssocConfig::RIGID`).
+pub const ASSOCIATION_RIGID: &str = "association-rigid";
+
 /// The flow stage a policy of `layout` flies with where none is named: motion by
 /// association for a range-flow policy (the shipped one's), the paper's int8 flow network
 /// for a paper-layout one.

@@ -113,6 +113,13 @@ fn the_shipped_policy_flies_by_default_deterministically() {
     assert_eq!(a, b, "the policy's trials are byte-identical across thread counts");
     let (_, named, _) = run("2", "named.json", &["--flow", "association"]);
     assert_eq!(a, named, "association is the default flow stage");
+    // Motion by association with rigid bodies is another flow stage of the same layout:
+    // named as such, other flights (the same trials as with association would mean the
+    // name did not reach the stage).
+    let (t, rigid, v) = run("2", "rigid.json", &["--flow", "association-rigid"]);
+    assert!(t.contains("flow stage association-rigid"), "{t}");
+    assert_eq!(v[0]["flow"], "association-rigid", "{}", v[0]);
+    assert_ne!(a, rigid);
     // Without flow it is another policy input, so other flights.
     let (t, c, _) = run("2", "c.json", &["--flow", "none"]);
     assert!(t.contains("| t1-7d7s | policy | 3 |"), "{t}");
@@ -304,6 +311,23 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let (a_m, a_s) = (rms(4, "range_rate_rms_moving"), rms(4, "range_rate_rms_static"));
     assert!(a_m < range_rms, "association {a_m} vs range network {range_rms}");
     assert!(a_s < 0.7 * rms(3, "range_rate_rms_static"), "association static {a_s}");
+    // With each compact surface moved as one body (`--association rigid`) association's
+    // movers are nearer the truth (2.00 against 2.55 pixels over 10 trials); the other rows
+    // are the same estimators on the same flights, so the same numbers.
+    let out = ok(p2m()
+        .args(["flow-eval", "--trials", "2", "--quiet", "--float-model", "none"])
+        .args(["--row", "t2-fast", "--association", "rigid", "--json"])
+        .arg(d.join("rigid.json"))
+        .output()
+        .unwrap());
+    assert!(out.contains("| t2-fast |"), "{out}");
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("rigid.json")).unwrap()).unwrap();
+    let rigid = r[0]["estimators"].as_array().unwrap();
+    assert_eq!(rigid[..4], est[..4]);
+    assert_eq!(rigid[4]["estimator"], "association");
+    let (body, nearest) = (rigid[4]["epe_moving"].as_f64().unwrap(), rms(4, "epe_moving"));
+    assert!(body < 0.9 * nearest, "rigid {body} against nearest {nearest} pixels");
 
     // The float network it was quantised from (models/flow.onnx through tract, unoptimised
     // in test builds: on a short flight): issue 5 asks the int8 one to be within 10 % of

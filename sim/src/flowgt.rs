@@ -468,11 +468,13 @@ pub struct TrialFlow {
     pub ticks: u64,
 }
 
-/// Flies one trial of `scn` with the expert and scores `estimators` on it.
+/// Flies one trial of `scn` with the expert and scores `estimators` on it, and motion by
+/// association with `association`.
 pub fn evaluate_trial(
     scn: &Scenario,
     seed: u64,
     estimators: &mut [&mut dyn FlowEstimator],
+    association: &AssocConfig,
 ) -> TrialFlow {
     let mut rec = FlowRecorder::new();
     let mut stages: Vec<FlowStage<EstimatorRef<'_, '_>>> =
@@ -513,7 +515,7 @@ pub fn evaluate_trial(
                 range_change_along(&image0, &image1, &t.flow, &mut w);
                 out.rate_true_flow.add(&w, &t);
             }
-            if rec.associated(&AssocConfig::DEFAULT, &mut scratch, &mut assoc) {
+            if rec.associated(association, &mut scratch, &mut assoc) {
                 out.epe_associated.add(&assoc, &t);
                 out.rate_associated.add(&RangeChange(assoc.0[2]), &t);
             }

@@ -93,8 +93,12 @@
 //! in the world from the drone's positions, each cell's point matched with the nearest older
 //! hit) gives both parts from the map itself, and the planner reading its channels
 //! ([`MapExpert::range_channel`]) flies 87 / 45 / 7 / 26 / 75 / 100 / 92 / 66 % on the eight Table I and II rows (100
-//! trials, seed 0), against 71 / 40 / 5 / 12 / 75 / 93 / 71 / 30 % on the paper-form
-//! network's flow (above).
+//! trials, seed 0; 87 / 43 / 11 / 29 / 73 / 100 / 92 / 66 % remeasured on 2026-12-24), against
+//! 71 / 40 / 5 / 12 / 75 / 93 / 71 / 30 % on the paper-form network's flow (above). Its
+//! aperture (a column sliding across the line of sight matches its own nearest point) is
+//! what [`p2m_core::assoc::Motion::Rigid`] answers, each compact surface moved as one body
+//! (`--flow association-rigid`): 89 / 57 / 16 / 33 / 76 / 99 / 97 / 64 % in the same
+//! session.
 
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG,

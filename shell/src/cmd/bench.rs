@@ -15,7 +15,7 @@ use p2m_sim::plot::row_svg;
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario::{self, Scenario, ROWS};
 
-use crate::shipped::{default_flow, ASSOCIATION, PAPER_POLICY, SHIPPED_POLICY};
+use crate::shipped::{default_flow, ASSOCIATION, ASSOCIATION_RIGID, PAPER_POLICY, SHIPPED_POLICY};
 
 /// Run benchmark rows: N seeded trials each, in parallel on all cores, and report per row
 /// the success rate, average speed, tick latency, path ratio, safety distance and minimum
@@ -77,12 +77,14 @@ pub struct Args {
     /// ONNX flow model (`*.onnx`: two [1, 3, 96, 16] stacks in, [1, 2, 96, 16] as NeuFlow or
     /// [1, 2, 36, 6] out; run by tract), `block` for the core's block matching,
     /// `association` for motion by association in space (`p2m_core::assoc`: the fine grids
-    /// and the drone's positions, no frames, no network; it gives the change of range too)
-    /// or `none` (flow channels zero: for a policy trained without flow). Default: the
+    /// and the drone's positions, no frames, no network; it gives the change of range too),
+    /// `association-rigid` for it with each compact surface moved as one body
+    /// (`p2m_core::assoc::Motion::Rigid`: the motion across the line of sight that the
+    /// default's nearest matches miss; no shipped policy is trained on it yet) or `none` (flow channels zero: for a policy trained without flow). Default: the
     /// policy's own, `association` for a range-flow policy (the shipped one) and the int8
     /// network models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm); for the
     /// map planners, `association`.
-    #[arg(long, value_name = "MODEL|ONNX|block|association|none")]
+    #[arg(long, value_name = "MODEL|ONNX|block|association|association-rigid|none")]
     pub flow: Option<String>,
     /// Fly nothing: print earlier runs' JSON (`--json`) side by side, one column per file
     /// (success and the mean speed of the successes, with the paper's P2M on its rows);
@@ -100,8 +102,8 @@ enum Flow {
     Int8(Vec<u8>, Kernels, bool),
     /// Loaded once here; every trial's controller shares its plan.
     Onnx(p2m_tract::flow::TractFlow),
-    /// Motion by association in space (`p2m_core::assoc`).
-    Association,
+    /// Motion by association in space (`p2m_core::assoc`), with its config.
+    Association(p2m_core::assoc::AssocConfig),
 }
 
 impl Flow {
@@ -110,7 +112,7 @@ impl Flow {
         match self {
             Flow::Int8(_, _, r) => *r,
             Flow::Onnx(t) => t.range_flow(),
-            Flow::Association => true,
+            Flow::Association(_) => true,
             Flow::Block | Flow::None => false,
         }
     }
@@ -129,7 +131,8 @@ impl Flow {
 fn load_flow(flow: &str) -> Result<Flow, String> {
     Ok(match flow {
         "block" => Flow::Block,
-        ASSOCIATION => Flow::Association,
+        ASSOCIATION => Flow::Association(p2m_core::assoc::AssocConfig::DEFAULT),
+        ASSOCIATION_RIGID => Flow::Association(p2m_core::assoc::AssocConfig::RIGID),
         "none" => Flow::None,
         _ => {
             let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
@@ -267,7 +270,10 @@ pub fn controller_factory(
                 with(&n, &bytes, &lidar, *net, how)
             }
             Flow::Onnx(t) => with(&n, &bytes, &lidar, t.share(), how),
-            Flow::Association => with(&n, &bytes, &lidar, p2m_core::Associator::DEFAULT, how),
+            Flow::Association(c) => {
+                let a = p2m_core::Associator::new(*c).ok_or("the association's config")?;
+                with(&n, &bytes, &lidar, a, how)
+            }
         }
     };
     Ok(Controllers {

@@ -68,6 +68,11 @@ pub struct Args {
     /// from its own third channel (`none`: no such row).
     #[arg(long, value_name = "FILE|none", default_value = "models/flow-range.p2mm")]
     pub range_model: PathBuf,
+    /// How the `association` row turns matches into motion: `nearest` (the shipped
+    /// policy's, `p2m_core::assoc::Motion::Nearest`) or `rigid` (each compact surface moved
+    /// as one body, `Motion::Rigid`, as `--flow association-rigid` flies it).
+    #[arg(long, value_name = "nearest|rigid", default_value = "nearest", value_parser = ["nearest", "rigid"])]
+    pub association: String,
 }
 
 /// The rows flow-eval uses by default: benchmark motion and the held-out motions.
@@ -216,6 +221,10 @@ struct Models {
 
 fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &ProgressBar) -> Row {
     let n_est = m.names.len();
+    let association = match a.association.as_str() {
+        "rigid" => p2m_core::assoc::AssocConfig::RIGID,
+        _ => p2m_core::assoc::AssocConfig::DEFAULT,
+    };
     let next = AtomicUsize::new(0);
     let failures = AtomicUsize::new(0);
     let acc = Mutex::new(Acc {
@@ -253,7 +262,8 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
                     if let Some(r) = range.as_mut() {
                         ests.push(r.as_mut());
                     }
-                    let t = evaluate_trial(scn, trial_seed(a.seed, i as u64), &mut ests);
+                    let t =
+                        evaluate_trial(scn, trial_seed(a.seed, i as u64), &mut ests, &association);
                     if let Ok(mut g) = acc.lock() {
                         // Association: the last row, its range rate its own.
                         let last = n_est - 1;
