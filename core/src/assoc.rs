@@ -86,7 +86,10 @@ pub enum Motion {
     /// it matched; where one side of either is hidden behind something nearer, the shift
     /// of its other end gives the motion across the line of sight and the median of the
     /// matches the motion along it. Every other cell takes its surface's median motion
-    /// (point less match), undone from the point, so its displacement is not whole cells.
+    /// (point less match), undone from the point, so its displacement is not whole cells,
+    /// then the channels' median as [`Motion::Nearest`] has. The surfaces are joined within
+    /// [`AssocConfig::median_tol_m`]: with 0 (no median) nearly every cell is a surface of
+    /// its own, and a one-cell body moves with its own match.
     /// ([`AssocConfig::RIGID`].)
     Rigid,
 }
@@ -389,12 +392,14 @@ impl Segments {
                 if d >= D_MAX_M {
                     continue;
                 }
-                // Not across the seam (h = 0 against FINE_W - 1): a surface there is cut
-                // in two, and each half reads as hidden on that side.
-                if h > 0 && (g[h - 1][v] - d).abs() <= tol {
+                // Only with a neighbour in range (an empty one reads D_MAX_M, within `tol`
+                // of a far hit), and not across the seam (h = 0 against FINE_W - 1): a
+                // surface there is cut in two, and each half reads as hidden on that side.
+                let near = |e: f32| e < D_MAX_M && (e - d).abs() <= tol;
+                if h > 0 && near(g[h - 1][v]) {
                     self.join(h * FINE_H + v, (h - 1) * FINE_H + v);
                 }
-                if v > 0 && (g[h][v - 1] - d).abs() <= tol {
+                if v > 0 && near(g[h][v - 1]) {
                     self.join(h * FINE_H + v, h * FINE_H + v - 1);
                 }
             }
@@ -437,6 +442,8 @@ impl Segments {
                 for (side, h2) in
                     [(h + FINE_W - 1) % FINE_W, (h + 1) % FINE_W].into_iter().enumerate()
                 {
+                    // An empty neighbour hides nothing, but at the range's end (within
+                    // `tol` of D_MAX_M), where the surface may go on beyond it.
                     if g[h2][v] < d + tol && self.id[h2 * FINE_H + v] != id {
                         s.side_hidden[side] = true;
                     }
@@ -501,7 +508,7 @@ pub struct Scratch {
     raw: RawFlow,
     /// Each found cell's motion in the world (point less match), m, x, y and z.
     world: RawFlow,
-    /// Its surface's (the median of `world`, or the centroids').
+    /// Its surface's: the median of `world` over the same cells as the channels' median.
     shift: RawFlow,
     /// Each found cell's point and match.
     pts: [[Pair; MAP_H]; MAP_W],
@@ -792,7 +799,7 @@ fn to_mm(g: &FineGrid) -> GridMm {
 
 /// Motion by association, as a flow estimator: fed each tick's fine grid and position by
 /// [`FlowEstimator::observe`] (the pipeline and [`crate::FlowStage::tick_observed`] do),
-/// it ignores the frames. About 157 KiB (111 KiB of it the history, 31 KiB the two grids'
+/// it ignores the frames. About 157 KiB (99 KiB of it the history, 31 KiB the two grids'
 /// surfaces that [`Motion::Rigid`] reads): keep it where the pipeline lives.
 #[derive(Clone)]
 pub struct Associator {

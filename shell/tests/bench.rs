@@ -320,12 +320,12 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
         .arg(d.join("rigid.json"))
         .output()
         .unwrap());
-    assert!(out.contains("| t2-fast |"), "{out}");
+    assert!(out.contains("| t2-fast |") && out.contains("association (rigid) |"), "{out}");
     let r: serde_json::Value =
         serde_json::from_slice(&std::fs::read(d.join("rigid.json")).unwrap()).unwrap();
     let rigid = r[0]["estimators"].as_array().unwrap();
     assert_eq!(rigid[..4], est[..4]);
-    assert_eq!(rigid[4]["estimator"], "association");
+    assert_eq!(rigid[4]["estimator"], "association_rigid");
     let (body, nearest) = (rigid[4]["epe_moving"].as_f64().unwrap(), rms(4, "epe_moving"));
     assert!(body < 0.9 * nearest, "rigid {body} against nearest {nearest} pixels");
 

@@ -80,7 +80,9 @@ pub struct Args {
     /// and the drone's positions, no frames, no network; it gives the change of range too),
     /// `association-rigid` for it with each compact surface moved as one body
     /// (`p2m_core::assoc::Motion::Rigid`: the motion across the line of sight that the
-    /// default's nearest matches miss; no shipped policy is trained on it yet) or `none` (flow channels zero: for a policy trained without flow). Default: the
+    /// default's nearest matches miss; no shipped policy is trained on it yet, so `p2m fly`
+    /// does not take it) or `none` (flow channels zero: for a policy trained without
+    /// flow). Default: the
     /// policy's own, `association` for a range-flow policy (the shipped one) and the int8
     /// network models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm); for the
     /// map planners, `association`.

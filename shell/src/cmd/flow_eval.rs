@@ -68,9 +68,10 @@ pub struct Args {
     /// from its own third channel (`none`: no such row).
     #[arg(long, value_name = "FILE|none", default_value = "models/flow-range.p2mm")]
     pub range_model: PathBuf,
-    /// How the `association` row turns matches into motion: `nearest` (the shipped
-    /// policy's, `p2m_core::assoc::Motion::Nearest`) or `rigid` (each compact surface moved
-    /// as one body, `Motion::Rigid`, as `--flow association-rigid` flies it).
+    /// How the last row turns matches into motion: `nearest` (the shipped policy's,
+    /// `p2m_core::assoc::Motion::Nearest`, the row `association`) or `rigid` (each compact
+    /// surface moved as one body, `Motion::Rigid`, as `--flow association-rigid` flies it;
+    /// the row `association_rigid`).
     #[arg(long, value_name = "nearest|rigid", default_value = "nearest", value_parser = ["nearest", "rigid"])]
     pub association: String,
 }
@@ -401,13 +402,15 @@ pub fn run(a: &Args) -> Result<(), String> {
         names.push(ESTIMATORS[4]);
         own_range.push(true);
     }
-    names.push(ESTIMATORS[5]);
+    // Named by how it ran, so a JSON file says which.
+    names.push(if a.association == "rigid" { "association_rigid" } else { ESTIMATORS[5] });
     own_range.push(true);
     let models = Models { int8, kernels: probe.kernels(), float, range, own_range, names };
     let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, &models, threads, &bar)).collect();
     bar.finish_and_clear();
     let pretty = |n: &str| match n {
         "block_matching" => "block matching".to_string(),
+        "association_rigid" => "association (rigid)".to_string(),
         n => n.replace("_network", " net"),
     };
     let names = models.names.iter().map(|n| pretty(n)).collect::<Vec<_>>().join(", ");
