@@ -113,7 +113,7 @@ impl AssocConfig {
 
     /// [`AssocConfig::DEFAULT`] with [`Motion::Rigid`]. The map planner reading its
     /// channels (`p2m bench --all --trials 100 --controller map-expert-range --flow
-    /// association-rigid`, seed 0) flew 89 / 57 / 16 / 33 / 76 % on Table I and 99 / 97 / 64
+    /// association-rigid`, seed 0) flew 89 / 58 / 16 / 34 / 76 % on Table I and 99 / 97 / 64
     /// % on Table II against 87 / 43 / 11 / 29 / 73 % and 100 / 92 / 66 % on the default's;
     /// on 10 trials of t1-25d the speed across the line of sight it gave the discs of movers
     /// within 6 m was 0.9 m/s rms off where a surface moved as one body (64 % of those

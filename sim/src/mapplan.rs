@@ -97,7 +97,7 @@
 //! 71 / 40 / 5 / 12 / 75 / 93 / 71 / 30 % on the paper-form network's flow (above). Its
 //! aperture (a column sliding across the line of sight matches its own nearest point) is
 //! what [`p2m_core::assoc::Motion::Rigid`] answers, each compact surface moved as one body
-//! (`--flow association-rigid`): 89 / 57 / 16 / 33 / 76 / 99 / 97 / 64 % in the same
+//! (`--flow association-rigid`): 89 / 58 / 16 / 34 / 76 / 99 / 97 / 64 % in the same
 //! session.
 
 use p2m_core::dims::{
