@@ -487,18 +487,18 @@ impl Surface {
     }
 }
 
-/// A cell's point (fine cell `(h0, v0)`, range `d`, m) and its match's fine cell `(h, v)`.
+/// A cell's point (fine cell `(h0, v0)`; its range is the cell's in `range`) and its
+/// match's fine cell `(h, v)`.
 #[derive(Clone, Copy)]
 struct Pair {
     h0: u8,
     v0: u8,
-    d: f32,
     h: u8,
     v: u8,
 }
 
 impl Pair {
-    const ZERO: Pair = Pair { h0: 0, v0: 0, d: 0.0, h: 0, v: 0 };
+    const ZERO: Pair = Pair { h0: 0, v0: 0, h: 0, v: 0 };
 }
 
 /// [`motion`]'s intermediate maps (kept off the stack of a tick) and the fine cells'
@@ -590,6 +590,9 @@ pub fn motion(
     } else {
         *out = *raw;
     }
+    if cfg.motion == Motion::Nearest {
+        return;
+    }
     // A body's motion is its own: no median across it.
     for i in 0..MAP_W {
         for j in 0..MAP_H {
@@ -672,7 +675,7 @@ fn nearest_matches(cells: &impl Ranges, off: [f32; 3], cfg: &AssocConfig, s: &mu
             for c in 0..3 {
                 world.0[c][i][j] = p[c] - m[c];
             }
-            pts[i][j] = Pair { h0: h0 as u8, v0: v0 as u8, d, h: h as u8, v: v as u8 };
+            pts[i][j] = Pair { h0: h0 as u8, v0: v0 as u8, h: h as u8, v: v as u8 };
             found[i][j] = true;
             range[i][j] = d;
         }
@@ -718,7 +721,7 @@ fn rigid_motion(cells: &impl Ranges, off: [f32; 3], cfg: &AssocConfig, s: &mut S
             if !found[i][j] {
                 continue;
             }
-            let Pair { h0, v0, d, h, v } = pts[i][j];
+            let (Pair { h0, v0, h, v }, d) = (pts[i][j], range[i][j]);
             let (h0, v0, h, v) = (usize::from(h0), usize::from(v0), usize::from(h), usize::from(v));
             let mut w = [shift.0[0][i][j], shift.0[1][i][j], shift.0[2][i][j]];
             let u = dirs.of(h0, v0);
