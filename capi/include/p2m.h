@@ -28,6 +28,10 @@
  *   p2m_pipeline_assoc_init(&a, model, model_len, 100);
  *   p2m_pipeline_assoc_tick(&a, now_us, batches, n, &state, goal, &cmd);
  *
+ * p2m_pipeline_assoc_rigid_init builds the same storage with each compact surface moved as
+ * one body (a column or a walker sliding across the line of sight reads its motion, where
+ * the nearest matches read it near zero); p2m_pipeline_assoc_tick ticks it.
+ *
  * The numbers below are asserted by the Rust side at compile time and by the C test
  * (capi/tests/check.c) at run time.
  */
@@ -115,6 +119,8 @@ int32_t p2m_pipeline_int8_tick(p2m_pipeline_int8 *p, int64_t now_us, const p2m_b
 
 size_t p2m_pipeline_assoc_size(void);
 int32_t p2m_pipeline_assoc_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
+int32_t p2m_pipeline_assoc_rigid_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
+                                      uint32_t window_ms);
 int32_t p2m_pipeline_assoc_tick(p2m_pipeline_assoc *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
                                 const p2m_state *state, const float goal_m[3], p2m_command *out);
 

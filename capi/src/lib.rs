@@ -359,6 +359,27 @@ pub unsafe extern "C" fn p2m_pipeline_assoc_init(
     unsafe { init_at(p, Pipeline::blank(Associator::DEFAULT), model, model_len, window_ms) }
 }
 
+/// As [`p2m_pipeline_assoc_init`] with each compact surface moved as one body
+/// ([`p2m_core::assoc::AssocConfig::RIGID`], `p2m bench --flow association-rigid`): a
+/// column or a walker sliding across the line of sight reads its motion where the nearest
+/// matches read it near zero. The same storage and `p2m_pipeline_assoc_tick`.
+///
+/// # Safety
+/// As [`p2m_pipeline_assoc_init`].
+#[no_mangle]
+pub unsafe extern "C" fn p2m_pipeline_assoc_rigid_init(
+    p: *mut P2mPipelineAssoc,
+    model: *const u8,
+    model_len: usize,
+    window_ms: u32,
+) -> i32 {
+    let Some(a) = Associator::new(p2m_core::assoc::AssocConfig::RIGID) else {
+        return ERR_CONFIG;
+    };
+    // SAFETY: the caller's contract, and a `p2m_pipeline_assoc` holds a `Slot<Associator>`.
+    unsafe { init_at(p, Pipeline::blank(a), model, model_len, window_ms) }
+}
+
 /// One tick of the pipeline in `s`.
 ///
 /// # Safety

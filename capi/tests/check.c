@@ -7,9 +7,10 @@
  *   check --int8 MODEL.p2mm FLOW.p2mm TICKS.bin EXPECTED.bin [OTHER_FLOW.p2mm]
  *     the int8 flow network (fixtures/capi/expected_range.bin: the range-flow policy behind
  *     the range-flow network); MODEL behind OTHER_FLOW must be refused with P2M_ERR_LAYOUT;
- *   check --assoc MODEL.p2mm TICKS.bin EXPECTED.bin
+ *   check --assoc MODEL.p2mm TICKS.bin EXPECTED.bin [--rigid]
  *     motion by association, for a policy of either layout (fixtures/capi/expected_assoc.bin:
- *     the range-flow policy; expected_assoc_paper.bin: the paper-layout one). */
+ *     the range-flow policy; expected_assoc_paper.bin: the paper-layout one), or with
+ *     --rigid each compact surface moved as one body (expected_assoc_rigid.bin). */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -137,8 +138,11 @@ static int check_int8(int argc, char **argv) {
 
 static p2m_pipeline_assoc pipeline_assoc;
 
-/* --assoc MODEL TICKS EXPECTED: the pipeline with motion by association. */
-static int check_assoc(char **argv) {
+typedef int32_t (*assoc_init_fn)(p2m_pipeline_assoc *, const uint8_t *, size_t, uint32_t);
+
+/* --assoc MODEL TICKS EXPECTED [--rigid]: the pipeline with motion by association. */
+static int check_assoc(char **argv, int rigid) {
+    assoc_init_fn init = rigid ? p2m_pipeline_assoc_rigid_init : p2m_pipeline_assoc_init;
     if (p2m_pipeline_assoc_size() != sizeof(p2m_pipeline_assoc)) {
         fprintf(stderr, "header and library disagree on p2m_pipeline_assoc: %zu vs %zu\n",
                 p2m_pipeline_assoc_size(), sizeof(p2m_pipeline_assoc));
@@ -152,11 +156,11 @@ static int check_assoc(char **argv) {
     float goal0[3] = {0, 0, 0};
     p2m_state s0 = {0};
     if (p2m_pipeline_assoc_tick(&pipeline_assoc, 0, NULL, 0, &s0, goal0, &cmd) != P2M_ERR_UNINIT) return 1;
-    if (p2m_pipeline_assoc_init(&pipeline_assoc, NULL, mlen, 100) != P2M_ERR_NULL) return 1;
-    if (p2m_pipeline_assoc_init(&pipeline_assoc, model, mlen / 2, 100) != P2M_ERR_MODEL) return 1;
-    if (p2m_pipeline_assoc_init(&pipeline_assoc, model, mlen, 0) != P2M_ERR_CONFIG) return 1;
-    if (p2m_pipeline_assoc_init(&pipeline_assoc, model, mlen, 100) != 0) { fprintf(stderr, "assoc init failed\n"); return 1; }
-    int r = replay("assoc", tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
+    if (init(&pipeline_assoc, NULL, mlen, 100) != P2M_ERR_NULL) return 1;
+    if (init(&pipeline_assoc, model, mlen / 2, 100) != P2M_ERR_MODEL) return 1;
+    if (init(&pipeline_assoc, model, mlen, 0) != P2M_ERR_CONFIG) return 1;
+    if (init(&pipeline_assoc, model, mlen, 100) != 0) { fprintf(stderr, "assoc init failed\n"); return 1; }
+    int r = replay(rigid ? "assoc rigid" : "assoc", tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
     /* An initialised p2m_pipeline_assoc passed as another storage type reads as uninitialised. */
     if (r == 0 && tick_int8(&pipeline_assoc, 0, NULL, 0, &s0, goal0, &cmd) != P2M_ERR_UNINIT) {
         fprintf(stderr, "a p2m_pipeline_assoc passed to p2m_pipeline_int8_tick was not refused\n");
@@ -168,11 +172,12 @@ static int check_assoc(char **argv) {
 
 int main(int argc, char **argv) {
     if (argc >= 2 && strcmp(argv[1], "--assoc") == 0) {
-        if (argc != 5) {
-            fprintf(stderr, "usage: %s --assoc MODEL TICKS EXPECTED\n", argv[0]);
+        int rigid = argc == 6 && strcmp(argv[5], "--rigid") == 0;
+        if (argc != 5 && !rigid) {
+            fprintf(stderr, "usage: %s --assoc MODEL TICKS EXPECTED [--rigid]\n", argv[0]);
             return 2;
         }
-        return check_assoc(argv);
+        return check_assoc(argv, rigid);
     }
     if (argc >= 2 && strcmp(argv[1], "--int8") == 0) {
         if (argc != 6 && argc != 7) {

@@ -240,10 +240,13 @@ fn pipeline_ticks_match_the_recorded_commands() {
     q.configure(&cfg, &range).unwrap();
     check("range-flow network", replay_capi(&mut q, &ticks), "capi/expected_range.bin");
     drop(q);
-    for (policy, file) in
-        [(&range, "capi/expected_assoc.bin"), (&paper, "capi/expected_assoc_paper.bin")]
-    {
-        let mut a = Box::new(Pipeline::blank(p2m_core::assoc::Associator::DEFAULT));
+    use p2m_core::assoc::{AssocConfig, Associator};
+    for (policy, assoc, file) in [
+        (&range, AssocConfig::DEFAULT, "capi/expected_assoc.bin"),
+        (&paper, AssocConfig::DEFAULT, "capi/expected_assoc_paper.bin"),
+        (&range, AssocConfig::RIGID, "capi/expected_assoc_rigid.bin"),
+    ] {
+        let mut a = Box::new(Pipeline::blank(Associator::new(assoc).unwrap()));
         a.configure(&cfg, policy).unwrap();
         check(&format!("association, {file}"), replay_capi(&mut a, &ticks), file);
     }

@@ -271,7 +271,7 @@ pub fn run(o: &ReplayOptions) -> Result<ReplaySummary, String> {
     match flow {
         FlowChoice::Int8(net) => replay_with(o, &policy, *net),
         FlowChoice::Block => replay_with(o, &policy, BlockMatcher::new()),
-        FlowChoice::Association => replay_with(o, &policy, p2m_core::Associator::DEFAULT),
+        FlowChoice::Association(c) => replay_with(o, &policy, crate::fly::associator(c)?),
         FlowChoice::None => replay_with(o, &policy, p2m_core::NoFlow),
     }
 }

@@ -58,20 +58,23 @@ fn c_program_reproduces_the_rust_pipeline() {
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     assert!(text.contains("int8: 80 ticks") && text.contains("0 mismatches"), "{text}");
     assert!(text.contains("refused (P2M_ERR_LAYOUT)"), "{text}");
-    // Motion by association, behind a policy of either layout.
-    for (model, expected) in [
-        ("policy-range/policy.p2mm", "capi/expected_assoc.bin"),
-        ("policy/policy.p2mm", "capi/expected_assoc_paper.bin"),
+    // Motion by association, behind a policy of either layout, and with rigid bodies.
+    for (model, expected, rigid) in [
+        ("policy-range/policy.p2mm", "capi/expected_assoc.bin", false),
+        ("policy/policy.p2mm", "capi/expected_assoc_paper.bin", false),
+        ("policy-range/policy.p2mm", "capi/expected_assoc_rigid.bin", true),
     ] {
         let out = Command::new(&exe)
             .arg("--assoc")
             .arg(fx.join(model))
             .arg(fx.join("capi/ticks.bin"))
             .arg(fx.join(expected))
+            .args(rigid.then_some("--rigid"))
             .output()
             .unwrap();
         let text = String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success(), "{model}: {text}{}", String::from_utf8_lossy(&out.stderr));
-        assert!(text.contains("assoc: 80 ticks") && text.contains("0 mismatches"), "{text}");
+        let name = if rigid { "assoc rigid: 80 ticks" } else { "assoc: 80 ticks" };
+        assert!(text.contains(name) && text.contains("0 mismatches"), "{text}");
     }
 }

@@ -166,6 +166,11 @@ fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
     let (rc, out, err) = p2m(&["fly", "--config", &range, "--dry-run"]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("the policy reads the range-flow-4x36x6 observation"), "{out}");
+    // Motion by association with rigid bodies gives the change of range too.
+    let rigid = write(&dir, "rigid.toml", &models("association-rigid"));
+    let (rc, out, err) = p2m(&["fly", "--config", &rigid, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("flow association-rigid;"), "{out}");
     for flow in ["models/flow.p2mm", "block"] {
         let bad = write(&dir, "bad.toml", &models(flow));
         let (rc, _, err) = p2m(&["fly", "--config", &bad, "--dry-run"]);

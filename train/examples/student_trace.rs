@@ -61,7 +61,8 @@ fn main() -> Result<(), String> {
     let model = std::fs::read(&args[1]).map_err(|e| format!("{}: {e}", args[1]))?;
     let flow = match args[2].as_str() {
         "none" => FlowSpec::None,
-        "association" => FlowSpec::Association,
+        "association" => FlowSpec::Association(p2m_core::assoc::AssocConfig::DEFAULT),
+        "association-rigid" => FlowSpec::Association(p2m_core::assoc::AssocConfig::RIGID),
         f => FlowSpec::Model(std::fs::read(f).map_err(|e| format!("{f}: {e}"))?),
     };
     let scn = builtin(&args[3]).map_err(|e| e.to_string())?;

@@ -18,7 +18,7 @@
 use std::io::{Read as _, Write as _};
 use std::path::Path;
 
-use p2m_core::assoc::Associator;
+use p2m_core::assoc::{AssocConfig, Associator};
 use p2m_core::dims::{MAP_H, MAP_W};
 use p2m_core::flow::{FlowEstimator, FlowKind, FrameStack, NoFlow, RawFlow};
 use p2m_core::nn::{ACTION_LEN, OBS_C_MAX, STATE_LEN};
@@ -130,13 +130,16 @@ pub enum StudentFlow {
     None(NoFlow),
 }
 
-/// The flow stage a training config names (`flow = "none" | "association" | FILE`).
+/// The flow stage a training config names (`flow = "none" | "association" |
+/// "association-rigid" | FILE`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum FlowSpec {
     /// No flow (the ablation).
     None,
-    /// Motion by association in space.
-    Association,
+    /// Motion by association in space, with the config's way of forming motion
+    /// ([`AssocConfig::DEFAULT`] for `association`, [`AssocConfig::RIGID`] for
+    /// `association-rigid`).
+    Association(AssocConfig),
     /// An int8 flow model file's bytes.
     Model(Vec<u8>),
 }
@@ -179,10 +182,12 @@ impl StudentFlow {
     /// The flow stage `spec` names.
     ///
     /// # Errors
-    /// The flow model file is bad.
+    /// The flow model file is bad, or the association's config is out of its bounds.
     pub fn load(spec: &FlowSpec) -> Result<StudentFlow, String> {
         Ok(match spec {
-            FlowSpec::Association => StudentFlow::Association(Box::new(Associator::DEFAULT)),
+            FlowSpec::Association(cfg) => StudentFlow::Association(Box::new(
+                Associator::new(*cfg).ok_or("the association's config is out of its bounds")?,
+            )),
             FlowSpec::Model(b) => {
                 let mut n = Box::new(QFlow::ZERO);
                 n.load(b).map_err(|e| format!("flow model: {e}"))?;

@@ -37,7 +37,8 @@ pub struct ModelsConfig {
     pub policy: PathBuf,
     /// The flow stage: an int8 flow network file (P2MMODEL), `"block"` (the core's block
     /// matcher), `"association"` (motion by association in space, `p2m_core::assoc`: the
-    /// fine grids and the drone's positions; it gives the change of range too) or `"none"`
+    /// fine grids and the drone's positions; it gives the change of range too),
+    /// `"association-rigid"` (the same with each compact surface moved as one body) or `"none"`
     /// (for a policy trained without flow). Unset: the policy's own
     /// ([`ModelsConfig::flow_for`]).
     pub flow: Option<String>,

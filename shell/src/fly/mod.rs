@@ -22,6 +22,7 @@ use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavSeverity;
+use p2m_core::assoc::AssocConfig;
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
 use p2m_core::frame::{Mount, Quat};
 use p2m_core::geometry::GeometryConfig;
@@ -70,8 +71,11 @@ pub enum FlowChoice {
     /// The core's block matcher.
     Block,
     /// Motion by association in space (`p2m_core::assoc`): the fine grids and the drone's
-    /// positions, no frames.
-    Association,
+    /// positions, no frames; `association` the nearest matches
+    /// ([`AssocConfig::DEFAULT`](p2m_core::assoc::AssocConfig::DEFAULT)),
+    /// `association-rigid` each compact surface moved as one body
+    /// ([`AssocConfig::RIGID`](p2m_core::assoc::AssocConfig::RIGID)).
+    Association(p2m_core::assoc::AssocConfig),
     /// No flow.
     None,
 }
@@ -82,7 +86,7 @@ impl FlowChoice {
         match self {
             FlowChoice::Int8(net) => net.kind(),
             FlowChoice::Block => p2m_core::FlowKind::Image,
-            FlowChoice::Association => p2m_core::FlowKind::ImageAndRange,
+            FlowChoice::Association(_) => p2m_core::FlowKind::ImageAndRange,
             FlowChoice::None => p2m_core::FlowKind::None,
         }
     }
@@ -104,7 +108,8 @@ pub fn load_models(cfg: &FlyConfig) -> Result<Models, String> {
     let flow_name = cfg.models.flow_for(layout).to_string();
     let flow = match flow_name.as_str() {
         "block" => FlowChoice::Block,
-        crate::shipped::ASSOCIATION => FlowChoice::Association,
+        crate::shipped::ASSOCIATION => FlowChoice::Association(AssocConfig::DEFAULT),
+        crate::shipped::ASSOCIATION_RIGID => FlowChoice::Association(AssocConfig::RIGID),
         "none" => FlowChoice::None,
         f => {
             let bytes = std::fs::read(f).map_err(|e| format!("models.flow {f}: {e}"))?;
@@ -218,13 +223,20 @@ pub fn run(cfg: &FlyConfig, opt: &FlyOptions, stop: Arc<AtomicBool>) -> Result<S
             sum
         }
         FlowChoice::Block => fly_with(cfg, opt, goal, &policy, BlockMatcher::new(), stop)?,
-        FlowChoice::Association => {
-            fly_with(cfg, opt, goal, &policy, p2m_core::Associator::DEFAULT, stop)?
-        }
+        FlowChoice::Association(c) => fly_with(cfg, opt, goal, &policy, associator(c)?, stop)?,
         FlowChoice::None => fly_with(cfg, opt, goal, &policy, p2m_core::NoFlow, stop)?,
     };
     sum.flow = flow_name;
     Ok(sum)
+}
+
+/// The associator of `cfg` (the shipped configs are valid; a config out of its bounds is
+/// an error, not a panic).
+///
+/// # Errors
+/// `cfg` is out of its bounds.
+pub fn associator(cfg: p2m_core::assoc::AssocConfig) -> Result<p2m_core::Associator, String> {
+    p2m_core::Associator::new(cfg).ok_or_else(|| format!("the association's config {cfg:?}"))
 }
 
 fn fly_with<E: FlowEstimator>(

@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use indicatif::ProgressBar;
+use p2m_core::assoc::AssocConfig;
 use p2m_core::flow::FlowEstimator as _;
 use p2m_core::nn::{ObsLayout, Policy, ACTION_LEN, STATE_LEN};
 use p2m_core::pipeline::A_REF_M_S2;
@@ -50,7 +51,9 @@ pub struct Config {
     /// Worker threads for flights (0: every core).
     #[serde(default)]
     pub threads: usize,
-    /// The student's flow stage: an int8 flow model file, or "none" (flow channels zero).
+    /// The student's flow stage: an int8 flow model file, "association" (motion by
+    /// association, `p2m_core::assoc`), "association-rigid" (the same with each compact
+    /// surface moved as one body) or "none" (flow channels zero).
     pub flow: String,
     /// The observation the policy reads: "paper" (3 x 36 x 6, the default) or "range-flow"
     /// (4 x 36 x 6: the paper's channels and the change of range, which needs a range-flow
@@ -308,7 +311,8 @@ impl Config {
     pub fn flow_spec(&self) -> Result<FlowSpec, String> {
         match self.flow.as_str() {
             "none" => Ok(FlowSpec::None),
-            "association" => Ok(FlowSpec::Association),
+            "association" => Ok(FlowSpec::Association(AssocConfig::DEFAULT)),
+            "association-rigid" => Ok(FlowSpec::Association(AssocConfig::RIGID)),
             f => std::fs::read(f).map(FlowSpec::Model).map_err(|e| format!("{f}: {e}")),
         }
     }
