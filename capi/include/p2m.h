@@ -28,9 +28,10 @@
  *   p2m_pipeline_assoc_init(&a, model, model_len, 100);
  *   p2m_pipeline_assoc_tick(&a, now_us, batches, n, &state, goal, &cmd);
  *
- * p2m_pipeline_assoc_rigid_init builds the same storage with each compact surface moved as
- * one body (a column or a walker sliding across the line of sight reads its motion, where
- * the nearest matches read it near zero); p2m_pipeline_assoc_tick ticks it.
+ * p2m_pipeline_assoc_init_motion builds the same storage with the way matches become motion
+ * named: P2M_MOTION_RIGID moves each compact surface as one body (a column or a walker
+ * sliding across the line of sight reads its motion, where the nearest matches read it near
+ * zero); p2m_pipeline_assoc_tick ticks it.
  *
  * The numbers below are asserted by the Rust side at compile time and by the C test
  * (capi/tests/check.c) at run time.
@@ -59,6 +60,10 @@ extern "C" {
 #define P2M_ERR_UNINIT (-6)  /* p2m_pipeline_init has not succeeded on this storage */
 #define P2M_ERR_LAYOUT (-7)  /* a range-flow policy (4 x 36 x 6) behind a flow stage without range change */
 #define P2M_ERR_FLOW_MODEL (-8) /* the flow model file was refused */
+
+/* p2m_pipeline_assoc_init_motion's motion */
+#define P2M_MOTION_NEAREST 0u /* the nearest matches (p2m_pipeline_assoc_init's) */
+#define P2M_MOTION_RIGID 1u   /* each compact surface moved as one body */
 
 /* p2m_command.flags */
 #define P2M_FLAG_POLICY_COMMAND (1u << 0) /* the command is the policy's; else the safe brake */
@@ -119,8 +124,8 @@ int32_t p2m_pipeline_int8_tick(p2m_pipeline_int8 *p, int64_t now_us, const p2m_b
 
 size_t p2m_pipeline_assoc_size(void);
 int32_t p2m_pipeline_assoc_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
-int32_t p2m_pipeline_assoc_rigid_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
-                                      uint32_t window_ms);
+int32_t p2m_pipeline_assoc_init_motion(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
+                                       uint32_t window_ms, uint32_t motion);
 int32_t p2m_pipeline_assoc_tick(p2m_pipeline_assoc *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
                                 const p2m_state *state, const float goal_m[3], p2m_command *out);
 

@@ -359,21 +359,35 @@ pub unsafe extern "C" fn p2m_pipeline_assoc_init(
     unsafe { init_at(p, Pipeline::blank(Associator::DEFAULT), model, model_len, window_ms) }
 }
 
-/// As [`p2m_pipeline_assoc_init`] with each compact surface moved as one body
-/// ([`p2m_core::assoc::AssocConfig::RIGID`], `p2m bench --flow association-rigid`): a
-/// column or a walker sliding across the line of sight reads its motion where the nearest
-/// matches read it near zero. The same storage and `p2m_pipeline_assoc_tick`.
+/// `motion` of [`p2m_pipeline_assoc_init_motion`]: the nearest matches
+/// ([`p2m_core::assoc::Motion::Nearest`], what [`p2m_pipeline_assoc_init`] builds).
+pub const MOTION_NEAREST: u32 = 0;
+/// Each compact surface moved as one body ([`p2m_core::assoc::Motion::Rigid`]).
+pub const MOTION_RIGID: u32 = 1;
+
+/// As [`p2m_pipeline_assoc_init`] with the way matches become motion named by `motion`
+/// (`P2M_MOTION_*`, as `p2m bench --flow association` and `association-rigid`): with rigid
+/// bodies a column or a walker sliding across the line of sight reads its motion where the
+/// nearest matches read it near zero. The same storage and `p2m_pipeline_assoc_tick`;
+/// `P2M_ERR_CONFIG` for another `motion`.
 ///
 /// # Safety
 /// As [`p2m_pipeline_assoc_init`].
 #[no_mangle]
-pub unsafe extern "C" fn p2m_pipeline_assoc_rigid_init(
+pub unsafe extern "C" fn p2m_pipeline_assoc_init_motion(
     p: *mut P2mPipelineAssoc,
     model: *const u8,
     model_len: usize,
     window_ms: u32,
+    motion: u32,
 ) -> i32 {
-    let Some(a) = Associator::new(p2m_core::assoc::AssocConfig::RIGID) else {
+    use p2m_core::assoc::AssocConfig;
+    let cfg = match motion {
+        MOTION_NEAREST => AssocConfig::DEFAULT,
+        MOTION_RIGID => AssocConfig::RIGID,
+        _ => return ERR_CONFIG,
+    };
+    let Some(a) = Associator::new(cfg) else {
         return ERR_CONFIG;
     };
     // SAFETY: the caller's contract, and a `p2m_pipeline_assoc` holds a `Slot<Associator>`.

@@ -138,11 +138,17 @@ static int check_int8(int argc, char **argv) {
 
 static p2m_pipeline_assoc pipeline_assoc;
 
-typedef int32_t (*assoc_init_fn)(p2m_pipeline_assoc *, const uint8_t *, size_t, uint32_t);
+static uint32_t assoc_motion = P2M_MOTION_NEAREST;
+
+/* p2m_pipeline_assoc_init_motion with assoc_motion, or p2m_pipeline_assoc_init for the
+ * nearest matches (which the two must agree on). */
+static int32_t init(p2m_pipeline_assoc *p, const uint8_t *model, size_t len, uint32_t window_ms) {
+    if (assoc_motion == P2M_MOTION_NEAREST) return p2m_pipeline_assoc_init(p, model, len, window_ms);
+    return p2m_pipeline_assoc_init_motion(p, model, len, window_ms, assoc_motion);
+}
 
 /* --assoc MODEL TICKS EXPECTED [--rigid]: the pipeline with motion by association. */
-static int check_assoc(char **argv, int rigid) {
-    assoc_init_fn init = rigid ? p2m_pipeline_assoc_rigid_init : p2m_pipeline_assoc_init;
+static int check_assoc(char **argv, const char *what) {
     if (p2m_pipeline_assoc_size() != sizeof(p2m_pipeline_assoc)) {
         fprintf(stderr, "header and library disagree on p2m_pipeline_assoc: %zu vs %zu\n",
                 p2m_pipeline_assoc_size(), sizeof(p2m_pipeline_assoc));
@@ -159,8 +165,12 @@ static int check_assoc(char **argv, int rigid) {
     if (init(&pipeline_assoc, NULL, mlen, 100) != P2M_ERR_NULL) return 1;
     if (init(&pipeline_assoc, model, mlen / 2, 100) != P2M_ERR_MODEL) return 1;
     if (init(&pipeline_assoc, model, mlen, 0) != P2M_ERR_CONFIG) return 1;
+    if (p2m_pipeline_assoc_init_motion(&pipeline_assoc, model, mlen, 100, 3) != P2M_ERR_CONFIG) {
+        fprintf(stderr, "an unknown motion was not refused\n");
+        return 1;
+    }
     if (init(&pipeline_assoc, model, mlen, 100) != 0) { fprintf(stderr, "assoc init failed\n"); return 1; }
-    int r = replay(rigid ? "assoc rigid" : "assoc", tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
+    int r = replay(what, tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
     /* An initialised p2m_pipeline_assoc passed as another storage type reads as uninitialised. */
     if (r == 0 && tick_int8(&pipeline_assoc, 0, NULL, 0, &s0, goal0, &cmd) != P2M_ERR_UNINIT) {
         fprintf(stderr, "a p2m_pipeline_assoc passed to p2m_pipeline_int8_tick was not refused\n");
@@ -172,12 +182,15 @@ static int check_assoc(char **argv, int rigid) {
 
 int main(int argc, char **argv) {
     if (argc >= 2 && strcmp(argv[1], "--assoc") == 0) {
-        int rigid = argc == 6 && strcmp(argv[5], "--rigid") == 0;
-        if (argc != 5 && !rigid) {
+        const char *what = "assoc";
+        if (argc == 6 && strcmp(argv[5], "--rigid") == 0) {
+            assoc_motion = P2M_MOTION_RIGID;
+            what = "assoc rigid";
+        } else if (argc != 5) {
             fprintf(stderr, "usage: %s --assoc MODEL TICKS EXPECTED [--rigid]\n", argv[0]);
             return 2;
         }
-        return check_assoc(argv, rigid);
+        return check_assoc(argv, what);
     }
     if (argc >= 2 && strcmp(argv[1], "--int8") == 0) {
         if (argc != 6 && argc != 7) {

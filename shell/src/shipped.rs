@@ -1,6 +1,7 @@
 //! The shipped models, where the commands find them from the repository root, and the flow
 //! stage each observation layout flies with by default.
 
+use p2m_core::assoc::AssocConfig;
 use p2m_core::nn::ObsLayout;
 
 /// The shipped policy, the default of `p2m demo`, `p2m bench` and `p2m fly`: the
@@ -21,6 +22,15 @@ pub const ASSOCIATION: &str = "association";
 /// `--flow`'s name for motion by association with each compact surface moved as one body
 /// (`p2m_core::assoc::AssocConfig::RIGID`).
 pub const ASSOCIATION_RIGID: &str = "association-rigid";
+
+/// The config of motion by association a flow stage's name gives, where it names one.
+pub fn association(name: &str) -> Option<AssocConfig> {
+    match name {
+        ASSOCIATION => Some(AssocConfig::DEFAULT),
+        ASSOCIATION_RIGID => Some(AssocConfig::RIGID),
+        _ => None,
+    }
+}
 
 /// The flow stage a policy of `layout` flies with where none is named: motion by
 /// association for a range-flow policy (the shipped one's), the paper's int8 flow network

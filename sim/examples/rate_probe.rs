@@ -21,7 +21,12 @@
 //! on most of them (`small`, 63-79 % of the cells). So the 0.6 m/s the issue asks for
 //! needs the hidden points' motion from what else of their body is seen, not better
 //! matches. A wider window or gate (`AZ=8`, `GATE=2.5`) matches more cells but moves
-//! their error into the hidden ones: 1.16 and 1.18 m/s on t1-13d13s.
+//! their error into the hidden ones: 1.16 and 1.18 m/s on t1-13d13s. Moving every cell of
+//! a compact surface with the body most of its matched cells fell on (a majority vote; the
+//! cells with no match or a match elsewhere included) took it to 1.18 and the movers'
+//! displacement error in `p2m flow-eval` 3-11 % below `rigid`'s, but the map planner
+//! reading it flew 87 / 58 / 8 / 30 / 75 % and 100 / 92 / 72 % against 89 / 58 / 16 / 34 /
+//! 76 % and 99 / 97 / 64 % (100 trials, seed 0), so it is not in the tree.
 
 use p2m_core::assoc::{AssocConfig, Scratch};
 use p2m_core::flow::RawFlow;

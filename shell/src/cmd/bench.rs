@@ -15,7 +15,7 @@ use p2m_sim::plot::row_svg;
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario::{self, Scenario, ROWS};
 
-use crate::shipped::{default_flow, ASSOCIATION, ASSOCIATION_RIGID, PAPER_POLICY, SHIPPED_POLICY};
+use crate::shipped::{default_flow, ASSOCIATION, PAPER_POLICY, SHIPPED_POLICY};
 
 /// Run benchmark rows: N seeded trials each, in parallel on all cores, and report per row
 /// the success rate, average speed, tick latency, path ratio, safety distance and minimum
@@ -80,9 +80,8 @@ pub struct Args {
     /// and the drone's positions, no frames, no network; it gives the change of range too),
     /// `association-rigid` for it with each compact surface moved as one body
     /// (`p2m_core::assoc::Motion::Rigid`: the motion across the line of sight that the
-    /// default's nearest matches miss; no shipped policy is trained on it yet, so `p2m fly`
-    /// does not take it) or `none` (flow channels zero: for a policy trained without
-    /// flow). Default: the
+    /// default's nearest matches miss) or `none` (flow channels zero: for a policy trained
+    /// without flow). Default: the
     /// policy's own, `association` for a range-flow policy (the shipped one) and the int8
     /// network models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm); for the
     /// map planners, `association`.
@@ -131,11 +130,10 @@ impl Flow {
 
 /// Loads the flow stage `flow` names (as `--flow`).
 fn load_flow(flow: &str) -> Result<Flow, String> {
-    Ok(match flow {
-        "block" => Flow::Block,
-        ASSOCIATION => Flow::Association(p2m_core::assoc::AssocConfig::DEFAULT),
-        ASSOCIATION_RIGID => Flow::Association(p2m_core::assoc::AssocConfig::RIGID),
-        "none" => Flow::None,
+    Ok(match (flow, crate::shipped::association(flow)) {
+        (_, Some(c)) => Flow::Association(c),
+        ("block", _) => Flow::Block,
+        ("none", _) => Flow::None,
         _ => {
             let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
             if flow.ends_with(".onnx") {

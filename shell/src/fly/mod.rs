@@ -22,7 +22,6 @@ use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavSeverity;
-use p2m_core::assoc::AssocConfig;
 use p2m_core::flow::{BlockMatcher, FlowEstimator};
 use p2m_core::frame::{Mount, Quat};
 use p2m_core::geometry::GeometryConfig;
@@ -106,12 +105,11 @@ pub fn load_models(cfg: &FlyConfig) -> Result<Models, String> {
     // that picks the flow stage where `models.flow` is unset.
     let layout = configured_pipeline(cfg, &policy, p2m_core::NoFlow)?.obs_layout();
     let flow_name = cfg.models.flow_for(layout).to_string();
-    let flow = match flow_name.as_str() {
-        "block" => FlowChoice::Block,
-        crate::shipped::ASSOCIATION => FlowChoice::Association(AssocConfig::DEFAULT),
-        crate::shipped::ASSOCIATION_RIGID => FlowChoice::Association(AssocConfig::RIGID),
-        "none" => FlowChoice::None,
-        f => {
+    let flow = match (flow_name.as_str(), crate::shipped::association(&flow_name)) {
+        (_, Some(c)) => FlowChoice::Association(c),
+        ("block", _) => FlowChoice::Block,
+        ("none", _) => FlowChoice::None,
+        (f, None) => {
             let bytes = std::fs::read(f).map_err(|e| format!("models.flow {f}: {e}"))?;
             let net = crate::flow_kernels::load(&bytes, kernels)
                 .map_err(|e| format!("models.flow {f}: {e}"))?;
