@@ -59,16 +59,17 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&an.worlds, &an.fit, &an.stage, &an.eval, an.map_teacher, an.map_teacher_knows_motion),
         (&a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
-    // The same recipe on rigid bodies differs in the flow and the outputs only, and its
-    // flow stage is the rigid association.
+    // The same recipe on rigid bodies (its first five stages) differs in the flow and the
+    // outputs only, and its flow stage is the rigid association.
     let g = parse("train/policy-rigid.toml");
     assert_eq!(g.flow, "association-rigid");
     assert_eq!(g.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::RIGID)));
     assert_eq!(a.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::DEFAULT)));
     assert_eq!(
-        (&g.obs, &g.worlds, &g.fit, &g.stage, &g.eval, g.map_teacher, g.map_teacher_knows_motion),
-        (&a.obs, &a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
+        (&g.obs, &g.worlds, &g.fit, &g.eval, g.map_teacher, g.map_teacher_knows_motion),
+        (&a.obs, &a.worlds, &a.fit, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
+    assert!(g.stage.len() == 5 && a.stage[..5] == g.stage[..]);
     assert_ne!((&g.out, &g.run_dir, &g.card), (&a.out, &a.run_dir, &a.card));
     let e = Config::parse(&rt.replacen("obs = \"range-flow\"\n", "obs = \"range\"\n", 1), "p.toml")
         .unwrap_err();
