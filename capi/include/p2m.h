@@ -54,7 +54,7 @@ extern "C" {
 
 #define P2M_ERR_NULL (-1)    /* a required pointer is NULL */
 #define P2M_ERR_ALIGN (-2)   /* the pipeline storage is not P2M_PIPELINE_ALIGN-aligned */
-#define P2M_ERR_CONFIG (-3)  /* window_ms out of range (1..=120) */
+#define P2M_ERR_CONFIG (-3)  /* window_ms out of range (1..=120), or an unknown motion */
 #define P2M_ERR_MODEL (-4)   /* the model file was refused (damaged, wrong shape, NaN...) */
 #define P2M_ERR_BATCHES (-5) /* more than P2M_MAX_BATCHES batches in one tick */
 #define P2M_ERR_UNINIT (-6)  /* p2m_pipeline_init has not succeeded on this storage */

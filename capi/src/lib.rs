@@ -114,7 +114,8 @@ pub struct P2mCommand {
 pub const ERR_NULL: i32 = -1;
 /// The pipeline storage is not aligned to `P2M_PIPELINE_ALIGN`.
 pub const ERR_ALIGN: i32 = -2;
-/// The window length is out of range.
+/// The window length is out of range, or `p2m_pipeline_assoc_init_motion`'s `motion` is
+/// none of `P2M_MOTION_*`.
 pub const ERR_CONFIG: i32 = -3;
 /// The model file was refused.
 pub const ERR_MODEL: i32 = -4;
@@ -369,7 +370,8 @@ pub const MOTION_RIGID: u32 = 1;
 /// (`P2M_MOTION_*`, as `p2m bench --flow association` and `association-rigid`): with rigid
 /// bodies a column or a walker sliding across the line of sight reads its motion where the
 /// nearest matches read it near zero. The same storage and `p2m_pipeline_assoc_tick`;
-/// `P2M_ERR_CONFIG` for another `motion`.
+/// `P2M_ERR_CONFIG` for another `motion` (checked after the pointers; like a bad
+/// `window_ms`, it leaves the storage uninitialised).
 ///
 /// # Safety
 /// As [`p2m_pipeline_assoc_init`].
@@ -382,16 +384,26 @@ pub unsafe extern "C" fn p2m_pipeline_assoc_init_motion(
     motion: u32,
 ) -> i32 {
     use p2m_core::assoc::AssocConfig;
+    let s = match slot_ptr::<_, Associator>(p) {
+        Ok(s) => s,
+        Err(e) => return e,
+    };
     let cfg = match motion {
-        MOTION_NEAREST => AssocConfig::DEFAULT,
-        MOTION_RIGID => AssocConfig::RIGID,
-        _ => return ERR_CONFIG,
+        MOTION_NEAREST => Some(AssocConfig::DEFAULT),
+        MOTION_RIGID => Some(AssocConfig::RIGID),
+        _ => None,
     };
-    let Some(a) = Associator::new(cfg) else {
-        return ERR_CONFIG;
+    // The config set in place (no copy of the associator on the stack), as the int8
+    // pipeline loads its network.
+    let prepare = |q: &mut Pipeline<Associator>| match cfg {
+        Some(c) if q.estimator_mut().set_config(c) => Ok(()),
+        _ => Err(ERR_CONFIG),
     };
-    // SAFETY: the caller's contract, and a `p2m_pipeline_assoc` holds a `Slot<Associator>`.
-    unsafe { init_at(p, Pipeline::blank(a), model, model_len, window_ms) }
+    // SAFETY: non-null and aligned (checked), and a `p2m_pipeline_assoc` holds a
+    // `Slot<Associator>`; the caller's contract on `model`.
+    unsafe {
+        init_in(s, Pipeline::blank(Associator::DEFAULT), prepare, model, model_len, window_ms)
+    }
 }
 
 /// One tick of the pipeline in `s`.

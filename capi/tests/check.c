@@ -141,7 +141,7 @@ static p2m_pipeline_assoc pipeline_assoc;
 static uint32_t assoc_motion = P2M_MOTION_NEAREST;
 
 /* p2m_pipeline_assoc_init_motion with assoc_motion, or p2m_pipeline_assoc_init for the
- * nearest matches (which the two must agree on). */
+ * nearest matches (check_assoc then replays p2m_pipeline_assoc_init_motion's too). */
 static int32_t init(p2m_pipeline_assoc *p, const uint8_t *model, size_t len, uint32_t window_ms) {
     if (assoc_motion == P2M_MOTION_NEAREST) return p2m_pipeline_assoc_init(p, model, len, window_ms);
     return p2m_pipeline_assoc_init_motion(p, model, len, window_ms, assoc_motion);
@@ -171,6 +171,14 @@ static int check_assoc(char **argv, const char *what) {
     }
     if (init(&pipeline_assoc, model, mlen, 100) != 0) { fprintf(stderr, "assoc init failed\n"); return 1; }
     int r = replay(what, tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
+    /* The nearest matches named by P2M_MOTION_NEAREST: the same commands. */
+    if (r == 0 && assoc_motion == P2M_MOTION_NEAREST) {
+        if (p2m_pipeline_assoc_init_motion(&pipeline_assoc, model, mlen, 100, P2M_MOTION_NEAREST) != 0) {
+            fprintf(stderr, "assoc init with P2M_MOTION_NEAREST failed\n");
+            return 1;
+        }
+        r = replay("assoc P2M_MOTION_NEAREST", tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
+    }
     /* An initialised p2m_pipeline_assoc passed as another storage type reads as uninitialised. */
     if (r == 0 && tick_int8(&pipeline_assoc, 0, NULL, 0, &s0, goal0, &cmd) != P2M_ERR_UNINIT) {
         fprintf(stderr, "a p2m_pipeline_assoc passed to p2m_pipeline_int8_tick was not refused\n");

@@ -830,6 +830,18 @@ impl Associator {
         resets: 0,
     };
 
+    /// Takes `cfg` and forgets the history, in place (an associator is about 157 KiB: no
+    /// copy of it on the stack); `false`, and nothing changed, where a field of `cfg` is out
+    /// of range.
+    pub fn set_config(&mut self, cfg: AssocConfig) -> bool {
+        if !cfg.is_valid() {
+            return false;
+        }
+        self.cfg = cfg;
+        self.clear();
+        true
+    }
+
     /// An associator with `cfg`, or `None` where a field is out of range.
     pub fn new(cfg: AssocConfig) -> Option<Associator> {
         cfg.is_valid().then_some(Associator { cfg, ..Self::DEFAULT })
@@ -1130,7 +1142,20 @@ mod tests {
         ] {
             assert!(!c.is_valid(), "{c:?}");
             assert!(Associator::new(c).is_none());
+            // In place: refused and nothing changed.
+            let mut a = Associator::DEFAULT;
+            assert!(!a.set_config(c));
+            assert_eq!(*a.config(), AssocConfig::DEFAULT);
         }
+        // A valid one is taken and the history forgotten.
+        let mut a = Associator::DEFAULT;
+        let g = grid([0.0; 3], 4.0, None);
+        for _ in 0..3 {
+            run(&mut a, &g, [0.0; 3]);
+        }
+        assert_eq!(a.len, 3);
+        assert!(a.set_config(AssocConfig::RIGID));
+        assert_eq!((*a.config(), a.len), (AssocConfig::RIGID, 0));
     }
 
     #[test]

@@ -241,6 +241,9 @@ fn pipeline_ticks_match_the_recorded_commands() {
     check("range-flow network", replay_capi(&mut q, &ticks), "capi/expected_range.bin");
     drop(q);
     use p2m_core::assoc::{AssocConfig, Associator};
+    // Rigid bodies fly other commands than the nearest matches on these ticks (else the
+    // recorder could have recorded one config twice).
+    assert_ne!(read("capi/expected_assoc.bin"), read("capi/expected_assoc_rigid.bin"));
     for (policy, assoc, file) in [
         (&range, AssocConfig::DEFAULT, "capi/expected_assoc.bin"),
         (&paper, AssocConfig::DEFAULT, "capi/expected_assoc_paper.bin"),

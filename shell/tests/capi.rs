@@ -76,5 +76,8 @@ fn c_program_reproduces_the_rust_pipeline() {
         assert!(out.status.success(), "{model}: {text}{}", String::from_utf8_lossy(&out.stderr));
         let name = if rigid { "assoc rigid: 80 ticks" } else { "assoc: 80 ticks" };
         assert!(text.contains(name) && text.contains("0 mismatches"), "{text}");
+        if !rigid {
+            assert!(text.contains("assoc P2M_MOTION_NEAREST: 80 ticks"), "{text}");
+        }
     }
 }

@@ -10,7 +10,7 @@
 //! each class: its share of the cells, its share of the squared error, and its rms. A
 //! last split puts the `large` cells by what the truth and the estimate say: the estimate
 //! of the opposite sign, or near zero (|est| < 0.2 m/s) with a truth beyond 1 m/s; and one
-//! the `unmatched` cells the newer scan sees.
+//! for the `unmatched` cells the newer scan sees.
 //!
 //! Measured (2026-12-24, 10 trials, seed 1000, `rigid`; `nearest` within 0.01 m/s on
 //! t1-13d13s): on t1-13d13s / t2-fast / held-walk / held-stop the moving cells' rms is
@@ -18,8 +18,8 @@
 //! (`hidden`, and the `unmatched` less `unmatched: seen`) hold 34 / 57 / 72 / 43 % of the
 //! squared error: estimated perfectly on every cell the newer scan sees, the rows would
 //! still read 0.71 / 0.50 / 0.66 / 0.66 m/s. The matched, seen cells are 0.25-0.30 m/s off
-//! on most of them (`small`, 63-79 % of the cells). So the 0.6 m/s the issue asks for
-//! needs the hidden points' motion from what else of their body is seen, not better
+//! on most of them (`small`, 63-79 % of the cells). So on three of the four rows the 0.6
+//! m/s the issue asks for needs the hidden points' motion from what else of their body is seen, not better
 //! matches. A wider window or gate (`AZ=8`, `GATE=2.5`) matches more cells but moves
 //! their error into the hidden ones: 1.16 and 1.18 m/s on t1-13d13s. Moving every cell of
 //! a compact surface with the body most of its matched cells fell on (a majority vote; the

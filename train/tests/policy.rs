@@ -59,8 +59,8 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&an.worlds, &an.fit, &an.stage, &an.eval, an.map_teacher, an.map_teacher_knows_motion),
         (&a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
-    // The same recipe on rigid bodies (its first five stages) differs in the flow and the
-    // outputs only, and its flow stage is the rigid association.
+    // The same recipe on rigid bodies differs in the flow, the outputs and its stages (the
+    // first five), and its flow stage is the rigid association.
     let g = parse("train/policy-rigid.toml");
     assert_eq!(g.flow, "association-rigid");
     assert_eq!(g.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::RIGID)));
