@@ -125,6 +125,17 @@ impl AssocConfig {
     /// flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids segmented every tick.
     pub const RIGID: AssocConfig = AssocConfig { motion: Motion::Rigid, ..Self::DEFAULT };
 
+    /// The config a flow stage's name gives (`p2m bench --flow`, `models.flow`, the
+    /// trainer's `flow`): `association` is [`AssocConfig::DEFAULT`], `association-rigid`
+    /// [`AssocConfig::RIGID`]; `None` for any other name.
+    pub fn named(name: &str) -> Option<AssocConfig> {
+        match name {
+            "association" => Some(Self::DEFAULT),
+            "association-rigid" => Some(Self::RIGID),
+            _ => None,
+        }
+    }
+
     /// Whether every field is in its range.
     pub fn is_valid(&self) -> bool {
         (1..=MAX_GAP).contains(&usize::from(self.gap_ticks))
@@ -1132,6 +1143,9 @@ mod tests {
     #[test]
     fn configs_out_of_range_are_refused() {
         assert!(AssocConfig::DEFAULT.is_valid());
+        assert_eq!(AssocConfig::named("association"), Some(AssocConfig::DEFAULT));
+        assert_eq!(AssocConfig::named("association-rigid"), Some(AssocConfig::RIGID));
+        assert_eq!(AssocConfig::named("block"), None);
         for c in [
             AssocConfig { gap_ticks: 0, ..AssocConfig::DEFAULT },
             AssocConfig { gap_ticks: 26, ..AssocConfig::DEFAULT },

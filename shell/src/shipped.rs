@@ -1,7 +1,6 @@
 //! The shipped models, where the commands find them from the repository root, and the flow
 //! stage each observation layout flies with by default.
 
-use p2m_core::assoc::AssocConfig;
 use p2m_core::nn::ObsLayout;
 
 /// The shipped policy, the default of `p2m demo`, `p2m bench` and `p2m fly`: the
@@ -16,21 +15,9 @@ pub const PAPER_POLICY: &str = "models/paper/policy.p2mm";
 pub const SHIPPED_FLOW: &str = "models/flow.p2mm";
 
 /// Motion by association in space (`p2m_core::assoc`), which reads the fine grids and the
-/// drone's positions instead of the frames; as a flow stage's name (`--flow`, `models.flow`).
+/// drone's positions instead of the frames; as a flow stage's name (`--flow`, `models.flow`;
+/// `p2m_core::assoc::AssocConfig::named` gives it and `association-rigid` their configs).
 pub const ASSOCIATION: &str = "association";
-
-/// `--flow`'s name for motion by association with each compact surface moved as one body
-/// (`p2m_core::assoc::AssocConfig::RIGID`).
-pub const ASSOCIATION_RIGID: &str = "association-rigid";
-
-/// The config of motion by association a flow stage's name gives, where it names one.
-pub fn association(name: &str) -> Option<AssocConfig> {
-    match name {
-        ASSOCIATION => Some(AssocConfig::DEFAULT),
-        ASSOCIATION_RIGID => Some(AssocConfig::RIGID),
-        _ => None,
-    }
-}
 
 /// The flow stage a policy of `layout` flies with where none is named: motion by
 /// association for a range-flow policy (the shipped one's), the paper's int8 flow network

@@ -130,7 +130,7 @@ impl Flow {
 
 /// Loads the flow stage `flow` names (as `--flow`).
 fn load_flow(flow: &str) -> Result<Flow, String> {
-    Ok(match (flow, crate::shipped::association(flow)) {
+    Ok(match (flow, p2m_core::assoc::AssocConfig::named(flow)) {
         (_, Some(c)) => Flow::Association(c),
         ("block", _) => Flow::Block,
         ("none", _) => Flow::None,
@@ -270,10 +270,7 @@ pub fn controller_factory(
                 with(&n, &bytes, &lidar, *net, how)
             }
             Flow::Onnx(t) => with(&n, &bytes, &lidar, t.share(), how),
-            Flow::Association(c) => {
-                let a = p2m_core::Associator::new(*c).ok_or("the association's config")?;
-                with(&n, &bytes, &lidar, a, how)
-            }
+            Flow::Association(c) => with(&n, &bytes, &lidar, crate::fly::associator(*c)?, how),
         }
     };
     Ok(Controllers {

@@ -105,7 +105,7 @@ pub fn load_models(cfg: &FlyConfig) -> Result<Models, String> {
     // that picks the flow stage where `models.flow` is unset.
     let layout = configured_pipeline(cfg, &policy, p2m_core::NoFlow)?.obs_layout();
     let flow_name = cfg.models.flow_for(layout).to_string();
-    let flow = match (flow_name.as_str(), crate::shipped::association(&flow_name)) {
+    let flow = match (flow_name.as_str(), p2m_core::assoc::AssocConfig::named(&flow_name)) {
         (_, Some(c)) => FlowChoice::Association(c),
         ("block", _) => FlowChoice::Block,
         ("none", _) => FlowChoice::None,

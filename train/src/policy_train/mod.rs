@@ -309,11 +309,10 @@ impl Config {
     /// # Errors
     /// The file cannot be read.
     pub fn flow_spec(&self) -> Result<FlowSpec, String> {
-        match self.flow.as_str() {
-            "none" => Ok(FlowSpec::None),
-            "association" => Ok(FlowSpec::Association(AssocConfig::DEFAULT)),
-            "association-rigid" => Ok(FlowSpec::Association(AssocConfig::RIGID)),
-            f => std::fs::read(f).map(FlowSpec::Model).map_err(|e| format!("{f}: {e}")),
+        match (self.flow.as_str(), AssocConfig::named(&self.flow)) {
+            (_, Some(c)) => Ok(FlowSpec::Association(c)),
+            ("none", _) => Ok(FlowSpec::None),
+            (f, None) => std::fs::read(f).map(FlowSpec::Model).map_err(|e| format!("{f}: {e}")),
         }
     }
 }
