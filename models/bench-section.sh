@@ -33,6 +33,6 @@ grep '^|' "out/bench/$name-held.md"
 echo
 beside=(--beside "$name=out/bench/$name.json" --beside "$name=out/bench/$name-held.json")
 for b in "$@"; do beside+=(--beside "$b"); done
-echo "    p2m bench ${beside[*]}"
+printf '    p2m bench'; printf ' %q' "${beside[@]}"; echo
 echo
 "$p2m" bench "${beside[@]}"

@@ -20,18 +20,17 @@
  * p2m_pipeline_assoc has motion by association as the flow stage (no flow model: each
  * cell's point is matched with the nearest hit of the fine grid 0.2 s older, placed in the
  * world by the drone's positions; all three channels, the change of range included), for a
- * policy of either layout. The shipped policy (models/policy.p2mm, the range-flow layout)
- * flies on it; the paper-layout policy (models/paper/policy.p2mm) on p2m_pipeline_int8
- * with models/flow.p2mm:
+ * policy of either layout. p2m_pipeline_assoc_init takes the nearest matches as the
+ * motion (models/policy-nearest.p2mm was trained on them); p2m_pipeline_assoc_init_motion
+ * names the way matches become motion: P2M_MOTION_RIGID moves each compact surface as one
+ * body (a column or a walker sliding across the line of sight reads its motion, where the
+ * nearest matches read it near zero). The shipped policy (models/policy.p2mm, the
+ * range-flow layout) flies on P2M_MOTION_RIGID; the paper-layout policy
+ * (models/paper/policy.p2mm) on p2m_pipeline_int8 with models/flow.p2mm:
  *
  *   static p2m_pipeline_assoc a;                   // 2 MiB
- *   p2m_pipeline_assoc_init(&a, model, model_len, 100);
+ *   p2m_pipeline_assoc_init_motion(&a, model, model_len, 100, P2M_MOTION_RIGID);
  *   p2m_pipeline_assoc_tick(&a, now_us, batches, n, &state, goal, &cmd);
- *
- * p2m_pipeline_assoc_init_motion builds the same storage with the way matches become motion
- * named: P2M_MOTION_RIGID moves each compact surface as one body (a column or a walker
- * sliding across the line of sight reads its motion, where the nearest matches read it near
- * zero); p2m_pipeline_assoc_tick ticks it.
  *
  * The numbers below are asserted by the Rust side at compile time and by the C test
  * (capi/tests/check.c) at run time.

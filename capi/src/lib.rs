@@ -369,7 +369,8 @@ pub const MOTION_RIGID: u32 = 1;
 /// As [`p2m_pipeline_assoc_init`] with the way matches become motion named by `motion`
 /// (`P2M_MOTION_*`, as `p2m bench --flow association` and `association-rigid`): with rigid
 /// bodies a column or a walker sliding across the line of sight reads its motion where the
-/// nearest matches read it near zero. The same storage and `p2m_pipeline_assoc_tick`;
+/// nearest matches read it near zero; the shipped policy (models/policy.p2mm) flies on
+/// `P2M_MOTION_RIGID`. The same storage and `p2m_pipeline_assoc_tick`;
 /// `P2M_ERR_CONFIG` for another `motion` (checked after the pointers; like a bad
 /// `window_ms`, it leaves the storage uninitialised).
 ///

@@ -79,7 +79,7 @@ pub enum Motion {
     /// From the match to the point: their fine cells' offset and the difference of their
     /// ranges, then the median over the cell's surface. The aperture limits it: a column
     /// sliding across the line of sight matches its own nearest point, so its motion
-    /// across reads near zero ([`AssocConfig::DEFAULT`], the shipped policy's).
+    /// across reads near zero ([`AssocConfig::DEFAULT`]; models/policy-nearest.p2mm's).
     Nearest,
     /// Each compact surface (one no wider than 1.5 m: a column, a walker) moved as one
     /// body, its horizontal motion the shift of its points' centroid from the older surface
@@ -111,7 +111,8 @@ impl AssocConfig {
         motion: Motion::Nearest,
     };
 
-    /// [`AssocConfig::DEFAULT`] with [`Motion::Rigid`]. The map planner reading its
+    /// [`AssocConfig::DEFAULT`] with [`Motion::Rigid`], the shipped policy's
+    /// (models/policy.p2mm, `p2m bench --flow association-rigid`). The map planner reading its
     /// channels (`p2m bench --all --trials 100 --controller map-expert-range --flow
     /// association-rigid`, seed 0) flew 89 / 58 / 16 / 34 / 76 % on Table I and 99 / 97 / 64
     /// % on Table II against 87 / 43 / 11 / 29 / 73 % and 100 / 92 / 66 % on the default's;

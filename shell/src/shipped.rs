@@ -4,7 +4,8 @@
 use p2m_core::nn::ObsLayout;
 
 /// The shipped policy, the default of `p2m demo`, `p2m bench` and `p2m fly`: the
-/// range-flow observation (4 x 36 x 6), flown on motion by association (models/policy.md).
+/// range-flow observation (4 x 36 x 6), flown on motion by association with rigid bodies
+/// (models/policy.md).
 pub const SHIPPED_POLICY: &str = "models/policy.p2mm";
 
 /// The paper-layout policy: the paper's 3 x 36 x 6 observation, flown on the int8 flow
@@ -14,17 +15,19 @@ pub const PAPER_POLICY: &str = "models/paper/policy.p2mm";
 /// The int8 flow network of the paper's form, the paper-layout policy's flow stage.
 pub const SHIPPED_FLOW: &str = "models/flow.p2mm";
 
-/// Motion by association in space (`p2m_core::assoc`), which reads the fine grids and the
-/// drone's positions instead of the frames; as a flow stage's name (`--flow`, `models.flow`;
-/// `p2m_core::assoc::AssocConfig::named` gives it and `association-rigid` their configs).
-pub const ASSOCIATION: &str = "association";
+/// The shipped policy's flow stage, by its name (`--flow`, `models.flow`): motion by
+/// association in space (`p2m_core::assoc`), which reads the fine grids and the drone's
+/// positions instead of the frames, each compact surface moved as one body
+/// (`AssocConfig::RIGID`; `p2m_core::assoc::AssocConfig::named` gives the config of this
+/// name and of `association`, the nearest matches that models/policy-nearest.p2mm flies on).
+pub const SHIPPED_ASSOCIATION: &str = "association-rigid";
 
 /// The flow stage a policy of `layout` flies with where none is named: motion by
-/// association for a range-flow policy (the shipped one's), the paper's int8 flow network
-/// for a paper-layout one.
+/// association with rigid bodies for a range-flow policy (the shipped one's), the paper's
+/// int8 flow network for a paper-layout one.
 pub fn default_flow(layout: ObsLayout) -> &'static str {
     match layout {
         ObsLayout::Paper => SHIPPED_FLOW,
-        ObsLayout::RangeFlow => ASSOCIATION,
+        ObsLayout::RangeFlow => SHIPPED_ASSOCIATION,
     }
 }

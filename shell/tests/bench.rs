@@ -101,25 +101,28 @@ fn the_shipped_policy_flies_by_default_deterministically() {
         let v: serde_json::Value = serde_json::from_slice(&json).unwrap();
         (t, json, v)
     };
-    // The shipped policy reads the range-flow observation, on motion by association where
-    // no flow stage is named.
+    // The shipped policy reads the range-flow observation, on motion by association with
+    // rigid bodies where no flow stage is named.
     let (table, a, v) = run("2", "a.json", &[]);
     assert!(table.contains("| t1-7d7s | policy | 3 |"), "{table}");
-    assert!(table.contains("the range-flow-4x36x6 observation, flow stage association"), "{table}");
+    assert!(
+        table.contains("the range-flow-4x36x6 observation, flow stage association-rigid"),
+        "{table}"
+    );
     assert_eq!(v[0]["obs_layout"], "range-flow-4x36x6", "{}", v[0]);
-    assert_eq!(v[0]["flow"], "association", "{}", v[0]);
+    assert_eq!(v[0]["flow"], "association-rigid", "{}", v[0]);
     assert!(v[0].get("flow_kernels").is_none(), "no int8 network: {}", v[0]);
     let (_, b, _) = run("1", "b.json", &[]);
     assert_eq!(a, b, "the policy's trials are byte-identical across thread counts");
-    let (_, named, _) = run("2", "named.json", &["--flow", "association"]);
-    assert_eq!(a, named, "association is the default flow stage");
-    // Motion by association with rigid bodies is another flow stage of the same layout:
-    // named as such, other flights (the same trials as with association would mean the
-    // name did not reach the stage).
-    let (t, rigid, v) = run("2", "rigid.json", &["--flow", "association-rigid"]);
-    assert!(t.contains("flow stage association-rigid"), "{t}");
-    assert_eq!(v[0]["flow"], "association-rigid", "{}", v[0]);
-    assert_ne!(a, rigid);
+    let (_, named, _) = run("2", "named.json", &["--flow", "association-rigid"]);
+    assert_eq!(a, named, "association-rigid is the default flow stage");
+    // The nearest matches are another flow stage of the same layout: named as such, other
+    // flights (the same trials as the default's would mean the name did not reach the
+    // stage).
+    let (t, nearest, v) = run("2", "nearest.json", &["--flow", "association"]);
+    assert!(t.contains("flow stage association\n"), "{t}");
+    assert_eq!(v[0]["flow"], "association", "{}", v[0]);
+    assert_ne!(a, nearest);
     // Without flow it is another policy input, so other flights.
     let (t, c, _) = run("2", "c.json", &["--flow", "none"]);
     assert!(t.contains("| t1-7d7s | policy | 3 |"), "{t}");
@@ -257,7 +260,8 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let (table, a) = run("a.json", fast, "2", "none");
     assert!(table.contains("| t2-fast |"), "{table}");
     assert!(
-        table.contains("int8 net, range net, association |") && !table.contains("float net"),
+        table.contains("int8 net, range net, association (rigid) |")
+            && !table.contains("float net"),
         "{table}"
     );
     let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
@@ -302,32 +306,34 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     assert_eq!(est[3]["range_rate"], "its range channel");
     let range_rms = est[3]["range_rate_rms_moving"].as_f64().unwrap();
     assert!(range_rms < 0.8 * zero_rms, "range network {range_rms} vs zero {zero_rms}");
-    // Motion by association (the fine grids and positions, no frames) is the last row, on
-    // its own channel; it beats the network on the movers and halves its error on static
-    // cells (0.68 and 0.42 against 0.95 and 0.90 m/s rms over 10 trials).
-    assert_eq!(est[4]["estimator"], "association");
+    // Motion by association with rigid bodies (the fine grids and positions, no frames; the
+    // shipped policy's flow stage) is the last row, on its own channel; it beats the network
+    // on the movers and halves its error on static cells (0.68 and 0.42 against 0.95 and
+    // 0.90 m/s rms over 10 trials for the nearest matches, within 0.03 m/s of these).
+    assert_eq!(est[4]["estimator"], "association_rigid");
     assert_eq!(est[4]["range_rate"], "its range channel");
     let rms = |k: usize, c: &str| est[k][c].as_f64().unwrap();
     let (a_m, a_s) = (rms(4, "range_rate_rms_moving"), rms(4, "range_rate_rms_static"));
     assert!(a_m < range_rms, "association {a_m} vs range network {range_rms}");
     assert!(a_s < 0.7 * rms(3, "range_rate_rms_static"), "association static {a_s}");
-    // With each compact surface moved as one body (`--association rigid`) association's
-    // movers are nearer the truth (2.00 against 2.55 pixels over 10 trials); the other rows
-    // are the same estimators on the same flights, so the same numbers.
+    // With the nearest matches (`--association nearest`) association's movers are further
+    // from the truth (2.55 against 2.00 pixels over 10 trials): each compact surface moved
+    // as one body reads the motion across the line of sight; the other rows are the same
+    // estimators on the same flights, so the same numbers.
     let out = ok(p2m()
         .args(["flow-eval", "--trials", "2", "--quiet", "--float-model", "none"])
-        .args(["--row", "t2-fast", "--association", "rigid", "--json"])
-        .arg(d.join("rigid.json"))
+        .args(["--row", "t2-fast", "--association", "nearest", "--json"])
+        .arg(d.join("nearest.json"))
         .output()
         .unwrap());
-    assert!(out.contains("| t2-fast |") && out.contains("association (rigid) |"), "{out}");
+    assert!(out.contains("| t2-fast |") && out.contains("range net, association |"), "{out}");
     let r: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(d.join("rigid.json")).unwrap()).unwrap();
-    let rigid = r[0]["estimators"].as_array().unwrap();
-    assert_eq!(rigid[..4], est[..4]);
-    assert_eq!(rigid[4]["estimator"], "association_rigid");
-    let (body, nearest) = (rigid[4]["epe_moving"].as_f64().unwrap(), rms(4, "epe_moving"));
-    assert!(body < 0.9 * nearest, "rigid {body} against nearest {nearest} pixels");
+        serde_json::from_slice(&std::fs::read(d.join("nearest.json")).unwrap()).unwrap();
+    let nearest = r[0]["estimators"].as_array().unwrap();
+    assert_eq!(nearest[..4], est[..4]);
+    assert_eq!(nearest[4]["estimator"], "association");
+    let (body, near) = (rms(4, "epe_moving"), nearest[4]["epe_moving"].as_f64().unwrap());
+    assert!(body < 0.9 * near, "rigid {body} against nearest {near} pixels");
 
     // The float network it was quantised from (models/flow.onnx through tract, unoptimised
     // in test builds: on a short flight): issue 5 asks the int8 one to be within 10 % of
@@ -337,7 +343,7 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let (table, b) = run("b.json", short, "1", "models/flow.onnx");
     assert!(
         table.contains("| t2-fast-short |")
-            && table.contains("float net, range net, association |"),
+            && table.contains("float net, range net, association (rigid) |"),
         "{table}"
     );
     let b: serde_json::Value = serde_json::from_slice(&b).unwrap();
@@ -414,8 +420,8 @@ fn a_range_flow_policy_needs_a_range_flow_stage() {
         .output()
         .unwrap());
     assert!(out.contains("| t2-fast-short | policy | 1 |"), "{out}");
-    // The map planner sees through the shipped range-flow policy's pipeline on association
-    // by default, and through the paper-layout one's behind a flow stage without range.
+    // The map planner sees through the shipped range-flow policy's pipeline on its flow
+    // stage by default, and through the paper-layout one's behind a flow stage without range.
     for (flow, layout) in [(None, "range-flow-4x36x6"), (Some("models/flow.p2mm"), "paper-3x36x6")]
     {
         let mut c = p2m();
@@ -426,7 +432,7 @@ fn a_range_flow_policy_needs_a_range_flow_stage() {
             c.args(["--flow", f]);
         }
         let out = ok(c.output().unwrap());
-        let stage = flow.unwrap_or("association");
+        let stage = flow.unwrap_or("association-rigid");
         assert!(
             out.contains(&format!("map-expert: the {layout} observation, flow stage {stage}")),
             "{flow:?}: {out}"

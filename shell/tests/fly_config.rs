@@ -114,7 +114,8 @@ fn the_dry_run_names_the_flow_kernels_and_a_bad_choice_is_refused() {
     let (rc, out, _) = p2m(&["fly", "--config", &pinned, "--dry-run"]);
     assert_eq!(rc, 0);
     assert!(out.contains("flow kernels portable ("), "{out}");
-    // A typo is refused whatever the flow stage: here the shipped policy's, association.
+    // A typo is refused whatever the flow stage: here the shipped policy's, association
+    // with rigid bodies.
     let typo = write(
         &dir,
         "typo.toml",
@@ -136,7 +137,7 @@ fn the_dry_run_names_the_flow_kernels_and_a_bad_choice_is_refused() {
 }
 
 /// The dry run names the policy's observation layout and flow stage (the shipped range-flow
-/// policy on association by default, a paper-layout policy on the int8 network), and
+/// policy on association with rigid bodies by default, a paper-layout policy on the int8 network), and
 /// refuses a range-flow policy behind a flow stage that gives no change of range.
 #[test]
 fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
@@ -147,7 +148,7 @@ fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
     let (rc, out, err) = p2m(&["fly", "--config", &shipped, "--dry-run"]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("the policy reads the range-flow-4x36x6 observation"), "{out}");
-    assert!(out.contains("policy models/policy.p2mm, flow association;"), "{out}");
+    assert!(out.contains("policy models/policy.p2mm, flow association-rigid;"), "{out}");
     let paper = write(
         &dir,
         "paper.toml",
@@ -166,11 +167,11 @@ fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
     let (rc, out, err) = p2m(&["fly", "--config", &range, "--dry-run"]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("the policy reads the range-flow-4x36x6 observation"), "{out}");
-    // Motion by association with rigid bodies gives the change of range too.
-    let rigid = write(&dir, "rigid.toml", &models("association-rigid"));
-    let (rc, out, err) = p2m(&["fly", "--config", &rigid, "--dry-run"]);
+    // Motion by association on the nearest matches gives the change of range too.
+    let nearest = write(&dir, "nearest.toml", &models("association"));
+    let (rc, out, err) = p2m(&["fly", "--config", &nearest, "--dry-run"]);
     assert_eq!(rc, 0, "{err}");
-    assert!(out.contains("flow association-rigid;"), "{out}");
+    assert!(out.contains("flow association;"), "{out}");
     for flow in ["models/flow.p2mm", "block"] {
         let bad = write(&dir, "bad.toml", &models(flow));
         let (rc, _, err) = p2m(&["fly", "--config", &bad, "--dry-run"]);

@@ -140,10 +140,11 @@ fn sitl_flies_a_benchmark_trial_to_the_goal() {
     );
     assert_clean_flight(&o);
     assert_eq!(o.fly["goal_reached"], true);
-    // The shipped policy flies on motion by association (no int8 network), and says so.
-    assert_eq!(o.fly["flow"], "association", "{}", o.fly);
+    // The shipped policy flies on motion by association with rigid bodies (no int8
+    // network), and says so.
+    assert_eq!(o.fly["flow"], "association-rigid", "{}", o.fly);
     assert!(o.fly["flow_kernels"].is_null(), "{}", o.fly);
-    assert!(o.fly_log.contains("the flow stage is association"), "{}", o.fly_log);
+    assert!(o.fly_log.contains("the flow stage is association-rigid"), "{}", o.fly_log);
     let ap = &o.sitl["autopilot"];
     assert!(ap["onboard_heartbeats"].as_u64().unwrap_or(0) >= 5, "1 Hz heartbeats");
     assert!(ap["obstacle_messages"].as_u64().unwrap_or(0) >= 50, "OBSTACLE_DISTANCE at 10 Hz");
@@ -218,7 +219,7 @@ fn sitl_a_required_realtime_setting_that_is_refused_stops_before_the_first_setpo
 fn sitl_fault_lidar_stream_stops() {
     // Flown with the paper-layout policy on the int8 flow network, whose kernels the
     // flight names in its summary and its log (the other flights fly the shipped policy on
-    // association).
+    // association with rigid bodies).
     let fault = ["--fault-lidar-stop", &FAULT_AT_S.to_string()];
     let o = fault_flight_with("lidar-stop", 1, &fault, false, PAPER_MODELS);
     assert!(o.fly_ok, "p2m fly kept running and stopped cleanly:\n{}", o.fly_log);

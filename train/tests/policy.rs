@@ -43,10 +43,11 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     assert!(r.map_teacher && r.map_teacher_knows_motion);
     assert_eq!((&r.worlds, &r.fit, &r.stage, &r.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
     // The shipped policy (the default): that observation and teacher on motion by
-    // association, the range-flow policy's stages and more of DAgger.
+    // association with rigid bodies, the range-flow policy's stages and more of DAgger.
     let a = Config::parse(&text, "policy.toml").unwrap();
     assert_eq!(a.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow), "the default");
-    assert_eq!(a.flow, "association");
+    assert_eq!(a.flow, "association-rigid");
+    assert_eq!(a.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::RIGID)));
     assert!(a.map_teacher && a.map_teacher_knows_motion);
     assert_eq!((&a.worlds, &a.fit, &a.eval), (&c.worlds, &c.fit, &c.eval));
     assert!(a.stage.len() > r.stage.len() && a.stage[..r.stage.len()] == r.stage[..]);
@@ -59,18 +60,17 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&an.worlds, &an.fit, &an.stage, &an.eval, an.map_teacher, an.map_teacher_knows_motion),
         (&a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
-    // The same recipe on rigid bodies differs in the flow, the outputs and its stages (the
-    // first five), and its flow stage is the rigid association.
-    let g = parse("train/policy-rigid.toml");
-    assert_eq!(g.flow, "association-rigid");
-    assert_eq!(g.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::RIGID)));
-    assert_eq!(a.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::DEFAULT)));
+    // The same recipe on the nearest matches (the shipped policy before rigid bodies)
+    // differs in the flow and the outputs only, and its flow stage is the nearest matches.
+    let g = parse("train/policy-nearest.toml");
+    assert_eq!(g.flow, "association");
+    assert_eq!(g.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::DEFAULT)));
     assert_eq!(
-        (&g.obs, &g.worlds, &g.fit, &g.eval, g.map_teacher, g.map_teacher_knows_motion),
-        (&a.obs, &a.worlds, &a.fit, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
+        (&g.obs, &g.worlds, &g.fit, &g.stage, &g.eval, g.map_teacher, g.map_teacher_knows_motion),
+        (&a.obs, &a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
-    assert!(g.stage.len() == 5 && a.stage[..5] == g.stage[..]);
-    assert_ne!((&g.out, &g.run_dir, &g.card), (&a.out, &a.run_dir, &a.card));
+    assert_eq!(g.out, Path::new("models/policy-nearest.p2mm"));
+    assert_ne!((&g.run_dir, &g.card, &g.onnx), (&a.run_dir, &a.card, &a.onnx));
     let e = Config::parse(&rt.replacen("obs = \"range-flow\"\n", "obs = \"range\"\n", 1), "p.toml")
         .unwrap_err();
     assert!(e.contains("key `obs`") && e.contains("\"range\""), "{e}");

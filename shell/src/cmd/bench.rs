@@ -15,7 +15,7 @@ use p2m_sim::plot::row_svg;
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario::{self, Scenario, ROWS};
 
-use crate::shipped::{default_flow, ASSOCIATION, PAPER_POLICY, SHIPPED_POLICY};
+use crate::shipped::{default_flow, PAPER_POLICY, SHIPPED_ASSOCIATION, SHIPPED_POLICY};
 
 /// Run benchmark rows: N seeded trials each, in parallel on all cores, and report per row
 /// the success rate, average speed, tick latency, path ratio, safety distance and minimum
@@ -39,12 +39,12 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// `policy` (the shipped models/policy.p2mm: the range-flow observation on motion by
-    /// association), `expert` (the privileged planner),
+    /// association with rigid bodies), `expert` (the privileged planner),
     /// `expert-visible` (the planner against only the obstacles the drone's LiDAR has seen
     /// in the last 0.5 s), `map-expert` (the planner on the policy's own input: distance map,
     /// flow and state, through the core pipeline), `map-expert-range` (it, with each
     /// obstacle's motion along the line of sight from the flow stage's change of range: the
-    /// channel of a range-flow network or of `--flow association` where `--flow` is one, else
+    /// channel of a range-flow network or of motion by association where `--flow` is one, else
     /// the core's range-flow baseline along the pipeline's flow, `p2m_core::rangeflow`) or a
     /// policy model file
     /// (P2MMODEL);
@@ -80,11 +80,11 @@ pub struct Args {
     /// and the drone's positions, no frames, no network; it gives the change of range too),
     /// `association-rigid` for it with each compact surface moved as one body
     /// (`p2m_core::assoc::Motion::Rigid`: the motion across the line of sight that the
-    /// default's nearest matches miss) or `none` (flow channels zero: for a policy trained
-    /// without flow). Default: the
-    /// policy's own, `association` for a range-flow policy (the shipped one) and the int8
-    /// network models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm); for the
-    /// map planners, `association`.
+    /// nearest matches miss) or `none` (flow channels zero: for a policy trained without
+    /// flow). Default: the policy's own, `association-rigid` for a range-flow policy (the
+    /// shipped one; `association` for models/policy-nearest.p2mm) and the int8 network
+    /// models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm); for the map
+    /// planners, `association-rigid`.
     #[arg(long, value_name = "MODEL|ONNX|block|association|association-rigid|none")]
     pub flow: Option<String>,
     /// Fly nothing: print earlier runs' JSON (`--json`) side by side, one column per file
@@ -190,7 +190,7 @@ pub fn controller_factory(
     // stage gives no change of range.
     let map = kind == "map-expert" || kind == "map-expert-range";
     let range = kind == "map-expert-range";
-    let map_flow = match flow.unwrap_or(ASSOCIATION) {
+    let map_flow = match flow.unwrap_or(SHIPPED_ASSOCIATION) {
         f if map => Some((f, load_flow(f)?)),
         _ => None,
     };

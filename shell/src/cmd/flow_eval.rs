@@ -31,8 +31,9 @@ use serde::Serialize;
 /// flow. A network with a range-change output (`--range-model`, or a range-flow model as
 /// `--flow-model`) is scored on its own third channel instead.
 ///
-/// The last row, `association`, is motion by association in space (`p2m_core::assoc`), in
-/// the truth's terms: each older instant's cell followed into the newer instant's fine grid
+/// The last row, `association_rigid` (or `association`, `--association nearest`), is motion
+/// by association in space (`p2m_core::assoc`), the shipped policy's flow stage, in the
+/// truth's terms: each older instant's cell followed into the newer instant's fine grid
 /// (the grids placed from the drone's positions), all three channels its own.
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -68,11 +69,11 @@ pub struct Args {
     /// from its own third channel (`none`: no such row).
     #[arg(long, value_name = "FILE|none", default_value = "models/flow-range.p2mm")]
     pub range_model: PathBuf,
-    /// How the last row turns matches into motion: `nearest` (the shipped policy's,
-    /// `p2m_core::assoc::Motion::Nearest`, the row `association`) or `rigid` (each compact
-    /// surface moved as one body, `Motion::Rigid`, as `--flow association-rigid` flies it;
-    /// the row `association_rigid`).
-    #[arg(long, value_name = "nearest|rigid", default_value = "nearest", value_parser = ["nearest", "rigid"])]
+    /// How the last row turns matches into motion: `rigid` (each compact surface moved as
+    /// one body, `p2m_core::assoc::Motion::Rigid`, as the shipped policy flies on
+    /// `--flow association-rigid`; the row `association_rigid`) or `nearest` (the nearest
+    /// matches, `Motion::Nearest`, as `--flow association` flies; the row `association`).
+    #[arg(long, value_name = "rigid|nearest", default_value = "rigid", value_parser = ["rigid", "nearest"])]
     pub association: String,
 }
 
@@ -81,8 +82,9 @@ pub const EVAL_ROWS: [&str; 6] =
     ["t1-13d13s", "t2-fast", "held-walk", "held-walk-tall", "held-stop", "held-thrown"];
 
 /// Estimator names, in the order of the JSON (`float_network` only with a float model,
-/// `range_network` only with a range model; `association`, motion by association in space
-/// (`p2m_core::assoc`, reading the fine grids and positions, not the frames), always last).
+/// `range_network` only with a range model; `association` (or `association_rigid`), motion
+/// by association in space (`p2m_core::assoc`, reading the fine grids and positions, not the
+/// frames), always last).
 const ESTIMATORS: [&str; 6] =
     ["zero", "block_matching", "int8_network", "float_network", "range_network", "association"];
 

@@ -49,7 +49,7 @@ pub struct ModelsConfig {
 
 impl ModelsConfig {
     /// The flow stage a policy of `layout` flies with: `flow` where it is set, else
-    /// `"association"` for a range-flow policy (the shipped one) and the int8 network
+    /// `"association-rigid"` for a range-flow policy (the shipped one) and the int8 network
     /// models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm).
     pub fn flow_for(&self, layout: ObsLayout) -> &str {
         self.flow.as_deref().unwrap_or(crate::shipped::default_flow(layout))
