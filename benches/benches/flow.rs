@@ -131,8 +131,8 @@ fn bench(c: &mut Criterion) {
             g
         })
         .collect();
-    // The shipped policy's (nearest matches), then with each compact surface moved as one
-    // body (`Motion::Rigid`: both grids segmented every tick).
+    // The nearest matches, then with each compact surface moved as one body (`Motion::Rigid`,
+    // the shipped policy's: both grids segmented every tick).
     for (name, cfg) in
         [("association", AssocConfig::DEFAULT), ("association_rigid", AssocConfig::RIGID)]
     {

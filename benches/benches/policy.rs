@@ -48,21 +48,35 @@ fn bench_policy(c: &mut Criterion) {
     g.finish();
 }
 
-/// The whole tick: 4 000 new points in 96-point batches, 100 ms window, block-matching
-/// flow, policy. Built on a big-stack thread, benched there.
+/// The whole tick: 4 000 new points in 96-point batches, 100 ms window, the flow stage,
+/// policy: block matching behind a paper-layout policy, and the shipped configuration's
+/// flow stage, motion by association with rigid bodies, behind a range-flow policy (both
+/// with the fixtures' seeded weights, which cost what trained ones do).
 fn bench_pipeline(c: &mut Criterion) {
+    use p2m_core::assoc::AssocConfig;
+    use p2m_core::{Associator, BlockMatcher, GeometryConfig, Pipeline};
+    let read = |f: &str| std::fs::read(format!("{}/../{f}", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
+    p.configure(&GeometryConfig::DEFAULT, &read("fixtures/policy/policy.p2mm")).unwrap();
+    bench_tick(c, "pipeline_tick/4000pts_blockmatching", &mut p);
+    let rigid = Associator::new(AssocConfig::RIGID).expect("a valid config");
+    let mut p = Box::new(Pipeline::blank(rigid));
+    p.configure(&GeometryConfig::DEFAULT, &read("fixtures/policy-range/policy.p2mm")).unwrap();
+    bench_tick(c, "pipeline_tick/4000pts_association_rigid", &mut p);
+}
+
+fn bench_tick<E: p2m_core::FlowEstimator>(
+    c: &mut Criterion,
+    name: &str,
+    p: &mut p2m_core::Pipeline<E>,
+) {
     use p2m_benches::{pose_at, scan_points};
     use p2m_core::dims::TICK_US;
-    use p2m_core::{BlockMatcher, GeometryConfig, Pipeline, PointBatch, VehicleState};
-    let model =
-        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/policy/policy.p2mm"))
-            .unwrap();
-    let mut p = Box::new(Pipeline::blank(BlockMatcher::new()));
-    p.configure(&GeometryConfig::DEFAULT, &model).unwrap();
+    use p2m_core::{PointBatch, VehicleState};
     let mut rng = Rng::new(99);
     let ticks: Vec<Vec<[f32; 3]>> = (0..16).map(|_| scan_points(&mut rng, 4_000)).collect();
     let mut k = 0u64;
-    c.bench_function("pipeline_tick/4000pts_blockmatching", |b| {
+    c.bench_function(name, |b| {
         b.iter(|| {
             k += 1;
             let now = k as i64 * TICK_US;

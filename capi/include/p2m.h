@@ -20,13 +20,13 @@
  * p2m_pipeline_assoc has motion by association as the flow stage (no flow model: each
  * cell's point is matched with the nearest hit of the fine grid 0.2 s older, placed in the
  * world by the drone's positions; all three channels, the change of range included), for a
- * policy of either layout. p2m_pipeline_assoc_init takes the nearest matches as the
- * motion (models/policy-nearest.p2mm was trained on them); p2m_pipeline_assoc_init_motion
- * names the way matches become motion: P2M_MOTION_RIGID moves each compact surface as one
- * body (a column or a walker sliding across the line of sight reads its motion, where the
- * nearest matches read it near zero). The shipped policy (models/policy.p2mm, the
- * range-flow layout) flies on P2M_MOTION_RIGID; the paper-layout policy
- * (models/paper/policy.p2mm) on p2m_pipeline_int8 with models/flow.p2mm:
+ * policy of either layout (the paper-layout policy, models/paper/policy.p2mm, flies on
+ * p2m_pipeline_int8 with models/flow.p2mm). p2m_pipeline_assoc_init takes the nearest
+ * matches as the motion (models/policy-nearest.p2mm was trained on them);
+ * p2m_pipeline_assoc_init_motion names the way matches become motion: P2M_MOTION_RIGID
+ * moves each compact surface as one body (a column or a walker sliding across the line of
+ * sight reads its motion, where the nearest matches read it near zero). The shipped policy
+ * (models/policy.p2mm, the range-flow layout) flies on P2M_MOTION_RIGID:
  *
  *   static p2m_pipeline_assoc a;                   // 2 MiB
  *   p2m_pipeline_assoc_init_motion(&a, model, model_len, 100, P2M_MOTION_RIGID);
@@ -122,6 +122,7 @@ int32_t p2m_pipeline_int8_tick(p2m_pipeline_int8 *p, int64_t now_us, const p2m_b
                                const p2m_state *state, const float goal_m[3], p2m_command *out);
 
 size_t p2m_pipeline_assoc_size(void);
+/* The nearest matches (P2M_MOTION_NEAREST); the shipped policy needs P2M_MOTION_RIGID. */
 int32_t p2m_pipeline_assoc_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
 int32_t p2m_pipeline_assoc_init_motion(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
                                        uint32_t window_ms, uint32_t motion);

@@ -343,9 +343,12 @@ pub extern "C" fn p2m_pipeline_assoc_size() -> usize {
 }
 
 /// Builds a pipeline with motion by association as its flow stage in `p`
-/// ([`p2m_core::assoc::AssocConfig::DEFAULT`]: 0.2 s between the grids, the window, gate
-/// and median the shell flies), then configures it with the policy model file `model`,
-/// paper layout or range-flow; 0 on success, else `P2M_ERR_*`.
+/// ([`p2m_core::assoc::AssocConfig::DEFAULT`]: the nearest matches, 0.2 s between the
+/// grids, the window, gate and median the shell flies; models/policy-nearest.p2mm's), then
+/// configures it with the policy model file `model`,
+/// paper layout or range-flow; 0 on success, else `P2M_ERR_*`. The shipped policy
+/// (models/policy.p2mm) was trained on rigid bodies: build its pipeline with
+/// [`p2m_pipeline_assoc_init_motion`] and `P2M_MOTION_RIGID`.
 ///
 /// # Safety
 /// `p` must point to a writable `p2m_pipeline_assoc`; `model` to `model_len` readable bytes.

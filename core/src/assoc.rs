@@ -115,15 +115,16 @@ impl AssocConfig {
     /// (models/policy.p2mm, `p2m bench --flow association-rigid`). The map planner reading its
     /// channels (`p2m bench --all --trials 100 --controller map-expert-range --flow
     /// association-rigid`, seed 0) flew 89 / 58 / 16 / 34 / 76 % on Table I and 99 / 97 / 64
-    /// % on Table II against 87 / 43 / 11 / 29 / 73 % and 100 / 92 / 66 % on the default's;
-    /// on 10 trials of t1-25d the speed across the line of sight it gave the discs of movers
-    /// within 6 m was 0.9 m/s rms off where a surface moved as one body (64 % of those
-    /// discs; 1.6 m/s where none did, about what reading none would be), against 1.44 for
-    /// the default's on every such disc (the movers' own: 1.5-1.6 m/s rms; a probe not kept
-    /// in the tree). In `p2m flow-eval` its displacement error on movers is 10-23 % lower
-    /// on every held-out row but the thrown objects, its change of range within 0.03 m/s.
-    /// It costs about twice the default's tick: 193 against 100 us (`cargo bench --bench
-    /// flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids segmented every tick.
+    /// % on Table II against 87 / 43 / 11 / 29 / 73 % and 100 / 92 / 66 % on the nearest
+    /// matches'; on 10 trials of t1-25d the speed across the line of sight it gave the discs
+    /// of movers within 6 m was 0.9 m/s rms off where a surface moved as one body (64 % of
+    /// those discs; 1.6 m/s where none did, about what reading none would be), against 1.44
+    /// for the nearest matches' on every such disc (the movers' own: 1.5-1.6 m/s rms; a probe
+    /// not kept in the tree). In `p2m flow-eval` its displacement error on movers is 10-23 %
+    /// lower on every held-out row but the thrown objects, its change of range within 0.03
+    /// m/s. It costs about twice the nearest matches' tick: 193 against 100 us (`cargo bench
+    /// --bench flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids segmented every
+    /// tick.
     pub const RIGID: AssocConfig = AssocConfig { motion: Motion::Rigid, ..Self::DEFAULT };
 
     /// The config a flow stage's name gives (`p2m bench --flow`, `models.flow`, the

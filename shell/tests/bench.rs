@@ -308,14 +308,14 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     assert!(range_rms < 0.8 * zero_rms, "range network {range_rms} vs zero {zero_rms}");
     // Motion by association with rigid bodies (the fine grids and positions, no frames; the
     // shipped policy's flow stage) is the last row, on its own channel; it beats the network
-    // on the movers and halves its error on static cells (0.68 and 0.42 against 0.95 and
-    // 0.90 m/s rms over 10 trials for the nearest matches, within 0.03 m/s of these).
+    // on the movers and halves its error on static cells (0.67 and 0.41 against 0.95 and
+    // 0.90 m/s rms over 10 trials).
     assert_eq!(est[4]["estimator"], "association_rigid");
     assert_eq!(est[4]["range_rate"], "its range channel");
     let rms = |k: usize, c: &str| est[k][c].as_f64().unwrap();
     let (a_m, a_s) = (rms(4, "range_rate_rms_moving"), rms(4, "range_rate_rms_static"));
-    assert!(a_m < range_rms, "association {a_m} vs range network {range_rms}");
-    assert!(a_s < 0.7 * rms(3, "range_rate_rms_static"), "association static {a_s}");
+    assert!(a_m < range_rms, "association (rigid) {a_m} vs range network {range_rms}");
+    assert!(a_s < 0.7 * rms(3, "range_rate_rms_static"), "association (rigid) static {a_s}");
     // With the nearest matches (`--association nearest`) association's movers are further
     // from the truth (2.55 against 2.00 pixels over 10 trials): each compact surface moved
     // as one body reads the motion across the line of sight; the other rows are the same

@@ -38,6 +38,15 @@
 //!   by `-z range_rate / (rho^2 + z^2)`), and that speed's error against the truth;
 //! - `map-radial`: the same read from the policy input's flow.
 //!
+//! `FLOW=association|association-rigid` makes `map`, `map-motion`, `map-motion-along` and
+//! `map-motion-across` see through motion by
+//! association (`p2m_core::assoc`, [`AssocConfig::named`]) behind the shipped range-flow
+//! policy's pipeline (`models/policy.p2mm`) instead of the paper-layout models, reading each
+//! disc's motion along the line of sight from its change of range, as `p2m bench
+//! --controller map-expert-range --flow NAME` does; `map-motion-along` then keeps the
+//! association's motion across the line of sight and `map-motion-across` its motion along
+//! it, which tells which of the two the planner lacks.
+//!
 //! The planner's settings are [`MapPlannerParams::default`]'s; the environment variables
 //! `GAP_CAP_M`, `CREEP_MARGIN_FRACTION`, `CREEP_MARGIN_MOVER_M`, `CONTINUITY` and
 //! `MOVING_MIN_M_S` override those fields, `CRUISE_M_S` and `MOVING_MARGIN_M` the fan's
@@ -51,9 +60,11 @@ use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_SCALE_EL, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, MAP_H, MAP_W, POOL, TICK_HZ,
 };
 
+use p2m_core::assoc::AssocConfig;
 use p2m_core::nn::Lidar;
 use p2m_core::pipeline::FLAG_POLICY_COMMAND;
 use p2m_core::qflow::QFlow;
+use p2m_core::Associator;
 use p2m_sim::bench::{run_row, RunOptions};
 use p2m_sim::episode::{Controller, Observation, Outcome};
 use p2m_sim::flowgt::{px_per_rad, CellClass, FlowRecorder};
@@ -485,14 +496,30 @@ fn main() {
     env("CONTINUITY", &mut prm.continuity);
     env("MOVING_MIN_M_S", &mut prm.moving_min_m_s);
     env("MOVING_MARGIN_M", &mut prm.plan.moving_margin_m);
-    let models = map.then(|| {
-        let read = |f: &str| std::fs::read(f).unwrap_or_else(|e| panic!("{f}: {e}"));
-        (read("models/paper/policy.p2mm"), read("models/flow.p2mm"))
+    let read = |f: &str| std::fs::read(f).unwrap_or_else(|e| panic!("{f}: {e}"));
+    let assoc = std::env::var("FLOW").ok().map(|f| {
+        AssocConfig::named(&f)
+            .unwrap_or_else(|| panic!("FLOW={f}: association or association-rigid"))
+    });
+    let models = map.then(|| match assoc {
+        Some(_) => (read("models/policy.p2mm"), Vec::new()),
+        None => (read("models/paper/policy.p2mm"), read("models/flow.p2mm")),
     });
     let lidar = scn.lidar;
     let make = move || -> Box<dyn Controller> {
-        match &models {
-            Some((policy, flow)) => {
+        match (&models, assoc) {
+            (Some((policy, _)), Some(cfg)) => {
+                let est = Associator::new(cfg).expect("a named config is valid");
+                let eyes = PolicyController::with_estimator("map", policy, &lidar, est)
+                    .expect("the policy loads");
+                let mut m = MapExpert::new(prm, eyes);
+                m.reads_range = true;
+                m.range_channel = true;
+                m.knows_motion = motion;
+                m.known_part = part;
+                Box::new(m)
+            }
+            (Some((policy, flow)), None) => {
                 let mut net = Box::new(QFlow::ZERO);
                 net.load(flow).expect("the flow model loads");
                 let eyes = PolicyController::with_estimator("map", policy, &lidar, *net)
@@ -509,7 +536,7 @@ fn main() {
                     Box::new(m)
                 }
             }
-            None => Box::new(Oracle { prm, variant }),
+            (None, _) => Box::new(Oracle { prm, variant }),
         }
     };
     let flights = run_row(&scn, &opts, &make, &|| {});

@@ -528,7 +528,9 @@ pub struct MapExpert<E: FlowEstimator> {
     eyes: PolicyController<E>,
     /// Plans with the discs' true motion ([`plan_knowing_motion`]).
     pub knows_motion: bool,
-    /// With `knows_motion`: which part of the true motion it knows ([`MotionPart`]).
+    /// With `knows_motion`: which part of the true motion it knows ([`MotionPart`]); with
+    /// `reads_range` too, the part it does not know along the line of sight is the range
+    /// reading's.
     pub known_part: MotionPart,
     /// Plans with each disc's motion along the line of sight from the core's range-flow
     /// baseline along the pipeline's own flow ([`range_change_along`], the mean of the
@@ -623,15 +625,9 @@ impl<E: FlowEstimator> Controller for MapExpert<E> {
             return fallback;
         }
         let p = self.eyes.pipeline();
-        let a = if let Some(w) = &range {
-            plan_with_range(&self.prm, obs.vehicle, p.lidar(), p.state_input(), w)
-        } else if self.knows_motion {
-            let (l, s) = (p.lidar(), p.state_input());
-            let known = Some((obs.world, obs.position, self.known_part));
-            plan_with(&self.prm, obs.vehicle, l, s, known)
-        } else {
-            plan(&self.prm, obs.vehicle, p.lidar(), p.state_input())
-        };
+        let known = self.knows_motion.then_some((obs.world, obs.position, self.known_part));
+        let (l, s) = (p.lidar(), p.state_input());
+        let a = plan_inner(&self.prm, obs.vehicle, l, s, known, range.as_ref());
         self.eyes.commanded(a);
         a
     }

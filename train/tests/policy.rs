@@ -69,8 +69,13 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&g.obs, &g.worlds, &g.fit, &g.stage, &g.eval, g.map_teacher, g.map_teacher_knows_motion),
         (&a.obs, &a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
+    // Its own outputs and run directory: training it again resumes nothing of the shipped
+    // run and overwrites none of its files.
     assert_eq!(g.out, Path::new("models/policy-nearest.p2mm"));
-    assert_ne!((&g.run_dir, &g.card, &g.onnx), (&a.run_dir, &a.card, &a.onnx));
+    assert_eq!(g.onnx, Path::new("models/policy-nearest.onnx"));
+    assert_eq!(g.card, Path::new("models/policy-nearest.md"));
+    assert_eq!(g.run_dir, Path::new("out/train/policy-nearest"));
+    assert_eq!(a.run_dir, Path::new("out/train/policy"));
     let e = Config::parse(&rt.replacen("obs = \"range-flow\"\n", "obs = \"range\"\n", 1), "p.toml")
         .unwrap_err();
     assert!(e.contains("key `obs`") && e.contains("\"range\""), "{e}");
