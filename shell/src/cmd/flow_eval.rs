@@ -220,14 +220,12 @@ struct Models {
     own_range: Vec<bool>,
     /// The estimators' names, in order.
     names: Vec<&'static str>,
+    /// The last row's config of motion by association (`--association`).
+    association: p2m_core::assoc::AssocConfig,
 }
 
 fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &ProgressBar) -> Row {
     let n_est = m.names.len();
-    let association = match a.association.as_str() {
-        "rigid" => p2m_core::assoc::AssocConfig::RIGID,
-        _ => p2m_core::assoc::AssocConfig::DEFAULT,
-    };
     let next = AtomicUsize::new(0);
     let failures = AtomicUsize::new(0);
     let acc = Mutex::new(Acc {
@@ -265,8 +263,12 @@ fn evaluate_row(scn: &Scenario, a: &Args, m: &Models, threads: usize, bar: &Prog
                     if let Some(r) = range.as_mut() {
                         ests.push(r.as_mut());
                     }
-                    let t =
-                        evaluate_trial(scn, trial_seed(a.seed, i as u64), &mut ests, &association);
+                    let t = evaluate_trial(
+                        scn,
+                        trial_seed(a.seed, i as u64),
+                        &mut ests,
+                        &m.association,
+                    );
                     if let Ok(mut g) = acc.lock() {
                         // Association: the last row, its range rate its own.
                         let last = n_est - 1;
@@ -405,9 +407,14 @@ pub fn run(a: &Args) -> Result<(), String> {
         own_range.push(true);
     }
     // Named by how it ran, so a JSON file says which.
-    names.push(if a.association == "rigid" { "association_rigid" } else { ESTIMATORS[5] });
+    let (association, name) = match a.association.as_str() {
+        "rigid" => (p2m_core::assoc::AssocConfig::RIGID, "association_rigid"),
+        _ => (p2m_core::assoc::AssocConfig::DEFAULT, ESTIMATORS[5]),
+    };
+    names.push(name);
     own_range.push(true);
-    let models = Models { int8, kernels: probe.kernels(), float, range, own_range, names };
+    let models =
+        Models { int8, kernels: probe.kernels(), float, range, own_range, names, association };
     let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, &models, threads, &bar)).collect();
     bar.finish_and_clear();
     let pretty = |n: &str| match n {
