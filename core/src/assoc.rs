@@ -38,11 +38,12 @@
 //! The history is `gap_ticks + 1` fine grids as millimetres in `u16` (about 4 KiB each,
 //! 101 KiB for [`MAX_GAP`]); a tick costs 216 matches over at most
 //! `(2 az_cells + 1)(2 el_cells + 1)` hits each, and the medians (`cargo bench --bench
-//! flow`, `association`). The fine cells' directions are computed once, the search grid is
-//! read into metres once per tick, and a match's displacement is its cell offset (point
-//! and match both lie on their cells' centres), so a match costs one `atan2` pair, not
-//! three: 25 % fewer instructions a tick than the first version (callgrind, 400 ticks of
-//! the bench's scene), the same outputs within 6e-5.
+//! flow`, `association`). The fine cells' directions are computed once, the search grid's
+//! hits are placed in space once per tick (the window reads each up to 45 times), and a
+//! match's displacement is its cell offset (point and match both lie on their cells'
+//! centres), so a match costs one `atan2` pair, not three: 25 % fewer instructions a tick
+//! than the first version (callgrind, 400 ticks of the bench's scene), the same outputs
+//! within 6e-5.
 
 use crate::dims::{
     D_MAX_M, FINE_H, FINE_W, FLOW_CHANNELS, FLOW_GAP, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H,
@@ -122,9 +123,9 @@ impl AssocConfig {
     /// for the nearest matches' on every such disc (the movers' own: 1.5-1.6 m/s rms; a probe
     /// not kept in the tree). In `p2m flow-eval` its displacement error on movers is 10-23 %
     /// lower on every held-out row but the thrown objects, its change of range within 0.03
-    /// m/s. It costs about twice the nearest matches' tick: 193 against 100 us (`cargo bench
-    /// --bench flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids segmented every
-    /// tick.
+    /// m/s. It costs about 1.6 times the nearest matches' tick: 94-109 against 60-64 us
+    /// (`cargo bench --bench flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids
+    /// segmented every tick.
     pub const RIGID: AssocConfig = AssocConfig { motion: Motion::Rigid, ..Self::DEFAULT };
 
     /// The config a flow stage's name gives (`p2m bench --flow`, `models.flow`, the
@@ -245,32 +246,26 @@ const PX_PER_CELL: (f32, f32) = (FRAME_H as f32 / FINE_H as f32, FRAME_W as f32 
 /// Cells a median reads: the cell's own sector and its two neighbours, every row.
 const MEDIAN_MAX: usize = 3 * MAP_H;
 
-/// The median of `v`: the value at index `len / 2` of `v` sorted (0 for none), found by
-/// rank rather than by sorting. At most [`MEDIAN_MAX`] values: counting, branch-free, the
-/// values below and up to each candidate took the association tick from 136 to 104 us in
-/// back-to-back runs (`cargo bench -p p2m-benches --bench flow -- association`, a 2-vCPU
-/// AMD EPYC, Zen 3), where an insertion sort's dependent swaps had been 40 % of it (perf).
-/// The values `motion` takes medians of are finite and never -0 (differences of equal
-/// values are +0), so the value found is the sorted one bit for bit; a test compares the
-/// two, and the recorded pipeline ticks (`fixtures/capi/expected_assoc*.bin`) and 1 200
-/// benchmark trials flew the same before and after.
-fn median(v: &[f32]) -> f32 {
-    let m = v.len() / 2;
-    for &x in v {
-        let (mut below, mut up_to) = (0usize, 0usize);
-        for &y in v {
-            below += usize::from(y < x);
-            up_to += usize::from(y <= x);
-        }
-        if below <= m && m < up_to {
-            return x;
-        }
-    }
-    0.0
-}
-
 /// One channel of `raw`'s median over each found cell's same-surface neighbours (found
-/// cells of its own and the neighbouring azimuth sectors, range within `tol` of its own).
+/// cells of its own and the neighbouring azimuth sectors, range within `tol` of its own):
+/// the value at index `len / 2` of the neighbours' values sorted, 0 for none.
+///
+/// Every cell of a sector reads the same three sectors, so each channel's values there are
+/// ranked once (branch-free counts over fixed-length arrays) and each cell's median is its
+/// neighbours' `len / 2`-th in that order, found as a set bit of the cell's neighbours
+/// permuted into it: 18 x 18 comparisons a sector and channel in place of 6 x 18 x 18, and
+/// no sort's dependent swaps (an insertion sort per sector ran slower than that). With the
+/// search grid's points placed once per tick ([`motion`]), the `association_rigid` tick went
+/// from 232 and 201 us to 94 and 109 us, and `association`'s from 89 and 88 to 64 and 60 us,
+/// in old and new benches run in turn twice (`cargo bench -p p2m-benches --bench flow --
+/// association`, a 2-vCPU AMD EPYC, Zen 5), where ranking each cell's neighbours had been
+/// half the rigid tick (perf); in flight (`p2m bench --row t1-13d13s --trials 10`, `t_p_ms`)
+/// the whole tick went from 200 and 216 to 193 and 207 us, the surfaces' segmentation
+/// (`Segments::build`) there the larger part of the stage. Of equal values the first in
+/// reading order is taken, as ranking took it; the values `motion` takes medians of are
+/// finite and never -0, so the result is the rank's bit for bit (a test compares the two on
+/// random maps; the recorded pipeline ticks, `fixtures/capi/expected_assoc*.bin`, and 1 600
+/// benchmark trials of `models/policy.p2mm` and `models/policy-nearest.p2mm` flew the same).
 fn median_filter(
     raw: &RawFlow,
     found: &[[bool; MAP_H]; MAP_W],
@@ -278,33 +273,70 @@ fn median_filter(
     tol: f32,
     out: &mut RawFlow,
 ) {
+    const { assert!(MEDIAN_MAX <= 32, "a cell's neighbours are bits of a u32") };
     *out = RawFlow::ZERO;
     for i in 0..MAP_W {
-        for j in 0..MAP_H {
-            if !found[i][j] {
-                continue;
-            }
-            // The same-surface neighbours, once for the three channels.
-            let mut at = [(0usize, 0usize); MEDIAN_MAX];
-            let mut n = 0;
-            for i2 in [i + MAP_W - 1, i, i + 1] {
-                let i2 = i2 % MAP_W;
-                for j2 in 0..MAP_H {
-                    if found[i2][j2] && (range[i2][j2] - range[i][j]).abs() <= tol {
-                        if let Some(s) = at.get_mut(n) {
-                            *s = (i2, j2);
-                            n += 1;
-                        }
+        // The found cells of the three sectors, in reading order.
+        let mut at = [(0usize, 0usize); MEDIAN_MAX];
+        let mut n = 0;
+        for i2 in [i + MAP_W - 1, i, i + 1] {
+            let i2 = i2 % MAP_W;
+            for j2 in 0..MAP_H {
+                if found[i2][j2] {
+                    if let Some(s) = at.get_mut(n) {
+                        *s = (i2, j2);
+                        n += 1;
                     }
                 }
             }
-            let at = &at[..n];
-            for c in 0..FLOW_CHANNELS {
-                let mut v = [0.0f32; MEDIAN_MAX];
-                for (v, &(i2, j2)) in v.iter_mut().zip(at) {
-                    *v = raw.0[c][i2][j2];
+        }
+        let at = &at[..n];
+        // Each found cell's same-surface neighbours, as bits of `at`, and their count.
+        let mut near = [0u32; MAP_H];
+        for (j, near) in near.iter_mut().enumerate() {
+            if found[i][j] {
+                for (k, &(i2, j2)) in at.iter().enumerate() {
+                    if (range[i2][j2] - range[i][j]).abs() <= tol {
+                        *near |= 1 << k;
+                    }
                 }
-                out.0[c][i][j] = median(&v[..at.len()]);
+            }
+        }
+        for c in 0..FLOW_CHANNELS {
+            let mut v = [f32::INFINITY; MEDIAN_MAX];
+            for (v, &(i2, j2)) in v.iter_mut().zip(at) {
+                *v = raw.0[c][i2][j2];
+            }
+            // Each value's place in ascending order, equal values in reading order: counted
+            // branch-free over all MEDIAN_MAX slots (the unused ones hold +inf, below no
+            // finite value), so the loops have fixed lengths.
+            let mut rank = [0u32; MEDIAN_MAX];
+            for (k, r) in rank.iter_mut().enumerate() {
+                let x = v[k];
+                *r = (v.iter().enumerate())
+                    .map(|(l, &y)| u32::from(y < x) + u32::from((y == x) & (l < k)))
+                    .sum();
+            }
+            let mut sorted = [0.0f32; MEDIAN_MAX];
+            for (&x, &r) in v.iter().zip(&rank).take(n) {
+                if let Some(s) = sorted.get_mut(r as usize) {
+                    *s = x;
+                }
+            }
+            for (j, &near) in near.iter().enumerate() {
+                if near == 0 {
+                    continue;
+                }
+                // The neighbours as bits of the sorted order; the median is the
+                // `len / 2`-th set bit's value.
+                let mut bits = 0u32;
+                for (k, &r) in rank.iter().enumerate() {
+                    bits |= ((near >> k) & 1) << r;
+                }
+                for _ in 0..near.count_ones() / 2 {
+                    bits &= bits.wrapping_sub(1);
+                }
+                out.0[c][i][j] = sorted.get(bits.trailing_zeros() as usize).copied().unwrap_or(0.0);
             }
         }
     }
@@ -529,8 +561,10 @@ pub struct Scratch {
     /// The found cells [`Motion::Rigid`] moved as part of a body.
     rigid: [[bool; MAP_H]; MAP_W],
     range: [[f32; MAP_H]; MAP_W],
-    /// The search grid's ranges, read once per call (the window reads each up to 45 times).
+    /// The search grid's ranges, read once per call (the window reads each up to 45 times),
+    /// and its hits' points, m (+inf where empty, so no distance to them is within a gate).
     search: [[f32; FINE_H]; FINE_W],
+    search_pts: [[[f32; 3]; FINE_H]; FINE_W],
     /// The cells grid's, for [`Motion::Rigid`].
     cells: [[f32; FINE_H]; FINE_W],
     seg_cells: Segments,
@@ -550,6 +584,7 @@ impl Scratch {
         rigid: [[false; MAP_H]; MAP_W],
         range: [[0.0; MAP_H]; MAP_W],
         search: [[D_MAX_M; FINE_H]; FINE_W],
+        search_pts: [[[f32::INFINITY; 3]; FINE_H]; FINE_W],
         cells: [[D_MAX_M; FINE_H]; FINE_W],
         seg_cells: Segments::ZERO,
         seg_search: Segments::ZERO,
@@ -583,9 +618,14 @@ pub fn motion(
     s.raw = RawFlow::ZERO;
     s.found = [[false; MAP_H]; MAP_W];
     s.rigid = [[false; MAP_H]; MAP_W];
-    for (h, col) in s.search.iter_mut().enumerate() {
-        for (v, d) in col.iter_mut().enumerate() {
+    for (h, (col, pts)) in s.search.iter_mut().zip(s.search_pts.iter_mut()).enumerate() {
+        for (v, (d, p)) in col.iter_mut().zip(pts.iter_mut()).enumerate() {
             *d = search.at(h, v);
+            *p = [f32::INFINITY; 3];
+            if *d < D_MAX_M {
+                let q = s.dirs.of(h, v);
+                *p = [*d * q[0], *d * q[1], *d * q[2]];
+            }
         }
     }
     let off =
@@ -630,7 +670,7 @@ fn cell_scale() -> (f32, f32, f32) {
 /// position) matched with the nearest hit of `s.search` in the window and gate: `s.raw` the
 /// [`Motion::Nearest`] channels, `s.world` the point less the match, `s.pts` both.
 fn nearest_matches(cells: &impl Ranges, off: [f32; 3], cfg: &AssocConfig, s: &mut Scratch) {
-    let Scratch { raw, world, pts, found, range, search: sg, dirs, .. } = s;
+    let Scratch { raw, world, pts, found, range, search: sg, search_pts, dirs, .. } = s;
     let (k_az, k_el, el_min) = cell_scale();
     let (px_el, px_az) = PX_PER_CELL;
     let gate2 = cfg.gate_m * cfg.gate_m;
@@ -646,32 +686,25 @@ fn nearest_matches(cells: &impl Ranges, off: [f32; 3], cfg: &AssocConfig, s: &mu
             // Float-to-int casts saturate: any value is a valid (if far) window centre.
             let hc = (az * k_az) as i32;
             let vc = libm::floorf((el - el_min) * k_el) as i32;
-            let mut best: Option<(f32, f32, usize, usize, [f32; 3])> = None;
+            let mut best: Option<(f32, usize, usize)> = None;
             // The window's rows within the grid (none where the centre is far off it).
             let lo = vc.saturating_sub(re).clamp(0, FINE_H as i32);
             let rows = lo as usize..vc.saturating_add(re + 1).clamp(lo, FINE_H as i32) as usize;
             for dh in -ra..=ra {
                 let h = hc.saturating_add(dh).rem_euclid(FINE_W as i32) as usize;
-                let (Some(col), Some(&[ca, sa])) = (sg.get(h), dirs.az.get(h)) else { continue };
-                for v in rows.clone() {
-                    let (Some(&ds), Some(&[ce, se])) = (col.get(v), dirs.el.get(v)) else {
-                        continue;
-                    };
-                    if ds >= D_MAX_M {
-                        continue;
-                    }
-                    // `Directions::of(h, v)`.
-                    let q = [ce * ca, ce * sa, se];
-                    let m = [ds * q[0], ds * q[1], ds * q[2]];
+                let Some(col) = search_pts.get(h) else { continue };
+                for (v, m) in col.iter().enumerate().take(rows.end).skip(rows.start) {
+                    // An empty cell's +inf is beyond any gate (a NaN too).
                     let e2 = (m[0] - p[0]) * (m[0] - p[0])
                         + (m[1] - p[1]) * (m[1] - p[1])
                         + (m[2] - p[2]) * (m[2] - p[2]);
                     if e2 <= gate2 && best.is_none_or(|b| e2 < b.0) {
-                        best = Some((e2, ds, h, v, m));
+                        best = Some((e2, h, v));
                     }
                 }
             }
-            let Some((_, ds, h, v, m)) = best else { continue };
+            let Some((_, h, v)) = best else { continue };
+            let (ds, m) = (sg[h][v], search_pts[h][v]);
             // From the match (fine cell (h, v) seen from search_pos) to the point (cell
             // (h0, v0) seen from cells_pos): both at their cells' centres.
             let mut dh = h0 as i32 - h as i32;
@@ -815,8 +848,9 @@ fn to_mm(g: &FineGrid) -> GridMm {
 
 /// Motion by association, as a flow estimator: fed each tick's fine grid and position by
 /// [`FlowEstimator::observe`] (the pipeline and [`crate::FlowStage::tick_observed`] do),
-/// it ignores the frames. About 157 KiB (99 KiB of it the history, 31 KiB the two grids'
-/// surfaces that [`Motion::Rigid`] reads): keep it where the pipeline lives.
+/// it ignores the frames. About 179 KiB (99 KiB of it the history, 31 KiB the two grids'
+/// surfaces that [`Motion::Rigid`] reads, 23 KiB the search grid's points): keep it where
+/// the pipeline lives.
 #[derive(Clone)]
 pub struct Associator {
     cfg: AssocConfig,
@@ -843,7 +877,7 @@ impl Associator {
         resets: 0,
     };
 
-    /// Takes `cfg` and forgets the history, in place (an associator is about 157 KiB: no
+    /// Takes `cfg` and forgets the history, in place (an associator is about 179 KiB: no
     /// copy of it on the stack); `false`, and nothing changed, where a field of `cfg` is out
     /// of range.
     pub fn set_config(&mut self, cfg: AssocConfig) -> bool {
@@ -1172,6 +1206,122 @@ mod tests {
         assert_eq!(a.len, 3);
         assert!(a.set_config(AssocConfig::RIGID));
         assert_eq!((*a.config(), a.len), (AssocConfig::RIGID, 0));
+    }
+
+    /// The median of `v`: the value at index `len / 2` of `v` sorted (0 for none), found by
+    /// each candidate's rank (the values below and up to it), the first in `v`'s order
+    /// among equal values. [`median_filter`]'s reference: the filter ranked every cell's
+    /// neighbours this way until a sort per sector replaced it.
+    fn median(v: &[f32]) -> f32 {
+        let m = v.len() / 2;
+        for &x in v {
+            let (mut below, mut up_to) = (0usize, 0usize);
+            for &y in v {
+                below += usize::from(y < x);
+                up_to += usize::from(y <= x);
+            }
+            if below <= m && m < up_to {
+                return x;
+            }
+        }
+        0.0
+    }
+
+    /// [`median_filter`] as it was first written: per found cell, its neighbours listed in
+    /// reading order and their [`median`] by rank.
+    fn median_filter_by_rank(
+        raw: &RawFlow,
+        found: &[[bool; MAP_H]; MAP_W],
+        range: &[[f32; MAP_H]; MAP_W],
+        tol: f32,
+        out: &mut RawFlow,
+    ) {
+        *out = RawFlow::ZERO;
+        for i in 0..MAP_W {
+            for j in 0..MAP_H {
+                if !found[i][j] {
+                    continue;
+                }
+                // The same-surface neighbours, once for the three channels.
+                let mut at = [(0usize, 0usize); MEDIAN_MAX];
+                let mut n = 0;
+                for i2 in [i + MAP_W - 1, i, i + 1] {
+                    let i2 = i2 % MAP_W;
+                    for j2 in 0..MAP_H {
+                        if found[i2][j2] && (range[i2][j2] - range[i][j]).abs() <= tol {
+                            if let Some(s) = at.get_mut(n) {
+                                *s = (i2, j2);
+                                n += 1;
+                            }
+                        }
+                    }
+                }
+                let at = &at[..n];
+                for c in 0..FLOW_CHANNELS {
+                    let mut v = [0.0f32; MEDIAN_MAX];
+                    for (v, &(i2, j2)) in v.iter_mut().zip(at) {
+                        *v = raw.0[c][i2][j2];
+                    }
+                    out.0[c][i][j] = median(&v[..at.len()]);
+                }
+            }
+        }
+    }
+
+    /// The filter's sort per sector is the reference's rank per cell, bit for bit: random
+    /// maps of found cells, ranges and channels, with ties (values and ranges on coarse
+    /// lattices, as the displacement channels and the millimetre grids are) and without,
+    /// at tolerances from none to every cell.
+    #[test]
+    fn the_median_filter_is_the_median_by_rank() {
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            // xorshift64*
+            x ^= x >> 12;
+            x ^= x << 25;
+            x ^= x >> 27;
+            x.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 32
+        };
+        for trial in 0..200 {
+            let lattice = trial % 2 == 0;
+            let mut found = [[false; MAP_H]; MAP_W];
+            let mut range = [[0.0f32; MAP_H]; MAP_W];
+            let mut raw = RawFlow::ZERO;
+            let fill = next() % 101;
+            for i in 0..MAP_W {
+                for j in 0..MAP_H {
+                    found[i][j] = next() % 100 < fill;
+                    range[i][j] = if lattice {
+                        (next() % 20) as f32 * 0.25
+                    } else {
+                        (next() % 10_000) as f32 / 1000.0
+                    };
+                    for c in 0..FLOW_CHANNELS {
+                        raw.0[c][i][j] = if lattice {
+                            ((next() % 9) as f32 - 4.0) * PX_PER_CELL.1
+                        } else {
+                            (next() % 20_001) as f32 / 1000.0 - 10.0
+                        };
+                    }
+                }
+            }
+            for tol in [0.0, 0.25, 0.5, 2.0, D_MAX_M] {
+                let (mut got, mut want) = (RawFlow::ZERO, RawFlow::ZERO);
+                median_filter(&raw, &found, &range, tol, &mut got);
+                median_filter_by_rank(&raw, &found, &range, tol, &mut want);
+                for c in 0..FLOW_CHANNELS {
+                    for i in 0..MAP_W {
+                        for j in 0..MAP_H {
+                            assert_eq!(
+                                got.0[c][i][j].to_bits(),
+                                want.0[c][i][j].to_bits(),
+                                "trial {trial}, tol {tol}, channel {c}, cell ({i}, {j})"
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]
