@@ -125,19 +125,38 @@ impl AssocConfig {
     /// lower on every held-out row but the thrown objects, its change of range within 0.03
     /// m/s. It costs about 1.6 times the nearest matches' tick: 94-109 against 60-64 us
     /// (`cargo bench --bench flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids
-    /// segmented every tick.
+    /// segmented every tick. Over 7 ticks instead of 10 (`association-rigid-7`,
+    /// [`AssocConfig::named`]) the same planner flies 93 / 72 / 14 / 48 / 73 % and 99 / 94 / 80
+    /// %: the bodies' shifts over the shorter interval are the better motion for it
+    /// (`p2m_sim::mapplan` has the intervals around it).
     pub const RIGID: AssocConfig = AssocConfig { motion: Motion::Rigid, ..Self::DEFAULT };
 
     /// The config a flow stage's name gives (`p2m bench --flow`, `models.flow`, the
     /// trainer's `flow`): `association` is [`AssocConfig::DEFAULT`], `association-rigid`
-    /// [`AssocConfig::RIGID`]; `None` for any other name.
+    /// [`AssocConfig::RIGID`], and either with `-TICKS` appended the same over `TICKS`
+    /// ticks (`association-rigid-7`: [`AssocConfig::RIGID`] with `gap_ticks` 7); `None` for
+    /// any other name or an interval out of `1..=MAX_GAP` ([`AssocConfig::NAMES`] says so).
     pub fn named(name: &str) -> Option<AssocConfig> {
-        match name {
-            "association" => Some(Self::DEFAULT),
-            "association-rigid" => Some(Self::RIGID),
-            _ => None,
+        let (base, gap) = match name.rsplit_once('-') {
+            Some((base, n)) if !n.is_empty() && n.bytes().all(|c| c.is_ascii_digit()) => {
+                (base, Some(n.parse::<u8>().ok()?))
+            }
+            _ => (name, None),
+        };
+        let mut cfg = match base {
+            "association" => Self::DEFAULT,
+            "association-rigid" => Self::RIGID,
+            _ => return None,
+        };
+        if let Some(gap) = gap {
+            cfg.gap_ticks = gap;
         }
+        cfg.is_valid().then_some(cfg)
     }
+
+    /// The names [`AssocConfig::named`] takes, for an error message.
+    pub const NAMES: &'static str =
+        "association or association-rigid, either optionally with -TICKS (1 to 25, default 10)";
 
     /// Whether every field is in its range.
     pub fn is_valid(&self) -> bool {
@@ -1182,6 +1201,24 @@ mod tests {
         assert_eq!(AssocConfig::named("association"), Some(AssocConfig::DEFAULT));
         assert_eq!(AssocConfig::named("association-rigid"), Some(AssocConfig::RIGID));
         assert_eq!(AssocConfig::named("block"), None);
+        let rigid7 = AssocConfig { gap_ticks: 7, ..AssocConfig::RIGID };
+        assert_eq!(AssocConfig::named("association-rigid-7"), Some(rigid7));
+        assert_eq!(AssocConfig::named("association-rigid-10"), Some(AssocConfig::RIGID));
+        let nearest25 = AssocConfig { gap_ticks: 25, ..AssocConfig::DEFAULT };
+        assert_eq!(AssocConfig::named("association-25"), Some(nearest25));
+        for bad in [
+            "association-0",
+            "association-rigid-26",
+            "association-rigid-300",
+            "association-rigid-",
+            "association--7",
+            "association-rigid-7-7",
+            "association-rigid-x",
+            "rigid-7",
+            "association-7a",
+        ] {
+            assert_eq!(AssocConfig::named(bad), None, "{bad}");
+        }
         for c in [
             AssocConfig { gap_ticks: 0, ..AssocConfig::DEFAULT },
             AssocConfig { gap_ticks: 26, ..AssocConfig::DEFAULT },

@@ -123,6 +123,18 @@ fn the_shipped_policy_flies_by_default_deterministically() {
     assert!(t.contains("flow stage association\n"), "{t}");
     assert_eq!(v[0]["flow"], "association", "{}", v[0]);
     assert_ne!(a, nearest);
+    // Another interval is another flow stage too; one out of range is refused by name.
+    let (t, rigid7, v) = run("2", "rigid7.json", &["--flow", "association-rigid-7"]);
+    assert!(t.contains("flow stage association-rigid-7\n"), "{t}");
+    assert_eq!(v[0]["flow"], "association-rigid-7", "{}", v[0]);
+    assert_ne!(a, rigid7);
+    let out = p2m()
+        .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--flow", "association-rigid-26"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("--flow association-rigid-26: association or association-rigid"), "{err}");
     // Without flow it is another policy input, so other flights.
     let (t, c, _) = run("2", "c.json", &["--flow", "none"]);
     assert!(t.contains("| t1-7d7s | policy | 3 |"), "{t}");

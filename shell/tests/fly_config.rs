@@ -172,6 +172,15 @@ fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
     let (rc, out, err) = p2m(&["fly", "--config", &nearest, "--dry-run"]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("flow association;"), "{out}");
+    // Another interval is named as such; one out of range is refused, naming the names.
+    let rigid7 = write(&dir, "rigid7.toml", &models("association-rigid-7"));
+    let (rc, out, err) = p2m(&["fly", "--config", &rigid7, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("flow association-rigid-7;"), "{out}");
+    let typo = write(&dir, "typo.toml", &models("association-rigid-0"));
+    let (rc, _, err) = p2m(&["fly", "--config", &typo, "--dry-run"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("models.flow association-rigid-0: association or"), "{err}");
     for flow in ["models/flow.p2mm", "block"] {
         let bad = write(&dir, "bad.toml", &models(flow));
         let (rc, _, err) = p2m(&["fly", "--config", &bad, "--dry-run"]);

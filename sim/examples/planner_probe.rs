@@ -38,14 +38,15 @@
 //!   by `-z range_rate / (rho^2 + z^2)`), and that speed's error against the truth;
 //! - `map-radial`: the same read from the policy input's flow.
 //!
-//! `FLOW=association|association-rigid` makes `map`, `map-motion`, `map-motion-along` and
+//! `FLOW=association|association-rigid` (either with `-TICKS`) makes `map`, `map-motion`, `map-motion-along` and
 //! `map-motion-across` see through motion by
 //! association (`p2m_core::assoc`, [`AssocConfig::named`]) behind the shipped range-flow
 //! policy's pipeline (`models/policy.p2mm`) instead of the paper-layout models, reading each
 //! disc's motion along the line of sight from its change of range, as `p2m bench
 //! --controller map-expert-range --flow NAME` does; `map-motion-along` then keeps the
 //! association's motion across the line of sight and `map-motion-across` its motion along
-//! it, which tells which of the two the planner lacks.
+//! it, which tells which of the two the planner lacks. `ASSOC_GATE_M` and
+//! `ASSOC_MEDIAN_TOL_M` override the named config's gate and median tolerance.
 //!
 //! The planner's settings are [`MapPlannerParams::default`]'s; the environment variables
 //! `GAP_CAP_M`, `CREEP_MARGIN_FRACTION`, `CREEP_MARGIN_MOVER_M`, `CONTINUITY` and
@@ -498,8 +499,14 @@ fn main() {
     env("MOVING_MARGIN_M", &mut prm.plan.moving_margin_m);
     let read = |f: &str| std::fs::read(f).unwrap_or_else(|e| panic!("{f}: {e}"));
     let assoc = std::env::var("FLOW").ok().map(|f| {
-        AssocConfig::named(&f)
-            .unwrap_or_else(|| panic!("FLOW={f}: association or association-rigid"))
+        let mut cfg =
+            AssocConfig::named(&f).unwrap_or_else(|| panic!("FLOW={f}: {}", AssocConfig::NAMES));
+        let (mut gate, mut tol) = (f64::from(cfg.gate_m), f64::from(cfg.median_tol_m));
+        env("ASSOC_GATE_M", &mut gate);
+        env("ASSOC_MEDIAN_TOL_M", &mut tol);
+        (cfg.gate_m, cfg.median_tol_m) = (gate as f32, tol as f32);
+        assert!(cfg.is_valid(), "ASSOC_*: {cfg:?} is out of range");
+        cfg
     });
     let models = map.then(|| match assoc {
         Some(_) => (read("models/policy.p2mm"), Vec::new()),

@@ -98,7 +98,11 @@
 //! aperture (a column sliding across the line of sight matches its own nearest point) is
 //! what [`p2m_core::assoc::Motion::Rigid`] answers, each compact surface moved as one body
 //! (`--flow association-rigid`): 89 / 58 / 16 / 34 / 76 / 99 / 97 / 64 % in the same
-//! session.
+//! session. The interval matters for rigid bodies: over 7 ticks in place of 10 (`--flow
+//! association-rigid-7`, [`p2m_core::assoc::AssocConfig::named`]) the planner flies 93 / 72 /
+//! 14 / 48 / 73 / 99 / 94 / 80 % (100 trials, seed 0, 2026-12-25), and `planner_probe map`
+//! gives 68 and 67 % on t1-13d13s and 45 and 43 % on t1-25d over 6 and 8 ticks, 58 and 34 %
+//! over 10 (its default, chosen with the nearest matches and a median per disc).
 
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG,

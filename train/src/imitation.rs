@@ -130,15 +130,15 @@ pub enum StudentFlow {
     None(NoFlow),
 }
 
-/// The flow stage a training config names (`flow = "none" | "association" |
-/// "association-rigid" | FILE`).
+/// The flow stage a training config names (`flow = "none" | "association[-rigid][-TICKS]" |
+/// FILE`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum FlowSpec {
     /// No flow (the ablation).
     None,
     /// Motion by association in space, with the config's way of forming motion
     /// ([`AssocConfig::DEFAULT`] for `association`, [`AssocConfig::RIGID`] for
-    /// `association-rigid`).
+    /// `association-rigid`, [`AssocConfig::named`]'s for either with an interval).
     Association(AssocConfig),
     /// An int8 flow model file's bytes.
     Model(Vec<u8>),

@@ -76,6 +76,40 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     assert_eq!(g.card, Path::new("models/policy-nearest.md"));
     assert_eq!(g.run_dir, Path::new("out/train/policy-nearest"));
     assert_eq!(a.run_dir, Path::new("out/train/policy"));
+    // The shipped recipe over 7 ticks: the flow stage and the outputs differ, nothing else.
+    let r7 = parse("train/policy-rigid7.toml");
+    assert_eq!(r7.flow, "association-rigid-7");
+    let rigid7 =
+        p2m_core::assoc::AssocConfig { gap_ticks: 7, ..p2m_core::assoc::AssocConfig::RIGID };
+    assert_eq!(r7.flow_spec(), Ok(FlowSpec::Association(rigid7)));
+    assert_eq!(
+        (
+            &r7.obs,
+            &r7.worlds,
+            &r7.fit,
+            &r7.stage,
+            &r7.eval,
+            r7.map_teacher,
+            r7.map_teacher_knows_motion
+        ),
+        (&a.obs, &a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
+    );
+    assert_eq!(
+        (r7.out.as_path(), r7.onnx.as_path(), r7.card.as_path(), r7.run_dir.as_path()),
+        (
+            Path::new("models/policy-rigid7.p2mm"),
+            Path::new("models/policy-rigid7.onnx"),
+            Path::new("models/policy-rigid7.md"),
+            Path::new("out/train/policy-rigid7")
+        )
+    );
+    let e = Config::parse(
+        &text.replacen("flow = \"association-rigid\"\n", "flow = \"association-rigid-0\"\n", 1),
+        "p.toml",
+    )
+    .and_then(|c| c.flow_spec().map(|_| ()))
+    .unwrap_err();
+    assert!(e.contains("association-rigid-0: association or"), "{e}");
     let e = Config::parse(&rt.replacen("obs = \"range-flow\"\n", "obs = \"range\"\n", 1), "p.toml")
         .unwrap_err();
     assert!(e.contains("key `obs`") && e.contains("\"range\""), "{e}");

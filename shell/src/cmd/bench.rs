@@ -80,12 +80,13 @@ pub struct Args {
     /// and the drone's positions, no frames, no network; it gives the change of range too),
     /// `association-rigid` for it with each compact surface moved as one body
     /// (`p2m_core::assoc::Motion::Rigid`: the motion across the line of sight that the
-    /// nearest matches miss) or `none` (flow channels zero: for a policy trained without
+    /// nearest matches miss), either with `-TICKS` for another interval than 10 ticks
+    /// (`association-rigid-7`), or `none` (flow channels zero: for a policy trained without
     /// flow). Default: the policy's own, `association-rigid` for a range-flow policy (the
     /// shipped one; `association` for models/policy-nearest.p2mm) and the int8 network
     /// models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm); for the map
     /// planners, `association-rigid`.
-    #[arg(long, value_name = "MODEL|ONNX|block|association|association-rigid|none")]
+    #[arg(long, value_name = "MODEL|ONNX|block|association[-rigid][-TICKS]|none")]
     pub flow: Option<String>,
     /// Fly nothing: print earlier runs' JSON (`--json`) side by side, one column per file
     /// (success and the mean speed of the successes, with the paper's P2M on its rows);
@@ -134,6 +135,9 @@ fn load_flow(flow: &str) -> Result<Flow, String> {
         (_, Some(c)) => Flow::Association(c),
         ("block", _) => Flow::Block,
         ("none", _) => Flow::None,
+        (f, None) if f.starts_with("association") => {
+            return Err(format!("--flow {f}: {}", p2m_core::assoc::AssocConfig::NAMES));
+        }
         _ => {
             let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
             if flow.ends_with(".onnx") {

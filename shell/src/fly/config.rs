@@ -38,7 +38,8 @@ pub struct ModelsConfig {
     /// The flow stage: an int8 flow network file (P2MMODEL), `"block"` (the core's block
     /// matcher), `"association"` (motion by association in space, `p2m_core::assoc`: the
     /// fine grids and the drone's positions; it gives the change of range too),
-    /// `"association-rigid"` (the same with each compact surface moved as one body) or
+    /// `"association-rigid"` (the same with each compact surface moved as one body), either
+    /// with `-TICKS` for another interval than 10 ticks (`"association-rigid-7"`), or
     /// `"none"` (for a policy trained without flow). Unset: the policy's own
     /// ([`ModelsConfig::flow_for`]).
     pub flow: Option<String>,

@@ -53,7 +53,8 @@ pub struct Config {
     pub threads: usize,
     /// The student's flow stage: an int8 flow model file, "association" (motion by
     /// association, `p2m_core::assoc`), "association-rigid" (the same with each compact
-    /// surface moved as one body) or "none" (flow channels zero).
+    /// surface moved as one body), either with "-TICKS" for another interval than 10 ticks
+    /// ("association-rigid-7"), or "none" (flow channels zero).
     pub flow: String,
     /// The observation the policy reads: "paper" (3 x 36 x 6, the default) or "range-flow"
     /// (4 x 36 x 6: the paper's channels and the change of range, which needs a range-flow
@@ -312,6 +313,9 @@ impl Config {
         match (self.flow.as_str(), AssocConfig::named(&self.flow)) {
             (_, Some(c)) => Ok(FlowSpec::Association(c)),
             ("none", _) => Ok(FlowSpec::None),
+            (f, None) if f.starts_with("association") => {
+                Err(format!("{f}: {}", AssocConfig::NAMES))
+            }
             (f, None) => std::fs::read(f).map(FlowSpec::Model).map_err(|e| format!("{f}: {e}")),
         }
     }
