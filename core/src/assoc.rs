@@ -127,7 +127,7 @@ impl AssocConfig {
     /// (`cargo bench --bench flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids
     /// segmented every tick. Over 7 ticks instead of 10 (`association-rigid-7`,
     /// [`AssocConfig::named`]) the same planner flies 93 / 72 / 14 / 48 / 73 % and 99 / 94 / 80
-    /// %: the bodies' shifts over the shorter interval are the better motion for it
+    /// %: better on 7 + 7, 13 + 13, 25 dynamic and fast, 2-3 points lower on the other rows
     /// (`p2m_sim::mapplan` has the intervals around it).
     pub const RIGID: AssocConfig = AssocConfig { motion: Motion::Rigid, ..Self::DEFAULT };
 
@@ -135,10 +135,14 @@ impl AssocConfig {
     /// trainer's `flow`): `association` is [`AssocConfig::DEFAULT`], `association-rigid`
     /// [`AssocConfig::RIGID`], and either with `-TICKS` appended the same over `TICKS`
     /// ticks (`association-rigid-7`: [`AssocConfig::RIGID`] with `gap_ticks` 7); `None` for
-    /// any other name or an interval out of `1..=MAX_GAP` ([`AssocConfig::NAMES`] says so).
+    /// any other name, an interval out of `1..=MAX_GAP` or one written with a leading zero
+    /// ([`AssocConfig::name_hint`] says so).
     pub fn named(name: &str) -> Option<AssocConfig> {
         let (base, gap) = match name.rsplit_once('-') {
             Some((base, n)) if !n.is_empty() && n.bytes().all(|c| c.is_ascii_digit()) => {
+                if n.starts_with('0') {
+                    return None;
+                }
                 (base, Some(n.parse::<u8>().ok()?))
             }
             _ => (name, None),
@@ -154,9 +158,18 @@ impl AssocConfig {
         cfg.is_valid().then_some(cfg)
     }
 
-    /// The names [`AssocConfig::named`] takes, for an error message.
-    pub const NAMES: &'static str =
-        "association or association-rigid, either optionally with -TICKS (1 to 25, default 10)";
+    /// What to add to the error for a flow stage `name` that is neither a name
+    /// [`AssocConfig::named`] takes nor a file that could be read: where it looks like such
+    /// a name (it starts with `association`), the names; else nothing. A file whose name
+    /// starts so is still read as a file first.
+    pub fn name_hint(name: &str) -> &'static str {
+        if name.starts_with("association") {
+            "; an association flow stage is named association or association-rigid, either \
+             optionally with -TICKS (1 to 25 ticks, default 10)"
+        } else {
+            ""
+        }
+    }
 
     /// Whether every field is in its range.
     pub fn is_valid(&self) -> bool {
@@ -279,12 +292,14 @@ const MEDIAN_MAX: usize = 3 * MAP_H;
 /// in old and new benches run in turn twice (`cargo bench -p p2m-benches --bench flow --
 /// association`, a 2-vCPU AMD EPYC, Zen 5), where ranking each cell's neighbours had been
 /// half the rigid tick (perf); in flight (`p2m bench --row t1-13d13s --trials 10`, `t_p_ms`)
-/// the whole tick went from 200 and 216 to 193 and 207 us, the surfaces' segmentation
-/// (`Segments::build`) there the larger part of the stage. Of equal values the first in
-/// reading order is taken, as ranking took it; the values `motion` takes medians of are
-/// finite and never -0, so the result is the rank's bit for bit (a test compares the two on
-/// random maps; the recorded pipeline ticks, `fixtures/capi/expected_assoc*.bin`, and 1 600
-/// benchmark trials of `models/policy.p2mm` and `models/policy-nearest.p2mm` flew the same).
+/// the whole tick went from 200 and 216 to 193 and 207 us (the window search with each
+/// cell's motion, the surfaces' segmentation and the medians there about 4 : 4 : 3, perf).
+/// Among equal values this may take another one than ranking took (the first in reading
+/// order): equal values differ in their bits only as +0 and -0, and the values `motion`
+/// takes medians of are finite and never -0, so the result is the rank's bit for bit (a test
+/// compares the two on random maps; the recorded pipeline ticks,
+/// `fixtures/capi/expected_assoc*.bin`, and 1 600 benchmark trials of `models/policy.p2mm`
+/// and `models/policy-nearest.p2mm` flew the same).
 fn median_filter(
     raw: &RawFlow,
     found: &[[bool; MAP_H]; MAP_W],
@@ -1216,9 +1231,18 @@ mod tests {
             "association-rigid-x",
             "rigid-7",
             "association-7a",
+            "association-07",
+            "association-rigid-٧",
+            "association-rigid-000000000000000000000000000007",
+            "",
         ] {
             assert_eq!(AssocConfig::named(bad), None, "{bad}");
         }
+        // The hint names the intervals there are.
+        let hint =
+            std::format!("(1 to {MAX_GAP} ticks, default {})", AssocConfig::DEFAULT.gap_ticks);
+        assert!(AssocConfig::name_hint("association-rigid-0").contains(&hint));
+        assert_eq!(AssocConfig::name_hint("models/flow.p2mm"), "");
         for c in [
             AssocConfig { gap_ticks: 0, ..AssocConfig::DEFAULT },
             AssocConfig { gap_ticks: 26, ..AssocConfig::DEFAULT },
@@ -1248,7 +1272,7 @@ mod tests {
     /// The median of `v`: the value at index `len / 2` of `v` sorted (0 for none), found by
     /// each candidate's rank (the values below and up to it), the first in `v`'s order
     /// among equal values. [`median_filter`]'s reference: the filter ranked every cell's
-    /// neighbours this way until a sort per sector replaced it.
+    /// neighbours this way until a rank per sector replaced it.
     fn median(v: &[f32]) -> f32 {
         let m = v.len() / 2;
         for &x in v {
@@ -1305,7 +1329,7 @@ mod tests {
         }
     }
 
-    /// The filter's sort per sector is the reference's rank per cell, bit for bit: random
+    /// The filter's rank per sector is the reference's rank per cell, bit for bit: random
     /// maps of found cells, ranges and channels, with ties (values and ranges on coarse
     /// lattices, as the displacement channels and the millimetre grids are) and without,
     /// at tolerances from none to every cell.

@@ -104,6 +104,9 @@ fn the_shipped_policy_flies_by_default_deterministically() {
     // The shipped policy reads the range-flow observation, on motion by association with
     // rigid bodies where no flow stage is named.
     let (table, a, v) = run("2", "a.json", &[]);
+    // The default's trials (the JSON less the flow stage's name, which differs by itself).
+    let trials = v[0]["trials_detail"].clone();
+    assert!(trials.as_array().is_some_and(|t| t.len() == 3), "{}", v[0]);
     assert!(table.contains("| t1-7d7s | policy | 3 |"), "{table}");
     assert!(
         table.contains("the range-flow-4x36x6 observation, flow stage association-rigid"),
@@ -119,22 +122,23 @@ fn the_shipped_policy_flies_by_default_deterministically() {
     // The nearest matches are another flow stage of the same layout: named as such, other
     // flights (the same trials as the default's would mean the name did not reach the
     // stage).
-    let (t, nearest, v) = run("2", "nearest.json", &["--flow", "association"]);
+    let (t, _, v) = run("2", "nearest.json", &["--flow", "association"]);
     assert!(t.contains("flow stage association\n"), "{t}");
     assert_eq!(v[0]["flow"], "association", "{}", v[0]);
-    assert_ne!(a, nearest);
+    assert_ne!(trials, v[0]["trials_detail"]);
     // Another interval is another flow stage too; one out of range is refused by name.
-    let (t, rigid7, v) = run("2", "rigid7.json", &["--flow", "association-rigid-7"]);
+    let (t, _, v) = run("2", "rigid7.json", &["--flow", "association-rigid-7"]);
     assert!(t.contains("flow stage association-rigid-7\n"), "{t}");
     assert_eq!(v[0]["flow"], "association-rigid-7", "{}", v[0]);
-    assert_ne!(a, rigid7);
+    assert_ne!(trials, v[0]["trials_detail"]);
     let out = p2m()
         .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--flow", "association-rigid-26"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{err}");
-    assert!(err.contains("--flow association-rigid-26: association or association-rigid"), "{err}");
+    assert!(err.contains("--flow association-rigid-26: "), "{err}");
+    assert!(err.contains("an association flow stage is named association or association-rigid"));
     // Without flow it is another policy input, so other flights.
     let (t, c, _) = run("2", "c.json", &["--flow", "none"]);
     assert!(t.contains("| t1-7d7s | policy | 3 |"), "{t}");

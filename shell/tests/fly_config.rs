@@ -180,7 +180,8 @@ fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
     let typo = write(&dir, "typo.toml", &models("association-rigid-0"));
     let (rc, _, err) = p2m(&["fly", "--config", &typo, "--dry-run"]);
     assert_eq!(rc, 2, "{err}");
-    assert!(err.contains("models.flow association-rigid-0: association or"), "{err}");
+    assert!(err.contains("models.flow association-rigid-0: "), "{err}");
+    assert!(err.contains("an association flow stage is named association or"), "{err}");
     for flow in ["models/flow.p2mm", "block"] {
         let bad = write(&dir, "bad.toml", &models(flow));
         let (rc, _, err) = p2m(&["fly", "--config", &bad, "--dry-run"]);

@@ -38,9 +38,8 @@
 //!   by `-z range_rate / (rho^2 + z^2)`), and that speed's error against the truth;
 //! - `map-radial`: the same read from the policy input's flow.
 //!
-//! `FLOW=association|association-rigid` (either with `-TICKS`) makes `map`, `map-motion`, `map-motion-along` and
-//! `map-motion-across` see through motion by
-//! association (`p2m_core::assoc`, [`AssocConfig::named`]) behind the shipped range-flow
+//! `FLOW=association|association-rigid` (either with `-TICKS`) makes `map`, `map-motion`,
+//! `map-motion-along` and `map-motion-across` see through motion by association (`p2m_core::assoc`, [`AssocConfig::named`]) behind the shipped range-flow
 //! policy's pipeline (`models/policy.p2mm`) instead of the paper-layout models, reading each
 //! disc's motion along the line of sight from its change of range, as `p2m bench
 //! --controller map-expert-range --flow NAME` does; `map-motion-along` then keeps the
@@ -499,8 +498,8 @@ fn main() {
     env("MOVING_MARGIN_M", &mut prm.plan.moving_margin_m);
     let read = |f: &str| std::fs::read(f).unwrap_or_else(|e| panic!("{f}: {e}"));
     let assoc = std::env::var("FLOW").ok().map(|f| {
-        let mut cfg =
-            AssocConfig::named(&f).unwrap_or_else(|| panic!("FLOW={f}: {}", AssocConfig::NAMES));
+        let mut cfg = AssocConfig::named(&f)
+            .unwrap_or_else(|| panic!("FLOW={f}{}", AssocConfig::name_hint(&f)));
         let (mut gate, mut tol) = (f64::from(cfg.gate_m), f64::from(cfg.median_tol_m));
         env("ASSOC_GATE_M", &mut gate);
         env("ASSOC_MEDIAN_TOL_M", &mut tol);

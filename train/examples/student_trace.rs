@@ -56,13 +56,18 @@ impl Controller for Trace {
 fn main() -> Result<(), String> {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 4 {
-        return Err("usage: student_trace POLICY FLOW|association|none ROW [TRIALS]".into());
+        return Err(
+            "usage: student_trace POLICY FLOW|association[-rigid][-TICKS]|none ROW [TRIALS]".into(),
+        );
     }
     let model = std::fs::read(&args[1]).map_err(|e| format!("{}: {e}", args[1]))?;
     let flow = match (args[2].as_str(), p2m_core::assoc::AssocConfig::named(&args[2])) {
         (_, Some(c)) => FlowSpec::Association(c),
         ("none", _) => FlowSpec::None,
-        (f, None) => FlowSpec::Model(std::fs::read(f).map_err(|e| format!("{f}: {e}"))?),
+        (f, None) => FlowSpec::Model(
+            std::fs::read(f)
+                .map_err(|e| format!("{f}: {e}{}", p2m_core::assoc::AssocConfig::name_hint(f)))?,
+        ),
     };
     let scn = builtin(&args[3]).map_err(|e| e.to_string())?;
     let trials: u64 = args.get(4).and_then(|t| t.parse().ok()).unwrap_or(1);

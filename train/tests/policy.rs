@@ -95,6 +95,10 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&a.obs, &a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
     assert_eq!(
+        (r7.seed, r7.threads, &r7.ppo, r7.expert_visible_only),
+        (a.seed, a.threads, &a.ppo, a.expert_visible_only)
+    );
+    assert_eq!(
         (r7.out.as_path(), r7.onnx.as_path(), r7.card.as_path(), r7.run_dir.as_path()),
         (
             Path::new("models/policy-rigid7.p2mm"),
@@ -109,7 +113,7 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     )
     .and_then(|c| c.flow_spec().map(|_| ()))
     .unwrap_err();
-    assert!(e.contains("association-rigid-0: association or"), "{e}");
+    assert!(e.contains("association-rigid-0: ") && e.contains("flow stage is named"), "{e}");
     let e = Config::parse(&rt.replacen("obs = \"range-flow\"\n", "obs = \"range\"\n", 1), "p.toml")
         .unwrap_err();
     assert!(e.contains("key `obs`") && e.contains("\"range\""), "{e}");

@@ -135,11 +135,9 @@ fn load_flow(flow: &str) -> Result<Flow, String> {
         (_, Some(c)) => Flow::Association(c),
         ("block", _) => Flow::Block,
         ("none", _) => Flow::None,
-        (f, None) if f.starts_with("association") => {
-            return Err(format!("--flow {f}: {}", p2m_core::assoc::AssocConfig::NAMES));
-        }
         _ => {
-            let f = std::fs::read(flow).map_err(|e| format!("{flow}: {e}"))?;
+            let hint = p2m_core::assoc::AssocConfig::name_hint(flow);
+            let f = std::fs::read(flow).map_err(|e| format!("--flow {flow}: {e}{hint}"))?;
             if flow.ends_with(".onnx") {
                 Flow::Onnx(
                     p2m_tract::flow::TractFlow::load(&f).map_err(|e| format!("{flow}: {e}"))?,

@@ -109,11 +109,9 @@ pub fn load_models(cfg: &FlyConfig) -> Result<Models, String> {
         (_, Some(c)) => FlowChoice::Association(c),
         ("block", _) => FlowChoice::Block,
         ("none", _) => FlowChoice::None,
-        (f, None) if f.starts_with("association") => {
-            return Err(format!("models.flow {f}: {}", p2m_core::assoc::AssocConfig::NAMES));
-        }
         (f, None) => {
-            let bytes = std::fs::read(f).map_err(|e| format!("models.flow {f}: {e}"))?;
+            let hint = p2m_core::assoc::AssocConfig::name_hint(f);
+            let bytes = std::fs::read(f).map_err(|e| format!("models.flow {f}: {e}{hint}"))?;
             let net = crate::flow_kernels::load(&bytes, kernels)
                 .map_err(|e| format!("models.flow {f}: {e}"))?;
             FlowChoice::Int8(net)

@@ -313,10 +313,9 @@ impl Config {
         match (self.flow.as_str(), AssocConfig::named(&self.flow)) {
             (_, Some(c)) => Ok(FlowSpec::Association(c)),
             ("none", _) => Ok(FlowSpec::None),
-            (f, None) if f.starts_with("association") => {
-                Err(format!("{f}: {}", AssocConfig::NAMES))
-            }
-            (f, None) => std::fs::read(f).map(FlowSpec::Model).map_err(|e| format!("{f}: {e}")),
+            (f, None) => std::fs::read(f)
+                .map(FlowSpec::Model)
+                .map_err(|e| format!("{f}: {e}{}", AssocConfig::name_hint(f))),
         }
     }
 }
