@@ -26,7 +26,9 @@
  * p2m_pipeline_assoc_init_motion names the way matches become motion: P2M_MOTION_RIGID
  * moves each compact surface as one body (a column or a walker sliding across the line of
  * sight reads its motion, where the nearest matches read it near zero). The shipped policy
- * (models/policy.p2mm, the range-flow layout) flies on P2M_MOTION_RIGID:
+ * (models/policy.p2mm, the range-flow layout) flies on P2M_MOTION_RIGID;
+ * p2m_pipeline_assoc_init_named takes the flow stage by the name p2m bench --flow takes
+ * ("association-rigid-7": rigid bodies over 7 ticks between the grids):
  *
  *   static p2m_pipeline_assoc a;                   // 2 MiB
  *   p2m_pipeline_assoc_init_motion(&a, model, model_len, 100, P2M_MOTION_RIGID);
@@ -53,7 +55,7 @@ extern "C" {
 
 #define P2M_ERR_NULL (-1)    /* a required pointer is NULL */
 #define P2M_ERR_ALIGN (-2)   /* the pipeline storage is not P2M_PIPELINE_ALIGN-aligned */
-#define P2M_ERR_CONFIG (-3)  /* window_ms out of range (1..=120), or an unknown motion */
+#define P2M_ERR_CONFIG (-3)  /* window_ms out of range (1..=120), or an unknown motion or flow name */
 #define P2M_ERR_MODEL (-4)   /* the model file was refused (damaged, wrong shape, NaN...) */
 #define P2M_ERR_BATCHES (-5) /* more than P2M_MAX_BATCHES batches in one tick */
 #define P2M_ERR_UNINIT (-6)  /* p2m_pipeline_init has not succeeded on this storage */
@@ -63,6 +65,8 @@ extern "C" {
 /* p2m_pipeline_assoc_init_motion's motion */
 #define P2M_MOTION_NEAREST 0u /* the nearest matches (p2m_pipeline_assoc_init's) */
 #define P2M_MOTION_RIGID 1u   /* each compact surface moved as one body */
+/* p2m_pipeline_assoc_init_named reads at most this many bytes of the name, its NUL included */
+#define P2M_MAX_FLOW_NAME 32
 
 /* p2m_command.flags */
 #define P2M_FLAG_POLICY_COMMAND (1u << 0) /* the command is the policy's; else the safe brake */
@@ -126,6 +130,11 @@ size_t p2m_pipeline_assoc_size(void);
 int32_t p2m_pipeline_assoc_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
 int32_t p2m_pipeline_assoc_init_motion(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
                                        uint32_t window_ms, uint32_t motion);
+/* The flow stage by the name p2m bench --flow takes: "association", "association-rigid" (as
+ * P2M_MOTION_RIGID), "association-rigid-7" (the same over 7 ticks between the grids, 1 to 25);
+ * P2M_ERR_CONFIG for another name. */
+int32_t p2m_pipeline_assoc_init_named(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
+                                      uint32_t window_ms, const char *flow);
 int32_t p2m_pipeline_assoc_tick(p2m_pipeline_assoc *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
                                 const p2m_state *state, const float goal_m[3], p2m_command *out);
 

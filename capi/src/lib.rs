@@ -114,8 +114,8 @@ pub struct P2mCommand {
 pub const ERR_NULL: i32 = -1;
 /// The pipeline storage is not aligned to `P2M_PIPELINE_ALIGN`.
 pub const ERR_ALIGN: i32 = -2;
-/// The window length is out of range, or `p2m_pipeline_assoc_init_motion`'s `motion` is
-/// none of `P2M_MOTION_*`.
+/// The window length is out of range, `p2m_pipeline_assoc_init_motion`'s `motion` is
+/// none of `P2M_MOTION_*`, or `p2m_pipeline_assoc_init_named`'s name is no flow stage.
 pub const ERR_CONFIG: i32 = -3;
 /// The model file was refused.
 pub const ERR_MODEL: i32 = -4;
@@ -375,7 +375,8 @@ pub const MOTION_RIGID: u32 = 1;
 /// nearest matches read it near zero; the shipped policy (models/policy.p2mm) flies on
 /// `P2M_MOTION_RIGID`. The same storage and `p2m_pipeline_assoc_tick`;
 /// `P2M_ERR_CONFIG` for another `motion` (checked after the pointers; like a bad
-/// `window_ms`, it leaves the storage uninitialised).
+/// `window_ms`, it leaves the storage uninitialised). Both motions keep 10 ticks between
+/// the grids; [`p2m_pipeline_assoc_init_named`] takes another interval.
 ///
 /// # Safety
 /// As [`p2m_pipeline_assoc_init`].
@@ -388,14 +389,77 @@ pub unsafe extern "C" fn p2m_pipeline_assoc_init_motion(
     motion: u32,
 ) -> i32 {
     use p2m_core::assoc::AssocConfig;
-    let s = match slot_ptr::<_, Associator>(p) {
-        Ok(s) => s,
-        Err(e) => return e,
-    };
     let cfg = match motion {
         MOTION_NEAREST => Some(AssocConfig::DEFAULT),
         MOTION_RIGID => Some(AssocConfig::RIGID),
         _ => None,
+    };
+    // SAFETY: the caller's contract.
+    unsafe { init_assoc(p, model, model_len, window_ms, cfg) }
+}
+
+/// `P2M_MAX_FLOW_NAME` in the header: the most bytes of a flow stage's name, its NUL
+/// included, that [`p2m_pipeline_assoc_init_named`] reads; a longer name is refused.
+pub const MAX_FLOW_NAME: usize = 32;
+
+/// As [`p2m_pipeline_assoc_init`] with the flow stage named by `flow`, a NUL-terminated
+/// name as `p2m bench --flow`, `p2m fly`'s `models.flow` and the trainer take it
+/// (`association[-rigid][-TICKS]`, TICKS 1 to 25 between the grids,
+/// [`p2m_core::assoc::AssocConfig::named`]): `"association-rigid"` builds what
+/// `P2M_MOTION_RIGID` does, `"association-rigid-7"` the same over 7 ticks. `P2M_ERR_NULL`
+/// for a NULL `flow`, `P2M_ERR_CONFIG` for a name that is none of these or has no NUL in
+/// its first `P2M_MAX_FLOW_NAME` bytes (checked after the pointers; the storage is left
+/// uninitialised).
+///
+/// # Safety
+/// As [`p2m_pipeline_assoc_init`], and `flow`, if not NULL, points to a NUL-terminated
+/// string or to at least `P2M_MAX_FLOW_NAME` readable bytes.
+#[no_mangle]
+pub unsafe extern "C" fn p2m_pipeline_assoc_init_named(
+    p: *mut P2mPipelineAssoc,
+    model: *const u8,
+    model_len: usize,
+    window_ms: u32,
+    flow: *const core::ffi::c_char,
+) -> i32 {
+    use p2m_core::assoc::AssocConfig;
+    if flow.is_null() {
+        return ERR_NULL;
+    }
+    let mut name = [0u8; MAX_FLOW_NAME];
+    let mut len = None;
+    for (i, b) in name.iter_mut().enumerate() {
+        // SAFETY: the caller's contract: every byte up to the NUL, and at most
+        // `MAX_FLOW_NAME` of them, is readable.
+        *b = unsafe { flow.add(i).cast::<u8>().read() };
+        if *b == 0 {
+            len = Some(i);
+            break;
+        }
+    }
+    let cfg = len
+        .and_then(|n| name.get(..n))
+        .and_then(|n| core::str::from_utf8(n).ok())
+        .and_then(AssocConfig::named);
+    // SAFETY: the caller's contract.
+    unsafe { init_assoc(p, model, model_len, window_ms, cfg) }
+}
+
+/// Builds a pipeline with motion by association configured by `cfg` in `p`;
+/// `P2M_ERR_CONFIG` for `None`, after the pointers are checked.
+///
+/// # Safety
+/// As [`p2m_pipeline_assoc_init`].
+unsafe fn init_assoc(
+    p: *mut P2mPipelineAssoc,
+    model: *const u8,
+    model_len: usize,
+    window_ms: u32,
+    cfg: Option<p2m_core::assoc::AssocConfig>,
+) -> i32 {
+    let s = match slot_ptr::<_, Associator>(p) {
+        Ok(s) => s,
+        Err(e) => return e,
     };
     // The config set in place (no copy of the associator on the stack), as the int8
     // pipeline loads its network.

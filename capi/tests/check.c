@@ -139,15 +139,19 @@ static int check_int8(int argc, char **argv) {
 static p2m_pipeline_assoc pipeline_assoc;
 
 static uint32_t assoc_motion = P2M_MOTION_NEAREST;
+static const char *assoc_name = NULL; /* --named NAME */
 
-/* p2m_pipeline_assoc_init_motion with assoc_motion, or p2m_pipeline_assoc_init for the
- * nearest matches (check_assoc then replays p2m_pipeline_assoc_init_motion's too). */
+/* p2m_pipeline_assoc_init_named with assoc_name, else p2m_pipeline_assoc_init_motion with
+ * assoc_motion, or p2m_pipeline_assoc_init for the nearest matches (check_assoc then replays
+ * the other forms of the same config too). */
 static int32_t init(p2m_pipeline_assoc *p, const uint8_t *model, size_t len, uint32_t window_ms) {
+    if (assoc_name) return p2m_pipeline_assoc_init_named(p, model, len, window_ms, assoc_name);
     if (assoc_motion == P2M_MOTION_NEAREST) return p2m_pipeline_assoc_init(p, model, len, window_ms);
     return p2m_pipeline_assoc_init_motion(p, model, len, window_ms, assoc_motion);
 }
 
-/* --assoc MODEL TICKS EXPECTED [--rigid]: the pipeline with motion by association. */
+/* --assoc MODEL TICKS EXPECTED [--rigid | --named NAME]: the pipeline with motion by
+ * association. */
 static int check_assoc(char **argv, const char *what) {
     if (p2m_pipeline_assoc_size() != sizeof(p2m_pipeline_assoc)) {
         fprintf(stderr, "header and library disagree on p2m_pipeline_assoc: %zu vs %zu\n",
@@ -169,15 +173,41 @@ static int check_assoc(char **argv, const char *what) {
         fprintf(stderr, "an unknown motion was not refused\n");
         return 1;
     }
+    if (p2m_pipeline_assoc_init_named(&pipeline_assoc, model, mlen, 100, NULL) != P2M_ERR_NULL) {
+        fprintf(stderr, "a NULL flow name was not refused\n");
+        return 1;
+    }
+    /* Names that are no flow stage, and one with no NUL in the bytes the library reads. */
+    char unterminated[P2M_MAX_FLOW_NAME];
+    memset(unterminated, 'a', sizeof unterminated);
+    const char *bad[] = {"association-rigid-26", "association-rigid-07", "association-", "rigid", ""};
+    for (size_t i = 0; i <= sizeof bad / sizeof bad[0]; i++) {
+        const char *name = i < sizeof bad / sizeof bad[0] ? bad[i] : unterminated;
+        if (p2m_pipeline_assoc_init_named(&pipeline_assoc, model, mlen, 100, name) != P2M_ERR_CONFIG) {
+            fprintf(stderr, "flow name %zu was not refused\n", i);
+            return 1;
+        }
+    }
     if (init(&pipeline_assoc, model, mlen, 100) != 0) { fprintf(stderr, "assoc init failed\n"); return 1; }
     int r = replay(what, tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
-    /* The nearest matches named by P2M_MOTION_NEAREST: the same commands. */
-    if (r == 0 && assoc_motion == P2M_MOTION_NEAREST) {
+    /* The same config in its other forms gives the same commands: the nearest matches named
+     * by P2M_MOTION_NEAREST and by "association", rigid bodies by "association-rigid". */
+    if (r == 0 && !assoc_name && assoc_motion == P2M_MOTION_NEAREST) {
         if (p2m_pipeline_assoc_init_motion(&pipeline_assoc, model, mlen, 100, P2M_MOTION_NEAREST) != 0) {
             fprintf(stderr, "assoc init with P2M_MOTION_NEAREST failed\n");
             return 1;
         }
         r = replay("assoc P2M_MOTION_NEAREST", tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
+    }
+    if (r == 0 && !assoc_name) {
+        const char *name = assoc_motion == P2M_MOTION_RIGID ? "association-rigid" : "association";
+        if (p2m_pipeline_assoc_init_named(&pipeline_assoc, model, mlen, 100, name) != 0) {
+            fprintf(stderr, "assoc init named %s failed\n", name);
+            return 1;
+        }
+        char label[64];
+        snprintf(label, sizeof label, "assoc named %s", name);
+        r = replay(label, tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
     }
     /* An initialised p2m_pipeline_assoc passed as another storage type reads as uninitialised. */
     if (r == 0 && tick_int8(&pipeline_assoc, 0, NULL, 0, &s0, goal0, &cmd) != P2M_ERR_UNINIT) {
@@ -191,11 +221,16 @@ static int check_assoc(char **argv, const char *what) {
 int main(int argc, char **argv) {
     if (argc >= 2 && strcmp(argv[1], "--assoc") == 0) {
         const char *what = "assoc";
+        char label[64];
         if (argc == 6 && strcmp(argv[5], "--rigid") == 0) {
             assoc_motion = P2M_MOTION_RIGID;
             what = "assoc rigid";
+        } else if (argc == 7 && strcmp(argv[5], "--named") == 0) {
+            assoc_name = argv[6];
+            snprintf(label, sizeof label, "assoc named %s", assoc_name);
+            what = label;
         } else if (argc != 5) {
-            fprintf(stderr, "usage: %s --assoc MODEL TICKS EXPECTED [--rigid]\n", argv[0]);
+            fprintf(stderr, "usage: %s --assoc MODEL TICKS EXPECTED [--rigid | --named NAME]\n", argv[0]);
             return 2;
         }
         return check_assoc(argv, what);

@@ -244,10 +244,13 @@ fn pipeline_ticks_match_the_recorded_commands() {
     // Rigid bodies fly other commands than the nearest matches on these ticks (else the
     // recorder could have recorded one config twice).
     assert_ne!(read("capi/expected_assoc.bin"), read("capi/expected_assoc_rigid.bin"));
+    assert_ne!(read("capi/expected_assoc_rigid.bin"), read("capi/expected_assoc_rigid7.bin"));
+    let rigid7 = AssocConfig::named("association-rigid-7").unwrap();
     for (policy, assoc, file) in [
         (&range, AssocConfig::DEFAULT, "capi/expected_assoc.bin"),
         (&paper, AssocConfig::DEFAULT, "capi/expected_assoc_paper.bin"),
         (&range, AssocConfig::RIGID, "capi/expected_assoc_rigid.bin"),
+        (&range, rigid7, "capi/expected_assoc_rigid7.bin"),
     ] {
         let mut a = Box::new(Pipeline::blank(Associator::new(assoc).unwrap()));
         a.configure(&cfg, policy).unwrap();

@@ -58,25 +58,43 @@ fn c_program_reproduces_the_rust_pipeline() {
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     assert!(text.contains("int8: 80 ticks") && text.contains("0 mismatches"), "{text}");
     assert!(text.contains("refused (P2M_ERR_LAYOUT)"), "{text}");
-    // Motion by association, behind a policy of either layout, and with rigid bodies.
-    for (model, expected, rigid) in [
-        ("policy-range/policy.p2mm", "capi/expected_assoc.bin", false),
-        ("policy/policy.p2mm", "capi/expected_assoc_paper.bin", false),
-        ("policy-range/policy.p2mm", "capi/expected_assoc_rigid.bin", true),
+    // Motion by association, behind a policy of either layout, with rigid bodies, and
+    // by name over another interval.
+    for (model, expected, form) in [
+        ("policy-range/policy.p2mm", "capi/expected_assoc.bin", None),
+        ("policy/policy.p2mm", "capi/expected_assoc_paper.bin", None),
+        ("policy-range/policy.p2mm", "capi/expected_assoc_rigid.bin", Some(["--rigid"].as_slice())),
+        (
+            "policy-range/policy.p2mm",
+            "capi/expected_assoc_rigid7.bin",
+            Some(["--named", "association-rigid-7"].as_slice()),
+        ),
     ] {
         let out = Command::new(&exe)
             .arg("--assoc")
             .arg(fx.join(model))
             .arg(fx.join("capi/ticks.bin"))
             .arg(fx.join(expected))
-            .args(rigid.then_some("--rigid"))
+            .args(form.unwrap_or_default())
             .output()
             .unwrap();
         let text = String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success(), "{model}: {text}{}", String::from_utf8_lossy(&out.stderr));
-        let name = if rigid { "assoc rigid: 80 ticks" } else { "assoc: 80 ticks" };
-        assert!(text.contains(name) && text.contains("0 mismatches"), "{text}");
-        if !rigid {
+        let (name, named) = match form {
+            None => ("assoc: 80 ticks", Some("assoc named association: 80 ticks")),
+            Some(["--rigid"]) => {
+                ("assoc rigid: 80 ticks", Some("assoc named association-rigid: 80 ticks"))
+            }
+            Some(_) => ("assoc named association-rigid-7: 80 ticks", None),
+        };
+        assert!(text.contains(name), "{text}");
+        for l in text.lines().filter(|l| l.contains(" ticks, ")) {
+            assert!(l.ends_with(" 0 mismatches"), "{text}");
+        }
+        if let Some(named) = named {
+            assert!(text.contains(named), "{text}");
+        }
+        if form.is_none() {
             assert!(text.contains("assoc P2M_MOTION_NEAREST: 80 ticks"), "{text}");
         }
     }

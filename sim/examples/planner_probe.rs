@@ -39,9 +39,10 @@
 //! - `map-radial`: the same read from the policy input's flow.
 //!
 //! `FLOW=association|association-rigid` (either with `-TICKS`) makes `map`, `map-motion`,
-//! `map-motion-along` and `map-motion-across` see through motion by association (`p2m_core::assoc`, [`AssocConfig::named`]) behind the shipped range-flow
-//! policy's pipeline (`models/policy.p2mm`) instead of the paper-layout models, reading each
-//! disc's motion along the line of sight from its change of range, as `p2m bench
+//! `map-motion-along` and `map-motion-across` see through motion by association
+//! (`p2m_core::assoc`, [`AssocConfig::named`]) behind the shipped range-flow policy's pipeline
+//! (`models/policy.p2mm`) instead of the paper-layout models, reading each disc's motion
+//! along the line of sight from its change of range, as `p2m bench
 //! --controller map-expert-range --flow NAME` does; `map-motion-along` then keeps the
 //! association's motion across the line of sight and `map-motion-across` its motion along
 //! it, which tells which of the two the planner lacks. `ASSOC_GATE_M` and
