@@ -26,13 +26,15 @@
  * p2m_pipeline_assoc_init_motion names the way matches become motion: P2M_MOTION_RIGID
  * moves each compact surface as one body (a column or a walker sliding across the line of
  * sight reads its motion, where the nearest matches read it near zero). The shipped policy
- * (models/policy.p2mm, the range-flow layout) flies on P2M_MOTION_RIGID;
- * p2m_pipeline_assoc_init_named takes the flow stage by the name p2m bench --flow takes
- * ("association-rigid-7": rigid bodies over 7 ticks between the grids):
+ * (models/policy.p2mm, the range-flow layout) flies on P2M_MOTION_RIGID:
  *
  *   static p2m_pipeline_assoc a;                   // 2 MiB
  *   p2m_pipeline_assoc_init_motion(&a, model, model_len, 100, P2M_MOTION_RIGID);
  *   p2m_pipeline_assoc_tick(&a, now_us, batches, n, &state, goal, &cmd);
+ *
+ * p2m_pipeline_assoc_init_named takes an association flow stage by the name p2m bench
+ * --flow takes ("association-rigid-7": rigid bodies over 7 ticks between the grids in
+ * place of 10).
  *
  * The numbers below are asserted by the Rust side at compile time and by the C test
  * (capi/tests/check.c) at run time.
@@ -130,9 +132,11 @@ size_t p2m_pipeline_assoc_size(void);
 int32_t p2m_pipeline_assoc_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
 int32_t p2m_pipeline_assoc_init_motion(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
                                        uint32_t window_ms, uint32_t motion);
-/* The flow stage by the name p2m bench --flow takes: "association", "association-rigid" (as
- * P2M_MOTION_RIGID), "association-rigid-7" (the same over 7 ticks between the grids, 1 to 25);
- * P2M_ERR_CONFIG for another name. */
+/* An association flow stage by name, as p2m bench --flow takes it: "association" or
+ * "association-rigid" (as P2M_MOTION_NEAREST / P2M_MOTION_RIGID), either with "-TICKS" (1 to
+ * 25 ticks between the grids, no leading zero: "association-rigid-7"). NUL-terminated, at
+ * most P2M_MAX_FLOW_NAME bytes read; P2M_ERR_NULL for NULL (after p), P2M_ERR_CONFIG for
+ * another or an unterminated name. */
 int32_t p2m_pipeline_assoc_init_named(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
                                       uint32_t window_ms, const char *flow);
 int32_t p2m_pipeline_assoc_tick(p2m_pipeline_assoc *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,

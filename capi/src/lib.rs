@@ -389,10 +389,10 @@ pub unsafe extern "C" fn p2m_pipeline_assoc_init_motion(
     motion: u32,
 ) -> i32 {
     use p2m_core::assoc::AssocConfig;
-    let cfg = match motion {
-        MOTION_NEAREST => Some(AssocConfig::DEFAULT),
-        MOTION_RIGID => Some(AssocConfig::RIGID),
-        _ => None,
+    let cfg = || match motion {
+        MOTION_NEAREST => Ok(Some(AssocConfig::DEFAULT)),
+        MOTION_RIGID => Ok(Some(AssocConfig::RIGID)),
+        _ => Ok(None),
     };
     // SAFETY: the caller's contract.
     unsafe { init_assoc(p, model, model_len, window_ms, cfg) }
@@ -401,15 +401,16 @@ pub unsafe extern "C" fn p2m_pipeline_assoc_init_motion(
 /// `P2M_MAX_FLOW_NAME` in the header: the most bytes of a flow stage's name, its NUL
 /// included, that [`p2m_pipeline_assoc_init_named`] reads; a longer name is refused.
 pub const MAX_FLOW_NAME: usize = 32;
+const _: () = assert!("association-rigid-25".len() < MAX_FLOW_NAME, "every name fits");
 
 /// As [`p2m_pipeline_assoc_init`] with the flow stage named by `flow`, a NUL-terminated
-/// name as `p2m bench --flow`, `p2m fly`'s `models.flow` and the trainer take it
-/// (`association[-rigid][-TICKS]`, TICKS 1 to 25 between the grids,
-/// [`p2m_core::assoc::AssocConfig::named`]): `"association-rigid"` builds what
-/// `P2M_MOTION_RIGID` does, `"association-rigid-7"` the same over 7 ticks. `P2M_ERR_NULL`
-/// for a NULL `flow`, `P2M_ERR_CONFIG` for a name that is none of these or has no NUL in
-/// its first `P2M_MAX_FLOW_NAME` bytes (checked after the pointers; the storage is left
-/// uninitialised).
+/// name of an association flow stage as `p2m bench --flow`, `p2m fly`'s `models.flow` and
+/// the trainer take it ([`p2m_core::assoc::AssocConfig::named`]): `"association"` or
+/// `"association-rigid"` (what `P2M_MOTION_NEAREST` and `P2M_MOTION_RIGID` build), either
+/// with `-TICKS` for another interval between the grids (1 to 25 ticks, no leading zero):
+/// `"association-rigid-7"`. The pointers are checked first (`p`, then `flow`: NULL is
+/// `P2M_ERR_NULL`, then `model`); a name that is none of these, or has no NUL in its first
+/// `P2M_MAX_FLOW_NAME` bytes, is `P2M_ERR_CONFIG` and leaves the storage uninitialised.
 ///
 /// # Safety
 /// As [`p2m_pipeline_assoc_init`], and `flow`, if not NULL, points to a NUL-terminated
@@ -423,30 +424,30 @@ pub unsafe extern "C" fn p2m_pipeline_assoc_init_named(
     flow: *const core::ffi::c_char,
 ) -> i32 {
     use p2m_core::assoc::AssocConfig;
-    if flow.is_null() {
-        return ERR_NULL;
-    }
-    let mut name = [0u8; MAX_FLOW_NAME];
-    let mut len = None;
-    for (i, b) in name.iter_mut().enumerate() {
-        // SAFETY: the caller's contract: every byte up to the NUL, and at most
-        // `MAX_FLOW_NAME` of them, is readable.
-        *b = unsafe { flow.add(i).cast::<u8>().read() };
-        if *b == 0 {
-            len = Some(i);
-            break;
+    let cfg = || {
+        if flow.is_null() {
+            return Err(ERR_NULL);
         }
-    }
-    let cfg = len
-        .and_then(|n| name.get(..n))
-        .and_then(|n| core::str::from_utf8(n).ok())
-        .and_then(AssocConfig::named);
+        let mut name = [0u8; MAX_FLOW_NAME];
+        for (i, b) in name.iter_mut().enumerate() {
+            // SAFETY: the caller's contract: every byte up to the NUL, and at most
+            // `MAX_FLOW_NAME` of them, is readable; the loop stops at the NUL.
+            *b = unsafe { flow.add(i).cast::<u8>().read() };
+            if *b == 0 {
+                break;
+            }
+        }
+        Ok(core::ffi::CStr::from_bytes_until_nul(&name)
+            .ok()
+            .and_then(|n| n.to_str().ok())
+            .and_then(AssocConfig::named))
+    };
     // SAFETY: the caller's contract.
     unsafe { init_assoc(p, model, model_len, window_ms, cfg) }
 }
 
-/// Builds a pipeline with motion by association configured by `cfg` in `p`;
-/// `P2M_ERR_CONFIG` for `None`, after the pointers are checked.
+/// Builds a pipeline with motion by association in `p`, configured by what `cfg` gives
+/// once `p` is checked: its error at once, `None` as `P2M_ERR_CONFIG` once `model` is.
 ///
 /// # Safety
 /// As [`p2m_pipeline_assoc_init`].
@@ -455,10 +456,14 @@ unsafe fn init_assoc(
     model: *const u8,
     model_len: usize,
     window_ms: u32,
-    cfg: Option<p2m_core::assoc::AssocConfig>,
+    cfg: impl FnOnce() -> Result<Option<p2m_core::assoc::AssocConfig>, i32>,
 ) -> i32 {
     let s = match slot_ptr::<_, Associator>(p) {
         Ok(s) => s,
+        Err(e) => return e,
+    };
+    let cfg = match cfg() {
+        Ok(c) => c,
         Err(e) => return e,
     };
     // The config set in place (no copy of the associator on the stack), as the int8

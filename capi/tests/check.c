@@ -7,13 +7,17 @@
  *   check --int8 MODEL.p2mm FLOW.p2mm TICKS.bin EXPECTED.bin [OTHER_FLOW.p2mm]
  *     the int8 flow network (fixtures/capi/expected_range.bin: the range-flow policy behind
  *     the range-flow network); MODEL behind OTHER_FLOW must be refused with P2M_ERR_LAYOUT;
- *   check --assoc MODEL.p2mm TICKS.bin EXPECTED.bin [--rigid]
+ *   check --assoc MODEL.p2mm TICKS.bin EXPECTED.bin [--rigid | --named NAME]
  *     motion by association, for a policy of either layout (fixtures/capi/expected_assoc.bin:
- *     the range-flow policy; expected_assoc_paper.bin: the paper-layout one), or with
- *     --rigid each compact surface moved as one body (expected_assoc_rigid.bin). */
+ *     the range-flow policy; expected_assoc_paper.bin: the paper-layout one), with --rigid
+ *     each compact surface moved as one body (expected_assoc_rigid.bin), or with --named the
+ *     flow stage by name (expected_assoc_rigid7.bin: --named association-rigid-7). */
+#define _DEFAULT_SOURCE /* mmap's MAP_ANONYMOUS under -std=c11 */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
+#include <unistd.h>
 
 #include "p2m.h"
 
@@ -173,21 +177,52 @@ static int check_assoc(char **argv, const char *what) {
         fprintf(stderr, "an unknown motion was not refused\n");
         return 1;
     }
-    if (p2m_pipeline_assoc_init_named(&pipeline_assoc, model, mlen, 100, NULL) != P2M_ERR_NULL) {
-        fprintf(stderr, "a NULL flow name was not refused\n");
-        return 1;
-    }
-    /* Names that are no flow stage, and one with no NUL in the bytes the library reads. */
-    char unterminated[P2M_MAX_FLOW_NAME];
-    memset(unterminated, 'a', sizeof unterminated);
-    const char *bad[] = {"association-rigid-26", "association-rigid-07", "association-", "rigid", ""};
-    for (size_t i = 0; i <= sizeof bad / sizeof bad[0]; i++) {
-        const char *name = i < sizeof bad / sizeof bad[0] ? bad[i] : unterminated;
-        if (p2m_pipeline_assoc_init_named(&pipeline_assoc, model, mlen, 100, name) != P2M_ERR_CONFIG) {
-            fprintf(stderr, "flow name %zu was not refused\n", i);
+    /* The pointers first: the storage, then the name, then the model. */
+    p2m_pipeline_assoc *misaligned = (p2m_pipeline_assoc *)((unsigned char *)&pipeline_assoc + 4);
+    const struct { p2m_pipeline_assoc *p; const uint8_t *model; const char *flow; int32_t want; } ptrs[] = {
+        {NULL, model, "association", P2M_ERR_NULL},
+        {misaligned, model, NULL, P2M_ERR_ALIGN},
+        {&pipeline_assoc, model, NULL, P2M_ERR_NULL},
+        {&pipeline_assoc, NULL, "no such stage", P2M_ERR_NULL},
+    };
+    for (size_t i = 0; i < sizeof ptrs / sizeof ptrs[0]; i++) {
+        int32_t e = p2m_pipeline_assoc_init_named(ptrs[i].p, ptrs[i].model, mlen, 100, ptrs[i].flow);
+        if (e != ptrs[i].want) {
+            fprintf(stderr, "named init, pointer case %zu: %d, not %d\n", i, e, ptrs[i].want);
             return 1;
         }
     }
+    /* Names that are no flow stage. */
+    const char *bad[] = {"association-rigid-26", "association-rigid-07", "association-", "rigid", ""};
+    for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
+        int32_t e = p2m_pipeline_assoc_init_named(&pipeline_assoc, model, mlen, 100, bad[i]);
+        if (e != P2M_ERR_CONFIG) {
+            fprintf(stderr, "flow name \"%s\": %d, not P2M_ERR_CONFIG\n", bad[i], e);
+            return 1;
+        }
+    }
+    /* The library reads no byte past the name's NUL, nor past P2M_MAX_FLOW_NAME bytes: names
+     * placed against a page it may not read (a read past them faults). */
+    long page = sysconf(_SC_PAGESIZE);
+    unsigned char *pages = mmap(NULL, 2 * (size_t)page, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (pages == MAP_FAILED || mprotect(pages + page, (size_t)page, PROT_NONE) != 0) {
+        perror("mmap");
+        return 1;
+    }
+    char *end = (char *)pages + page;
+    memset(end - P2M_MAX_FLOW_NAME, 'a', P2M_MAX_FLOW_NAME);
+    int32_t e = p2m_pipeline_assoc_init_named(&pipeline_assoc, model, mlen, 100, end - P2M_MAX_FLOW_NAME);
+    if (e != P2M_ERR_CONFIG) {
+        fprintf(stderr, "an unterminated flow name: %d, not P2M_ERR_CONFIG\n", e);
+        return 1;
+    }
+    memcpy(end - sizeof "association", "association", sizeof "association");
+    e = p2m_pipeline_assoc_init_named(&pipeline_assoc, model, mlen, 100, end - sizeof "association");
+    if (e != 0) {
+        fprintf(stderr, "\"association\" against the page end: %d, not 0\n", e);
+        return 1;
+    }
+    munmap(pages, 2 * (size_t)page);
     if (init(&pipeline_assoc, model, mlen, 100) != 0) { fprintf(stderr, "assoc init failed\n"); return 1; }
     int r = replay(what, tick_assoc, &pipeline_assoc, ticks, tlen, expected, elen);
     /* The same config in its other forms gives the same commands: the nearest matches named
