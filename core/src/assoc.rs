@@ -30,10 +30,10 @@
 //! smooth mover is underestimated, and a mover faster than the gate allows (held-thrown's
 //! objects) is not followed. [`Motion::Rigid`] ([`AssocConfig::RIGID`]) answers the first:
 //! each compact surface (a column, a walker) moves as one body, by the shift of its
-//! centroid or, where something nearer hides one side, of its other end. Like every estimator it returns zero where it knows nothing:
-//! an empty cell, a cell whose point has no match within [`AssocConfig::gate_m`], and every
-//! cell until `gap_ticks + 1` grids have been observed. A non-finite position empties the
-//! history ([`Associator::resets`] counts it).
+//! centroid or, where something nearer hides one side, of its other end. Like every estimator it
+//! returns zero where it knows nothing: an empty cell, a cell whose point has no match within
+//! [`AssocConfig::gate_m`], and every cell until `gap_ticks + 1` grids have been observed. A
+//! non-finite position empties the history ([`Associator::resets`] counts it).
 //!
 //! The history is `gap_ticks + 1` fine grids as millimetres in `u16` (about 4 KiB each,
 //! 101 KiB for [`MAX_GAP`]); a tick costs 216 matches over at most

@@ -7,8 +7,8 @@
 //! policy's kernels ([`crate::nn::conv2d_co`], [`crate::nn::dense_blocked`],
 //! [`crate::nn::dense_t`], [`crate::nn::elu`]) run through here, each a function with its
 //! own copies (one copy of a whole stage with every kernel inlined ran slower: a raycast
-//! of 4 000 points 57 against 40 us, the policy 35 against 30 us, on a Zen 3). A portable x86_64 build
-//! (x86-64-v2) gives them 128-bit SSE; [`vectorised`] runs such a stage compiled a second
+//! of 4 000 points 57 against 40 us, the policy 35 against 30 us, on a Zen 3). A portable x86_64
+//! build (x86-64-v2) gives them 128-bit SSE; [`vectorised`] runs such a stage compiled a second
 //! time for AVX2 where CPUID reports it (measured on a Zen 3: raycast of 4 000 points 67 us
 //! on SSE against 43 us with AVX2, the geometry tick 218 against 149 us, block matching 61
 //! against 34 us), and compiled a third time for AVX-512 (x86-64-v4) where CPUID reports

@@ -40,8 +40,8 @@
 //! ## Determinism
 //!
 //! Only IEEE-754 basic operations (no fused multiply-add is written, and Rust never
-//! contracts), correctly rounded `sqrt` from `libm`, a polynomial `expm1` of basic operations, and integer
-//! arithmetic are used, so a given input produces the same bits on x86_64, aarch64 and
+//! contracts), correctly rounded `sqrt` from `libm`, a polynomial `expm1` of basic operations, and
+//! integer arithmetic are used, so a given input produces the same bits on x86_64, aarch64 and
 //! thumbv7em; the fixture tests check this under qemu.
 
 #![no_std]

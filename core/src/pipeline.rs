@@ -54,8 +54,9 @@ pub enum PipelineError {
     /// The policy model file.
     Model(ModelError),
     /// The policy reads the range-flow observation but the flow estimator gives no change
-    /// of range ([`FlowKind::Image`](crate::flow::FlowKind::Image)): it would read zero, as if nothing moved along the
-    /// line of sight. Use a range-flow estimator, or none for the ablation without flow.
+    /// of range ([`FlowKind::Image`](crate::flow::FlowKind::Image)): it would read zero, as if
+    /// nothing moved along the line of sight. Use a range-flow estimator, or none for the ablation
+    /// without flow.
     NoRangeChange,
 }
 

@@ -8,7 +8,8 @@
 //! (so `M < 1`), computed exactly as TFLite's `MultiplyByQuantizedMultiplier` for a right
 //! shift: [`srdhm`] (saturating rounding doubling high multiply, which rounds halves up,
 //! towards +infinity) then [`rdbpot`] (rounding divide by a power of two, which rounds halves
-//! away from zero), then a clamp. Every step is integer arithmetic, so every target computes the same bits.
+//! away from zero), then a clamp. Every step is integer arithmetic, so every target computes the
+//! same bits.
 //!
 //! Layouts are the core's: `[channel][azimuth][elevation]`; 3 x 3 convolutions pad the
 //! azimuth circularly (the image is a 360-degree panorama) and the elevation with zeros.

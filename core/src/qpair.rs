@@ -8,10 +8,10 @@
 //! over both channels at once: one instruction with AVX2 (`vpmaddwd`, and with the add one
 //! `vpdpwssd` where the CPU has AVX-VNNI or AVX-512 VNNI), two `pmaddwd` with SSE2 only, two
 //! each of `smull`, `smull2` and `addp` on NEON, where the reference order costs a multiply,
-//! two widenings and two adds per 16 products. A kernel computes one output row for a block of output channels with every
-//! sum in a register across all input pairs and taps; the integer sums are exact, so the
-//! order does not change the bits, and the tests hold every kernel here to the reference
-//! kernels of [`crate::qnn`] bit for bit.
+//! two widenings and two adds per 16 products. A kernel computes one output row for a block of
+//! output channels with every sum in a register across all input pairs and taps; the integer sums
+//! are exact, so the order does not change the bits, and the tests hold every kernel here to the
+//! reference kernels of [`crate::qnn`] bit for bit.
 //!
 //! Odd channel counts are padded with a channel of zeros (zero weights, zero inputs).
 //!

@@ -137,8 +137,8 @@ fn the_dry_run_names_the_flow_kernels_and_a_bad_choice_is_refused() {
 }
 
 /// The dry run names the policy's observation layout and flow stage (the shipped range-flow
-/// policy on association with rigid bodies by default, a paper-layout policy on the int8 network), and
-/// refuses a range-flow policy behind a flow stage that gives no change of range.
+/// policy on association with rigid bodies by default, a paper-layout policy on the int8 network),
+/// and refuses a range-flow policy behind a flow stage that gives no change of range.
 #[test]
 fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
     let dir = std::env::temp_dir().join(format!("p2m-flylayout-{}", std::process::id()));

@@ -19,8 +19,8 @@
 //! squared error: estimated perfectly on every cell the newer scan sees, the rows would
 //! still read 0.71 / 0.50 / 0.66 / 0.66 m/s. The matched, seen cells are 0.25-0.30 m/s off
 //! on most of them (`small`, 63-79 % of the cells). So on three of the four rows the 0.6
-//! m/s the issue asks for needs the hidden points' motion from what else of their body is seen, not better
-//! matches. A wider window or gate (`AZ=8`, `GATE=2.5`) matches more cells but moves
+//! m/s the issue asks for needs the hidden points' motion from what else of their body is seen, not
+//! better matches. A wider window or gate (`AZ=8`, `GATE=2.5`) matches more cells but moves
 //! their error into the hidden ones: 1.16 and 1.18 m/s on t1-13d13s. Moving every cell of
 //! a compact surface with the body most of its matched cells fell on (a majority vote; the
 //! cells with no match or a match elsewhere included) took it to 1.18 and the movers'

@@ -11,8 +11,8 @@
 //! - [`flowgt`]: exact ground-truth point flow and the flow evaluation.
 //! - [`policy`]: a policy flown through the real core `Pipeline` on the emulated Mid-360.
 //! - [`env`](mod@env): the training step (grid caster, rewards, terminations).
-//! - [`episode`]: one flight; [`bench`](mod@bench): rows of seeded trials and their metrics; [`plot`]:
-//!   top-down SVG plots.
+//! - [`episode`]: one flight; [`bench`](mod@bench): rows of seeded trials and their metrics;
+//!   [`plot`]: top-down SVG plots.
 //!
 //! Determinism: every random draw comes from a ChaCha8 stream seeded from the trial's seed,
 //! and time is simulated, so the same seed gives the same flight bit for bit (the wall clock

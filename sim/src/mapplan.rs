@@ -92,11 +92,11 @@
 //! by association in space ([`p2m_core::assoc`], `--flow association`: the fine grids placed
 //! in the world from the drone's positions, each cell's point matched with the nearest older
 //! hit) gives both parts from the map itself, and the planner reading its channels
-//! ([`MapExpert::range_channel`]) flies 87 / 45 / 7 / 26 / 75 / 100 / 92 / 66 % on the eight Table I and II rows (100
-//! trials, seed 0; 87 / 43 / 11 / 29 / 73 / 100 / 92 / 66 % remeasured on 2026-12-24), against
-//! 71 / 40 / 5 / 12 / 75 / 93 / 71 / 30 % on the paper-form network's flow (above). Its
-//! aperture (a column sliding across the line of sight matches its own nearest point) is
-//! what [`p2m_core::assoc::Motion::Rigid`] answers, each compact surface moved as one body
+//! ([`MapExpert::range_channel`]) flies 87 / 45 / 7 / 26 / 75 / 100 / 92 / 66 % on the eight Table
+//! I and II rows (100 trials, seed 0; 87 / 43 / 11 / 29 / 73 / 100 / 92 / 66 % remeasured on
+//! 2026-12-24), against 71 / 40 / 5 / 12 / 75 / 93 / 71 / 30 % on the paper-form network's flow
+//! (above). Its aperture (a column sliding across the line of sight matches its own nearest point)
+//! is what [`p2m_core::assoc::Motion::Rigid`] answers, each compact surface moved as one body
 //! (`--flow association-rigid`): 89 / 58 / 16 / 34 / 76 / 99 / 97 / 64 % in the same
 //! session. The interval matters for rigid bodies: over 7 ticks in place of 10 (`--flow
 //! association-rigid-7`, [`p2m_core::assoc::AssocConfig::named`]) the planner flies 93 / 72 /
@@ -541,8 +541,8 @@ pub struct MapExpert<E: FlowEstimator> {
     /// last [`RANGE_MEAN_LEN`] ticks as the flow is), [`plan_with_range`].
     ///
     /// Measured, it flies worse than without (`p2m bench --controller map-expert-range --flow
-    /// models/flow.p2mm`, 30 trials, seed 0): 11 against 20 of t1-7d7s, 1 against 5 of t1-25d. Along the
-    /// int8 network's flow the baseline is off by 2.0-3.4 m/s rms on moving cells where
+    /// models/flow.p2mm`, 30 trials, seed 0): 11 against 20 of t1-7d7s, 1 against 5 of t1-25d.
+    /// Along the int8 network's flow the baseline is off by 2.0-3.4 m/s rms on moving cells where
     /// zero change is off by 1.5-2.1 (`p2m flow-eval`, held-thrown aside): it makes movers
     /// of static columns and misses the movers. The learned range channel
     /// ([`MapExpert::range_channel`], `models/flow-range.p2mm`, 0.95-1.8 m/s rms on moving

@@ -23,8 +23,9 @@ pub const DOBS_RADIUS: f64 = 0.75 * D_MAX_M as f64;
 /// The floor of the log terms.
 pub const LOG_FLOOR: f64 = -5.0;
 
-/// The limiting function `f(s, beta, lo, hi) = ln(exp(-beta (max(lo - s, 0) + max(s - hi, 0))) + 1)`:
-/// `ln 2` inside the band, falling off outside.
+/// The limiting function
+/// `f(s, beta, lo, hi) = ln(exp(-beta (max(lo - s, 0) + max(s - hi, 0))) + 1)`: `ln 2` inside the
+/// band, falling off outside.
 pub fn limit(s: f64, beta: f64, lo: f64, hi: f64) -> f64 {
     let excess = (lo - s).max(0.0) + (s - hi).max(0.0);
     ((-beta * excess).exp() + 1.0).ln()

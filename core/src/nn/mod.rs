@@ -8,8 +8,9 @@
 //!
 //! Approximate functions and their error bounds (tested against f64 in `tests`):
 //! - ELU's negative side uses [`expm1_nonpos`], branch-free so it vectorises: relative error
-//!   at most [`EXPM1_REL_BOUND`] (worst seen 1.4e-7, near -ln2 / 2) against f64 `e^x - 1`, checked on every f32 of
-//!   a dense sweep of [-100, 0], around each switch of its range reduction and in the tail.
+//!   at most [`EXPM1_REL_BOUND`] (worst seen 1.4e-7, near -ln2 / 2) against f64 `e^x - 1`, checked
+//!   on every f32 of a dense sweep of [-100, 0], around each switch of its range reduction and in
+//!   the tail.
 //! - LayerNorm uses `libm::sqrtf`, correctly rounded (IEEE), so exact.
 
 mod fast;

@@ -33,8 +33,8 @@ use serde::Serialize;
 ///
 /// The last row, `association_rigid` (or `association`, `--association nearest`), is motion
 /// by association in space (`p2m_core::assoc`; with rigid bodies the shipped policy's flow
-/// stage), in the truth's terms: each older instant's cell followed into the newer instant's fine grid
-/// (the grids placed from the drone's positions), all three channels its own.
+/// stage), in the truth's terms: each older instant's cell followed into the newer instant's fine
+/// grid (the grids placed from the drone's positions), all three channels its own.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Rows (scenarios) to evaluate on; repeatable. Default (without `--row` and

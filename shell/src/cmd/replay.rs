@@ -16,8 +16,8 @@ use crate::replay::{self, ReplayOptions};
 ///   `tcpdump -i eth0 -w flight.pcap udp port 56301`), with a telemetry log for the state.
 ///
 /// Writes per-stage arrays (distance_map.npy [N,36,6], flow.npy [N,3,36,6]
-/// (elevation, azimuth, range change / 2.5 m), command.npy [N,3], flags.npy [N], time_us.npy [N]), replay.mcap (open it
-/// in Foxglove) and summary.json.
+/// (elevation, azimuth, range change / 2.5 m), command.npy [N,3], flags.npy [N], time_us.npy [N]),
+/// replay.mcap (open it in Foxglove) and summary.json.
 #[derive(clap::Args, Debug, Clone)]
 #[command(
     about = "Run the flight's tick step on a flight's recording (MCAP) or a capture of Livox traffic: per-stage .npy and MCAP"

@@ -44,7 +44,8 @@ pub struct ModelsConfig {
     /// ([`ModelsConfig::flow_for`]).
     pub flow: Option<String>,
     /// The int8 flow network's kernels: `"auto"` (the fastest this CPU has), or
-    /// `"portable"`, `"avx2"`, `"avx-vnni"`, `"avx512-vnni"`, `"neon-dotprod"`; `P2M_FLOW_KERNELS` overrides it.
+    /// `"portable"`, `"avx2"`, `"avx-vnni"`, `"avx512-vnni"`, `"neon-dotprod"`; `P2M_FLOW_KERNELS`
+    /// overrides it.
     pub flow_kernels: String,
 }
 

@@ -15,8 +15,8 @@ pub static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 /// A benchmark trial the shipped policy flies to the goal in `p2m bench` (t1-7d7s, seed
 /// 0's): with 0.91 m of clearance; models/policy-nearest.p2mm flies it with 1.16 m, and the
-/// paper-layout policy (models/paper/) with 1.63 m, its largest of the row. Retraining the policy may need
-/// another: `p2m bench --row t1-7d7s --trials 100 --json F` lists each trial's seed. The
+/// paper-layout policy (models/paper/) with 1.63 m, its largest of the row. Retraining the policy
+/// may need another: `p2m bench --row t1-7d7s --trials 100 --json F` lists each trial's seed. The
 /// state-stop test brakes while the policy is still accelerating hard: its brake check
 /// holds because `p2m fly` dead-reckons the velocity through the vehicle's lag and drag
 /// (with the commands alone it missed by more than the tolerance on this trial).
