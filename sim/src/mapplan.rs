@@ -108,7 +108,7 @@ use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG,
     FRAME_W, MAP_H, MAP_W, POOL, TICK_HZ,
 };
-use p2m_core::flow::FlowEstimator;
+use p2m_core::flow::{FlowEstimator, FlowStage};
 use p2m_core::nn::{Lidar, STATE_LEN};
 use p2m_core::pipeline::FLAG_POLICY_COMMAND;
 use p2m_core::rangeflow::{range_change_along, RangeChange, PAIR_S};
@@ -561,6 +561,15 @@ pub struct MapExpert<E: FlowEstimator> {
     ranges_seen: usize,
 }
 
+/// The change of range a flow stage reports in its third channel (a range-flow network's
+/// estimate, or motion by association's), m over the stage's 0.5 s: what the policy's
+/// fourth input channel carries, and what [`plan_with_range`] reads.
+pub fn range_channel<E: FlowEstimator>(stage: &FlowStage<E>) -> RangeChange {
+    let mut w = RangeChange(stage.point_flow().0[2]);
+    w.0.iter_mut().flatten().for_each(|x| *x *= FLOW_SCALE_RANGE_M);
+    w
+}
+
 /// Ticks of range change averaged, as the point flow is (the flow stage's mean).
 pub const RANGE_MEAN_LEN: usize = p2m_core::dims::FLOW_AVG_LEN;
 
@@ -583,9 +592,7 @@ impl<E: FlowEstimator> MapExpert<E> {
     fn range_mean(&mut self) -> RangeChange {
         let stage = self.eyes.pipeline().flow();
         if self.range_channel {
-            let mut w = RangeChange(stage.point_flow().0[2]);
-            w.0.iter_mut().flatten().for_each(|x| *x *= FLOW_SCALE_RANGE_M);
-            return w;
+            return range_channel(stage);
         }
         let (image0, image1) = stage.pair();
         let mut w = RangeChange::ZERO;

@@ -222,6 +222,11 @@ pub struct Teacher {
     /// The map planner labels with the discs' true motion
     /// ([`mapplan::plan_knowing_motion`]).
     pub map_knows_motion: bool,
+    /// The map planner reads each disc's motion along the line of sight from the student's
+    /// own change-of-range channel ([`mapplan::plan_with_range`] on
+    /// [`mapplan::range_channel`], as `p2m bench --controller map-expert-range` flies), so
+    /// the labels stay a function of the student's input. Ignored with `map_knows_motion`.
+    pub map_reads_range: bool,
     /// What it recorded.
     pub data: Dataset,
 }
@@ -255,6 +260,7 @@ impl Teacher {
             relabel_every_tick: false,
             map: None,
             map_knows_motion: false,
+            map_reads_range: false,
             data: Dataset::default(),
         })
     }
@@ -295,6 +301,9 @@ impl Controller for Teacher {
                 let (l, s) = (p.lidar(), p.state_input());
                 if self.map_knows_motion {
                     mapplan::plan_knowing_motion(m, obs.vehicle, l, s, obs.world, obs.position)
+                } else if self.map_reads_range {
+                    let range = mapplan::range_channel(p.flow());
+                    mapplan::plan_with_range(m, obs.vehicle, l, s, &range)
                 } else {
                     mapplan::plan(m, obs.vehicle, l, s)
                 }

@@ -13,6 +13,28 @@ fn root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
 }
 
+/// A variant's own outputs and run directory, all named `name`: training it resumes
+/// nothing of another run and overwrites none of its files.
+fn assert_outputs(c: &Config, name: &str) {
+    assert_eq!(
+        (c.out.as_path(), c.onnx.as_path(), c.card.as_path(), c.run_dir.as_path()),
+        (
+            Path::new(&format!("models/{name}.p2mm")),
+            Path::new(&format!("models/{name}.onnx")),
+            Path::new(&format!("models/{name}.md")),
+            Path::new(&format!("out/train/{name}"))
+        )
+    );
+}
+
+/// The seed, threads, PPO and expert settings of `c` are `base`'s.
+fn assert_same_run_settings(c: &Config, base: &Config) {
+    assert_eq!(
+        (c.seed, c.threads, &c.ppo, c.expert_visible_only),
+        (base.seed, base.threads, &base.ppo, base.expert_visible_only)
+    );
+}
+
 fn shipped_config() -> String {
     std::fs::read_to_string(root().join("train/policy.toml")).unwrap()
 }
@@ -69,12 +91,7 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&g.obs, &g.worlds, &g.fit, &g.stage, &g.eval, g.map_teacher, g.map_teacher_knows_motion),
         (&a.obs, &a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
-    // Its own outputs and run directory: training it again resumes nothing of the shipped
-    // run and overwrites none of its files.
-    assert_eq!(g.out, Path::new("models/policy-nearest.p2mm"));
-    assert_eq!(g.onnx, Path::new("models/policy-nearest.onnx"));
-    assert_eq!(g.card, Path::new("models/policy-nearest.md"));
-    assert_eq!(g.run_dir, Path::new("out/train/policy-nearest"));
+    assert_outputs(&g, "policy-nearest");
     assert_eq!(a.run_dir, Path::new("out/train/policy"));
     // The shipped recipe over 7 ticks: the flow stage and the outputs differ, nothing else.
     let r7 = parse("train/policy-rigid7.toml");
@@ -94,19 +111,30 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         ),
         (&a.obs, &a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
+    assert_same_run_settings(&r7, &a);
+    assert_outputs(&r7, "policy-rigid7");
+    // The same on 7 ticks with the teacher reading the change of range: the teacher and
+    // the outputs differ, nothing else.
+    let rd = parse("train/policy-reads.toml");
+    assert!(rd.map_teacher && rd.map_teacher_reads_range && !rd.map_teacher_knows_motion);
+    assert!(!r7.map_teacher_reads_range && !a.map_teacher_reads_range);
     assert_eq!(
-        (r7.seed, r7.threads, &r7.ppo, r7.expert_visible_only),
-        (a.seed, a.threads, &a.ppo, a.expert_visible_only)
+        (&rd.flow, &rd.obs, &rd.worlds, &rd.fit, &rd.stage, &rd.eval),
+        (&r7.flow, &r7.obs, &r7.worlds, &r7.fit, &r7.stage, &r7.eval)
     );
-    assert_eq!(
-        (r7.out.as_path(), r7.onnx.as_path(), r7.card.as_path(), r7.run_dir.as_path()),
-        (
-            Path::new("models/policy-rigid7.p2mm"),
-            Path::new("models/policy-rigid7.onnx"),
-            Path::new("models/policy-rigid7.md"),
-            Path::new("out/train/policy-rigid7")
-        )
-    );
+    assert_same_run_settings(&rd, &r7);
+    assert_outputs(&rd, "policy-reads");
+    // Reading the change of range needs the map teacher, not knowing the motion, and the
+    // range-flow layout.
+    let reads = std::fs::read_to_string(root().join("train/policy-reads.toml")).unwrap();
+    for (from, to) in [
+        ("map_teacher_knows_motion = false", "map_teacher_knows_motion = true"),
+        ("map_teacher = true", "map_teacher = false"),
+        ("obs = \"range-flow\"", "obs = \"paper\""),
+    ] {
+        let e = Config::parse(&reads.replacen(from, to, 1), "p.toml").unwrap_err();
+        assert!(e.contains("key `map_teacher_reads_range`"), "{to}: {e}");
+    }
     let e = Config::parse(
         &text.replacen("flow = \"association-rigid\"\n", "flow = \"association-rigid-0\"\n", 1),
         "p.toml",
@@ -268,29 +296,47 @@ fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     assert!(every > 1.15 * own, "mean label jump: own plan {own:.3}, every tick {every:.3} m/s^2");
 }
 
-/// One flight of `row` (trial seed `seed`) flown and labelled by the map planner (knowing
-/// the motion or not), with an untrained student: the row, the planner's settings, the
-/// recording and the flight.
+/// What the map teacher plans with.
+#[derive(Clone, Copy, PartialEq)]
+enum Teach {
+    /// The paper-layout input alone, behind the paper's flow network.
+    Input,
+    /// The true motion, behind the paper's flow network.
+    KnowsMotion,
+    /// The range-flow input with its change of range, behind rigid bodies over 7 ticks.
+    ReadsRange,
+}
+
+/// One flight of `row` (trial seed `seed`) flown and labelled by the map planner planning
+/// with `teach`, with an untrained student: the row, the planner's settings, the recording
+/// and the flight.
 fn map_taught(
     row: &str,
     seed: u64,
-    knows_motion: bool,
+    teach: Teach,
 ) -> (
     p2m_sim::scenario::Scenario,
     p2m_sim::mapplan::MapPlannerParams,
     Dataset,
     Vec<p2m_sim::episode::Flight>,
 ) {
+    use p2m_core::nn::ObsLayout;
     let scn = builtin(row).unwrap();
-    let flow = std::fs::read(root().join("models/flow.p2mm")).unwrap();
-    let student = PolicyNet::new(3, tch::Device::Cpu).model_file().unwrap();
+    let (spec, layout) = if teach == Teach::ReadsRange {
+        let rigid7 = p2m_core::assoc::AssocConfig::named("association-rigid-7").unwrap();
+        (FlowSpec::Association(rigid7), ObsLayout::RangeFlow)
+    } else {
+        (FlowSpec::Model(std::fs::read(root().join("models/flow.p2mm")).unwrap()), ObsLayout::Paper)
+    };
+    let student = PolicyNet::with_layout(3, tch::Device::Cpu, layout).model_file().unwrap();
     let job = Job { scenario: scn.clone(), seed };
     let prm = p2m_sim::mapplan::MapPlannerParams::default();
     let make = |j: &Job| {
-        let flow = StudentFlow::load(&FlowSpec::Model(flow.clone()))?;
+        let flow = StudentFlow::load(&spec)?;
         let mut t = Teacher::new(&student, flow, &j.scenario, 1.0, 0.0, 5)?;
         t.map = Some(prm);
-        t.map_knows_motion = knows_motion;
+        t.map_knows_motion = teach == Teach::KnowsMotion;
+        t.map_reads_range = teach == Teach::ReadsRange;
         Ok(t)
     };
     let (d, flights) = collect(std::slice::from_ref(&job), 1, &make, &|| {}).unwrap();
@@ -307,20 +353,25 @@ fn sample(d: &Dataset, i: usize) -> (p2m_core::nn::Lidar, [f32; STATE_LEN]) {
     (lidar, state)
 }
 
+/// Sample `i`'s horizontal label is the planner's command `want`.
+fn assert_label(d: &Dataset, i: usize, want: [f64; 3]) {
+    for k in 0..2 {
+        let got = f64::from(d.action[i * ACTION_LEN + k]);
+        assert!((got - want[k]).abs() < 1e-4, "sample {i}: label {got}, planner {}", want[k]);
+    }
+}
+
 /// Taught by the map planner, every label is the planner's command on the very input
 /// recorded with it (so a network can fit it exactly), and the teacher flies those labels.
 #[test]
 fn the_map_teachers_labels_are_a_function_of_the_recorded_input() {
-    let (scn, prm, d, flights) = map_taught("t1-7d7s", 11, false);
+    let (scn, prm, d, flights) = map_taught("t1-7d7s", 11, Teach::Input);
     assert!(d.len() > 100, "{} samples", d.len());
     let mut moved = 0;
     for i in 0..d.len() {
         let (lidar, state) = sample(&d, i);
         let want = p2m_sim::mapplan::plan(&prm, &scn.vehicle, &lidar, &state);
-        for k in 0..2 {
-            let got = f64::from(d.action[i * ACTION_LEN + k]);
-            assert!((got - want[k]).abs() < 1e-4, "sample {i}: label {got}, planner {}", want[k]);
-        }
+        assert_label(&d, i, want);
         // What flew is the label: the next sample's last action.
         if i + 1 < d.len() {
             let last = f64::from(d.state[(i + 1) * STATE_LEN + 6]) * 10.0;
@@ -332,11 +383,33 @@ fn the_map_teachers_labels_are_a_function_of_the_recorded_input() {
     assert!(flights[0].path_length_m > 5.0, "it flew: {:?}", flights[0].outcome);
 }
 
+/// Reading the change of range (`map_teacher_reads_range`), every label is the planner's
+/// command on the recorded input with each disc's motion along the line of sight from that
+/// input's fourth channel, and among movers it differs from the planner's without it.
+#[test]
+fn the_map_teacher_reading_the_range_labels_from_the_recorded_input() {
+    use p2m_core::dims::FLOW_SCALE_RANGE_M;
+    use p2m_core::rangeflow::RangeChange;
+    let (scn, prm, d, _) = map_taught("t1-25d", 4, Teach::ReadsRange);
+    assert!(d.len() > 100, "{} samples", d.len());
+    let mut differ = 0;
+    for i in 0..d.len() {
+        let (lidar, state) = sample(&d, i);
+        let mut range = RangeChange(lidar[3]);
+        range.0.iter_mut().flatten().for_each(|x| *x *= FLOW_SCALE_RANGE_M);
+        let want = p2m_sim::mapplan::plan_with_range(&prm, &scn.vehicle, &lidar, &state, &range);
+        assert_label(&d, i, want);
+        let blind = p2m_sim::mapplan::plan(&prm, &scn.vehicle, &lidar, &state);
+        differ += usize::from((want[0] - blind[0]).hypot(want[1] - blind[1]) > 0.5);
+    }
+    assert!(differ > 0, "the change of range changed no label of {}", d.len());
+}
+
 /// Knowing the motion (`map_teacher_knows_motion`), the map planner's labels part from the
 /// ones it would give on the input alone where movers are in view.
 #[test]
 fn the_map_teacher_knowing_the_motion_labels_otherwise_among_movers() {
-    let (scn, prm, d, _) = map_taught("t1-25d", 4, true);
+    let (scn, prm, d, _) = map_taught("t1-25d", 4, Teach::KnowsMotion);
     assert!(d.len() > 100, "{} samples", d.len());
     let mut differ = 0;
     for i in 0..d.len() {

@@ -45,6 +45,12 @@ pub fn card(cfg: &Config, config_path: &Path, reports: &[StageReport]) -> String
              the student's own distance map and state of the same tick, each of the map's obstacles with the true \
              velocity of the obstacle it saw, the motion the flow is to show; the privileged expert flies the first \
              tick, before the first scan)"
+        } else if cfg.map_teacher && cfg.map_teacher_reads_range {
+            "The map planner reading the change of range (`p2m_sim::mapplan::plan_with_range`: the expert's \
+             planner on the student's own input, the distance map, flow, change of range and state of the same \
+             tick, each obstacle's motion along the line of sight read from the change-of-range channel, so every \
+             label is a function of the input it is recorded with; the privileged expert flies the first tick, \
+             before the first scan)"
         } else if cfg.map_teacher {
             "The map planner (`p2m_sim::mapplan`: the expert's planner on the student's own input, the distance \
              map, flow and state of the same tick, so every label is a function of the input it is recorded with; \

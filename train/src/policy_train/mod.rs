@@ -94,6 +94,13 @@ pub struct Config {
     /// the flow is meant to show, along the line of sight too. Needs `map_teacher`.
     #[serde(default)]
     pub map_teacher_knows_motion: bool,
+    /// The map planner reads each disc's motion along the line of sight from the student's
+    /// change-of-range channel ([`p2m_sim::mapplan::range_channel`], as `p2m bench
+    /// --controller map-expert-range` does), so every label is a function of the student's
+    /// input. Needs `map_teacher`, a range-flow `obs` and a flow stage that gives the change
+    /// of range; not with `map_teacher_knows_motion`.
+    #[serde(default)]
+    pub map_teacher_reads_range: bool,
 }
 
 fn paper_obs() -> String {
@@ -259,6 +266,15 @@ impl Config {
         }
         if c.map_teacher_knows_motion && !c.map_teacher {
             return bad("map_teacher_knows_motion", "needs map_teacher = true".into());
+        }
+        if c.map_teacher_reads_range && (!c.map_teacher || c.map_teacher_knows_motion) {
+            return bad(
+                "map_teacher_reads_range",
+                "needs map_teacher = true and map_teacher_knows_motion = false".into(),
+            );
+        }
+        if c.map_teacher_reads_range && c.layout() != Some(ObsLayout::RangeFlow) {
+            return bad("map_teacher_reads_range", "needs obs = \"range-flow\"".into());
         }
         if c.fit.batch == 0 || !(c.fit.lr > 0.0 && c.fit.lr_final > 0.0) {
             return bad("fit", "batch and learning rates must be positive".into());
@@ -463,6 +479,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
                 if cfg.map_teacher {
                     t.map = Some(p2m_sim::mapplan::MapPlannerParams::default());
                     t.map_knows_motion = cfg.map_teacher_knows_motion;
+                    t.map_reads_range = cfg.map_teacher_reads_range;
                 }
                 Ok(t)
             };
