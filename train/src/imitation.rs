@@ -219,16 +219,24 @@ pub struct Teacher {
     /// student's own input, so every label is a function of that tick's input) instead of
     /// the privileged expert; the expert still flies the ticks without a complete input.
     pub map: Option<MapPlannerParams>,
-    /// The map planner labels with the discs' true motion
-    /// ([`mapplan::plan_knowing_motion`]).
-    pub map_knows_motion: bool,
-    /// The map planner reads each disc's motion along the line of sight from the student's
-    /// own change-of-range channel ([`mapplan::plan_with_range`] on
-    /// [`mapplan::range_channel`], as `p2m bench --controller map-expert-range` flies), so
-    /// the labels stay a function of the student's input. Ignored with `map_knows_motion`.
-    pub map_reads_range: bool,
+    /// What the map planner labels with.
+    pub map_labels: MapLabels,
     /// What it recorded.
     pub data: Dataset,
+}
+
+/// What the map planner teaching ([`Teacher::map`]) plans with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MapLabels {
+    /// The student's input alone ([`mapplan::plan`]).
+    Input,
+    /// The discs' true motion ([`mapplan::plan_knowing_motion`]).
+    KnowsMotion,
+    /// The student's input with each disc's motion along the line of sight from its own
+    /// change-of-range channel ([`mapplan::plan_with_range`] on [`mapplan::range_channel`],
+    /// as `p2m bench --controller map-expert-range` flies), so the labels stay a function
+    /// of that input.
+    ReadsRange,
 }
 
 impl Teacher {
@@ -259,8 +267,7 @@ impl Teacher {
             tick: 0,
             relabel_every_tick: false,
             map: None,
-            map_knows_motion: false,
-            map_reads_range: false,
+            map_labels: MapLabels::Input,
             data: Dataset::default(),
         })
     }
@@ -299,13 +306,15 @@ impl Controller for Teacher {
             (Some(m), true) => {
                 let p = self.student.pipeline();
                 let (l, s) = (p.lidar(), p.state_input());
-                if self.map_knows_motion {
-                    mapplan::plan_knowing_motion(m, obs.vehicle, l, s, obs.world, obs.position)
-                } else if self.map_reads_range {
-                    let range = mapplan::range_channel(p.flow());
-                    mapplan::plan_with_range(m, obs.vehicle, l, s, &range)
-                } else {
-                    mapplan::plan(m, obs.vehicle, l, s)
+                match self.map_labels {
+                    MapLabels::Input => mapplan::plan(m, obs.vehicle, l, s),
+                    MapLabels::KnowsMotion => {
+                        mapplan::plan_knowing_motion(m, obs.vehicle, l, s, obs.world, obs.position)
+                    }
+                    MapLabels::ReadsRange => {
+                        let range = mapplan::range_channel(p.flow());
+                        mapplan::plan_with_range(m, obs.vehicle, l, s, &range)
+                    }
                 }
             }
             _ => self.expert.act(obs),

@@ -4,7 +4,9 @@
 use p2m_core::nn::{ACTION_LEN, STATE_LEN};
 use p2m_sim::episode::fly;
 use p2m_sim::scenario::builtin;
-use p2m_train::imitation::{collect, Dataset, FlowSpec, Job, StudentFlow, Teacher, LIDAR_LEN};
+use p2m_train::imitation::{
+    collect, Dataset, FlowSpec, Job, MapLabels, StudentFlow, Teacher, LIDAR_LEN,
+};
 use p2m_train::policy_train::{core_agreement, jobs, Config};
 use p2m_train::policynet::{PolicyNet, TCH_VS_CORE_M_S2};
 use std::path::Path;
@@ -118,6 +120,7 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     let rd = parse("train/policy-reads.toml");
     assert!(rd.map_teacher && rd.map_teacher_reads_range && !rd.map_teacher_knows_motion);
     assert!(!r7.map_teacher_reads_range && !a.map_teacher_reads_range);
+    assert_eq!((rd.map_labels(), r7.map_labels()), (MapLabels::ReadsRange, MapLabels::KnowsMotion));
     assert_eq!(
         (&rd.flow, &rd.obs, &rd.worlds, &rd.fit, &rd.stage, &rd.eval),
         (&r7.flow, &r7.obs, &r7.worlds, &r7.fit, &r7.stage, &r7.eval)
@@ -296,24 +299,13 @@ fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     assert!(every > 1.15 * own, "mean label jump: own plan {own:.3}, every tick {every:.3} m/s^2");
 }
 
-/// What the map teacher plans with.
-#[derive(Clone, Copy, PartialEq)]
-enum Teach {
-    /// The paper-layout input alone, behind the paper's flow network.
-    Input,
-    /// The true motion, behind the paper's flow network.
-    KnowsMotion,
-    /// The range-flow input with its change of range, behind rigid bodies over 7 ticks.
-    ReadsRange,
-}
-
 /// One flight of `row` (trial seed `seed`) flown and labelled by the map planner planning
 /// with `teach`, with an untrained student: the row, the planner's settings, the recording
 /// and the flight.
 fn map_taught(
     row: &str,
     seed: u64,
-    teach: Teach,
+    teach: MapLabels,
 ) -> (
     p2m_sim::scenario::Scenario,
     p2m_sim::mapplan::MapPlannerParams,
@@ -322,7 +314,7 @@ fn map_taught(
 ) {
     use p2m_core::nn::ObsLayout;
     let scn = builtin(row).unwrap();
-    let (spec, layout) = if teach == Teach::ReadsRange {
+    let (spec, layout) = if teach == MapLabels::ReadsRange {
         let rigid7 = p2m_core::assoc::AssocConfig::named("association-rigid-7").unwrap();
         (FlowSpec::Association(rigid7), ObsLayout::RangeFlow)
     } else {
@@ -335,8 +327,7 @@ fn map_taught(
         let flow = StudentFlow::load(&spec)?;
         let mut t = Teacher::new(&student, flow, &j.scenario, 1.0, 0.0, 5)?;
         t.map = Some(prm);
-        t.map_knows_motion = teach == Teach::KnowsMotion;
-        t.map_reads_range = teach == Teach::ReadsRange;
+        t.map_labels = teach;
         Ok(t)
     };
     let (d, flights) = collect(std::slice::from_ref(&job), 1, &make, &|| {}).unwrap();
@@ -365,7 +356,7 @@ fn assert_label(d: &Dataset, i: usize, want: [f64; 3]) {
 /// recorded with it (so a network can fit it exactly), and the teacher flies those labels.
 #[test]
 fn the_map_teachers_labels_are_a_function_of_the_recorded_input() {
-    let (scn, prm, d, flights) = map_taught("t1-7d7s", 11, Teach::Input);
+    let (scn, prm, d, flights) = map_taught("t1-7d7s", 11, MapLabels::Input);
     assert!(d.len() > 100, "{} samples", d.len());
     let mut moved = 0;
     for i in 0..d.len() {
@@ -390,7 +381,7 @@ fn the_map_teachers_labels_are_a_function_of_the_recorded_input() {
 fn the_map_teacher_reading_the_range_labels_from_the_recorded_input() {
     use p2m_core::dims::FLOW_SCALE_RANGE_M;
     use p2m_core::rangeflow::RangeChange;
-    let (scn, prm, d, _) = map_taught("t1-25d", 4, Teach::ReadsRange);
+    let (scn, prm, d, _) = map_taught("t1-25d", 4, MapLabels::ReadsRange);
     assert!(d.len() > 100, "{} samples", d.len());
     let mut differ = 0;
     for i in 0..d.len() {
@@ -409,7 +400,7 @@ fn the_map_teacher_reading_the_range_labels_from_the_recorded_input() {
 /// ones it would give on the input alone where movers are in view.
 #[test]
 fn the_map_teacher_knowing_the_motion_labels_otherwise_among_movers() {
-    let (scn, prm, d, _) = map_taught("t1-25d", 4, Teach::KnowsMotion);
+    let (scn, prm, d, _) = map_taught("t1-25d", 4, MapLabels::KnowsMotion);
     assert!(d.len() > 100, "{} samples", d.len());
     let mut differ = 0;
     for i in 0..d.len() {

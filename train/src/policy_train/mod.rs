@@ -26,7 +26,9 @@ use serde::{Deserialize, Serialize};
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
 
-use crate::imitation::{collect, Dataset, FlowSpec, Job, StudentFlow, Teacher, LIDAR_LEN};
+use crate::imitation::{
+    collect, Dataset, FlowSpec, Job, MapLabels, StudentFlow, Teacher, LIDAR_LEN,
+};
 use crate::policynet::{PolicyNet, ACTION_WIDTH, LIDAR_SHAPE, STATE_WIDTH};
 
 mod augment;
@@ -312,6 +314,16 @@ impl Config {
             .collect()
     }
 
+    /// What the map teacher plans with, from `map_teacher_knows_motion` and
+    /// `map_teacher_reads_range` (at most one of them, checked by [`Config::parse`]).
+    pub fn map_labels(&self) -> MapLabels {
+        match (self.map_teacher_knows_motion, self.map_teacher_reads_range) {
+            (true, _) => MapLabels::KnowsMotion,
+            (false, true) => MapLabels::ReadsRange,
+            (false, false) => MapLabels::Input,
+        }
+    }
+
     /// The observation layout `obs` names (`None`: neither name).
     pub fn layout(&self) -> Option<ObsLayout> {
         match self.obs.as_str() {
@@ -478,8 +490,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
                 }
                 if cfg.map_teacher {
                     t.map = Some(p2m_sim::mapplan::MapPlannerParams::default());
-                    t.map_knows_motion = cfg.map_teacher_knows_motion;
-                    t.map_reads_range = cfg.map_teacher_reads_range;
+                    t.map_labels = cfg.map_labels();
                 }
                 Ok(t)
             };
