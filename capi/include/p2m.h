@@ -25,16 +25,15 @@
  * matches as the motion (models/policy-nearest.p2mm was trained on them);
  * p2m_pipeline_assoc_init_motion names the way matches become motion: P2M_MOTION_RIGID
  * moves each compact surface as one body (a column or a walker sliding across the line of
- * sight reads its motion, where the nearest matches read it near zero). The shipped policy
- * (models/policy.p2mm, the range-flow layout) flies on P2M_MOTION_RIGID:
+ * sight reads its motion, where the nearest matches read it near zero), over 10 ticks
+ * between the grids (models/policy-rigid10.p2mm was trained on it).
+ * p2m_pipeline_assoc_init_named takes an association flow stage by the name p2m bench
+ * --flow takes: the shipped policy (models/policy.p2mm, the range-flow layout) flies on
+ * "association-rigid-7", rigid bodies over 7 ticks:
  *
  *   static p2m_pipeline_assoc a;                   // 2 MiB
- *   p2m_pipeline_assoc_init_motion(&a, model, model_len, 100, P2M_MOTION_RIGID);
+ *   p2m_pipeline_assoc_init_named(&a, model, model_len, 100, "association-rigid-7");
  *   p2m_pipeline_assoc_tick(&a, now_us, batches, n, &state, goal, &cmd);
- *
- * p2m_pipeline_assoc_init_named takes an association flow stage by the name p2m bench
- * --flow takes ("association-rigid-7": rigid bodies over 7 ticks between the grids in
- * place of 10).
  *
  * The numbers below are asserted by the Rust side at compile time and by the C test
  * (capi/tests/check.c) at run time.
@@ -128,7 +127,8 @@ int32_t p2m_pipeline_int8_tick(p2m_pipeline_int8 *p, int64_t now_us, const p2m_b
                                const p2m_state *state, const float goal_m[3], p2m_command *out);
 
 size_t p2m_pipeline_assoc_size(void);
-/* The nearest matches (P2M_MOTION_NEAREST); the shipped policy needs P2M_MOTION_RIGID. */
+/* The nearest matches (P2M_MOTION_NEAREST); the shipped policy needs "association-rigid-7"
+ * (p2m_pipeline_assoc_init_named). */
 int32_t p2m_pipeline_assoc_init(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len, uint32_t window_ms);
 int32_t p2m_pipeline_assoc_init_motion(p2m_pipeline_assoc *p, const uint8_t *model, size_t model_len,
                                        uint32_t window_ms, uint32_t motion);

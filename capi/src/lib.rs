@@ -347,8 +347,8 @@ pub extern "C" fn p2m_pipeline_assoc_size() -> usize {
 /// grids, the window, gate and median the shell flies; models/policy-nearest.p2mm's), then
 /// configures it with the policy model file `model`,
 /// paper layout or range-flow; 0 on success, else `P2M_ERR_*`. The shipped policy
-/// (models/policy.p2mm) was trained on rigid bodies: build its pipeline with
-/// [`p2m_pipeline_assoc_init_motion`] and `P2M_MOTION_RIGID`.
+/// (models/policy.p2mm) was trained on rigid bodies over 7 ticks: build its pipeline with
+/// [`p2m_pipeline_assoc_init_named`] and `"association-rigid-7"`.
 ///
 /// # Safety
 /// `p` must point to a writable `p2m_pipeline_assoc`; `model` to `model_len` readable bytes.
@@ -372,7 +372,7 @@ pub const MOTION_RIGID: u32 = 1;
 /// As [`p2m_pipeline_assoc_init`] with the way matches become motion named by `motion`
 /// (`P2M_MOTION_*`, as `p2m bench --flow association` and `association-rigid`): with rigid
 /// bodies a column or a walker sliding across the line of sight reads its motion where the
-/// nearest matches read it near zero; the shipped policy (models/policy.p2mm) flies on
+/// nearest matches read it near zero; models/policy-rigid10.p2mm flies on
 /// `P2M_MOTION_RIGID`. The same storage and `p2m_pipeline_assoc_tick`;
 /// `P2M_ERR_CONFIG` for another `motion` (checked after the pointers; like a bad
 /// `window_ms`, it leaves the storage uninitialised). Both motions keep 10 ticks between
@@ -408,9 +408,10 @@ const _: () = assert!("association-rigid-25".len() < MAX_FLOW_NAME, "every name 
 /// the trainer take it ([`p2m_core::assoc::AssocConfig::named`]): `"association"` or
 /// `"association-rigid"` (what `P2M_MOTION_NEAREST` and `P2M_MOTION_RIGID` build), either
 /// with `-TICKS` for another interval between the grids (1 to 25 ticks, no leading zero):
-/// `"association-rigid-7"`. The pointers are checked first (`p`, then `flow`: NULL is
-/// `P2M_ERR_NULL`, then `model`); a name that is none of these, or has no NUL in its first
-/// `P2M_MAX_FLOW_NAME` bytes, is `P2M_ERR_CONFIG` and leaves the storage uninitialised.
+/// `"association-rigid-7"`, the shipped policy's (models/policy.p2mm). The pointers are
+/// checked first (`p`, then `flow`: NULL is `P2M_ERR_NULL`, then `model`); a name that is
+/// none of these, or has no NUL in its first `P2M_MAX_FLOW_NAME` bytes, is
+/// `P2M_ERR_CONFIG` and leaves the storage uninitialised.
 ///
 /// # Safety
 /// As [`p2m_pipeline_assoc_init`], and `flow`, if not NULL, points to a NUL-terminated

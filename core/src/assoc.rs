@@ -112,23 +112,25 @@ impl AssocConfig {
         motion: Motion::Nearest,
     };
 
-    /// [`AssocConfig::DEFAULT`] with [`Motion::Rigid`], the shipped policy's
-    /// (models/policy.p2mm, `p2m bench --flow association-rigid`). The map planner reading its
-    /// channels (`p2m bench --all --trials 100 --controller map-expert-range --flow
-    /// association-rigid`, seed 0) flew 89 / 58 / 16 / 34 / 76 % on Table I and 99 / 97 / 64
+    /// [`AssocConfig::DEFAULT`] with [`Motion::Rigid`] (`p2m bench --flow association-rigid`;
+    /// models/policy-rigid10.p2mm's, the shipped policy's until 2026-12-25). The map planner
+    /// reading its channels (`p2m bench --all --trials 100 --controller map-expert-range
+    /// --flow association-rigid`, seed 0) flew 89 / 58 / 16 / 34 / 76 % on Table I and 99 / 97 / 64
     /// % on Table II against 87 / 43 / 11 / 29 / 73 % and 100 / 92 / 66 % on the nearest
     /// matches'; on 10 trials of t1-25d the speed across the line of sight it gave the discs
     /// of movers within 6 m was 0.9 m/s rms off where a surface moved as one body (64 % of
     /// those discs; 1.6 m/s where none did, about what reading none would be), against 1.44
     /// for the nearest matches' on every such disc (the movers' own: 1.5-1.6 m/s rms; a probe
-    /// not kept in the tree). In `p2m flow-eval` its displacement error on movers is 10-23 %
-    /// lower on every held-out row but the thrown objects, its change of range within 0.03
+    /// not kept in the tree). In `p2m flow-eval` its displacement error on movers is 16-30 %
+    /// lower on every held-out row but the thrown objects, its change of range within 0.04
     /// m/s. It costs about 1.6 times the nearest matches' tick: 94-109 against 60-64 us
     /// (`cargo bench --bench flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids
     /// segmented every tick. Over 7 ticks instead of 10 (`association-rigid-7`,
     /// [`AssocConfig::named`]) the same planner flies 93 / 72 / 14 / 48 / 73 % and 99 / 94 / 80
     /// %: better on 7 + 7, 13 + 13, 25 dynamic and fast, 2-3 points lower on the other rows
-    /// (`p2m_sim::mapplan` has the intervals around it).
+    /// (`p2m_sim::mapplan` has the intervals around it); that is the shipped policy's flow
+    /// stage (models/policy.p2mm), whose change of range is 0.85-1.19 m/s rms off on the
+    /// held-out rows' movers against 0.74-1.08 over 10 ticks (`p2m flow-eval --trials 10`).
     pub const RIGID: AssocConfig = AssocConfig { motion: Motion::Rigid, ..Self::DEFAULT };
 
     /// The config a flow stage's name gives (`p2m bench --flow`, `models.flow`, the
@@ -298,8 +300,8 @@ const MEDIAN_MAX: usize = 3 * MAP_H;
 /// order): equal values differ in their bits only as +0 and -0, and the values `motion`
 /// takes medians of are finite and never -0, so the result is the rank's bit for bit (a test
 /// compares the two on random maps; the recorded pipeline ticks,
-/// `fixtures/capi/expected_assoc*.bin`, and 1 600 benchmark trials of `models/policy.p2mm`
-/// and `models/policy-nearest.p2mm` flew the same).
+/// `fixtures/capi/expected_assoc*.bin`, and 1 600 benchmark trials of `models/policy.p2mm`,
+/// now `models/policy-rigid10.p2mm`, and `models/policy-nearest.p2mm` flew the same).
 fn median_filter(
     raw: &RawFlow,
     found: &[[bool; MAP_H]; MAP_W],

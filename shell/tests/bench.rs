@@ -102,23 +102,23 @@ fn the_shipped_policy_flies_by_default_deterministically() {
         (t, json, v)
     };
     // The shipped policy reads the range-flow observation, on motion by association with
-    // rigid bodies where no flow stage is named.
+    // rigid bodies over 7 ticks where no flow stage is named.
     let (table, a, v) = run("2", "a.json", &[]);
     // The default's trials (the JSON less the flow stage's name, which differs by itself).
     let trials = v[0]["trials_detail"].clone();
     assert!(trials.as_array().is_some_and(|t| t.len() == 3), "{}", v[0]);
     assert!(table.contains("| t1-7d7s | policy | 3 |"), "{table}");
     assert!(
-        table.contains("the range-flow-4x36x6 observation, flow stage association-rigid"),
+        table.contains("the range-flow-4x36x6 observation, flow stage association-rigid-7"),
         "{table}"
     );
     assert_eq!(v[0]["obs_layout"], "range-flow-4x36x6", "{}", v[0]);
-    assert_eq!(v[0]["flow"], "association-rigid", "{}", v[0]);
+    assert_eq!(v[0]["flow"], "association-rigid-7", "{}", v[0]);
     assert!(v[0].get("flow_kernels").is_none(), "no int8 network: {}", v[0]);
     let (_, b, _) = run("1", "b.json", &[]);
     assert_eq!(a, b, "the policy's trials are byte-identical across thread counts");
-    let (_, named, _) = run("2", "named.json", &["--flow", "association-rigid"]);
-    assert_eq!(a, named, "association-rigid is the default flow stage");
+    let (_, named, _) = run("2", "named.json", &["--flow", "association-rigid-7"]);
+    assert_eq!(a, named, "association-rigid-7 is the default flow stage");
     // The nearest matches are another flow stage of the same layout: named as such, other
     // flights (the same trials as the default's would mean the name did not reach the
     // stage).
@@ -127,9 +127,9 @@ fn the_shipped_policy_flies_by_default_deterministically() {
     assert_eq!(v[0]["flow"], "association", "{}", v[0]);
     assert_ne!(trials, v[0]["trials_detail"]);
     // Another interval is another flow stage too; one out of range is refused by name.
-    let (t, _, v) = run("2", "rigid7.json", &["--flow", "association-rigid-7"]);
-    assert!(t.contains("flow stage association-rigid-7\n"), "{t}");
-    assert_eq!(v[0]["flow"], "association-rigid-7", "{}", v[0]);
+    let (t, _, v) = run("2", "rigid10.json", &["--flow", "association-rigid"]);
+    assert!(t.contains("flow stage association-rigid\n"), "{t}");
+    assert_eq!(v[0]["flow"], "association-rigid", "{}", v[0]);
     assert_ne!(trials, v[0]["trials_detail"]);
     let out = p2m()
         .args(["bench", "--row", "t1-7d7s", "--trials", "1", "--flow", "association-rigid-26"])
@@ -276,7 +276,7 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let (table, a) = run("a.json", fast, "2", "none");
     assert!(table.contains("| t2-fast |"), "{table}");
     assert!(
-        table.contains("int8 net, range net, association (rigid) |")
+        table.contains("int8 net, range net, association (rigid, 7 ticks) |")
             && !table.contains("float net"),
         "{table}"
     );
@@ -322,34 +322,53 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     assert_eq!(est[3]["range_rate"], "its range channel");
     let range_rms = est[3]["range_rate_rms_moving"].as_f64().unwrap();
     assert!(range_rms < 0.8 * zero_rms, "range network {range_rms} vs zero {zero_rms}");
-    // Motion by association with rigid bodies (the fine grids and positions, no frames; the
-    // shipped policy's flow stage) is the last row, on its own channel; it beats the network
-    // on the movers and halves its error on static cells (0.67 and 0.41 against 0.95 and
-    // 0.90 m/s rms over 10 trials).
-    assert_eq!(est[4]["estimator"], "association_rigid");
+    // Motion by association with rigid bodies over 7 ticks (the fine grids and positions, no
+    // frames; the shipped policy's flow stage, scored as the stage flies it: its 7-tick motion
+    // scaled to the pair) is the last row, on its own channel; its change of range is well
+    // inside zero change's on moving and static cells (0.85 and 0.79 against 1.49 and 1.17
+    // m/s rms over 10 trials).
+    assert_eq!(est[4]["estimator"], "association_rigid_7");
     assert_eq!(est[4]["range_rate"], "its range channel");
     let rms = |k: usize, c: &str| est[k][c].as_f64().unwrap();
     let (a_m, a_s) = (rms(4, "range_rate_rms_moving"), rms(4, "range_rate_rms_static"));
-    assert!(a_m < range_rms, "association (rigid) {a_m} vs range network {range_rms}");
-    assert!(a_s < 0.7 * rms(3, "range_rate_rms_static"), "association (rigid) static {a_s}");
-    // With the nearest matches (`--association nearest`) association's movers are further
-    // from the truth (2.55 against 2.00 pixels over 10 trials): each compact surface moved
-    // as one body reads the motion across the line of sight; the other rows are the same
-    // estimators on the same flights, so the same numbers.
+    assert!(a_m < 0.8 * zero_rms, "association (rigid, 7 ticks) {a_m} vs zero {zero_rms}");
+    let zero_static = rms(0, "range_rate_rms_static");
+    assert!(a_s < 0.8 * zero_static, "association static {a_s} vs zero {zero_static}");
+    // With the nearest matches over the same interval (`--association association-7`)
+    // association's movers are further from the truth (3.09 against 2.31 pixels on these
+    // two trials): each compact surface moved as one body reads the motion across the line
+    // of sight; the other rows are the same estimators on the same flights, so the same
+    // numbers.
     let out = ok(p2m()
         .args(["flow-eval", "--trials", "2", "--quiet", "--float-model", "none"])
-        .args(["--row", "t2-fast", "--association", "nearest", "--json"])
+        .args(["--row", "t2-fast", "--association", "association-7", "--json"])
         .arg(d.join("nearest.json"))
         .output()
         .unwrap());
-    assert!(out.contains("| t2-fast |") && out.contains("range net, association |"), "{out}");
+    assert!(
+        out.contains("| t2-fast |") && out.contains("range net, association (7 ticks) |"),
+        "{out}"
+    );
     let r: serde_json::Value =
         serde_json::from_slice(&std::fs::read(d.join("nearest.json")).unwrap()).unwrap();
     let nearest = r[0]["estimators"].as_array().unwrap();
     assert_eq!(nearest[..4], est[..4]);
-    assert_eq!(nearest[4]["estimator"], "association");
+    assert_eq!(nearest[4]["estimator"], "association_7");
     let (body, near) = (rms(4, "epe_moving"), nearest[4]["epe_moving"].as_f64().unwrap());
     assert!(body < 0.9 * near, "rigid {body} against nearest {near} pixels");
+    // A name that is no association flow stage is refused, naming the flag, before any
+    // flight.
+    let out = p2m()
+        .args(["flow-eval", "--row", "t2-fast", "--trials", "1", "--quiet"])
+        .args(["--association", "association-rigid-0"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("--association association-rigid-0: not an association flow stage"),
+        "{err}"
+    );
 
     // The float network it was quantised from (models/flow.onnx through tract, unoptimised
     // in test builds: on a short flight): issue 5 asks the int8 one to be within 10 % of
@@ -359,7 +378,7 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     let (table, b) = run("b.json", short, "1", "models/flow.onnx");
     assert!(
         table.contains("| t2-fast-short |")
-            && table.contains("float net, range net, association (rigid) |"),
+            && table.contains("float net, range net, association (rigid, 7 ticks) |"),
         "{table}"
     );
     let b: serde_json::Value = serde_json::from_slice(&b).unwrap();
@@ -448,7 +467,7 @@ fn a_range_flow_policy_needs_a_range_flow_stage() {
             c.args(["--flow", f]);
         }
         let out = ok(c.output().unwrap());
-        let stage = flow.unwrap_or("association-rigid");
+        let stage = flow.unwrap_or("association-rigid-7");
         assert!(
             out.contains(&format!("map-expert: the {layout} observation, flow stage {stage}")),
             "{flow:?}: {out}"

@@ -148,7 +148,7 @@ fn the_dry_run_names_the_layout_and_refuses_a_flow_stage_without_range() {
     let (rc, out, err) = p2m(&["fly", "--config", &shipped, "--dry-run"]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("the policy reads the range-flow-4x36x6 observation"), "{out}");
-    assert!(out.contains("policy models/policy.p2mm, flow association-rigid;"), "{out}");
+    assert!(out.contains("policy models/policy.p2mm, flow association-rigid-7;"), "{out}");
     let paper = write(
         &dir,
         "paper.toml",

@@ -140,11 +140,11 @@ fn sitl_flies_a_benchmark_trial_to_the_goal() {
     );
     assert_clean_flight(&o);
     assert_eq!(o.fly["goal_reached"], true);
-    // The shipped policy flies on motion by association with rigid bodies (no int8
-    // network), and says so.
-    assert_eq!(o.fly["flow"], "association-rigid", "{}", o.fly);
+    // The shipped policy flies on motion by association with rigid bodies over 7 ticks (no
+    // int8 network), and says so.
+    assert_eq!(o.fly["flow"], "association-rigid-7", "{}", o.fly);
     assert!(o.fly["flow_kernels"].is_null(), "{}", o.fly);
-    assert!(o.fly_log.contains("the flow stage is association-rigid"), "{}", o.fly_log);
+    assert!(o.fly_log.contains("the flow stage is association-rigid-7"), "{}", o.fly_log);
     let ap = &o.sitl["autopilot"];
     assert!(ap["onboard_heartbeats"].as_u64().unwrap_or(0) >= 5, "1 Hz heartbeats");
     assert!(ap["obstacle_messages"].as_u64().unwrap_or(0) >= 50, "OBSTACLE_DISTANCE at 10 Hz");

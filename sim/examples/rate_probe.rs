@@ -1,7 +1,8 @@
 //! Where motion by association's change of range goes wrong on moving cells: the squared
 //! error of `p2m flow-eval`'s association row split by what each moving cell is.
 //!
-//! `cargo run --release -p p2m-sim --example rate_probe -- nearest|rigid ROW [TRIALS] [SEED]`
+//! `cargo run --release -p p2m-sim --example rate_probe -- nearest|rigid|NAME ROW [TRIALS] [SEED]`
+//! (`NAME` an association flow stage as `p2m bench --flow` names it: `association-rigid-7`)
 //!
 //! Each moving cell of each tick's pair (the flow-eval's truth, seed `SEED`, default 1000,
 //! the flow-eval's own) falls in one class: `unmatched` (the association wrote nothing:
@@ -27,6 +28,15 @@
 //! displacement error in `p2m flow-eval` 3-11 % below `rigid`'s, but the map planner
 //! reading it flew 87 / 58 / 8 / 30 / 75 % and 100 / 92 / 72 % against 89 / 58 / 16 / 34 /
 //! 76 % and 99 / 97 / 64 % (100 trials, seed 0), so it is not in the tree.
+//!
+//! Those figures followed the cells across the whole 0.5 s pair; since 2026-12-25
+//! `p2m_sim::flowgt::FlowRecorder::associated` follows them over the stage's interval and
+//! scales to the pair, as the flow stage does. The shipped stage (`association-rigid-7`, 10 trials, seed
+//! 1000): the moving cells' rms is 1.19 / 0.85 / 1.00 / 1.07 m/s on t1-13d13s / t2-fast /
+//! held-walk / held-stop; the hidden cells hold 30 / 38 / 41 / 32 % of the squared error
+//! (perfect on the seen cells, 0.66 / 0.53 / 0.64 / 0.58 m/s); the seen cells under 1 m/s
+//! off (63-76 % of the cells) are 0.43-0.51 m/s off, and those 1-3 m/s off (10-19 %) hold
+//! 27-39 % of the error.
 
 use p2m_core::assoc::{AssocConfig, Scratch};
 use p2m_core::flow::RawFlow;
@@ -44,12 +54,16 @@ struct Acc {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let cfg = match args.get(1).map(String::as_str) {
-        Some("rigid") => AssocConfig::RIGID,
-        Some("nearest") => AssocConfig::DEFAULT,
-        _ => {
-            eprintln!("usage: rate_probe nearest|rigid ROW [TRIALS] [SEED]");
-            std::process::exit(2);
-        }
+        Some("rigid") => Some(AssocConfig::RIGID),
+        Some("nearest") => Some(AssocConfig::DEFAULT),
+        Some(name) => AssocConfig::named(name),
+        None => None,
+    };
+    let Some(cfg) = cfg else {
+        eprintln!(
+            "usage: rate_probe nearest|rigid|association[-rigid][-TICKS] ROW [TRIALS] [SEED]"
+        );
+        std::process::exit(2);
     };
     // The window and gate from the environment, for trying others (`AZ`, `EL`: fine cells;
     // `GATE`: m).

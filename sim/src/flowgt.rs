@@ -20,8 +20,8 @@
 
 use p2m_core::assoc::{motion, AssocConfig, Scratch};
 use p2m_core::dims::{
-    D_MAX_M, FINE_H, FINE_W, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, FRAME_QUEUE_LEN, FRAME_W,
-    MAP_H, MAP_W, POOL,
+    D_MAX_M, FINE_H, FINE_W, FLOW_GAP, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, FRAME_QUEUE_LEN,
+    FRAME_W, MAP_H, MAP_W, POOL,
 };
 use p2m_core::flow::{FlowEstimator, FlowStage, RawFlow};
 use p2m_core::image::{FineGrid, FlowFrame};
@@ -164,17 +164,23 @@ impl FlowRecorder {
     }
 
     /// Motion by association ([`p2m_core::assoc::motion`], `cfg`'s window, gate and median)
-    /// in the truth's terms: the older instant's cells followed into the newer instant's
-    /// grid, each grid placed from where the drone was; once a whole queue is recorded.
+    /// in the truth's terms: the older instant's cells followed into the grid
+    /// [`AssocConfig::gap_ticks`] after it, each grid placed from where the drone was, and
+    /// scaled to the pair's spacing ([`FLOW_GAP`] ticks) as the flow stage's
+    /// [`p2m_core::assoc::Associator`] scales the motion it reports; once a whole queue is
+    /// recorded. So the row scores the interval the stage flies with (before 2026-12-25 it
+    /// followed the cells across the whole pair whatever the interval).
     pub fn associated(&self, cfg: &AssocConfig, s: &mut Scratch, out: &mut RawFlow) -> bool {
         if self.hist.len() < FRAME_QUEUE_LEN {
             return false;
         }
-        let (old, new) = (&self.hist[1], &self.hist[FRAME_QUEUE_LEN - 2]);
+        let gap = usize::from(cfg.gap_ticks).clamp(1, FLOW_GAP);
+        let (old, new) = (&self.hist[1], &self.hist[1 + gap]);
         let pos = |o: [f64; 3]| o.map(|x| x as f32);
         motion(&old.fine, pos(old.scan.origin), &new.fine, pos(new.scan.origin), cfg, s, out);
         // From the newer match to the older point, negated: from the older point on.
-        out.0.iter_mut().flatten().flatten().for_each(|x| *x = -*x);
+        let k = FLOW_GAP as f32 / gap as f32;
+        out.0.iter_mut().flatten().flatten().for_each(|x| *x = -(*x * k));
         true
     }
 
@@ -688,5 +694,17 @@ mod tests {
         let mut e = RateSplit::default();
         e.add(&t.range(), &t);
         assert_eq!((e.moving.rms(), e.static_world.rms()), (0.0, 0.0));
+        // Motion by association reads the same change over the pair whatever its interval,
+        // as the flow stage scales it: over 7 and 10 ticks scaled by 25 / 7 and 25 / 10 (not
+        // the 0.28 and 0.4 m those intervals see), and over the whole pair.
+        for gap in [7u8, 10, 25] {
+            let cfg = AssocConfig { gap_ticks: gap, ..AssocConfig::DEFAULT };
+            let (mut s, mut out) = (Scratch::ZERO, RawFlow::ZERO);
+            assert!(rec.associated(&cfg, &mut s, &mut out));
+            for &i in &cells {
+                let r = out.0[2][i][1];
+                assert!((r + 1.0).abs() < 0.1, "over {gap} ticks, cell {i}: {r} m");
+            }
+        }
     }
 }

@@ -66,16 +66,16 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     assert_eq!(r.flow, "models/flow-range.p2mm");
     assert!(r.map_teacher && r.map_teacher_knows_motion);
     assert_eq!((&r.worlds, &r.fit, &r.stage, &r.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
-    // The shipped policy (the default): that observation and teacher on motion by
-    // association with rigid bodies, the range-flow policy's stages and more of DAgger.
-    let a = Config::parse(&text, "policy.toml").unwrap();
-    assert_eq!(a.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow), "the default");
+    // The default until 2026-12-25: that observation and teacher on motion by association
+    // with rigid bodies, the range-flow policy's stages and more of DAgger.
+    let a = parse("train/policy-rigid10.toml");
+    assert_eq!(a.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow));
     assert_eq!(a.flow, "association-rigid");
     assert_eq!(a.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::RIGID)));
     assert!(a.map_teacher && a.map_teacher_knows_motion);
     assert_eq!((&a.worlds, &a.fit, &a.eval), (&c.worlds, &c.fit, &c.eval));
     assert!(a.stage.len() > r.stage.len() && a.stage[..r.stage.len()] == r.stage[..]);
-    assert_eq!(a.out, Path::new("models/policy.p2mm"));
+    assert_outputs(&a, "policy-rigid10");
     // Its ablation without flow differs in the flow and the outputs only.
     let an = parse("train/policy-noflow.toml");
     assert_eq!(an.flow, "none");
@@ -84,8 +84,8 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&an.worlds, &an.fit, &an.stage, &an.eval, an.map_teacher, an.map_teacher_knows_motion),
         (&a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
-    // The same recipe on the nearest matches (the shipped policy before rigid bodies)
-    // differs in the flow and the outputs only, and its flow stage is the nearest matches.
+    // The same recipe on the nearest matches (the default before rigid bodies) differs in
+    // the flow and the outputs only, and its flow stage is the nearest matches.
     let g = parse("train/policy-nearest.toml");
     assert_eq!(g.flow, "association");
     assert_eq!(g.flow_spec(), Ok(FlowSpec::Association(p2m_core::assoc::AssocConfig::DEFAULT)));
@@ -94,8 +94,7 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&a.obs, &a.worlds, &a.fit, &a.stage, &a.eval, a.map_teacher, a.map_teacher_knows_motion)
     );
     assert_outputs(&g, "policy-nearest");
-    assert_eq!(a.run_dir, Path::new("out/train/policy"));
-    // The shipped recipe over 7 ticks: the flow stage and the outputs differ, nothing else.
+    // That recipe over 7 ticks: the flow stage and the outputs differ, nothing else.
     let r7 = parse("train/policy-rigid7.toml");
     assert_eq!(r7.flow, "association-rigid-7");
     let rigid7 =
@@ -115,9 +114,11 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     );
     assert_same_run_settings(&r7, &a);
     assert_outputs(&r7, "policy-rigid7");
-    // The same on 7 ticks with the teacher reading the change of range: the teacher and
-    // the outputs differ, nothing else.
-    let rd = parse("train/policy-reads.toml");
+    // The shipped policy (the default): the same on 7 ticks with the teacher reading the
+    // change of range, so the teacher and the outputs differ, nothing else; its outputs are
+    // the shipped names and its run directory `out/train/policy`.
+    let rd = Config::parse(&text, "policy.toml").unwrap();
+    assert_eq!(rd.layout(), Some(p2m_core::nn::ObsLayout::RangeFlow), "the default");
     assert!(rd.map_teacher && rd.map_teacher_reads_range && !rd.map_teacher_knows_motion);
     assert!(!r7.map_teacher_reads_range && !a.map_teacher_reads_range);
     assert_eq!((rd.map_labels(), r7.map_labels()), (MapLabels::ReadsRange, MapLabels::KnowsMotion));
@@ -126,10 +127,37 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&r7.flow, &r7.obs, &r7.worlds, &r7.fit, &r7.stage, &r7.eval)
     );
     assert_same_run_settings(&rd, &r7);
-    assert_outputs(&rd, "policy-reads");
+    assert_eq!(
+        (rd.out.as_path(), rd.onnx.as_path(), rd.card.as_path(), rd.run_dir.as_path()),
+        (
+            Path::new("models/policy.p2mm"),
+            Path::new("models/policy.onnx"),
+            Path::new("models/policy.md"),
+            Path::new("out/train/policy")
+        )
+    );
+    // Its ablation without flow differs in the flow and the outputs only: its teacher reads
+    // the same zero channels, so its labels stay a function of the student's input.
+    let rn = parse("train/policy-noflow-reads.toml");
+    assert_eq!(rn.flow, "none");
+    assert_eq!(rn.flow_spec(), Ok(FlowSpec::None));
+    assert_eq!(rn.map_labels(), MapLabels::ReadsRange);
+    assert_eq!(
+        (&rn.obs, &rn.worlds, &rn.fit, &rn.stage, &rn.eval),
+        (&rd.obs, &rd.worlds, &rd.fit, &rd.stage, &rd.eval)
+    );
+    assert_same_run_settings(&rn, &rd);
+    assert_eq!(
+        (rn.out.as_path(), rn.card.as_path(), rn.run_dir.as_path()),
+        (
+            Path::new("models/ablations/policy-noflow-reads.p2mm"),
+            Path::new("models/ablations/policy-noflow-reads.md"),
+            Path::new("out/train/policy-noflow-reads")
+        )
+    );
     // Reading the change of range needs the map teacher, not knowing the motion, and the
     // range-flow layout.
-    let reads = std::fs::read_to_string(root().join("train/policy-reads.toml")).unwrap();
+    let reads = &text;
     for (from, to) in [
         ("map_teacher_knows_motion = false", "map_teacher_knows_motion = true"),
         ("map_teacher = true", "map_teacher = false"),
@@ -139,7 +167,7 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         assert!(e.contains("key `map_teacher_reads_range`"), "{to}: {e}");
     }
     let e = Config::parse(
-        &text.replacen("flow = \"association-rigid\"\n", "flow = \"association-rigid-0\"\n", 1),
+        &text.replacen("flow = \"association-rigid-7\"\n", "flow = \"association-rigid-0\"\n", 1),
         "p.toml",
     )
     .and_then(|c| c.flow_spec().map(|_| ()))
@@ -164,7 +192,8 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         .unwrap_err();
     assert!(e.contains("key `fit.avoid_weight`"), "{e}");
     // The map planner's known motion needs the map planner.
-    let no_map = text.replacen("map_teacher = true", "map_teacher = false", 1).replacen(
+    let knows = read("train/policy-rigid10.toml");
+    let no_map = knows.replacen("map_teacher = true", "map_teacher = false", 1).replacen(
         "map_teacher_knows_motion = true\n",
         "",
         1,

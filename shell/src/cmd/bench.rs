@@ -39,7 +39,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// `policy` (the shipped models/policy.p2mm: the range-flow observation on motion by
-    /// association with rigid bodies), `expert` (the privileged planner),
+    /// association with rigid bodies over 7 ticks), `expert` (the privileged planner),
     /// `expert-visible` (the planner against only the obstacles the drone's LiDAR has seen
     /// in the last 0.5 s), `map-expert` (the planner on the policy's own input: distance map,
     /// flow and state, through the core pipeline), `map-expert-range` (it, with each
@@ -82,10 +82,11 @@ pub struct Args {
     /// (`p2m_core::assoc::Motion::Rigid`: the motion across the line of sight that the
     /// nearest matches miss), either with `-TICKS` for another interval than 10 ticks
     /// (`association-rigid-7`), or `none` (flow channels zero: for a policy trained without
-    /// flow). Default: the policy's own, `association-rigid` for a range-flow policy (the
-    /// shipped one; `association` for models/policy-nearest.p2mm) and the int8 network
-    /// models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm); for the map
-    /// planners, `association-rigid`.
+    /// flow). Default: by the policy's layout, `association-rigid-7` for a range-flow policy
+    /// (the shipped one's; a model file does not name its flow stage: name the one it was
+    /// trained on, `association-rigid` for models/policy-rigid10.p2mm, `association` for
+    /// models/policy-nearest.p2mm) and the int8 network models/flow.p2mm for a paper-layout
+    /// one (models/paper/policy.p2mm); for the map planners, `association-rigid-7`.
     #[arg(long, value_name = "MODEL|ONNX|block|association[-rigid][-TICKS]|none")]
     pub flow: Option<String>,
     /// Fly nothing: print earlier runs' JSON (`--json`) side by side, one column per file

@@ -33,7 +33,7 @@ pub const DEMO_ROWS: [&str; 3] = ["t1-7d7s", "t1-25d19s", "t2-fast"];
 pub fn run(a: &Args) -> Result<(), String> {
     let shipped = Path::new(SHIPPED_POLICY).is_file();
     let controller = if shipped {
-        println!("p2m demo: flying the shipped policy ({SHIPPED_POLICY}, on motion by association with rigid bodies) through the core pipeline on the emulated Mid-360");
+        println!("p2m demo: flying the shipped policy ({SHIPPED_POLICY}, on motion by association with rigid bodies over 7 ticks) through the core pipeline on the emulated Mid-360");
         "policy".to_string()
     } else {
         println!(

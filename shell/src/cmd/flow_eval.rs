@@ -31,10 +31,11 @@ use serde::Serialize;
 /// flow. A network with a range-change output (`--range-model`, or a range-flow model as
 /// `--flow-model`) is scored on its own third channel instead.
 ///
-/// The last row, `association_rigid` (or `association`, `--association nearest`), is motion
-/// by association in space (`p2m_core::assoc`; with rigid bodies the shipped policy's flow
-/// stage), in the truth's terms: each older instant's cell followed into the newer instant's fine
-/// grid (the grids placed from the drone's positions), all three channels its own.
+/// The last row, `association_rigid_7` by default (the shipped policy's flow stage; the row
+/// is named after `--association`), is motion by association in space (`p2m_core::assoc`),
+/// in the truth's terms: each older instant's cell followed into the fine grid the stage's
+/// interval later (the grids placed from the drone's positions) and scaled to the pair's
+/// spacing as the stage scales it, all three channels its own.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Rows (scenarios) to evaluate on; repeatable. Default (without `--row` and
@@ -69,11 +70,12 @@ pub struct Args {
     /// from its own third channel (`none`: no such row).
     #[arg(long, value_name = "FILE|none", default_value = "models/flow-range.p2mm")]
     pub range_model: PathBuf,
-    /// How the last row turns matches into motion: `rigid` (each compact surface moved as
-    /// one body, `p2m_core::assoc::Motion::Rigid`, as the shipped policy flies on
-    /// `--flow association-rigid`; the row `association_rigid`) or `nearest` (the nearest
-    /// matches, `Motion::Nearest`, as `--flow association` flies; the row `association`).
-    #[arg(long, value_name = "rigid|nearest", default_value = "rigid", value_parser = ["rigid", "nearest"])]
+    /// The last row's motion by association, named as `p2m bench --flow` names it
+    /// (`association[-rigid][-TICKS]`; the row is the name with `_` for `-`): by default the
+    /// shipped policy's, `association-rigid-7` (each compact surface moved as one body,
+    /// `p2m_core::assoc::Motion::Rigid`, over 7 ticks); `rigid` and `nearest` are short for
+    /// `association-rigid` and `association` (the nearest matches), over 10 ticks.
+    #[arg(long, value_name = "rigid|nearest|NAME", default_value = crate::shipped::SHIPPED_ASSOCIATION)]
     pub association: String,
 }
 
@@ -82,11 +84,11 @@ pub const EVAL_ROWS: [&str; 6] =
     ["t1-13d13s", "t2-fast", "held-walk", "held-walk-tall", "held-stop", "held-thrown"];
 
 /// Estimator names, in the order of the JSON (`float_network` only with a float model,
-/// `range_network` only with a range model; `association` (or `association_rigid`), motion
-/// by association in space (`p2m_core::assoc`, reading the fine grids and positions, not the
-/// frames), always last).
-const ESTIMATORS: [&str; 6] =
-    ["zero", "block_matching", "int8_network", "float_network", "range_network", "association"];
+/// `range_network` only with a range model); motion by association in space
+/// (`p2m_core::assoc`, reading the fine grids and positions, not the frames) is always last,
+/// named after `--association` (`association_rigid_7`, `association`, ...).
+const ESTIMATORS: [&str; 5] =
+    ["zero", "block_matching", "int8_network", "float_network", "range_network"];
 
 #[derive(Serialize)]
 struct EstimatorRow {
@@ -219,7 +221,7 @@ struct Models {
     /// Whether each estimator's range rate is its own channel (else zero or the baseline).
     own_range: Vec<bool>,
     /// The estimators' names, in order.
-    names: Vec<&'static str>,
+    names: Vec<String>,
     /// The last row's config of motion by association (`--association`).
     association: p2m_core::assoc::AssocConfig,
 }
@@ -396,31 +398,46 @@ pub fn run(a: &Args) -> Result<(), String> {
         }
         Some(bytes)
     };
-    let mut names = vec![ESTIMATORS[0], ESTIMATORS[1], ESTIMATORS[2]];
+    let mut names: Vec<String> = ESTIMATORS[..3].iter().map(|s| s.to_string()).collect();
     let mut own_range = vec![false, false, probe.weights().range_flow];
     if let Some(f) = &float {
-        names.push(ESTIMATORS[3]);
+        names.push(ESTIMATORS[3].into());
         own_range.push(f.range_flow());
     }
     if range.is_some() {
-        names.push(ESTIMATORS[4]);
+        names.push(ESTIMATORS[4].into());
         own_range.push(true);
     }
     // Named by how it ran, so a JSON file says which.
-    let (association, name) = match a.association.as_str() {
-        "rigid" => (p2m_core::assoc::AssocConfig::RIGID, "association_rigid"),
-        _ => (p2m_core::assoc::AssocConfig::DEFAULT, ESTIMATORS[5]),
+    let full = match a.association.as_str() {
+        "rigid" => "association-rigid",
+        "nearest" => "association",
+        n => n,
     };
-    names.push(name);
+    let association = p2m_core::assoc::AssocConfig::named(full).ok_or_else(|| {
+        format!(
+            "--association {}: not an association flow stage{}",
+            a.association,
+            p2m_core::assoc::AssocConfig::name_hint(full)
+        )
+    })?;
+    names.push(full.replace('-', "_"));
     own_range.push(true);
     let models =
         Models { int8, kernels: probe.kernels(), float, range, own_range, names, association };
     let rows: Vec<Row> = scns.iter().map(|s| evaluate_row(s, a, &models, threads, &bar)).collect();
     bar.finish_and_clear();
-    let pretty = |n: &str| match n {
-        "block_matching" => "block matching".to_string(),
-        "association_rigid" => "association (rigid)".to_string(),
-        n => n.replace("_network", " net"),
+    let pretty = |n: &str| match n.strip_prefix("association_") {
+        // `association_rigid_7`: "association (rigid, 7 ticks)".
+        Some(how) => {
+            let how = how.split('_').map(|w| match w.parse::<u8>() {
+                Ok(t) => format!("{t} ticks"),
+                Err(_) => w.to_string(),
+            });
+            format!("association ({})", how.collect::<Vec<_>>().join(", "))
+        }
+        None if n == "block_matching" => "block matching".to_string(),
+        None => n.replace("_network", " net"),
     };
     let names = models.names.iter().map(|n| pretty(n)).collect::<Vec<_>>().join(", ");
     println!("| row | ticks | cells static / moving | EPE px static: {names} | EPE px moving: {names} | truth p99 px static el, az | truth p99 px moving el, az |");

@@ -40,8 +40,10 @@ pub struct ModelsConfig {
     /// fine grids and the drone's positions; it gives the change of range too),
     /// `"association-rigid"` (the same with each compact surface moved as one body), either
     /// with `-TICKS` for another interval than 10 ticks (`"association-rigid-7"`), or
-    /// `"none"` (for a policy trained without flow). Unset: the policy's own
-    /// ([`ModelsConfig::flow_for`]).
+    /// `"none"` (for a policy trained without flow). Unset: the one the policy's layout flies
+    /// with ([`ModelsConfig::flow_for`]); a model file does not name its flow stage, so a
+    /// policy trained on another (models/policy-rigid10.p2mm on `"association-rigid"`) needs
+    /// it named here.
     pub flow: Option<String>,
     /// The int8 flow network's kernels: `"auto"` (the fastest this CPU has), or
     /// `"portable"`, `"avx2"`, `"avx-vnni"`, `"avx512-vnni"`, `"neon-dotprod"`; `P2M_FLOW_KERNELS`
@@ -51,7 +53,7 @@ pub struct ModelsConfig {
 
 impl ModelsConfig {
     /// The flow stage a policy of `layout` flies with: `flow` where it is set, else
-    /// `"association-rigid"` for a range-flow policy (the shipped one) and the int8 network
+    /// `"association-rigid-7"` for a range-flow policy (the shipped one) and the int8 network
     /// models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm).
     pub fn flow_for(&self, layout: ObsLayout) -> &str {
         self.flow.as_deref().unwrap_or(crate::shipped::default_flow(layout))

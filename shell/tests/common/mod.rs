@@ -14,7 +14,8 @@ use serde_json::Value;
 pub static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 /// A benchmark trial the shipped policy flies to the goal in `p2m bench` (t1-7d7s, seed
-/// 0's): with 0.91 m of clearance; models/policy-nearest.p2mm flies it with 1.16 m, and the
+/// 0's): with 1.38 m of clearance; models/policy-rigid10.p2mm (the default until
+/// 2026-12-25) flies it with 0.91 m, models/policy-nearest.p2mm with 1.16 m, and the
 /// paper-layout policy (models/paper/) with 1.63 m, its largest of the row. Retraining the policy
 /// may need another: `p2m bench --row t1-7d7s --trials 100 --json F` lists each trial's seed. The
 /// state-stop test brakes while the policy is still accelerating hard: its brake check
