@@ -132,7 +132,8 @@ fn bench(c: &mut Criterion) {
         })
         .collect();
     // The nearest matches, then with each compact surface moved as one body (`Motion::Rigid`,
-    // the shipped policy's: both grids segmented every tick).
+    // both grids segmented every tick; the shipped policy's stage is the same over 7 ticks
+    // in place of 10, the same work a tick).
     for (name, cfg) in
         [("association", AssocConfig::DEFAULT), ("association_rigid", AssocConfig::RIGID)]
     {

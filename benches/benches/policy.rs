@@ -49,8 +49,9 @@ fn bench_policy(c: &mut Criterion) {
 }
 
 /// The whole tick: 4 000 new points in 96-point batches, 100 ms window, the flow stage,
-/// policy: block matching behind a paper-layout policy, and the shipped configuration's
-/// flow stage, motion by association with rigid bodies, behind a range-flow policy (both
+/// policy: block matching behind a paper-layout policy, and motion by association with rigid
+/// bodies (the shipped configuration's flow stage, there over 7 ticks in place of these 10,
+/// the same work a tick) behind a range-flow policy (both
 /// with the fixtures' seeded weights, which cost what trained ones do).
 fn bench_pipeline(c: &mut Criterion) {
     use p2m_core::assoc::AssocConfig;

@@ -121,7 +121,7 @@ impl AssocConfig {
     /// of movers within 6 m was 0.9 m/s rms off where a surface moved as one body (64 % of
     /// those discs; 1.6 m/s where none did, about what reading none would be), against 1.44
     /// for the nearest matches' on every such disc (the movers' own: 1.5-1.6 m/s rms; a probe
-    /// not kept in the tree). In `p2m flow-eval` its displacement error on movers is 16-30 %
+    /// not kept in the tree). In `p2m flow-eval` its displacement error on movers is 15-31 %
     /// lower on every held-out row but the thrown objects, its change of range within 0.04
     /// m/s. It costs about 1.6 times the nearest matches' tick: 94-109 against 60-64 us
     /// (`cargo bench --bench flow -- association`, a 2-vCPU AMD EPYC, Zen 5), both grids
@@ -130,7 +130,8 @@ impl AssocConfig {
     /// %: better on 7 + 7, 13 + 13, 25 dynamic and fast, 2-3 points lower on the other rows
     /// (`p2m_sim::mapplan` has the intervals around it); that is the shipped policy's flow
     /// stage (models/policy.p2mm), whose change of range is 0.85-1.19 m/s rms off on the
-    /// held-out rows' movers against 0.74-1.08 over 10 ticks (`p2m flow-eval --trials 10`).
+    /// held-out rows' movers (the thrown objects, 4.09, aside) against 0.74-1.08 over 10 ticks
+    /// (`p2m flow-eval --trials 10`).
     pub const RIGID: AssocConfig = AssocConfig { motion: Motion::Rigid, ..Self::DEFAULT };
 
     /// The config a flow stage's name gives (`p2m bench --flow`, `models.flow`, the

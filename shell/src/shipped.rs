@@ -19,9 +19,8 @@ pub const SHIPPED_FLOW: &str = "models/flow.p2mm";
 /// association in space (`p2m_core::assoc`), which reads the fine grids and the drone's
 /// positions instead of the frames, each compact surface moved as one body, over 7 ticks
 /// between the grids (`p2m_core::assoc::AssocConfig::named` gives the config of this name,
-/// of `association-rigid`, the same over 10 ticks that models/policy-rigid10.p2mm and the
-/// ablation without flow's teacher flew on, and of `association`, the nearest matches that
-/// models/policy-nearest.p2mm flies on).
+/// of `association-rigid`, the same over 10 ticks that models/policy-rigid10.p2mm flies on,
+/// and of `association`, the nearest matches that models/policy-nearest.p2mm flies on).
 pub const SHIPPED_ASSOCIATION: &str = "association-rigid-7";
 
 /// The flow stage a policy of `layout` flies with where none is named: motion by

@@ -326,7 +326,8 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     // frames; the shipped policy's flow stage, scored as the stage flies it: its 7-tick motion
     // scaled to the pair) is the last row, on its own channel; its change of range is well
     // inside zero change's on moving and static cells (0.85 and 0.79 against 1.49 and 1.17
-    // m/s rms over 10 trials).
+    // m/s rms over 10 trials) and inside the range network's (0.95 and 0.90; on these two
+    // trials 0.80 and 0.81 against 0.90 and 0.88).
     assert_eq!(est[4]["estimator"], "association_rigid_7");
     assert_eq!(est[4]["range_rate"], "its range channel");
     let rms = |k: usize, c: &str| est[k][c].as_f64().unwrap();
@@ -334,6 +335,9 @@ fn flow_eval_scores_the_estimators_against_the_truth() {
     assert!(a_m < 0.8 * zero_rms, "association (rigid, 7 ticks) {a_m} vs zero {zero_rms}");
     let zero_static = rms(0, "range_rate_rms_static");
     assert!(a_s < 0.8 * zero_static, "association static {a_s} vs zero {zero_static}");
+    assert!(a_m < range_rms, "association {a_m} vs range network {range_rms}");
+    let range_static = rms(3, "range_rate_rms_static");
+    assert!(a_s < range_static, "association static {a_s} vs range network {range_static}");
     // With the nearest matches over the same interval (`--association association-7`)
     // association's movers are further from the truth (3.09 against 2.31 pixels on these
     // two trials): each compact surface moved as one body reads the motion across the line

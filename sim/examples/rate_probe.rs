@@ -31,12 +31,12 @@
 //!
 //! Those figures followed the cells across the whole 0.5 s pair; since 2026-12-25
 //! `p2m_sim::flowgt::FlowRecorder::associated` follows them over the stage's interval and
-//! scales to the pair, as the flow stage does. The shipped stage (`association-rigid-7`, 10 trials, seed
-//! 1000): the moving cells' rms is 1.19 / 0.85 / 1.00 / 1.07 m/s on t1-13d13s / t2-fast /
-//! held-walk / held-stop; the hidden cells hold 30 / 38 / 41 / 32 % of the squared error
-//! (perfect on the seen cells, 0.66 / 0.53 / 0.64 / 0.58 m/s); the seen cells under 1 m/s
-//! off (63-76 % of the cells) are 0.43-0.51 m/s off, and those 1-3 m/s off (10-19 %) hold
-//! 27-39 % of the error.
+//! scales to the pair, as the flow stage does. The shipped stage (`association-rigid-7`, 10
+//! trials, seed 1000): the moving cells' rms is 1.19 / 0.85 / 1.00 / 1.07 m/s on t1-13d13s
+//! / t2-fast / held-walk / held-stop; the hidden cells hold 30 / 38 / 41 / 32 % of the
+//! squared error (perfect on the seen cells, 0.66 / 0.53 / 0.64 / 0.61 m/s); the seen cells
+//! under 1 m/s off (63-76 % of the cells) are 0.43-0.51 m/s off, and those 1-3 m/s off
+//! (10-19 %) hold 27-39 % of the error.
 
 use p2m_core::assoc::{AssocConfig, Scratch};
 use p2m_core::flow::RawFlow;

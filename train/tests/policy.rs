@@ -148,9 +148,10 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     );
     assert_same_run_settings(&rn, &rd);
     assert_eq!(
-        (rn.out.as_path(), rn.card.as_path(), rn.run_dir.as_path()),
+        (rn.out.as_path(), rn.onnx.as_path(), rn.card.as_path(), rn.run_dir.as_path()),
         (
             Path::new("models/ablations/policy-noflow-reads.p2mm"),
+            Path::new("models/ablations/policy-noflow-reads.onnx"),
             Path::new("models/ablations/policy-noflow-reads.md"),
             Path::new("out/train/policy-noflow-reads")
         )

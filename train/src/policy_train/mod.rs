@@ -99,8 +99,9 @@ pub struct Config {
     /// The map planner reads each disc's motion along the line of sight from the student's
     /// change-of-range channel ([`p2m_sim::mapplan::range_channel`], as `p2m bench
     /// --controller map-expert-range` does), so every label is a function of the student's
-    /// input. Needs `map_teacher`, a range-flow `obs` and a flow stage that gives the change
-    /// of range; not with `map_teacher_knows_motion`.
+    /// input. Needs `map_teacher` and a range-flow `obs`; not with `map_teacher_knows_motion`.
+    /// Behind `flow = "none"` the channel is zero and the teacher plans as if nothing moved
+    /// along the line of sight (the shipped recipe's ablation, train/policy-noflow-reads.toml).
     #[serde(default)]
     pub map_teacher_reads_range: bool,
 }
