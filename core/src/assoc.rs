@@ -174,6 +174,17 @@ impl AssocConfig {
         }
     }
 
+    /// The interval between the grids, ticks, held to `1..=MAX_GAP`.
+    pub fn gap(&self) -> usize {
+        usize::from(self.gap_ticks).clamp(1, MAX_GAP)
+    }
+
+    /// What a motion over [`AssocConfig::gap`] is multiplied by to be over the flow stage's
+    /// pair ([`FLOW_GAP`] ticks), the units of every estimator's flow.
+    pub fn to_pair(&self) -> f32 {
+        FLOW_GAP as f32 / self.gap() as f32
+    }
+
     /// Whether every field is in its range.
     pub fn is_valid(&self) -> bool {
         (1..=MAX_GAP).contains(&usize::from(self.gap_ticks))
@@ -952,15 +963,13 @@ impl Associator {
 impl FlowEstimator for Associator {
     fn estimate(&mut self, _image0: &FrameStack<'_>, _image1: &FrameStack<'_>, out: &mut RawFlow) {
         *out = RawFlow::ZERO;
-        let gap = usize::from(self.cfg.gap_ticks).clamp(1, MAX_GAP);
-        let (Some(now), Some(past)) = (self.back(0), self.back(gap)) else { return };
+        let (Some(now), Some(past)) = (self.back(0), self.back(self.cfg.gap())) else { return };
         let (Some(g_now), Some(g_past)) = (self.grids.get(now), self.grids.get(past)) else {
             return;
         };
         let s = &mut self.scratch;
         motion(g_now, self.pos[now], g_past, self.pos[past], &self.cfg, s, out);
-        // To the stage's pair spacing, the units of every estimator's flow.
-        let k = FLOW_GAP as f32 / gap as f32;
+        let k = self.cfg.to_pair();
         out.0.iter_mut().flatten().flatten().for_each(|x| *x *= k);
     }
 
@@ -978,7 +987,7 @@ impl FlowEstimator for Associator {
         self.grids[self.head % n] = to_mm(fine);
         self.pos[self.head % n] = position_m;
         self.head = (self.head + 1) % n;
-        let keep = usize::from(self.cfg.gap_ticks).clamp(1, MAX_GAP) + 1;
+        let keep = self.cfg.gap() + 1;
         self.len = (self.len + 1).min(keep);
     }
 

@@ -20,8 +20,8 @@
 
 use p2m_core::assoc::{motion, AssocConfig, Scratch};
 use p2m_core::dims::{
-    D_MAX_M, FINE_H, FINE_W, FLOW_GAP, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, FRAME_QUEUE_LEN,
-    FRAME_W, MAP_H, MAP_W, POOL,
+    D_MAX_M, FINE_H, FINE_W, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, FRAME_H, FRAME_QUEUE_LEN, FRAME_W,
+    MAP_H, MAP_W, POOL,
 };
 use p2m_core::flow::{FlowEstimator, FlowStage, RawFlow};
 use p2m_core::image::{FineGrid, FlowFrame};
@@ -166,7 +166,7 @@ impl FlowRecorder {
     /// Motion by association ([`p2m_core::assoc::motion`], `cfg`'s window, gate and median)
     /// in the truth's terms: the older instant's cells followed into the grid
     /// [`AssocConfig::gap_ticks`] after it, each grid placed from where the drone was, and
-    /// scaled to the pair's spacing ([`FLOW_GAP`] ticks) as the flow stage's
+    /// scaled to the pair's spacing ([`AssocConfig::to_pair`]) as the flow stage's
     /// [`p2m_core::assoc::Associator`] scales the motion it reports; once a whole queue is
     /// recorded. So the row scores the interval the stage flies with (before 2026-12-25 it
     /// followed the cells across the whole pair whatever the interval).
@@ -174,12 +174,11 @@ impl FlowRecorder {
         if self.hist.len() < FRAME_QUEUE_LEN {
             return false;
         }
-        let gap = usize::from(cfg.gap_ticks).clamp(1, FLOW_GAP);
-        let (old, new) = (&self.hist[1], &self.hist[1 + gap]);
+        let (old, new) = (&self.hist[1], &self.hist[1 + cfg.gap()]);
         let pos = |o: [f64; 3]| o.map(|x| x as f32);
         motion(&old.fine, pos(old.scan.origin), &new.fine, pos(new.scan.origin), cfg, s, out);
         // From the newer match to the older point, negated: from the older point on.
-        let k = FLOW_GAP as f32 / gap as f32;
+        let k = cfg.to_pair();
         out.0.iter_mut().flatten().flatten().for_each(|x| *x = -(*x * k));
         true
     }

@@ -127,15 +127,7 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
         (&r7.flow, &r7.obs, &r7.worlds, &r7.fit, &r7.stage, &r7.eval)
     );
     assert_same_run_settings(&rd, &r7);
-    assert_eq!(
-        (rd.out.as_path(), rd.onnx.as_path(), rd.card.as_path(), rd.run_dir.as_path()),
-        (
-            Path::new("models/policy.p2mm"),
-            Path::new("models/policy.onnx"),
-            Path::new("models/policy.md"),
-            Path::new("out/train/policy")
-        )
-    );
+    assert_outputs(&rd, "policy");
     // Its ablation without flow differs in the flow and the outputs only: its teacher reads
     // the same zero channels, so its labels stay a function of the student's input.
     let rn = parse("train/policy-noflow-reads.toml");
