@@ -74,6 +74,18 @@ pub struct AssocConfig {
     pub motion: Motion,
 }
 
+/// How one cell's motion was found ([`Associator::cell_motion`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CellMotion {
+    /// None: no point in the cell, or no match for it within the window and gate (it reads 0).
+    None,
+    /// From its match, through the median of its surface ([`Motion::Nearest`], and
+    /// [`Motion::Rigid`] where its surface is not compact or no side of it is whole).
+    Match,
+    /// As part of a body ([`Motion::Rigid`]).
+    Body,
+}
+
 /// How [`motion`] turns each cell's match into its motion.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Motion {
@@ -947,6 +959,17 @@ impl Associator {
         &self.cfg
     }
 
+    /// Per 36 x 6 cell of the last estimate, how its motion was found: [`CellMotion::None`]
+    /// before the first estimate and where the cell had no point or its point no match.
+    pub fn cell_motion(&self, i: usize, j: usize) -> CellMotion {
+        let s = &self.scratch;
+        match (s.found.get(i).and_then(|c| c.get(j)), s.rigid.get(i).and_then(|c| c.get(j))) {
+            (Some(true), Some(true)) => CellMotion::Body,
+            (Some(true), _) => CellMotion::Match,
+            _ => CellMotion::None,
+        }
+    }
+
     /// Forgets the history.
     pub fn clear(&mut self) {
         self.len = 0;
@@ -963,6 +986,8 @@ impl Associator {
 impl FlowEstimator for Associator {
     fn estimate(&mut self, _image0: &FrameStack<'_>, _image1: &FrameStack<'_>, out: &mut RawFlow) {
         *out = RawFlow::ZERO;
+        // No cell found until the history holds the interval.
+        self.scratch.found = [[false; MAP_H]; MAP_W];
         let (Some(now), Some(past)) = (self.back(0), self.back(self.cfg.gap())) else { return };
         let (Some(g_now), Some(g_past)) = (self.grids.get(now), self.grids.get(past)) else {
             return;
@@ -1122,6 +1147,37 @@ mod tests {
             }
             let short = nearest.iter().filter(|x| x.abs() < 0.5 * want.abs()).count();
             assert_eq!(short >= 3, aperture, "{range} m, {across} m/s: {nearest:?} against {want}");
+        }
+    }
+
+    #[test]
+    fn each_cell_says_how_its_motion_was_found() {
+        // A column 3 m out at 45 degrees sliding across, a wall 6 m ahead (x = 6).
+        let r = core::f32::consts::FRAC_1_SQRT_2;
+        let g = |t: usize| {
+            let c = [3.0 * r - 0.03 * t as f32 * r, 3.0 * r + 0.03 * t as f32 * r];
+            grid([0.0; 3], 6.0, Some((c, 0.45)))
+        };
+        let column = (45.0 / 10.0) as usize;
+        for (cfg, on_column) in
+            [(AssocConfig::RIGID, CellMotion::Body), (AssocConfig::DEFAULT, CellMotion::Match)]
+        {
+            let mut a = Associator::new(cfg).unwrap_or(Associator::DEFAULT);
+            for t in 0..10 {
+                run(&mut a, &g(t), [0.0; 3]);
+                // Until the history spans the interval, nothing is found.
+                assert_eq!(a.cell_motion(column, 0), CellMotion::None);
+            }
+            run(&mut a, &g(10), [0.0; 3]);
+            assert_eq!(a.cell_motion(column, 0), on_column);
+            // The wall straight ahead is wider than a body: matched, not moved as one.
+            assert_eq!(a.cell_motion(0, 0), CellMotion::Match);
+            // Behind the drone nothing is in range; out of the map, nothing either.
+            assert_eq!(a.cell_motion(MAP_W / 2, 0), CellMotion::None);
+            assert_eq!(a.cell_motion(MAP_W, 0), CellMotion::None);
+            // A history emptied by a bad position forgets them.
+            run(&mut a, &g(10), [f32::NAN, 0.0, 0.0]);
+            assert_eq!(a.cell_motion(column, 0), CellMotion::None);
         }
     }
 

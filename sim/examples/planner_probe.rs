@@ -36,7 +36,15 @@
 //! - `map-radial-exact`: the map planner with each disc's speed along the line of sight
 //!   read from the exact elevation flow of its top row (a point `z` above the drone climbs
 //!   by `-z range_rate / (rho^2 + z^2)`), and that speed's error against the truth;
-//! - `map-radial`: the same read from the policy input's flow.
+//! - `map-radial`: the same read from the policy input's flow;
+//! - `map-error` (with `FLOW`): the map planner reading association's channels, and each
+//!   tick the velocity it gives every disc within 6 m against the true velocity of what the
+//!   disc shows ([`p2m_sim::mapplan::know_motion`]), across and along the line of sight, rms
+//!   over static discs and over moving ones by how association found their cell's motion
+//!   ([`p2m_core::assoc::CellMotion`]: none, from its match, as a body); `FIX=static`,
+//!   `moving`, `body` or `no-body` plans with the true velocity of that class of disc
+//!   instead (`body`, `no-body`: moving discs whose cell moved as a body or did not), which
+//!   tells what an estimate better on that class would be worth.
 //!
 //! `FLOW=association|association-rigid` (either with `-TICKS`) makes `map`, `map-motion`,
 //! `map-motion-along` and `map-motion-across` see through motion by association
@@ -61,7 +69,7 @@ use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_SCALE_EL, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG, MAP_H, MAP_W, POOL, TICK_HZ,
 };
 
-use p2m_core::assoc::AssocConfig;
+use p2m_core::assoc::{AssocConfig, CellMotion};
 use p2m_core::nn::Lidar;
 use p2m_core::pipeline::FLAG_POLICY_COMMAND;
 use p2m_core::qflow::QFlow;
@@ -70,8 +78,8 @@ use p2m_sim::bench::{run_row, RunOptions};
 use p2m_sim::episode::{Controller, Observation, Outcome};
 use p2m_sim::flowgt::{px_per_rad, CellClass, FlowRecorder};
 use p2m_sim::mapplan::{
-    discs, know_motion, plan_among, row_elevation, vertical_hold, Disc, MapExpert,
-    MapPlannerParams, MotionPart,
+    discs, discs_with_range, know_motion, plan_among, range_channel, row_elevation, vertical_hold,
+    Disc, MapExpert, MapPlannerParams, MotionPart,
 };
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario;
@@ -435,17 +443,149 @@ impl Controller for Check {
     }
 }
 
+/// The discs `map-error` scores: those within this range of the drone, m.
+const ERROR_NEAR_M: f64 = 6.0;
+
+/// `map-error`'s classes of disc: static; moving, by how association found its cell's
+/// motion ([`CellMotion`]).
+const ERROR_CLASSES: [&str; 4] =
+    ["static", "moving, no match", "moving, from its match", "moving, as a body"];
+
+/// Per class of [`ERROR_CLASSES`]: `[n, sum err^2 across, sum err^2 along, sum truth^2
+/// across, sum truth^2 along, n and sum err^2 across where that error is over 1 m/s]` of
+/// the velocities `map-error` reads, over every worker.
+static ERR: std::sync::Mutex<[[f64; 7]; 4]> = std::sync::Mutex::new([[0.0; 7]; 4]);
+
+/// Which of `map-error`'s discs fly with their true motion (`FIX`).
+#[derive(Clone, Copy, PartialEq)]
+enum Fix {
+    None,
+    Static,
+    Moving,
+    /// Moving discs whose cell association moved as a body.
+    Body,
+    /// Moving discs whose cell it did not.
+    NoBody,
+}
+
+/// The map planner reading association's channels, scoring each tick the velocity it
+/// gives each disc within [`ERROR_NEAR_M`] against the true velocity of what the disc
+/// shows ([`know_motion`]), across and along the line of sight; with `fix` it plans with
+/// the true velocity of one class of disc instead.
+struct MotionError {
+    inner: MapExpert<Associator>,
+    prm: MapPlannerParams,
+    fix: Fix,
+}
+
+impl Controller for MotionError {
+    fn name(&self) -> String {
+        "map-error".into()
+    }
+
+    fn needs_lidar(&self) -> bool {
+        true
+    }
+
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> [f64; 3] {
+        let a = self.inner.act(obs);
+        let eyes = self.inner.eyes();
+        if eyes.last_flags() & FLAG_POLICY_COMMAND == 0 {
+            return a;
+        }
+        let pipe = eyes.pipeline();
+        let (l, st) = (pipe.lidar(), pipe.state_input());
+        let v = [5.0 * f64::from(st[3]), 5.0 * f64::from(st[4]), 5.0 * f64::from(st[5])];
+        let ds = discs_with_range(&self.prm, l, [v[0], v[1]], Some(&range_channel(pipe.flow())));
+        let mut known = ds.clone();
+        know_motion(&mut known, obs.world, obs.position);
+        let assoc = pipe.flow().estimator();
+        let mut e = [[0.0; 7]; 4];
+        let mut planned = ds.clone();
+        for ((d, k), p) in ds.iter().zip(&known).zip(&mut planned) {
+            let i = sector_of(d);
+            // The row the disc was read from (`discs_with_range`'s: the nearest return).
+            let rho_of = |j: usize| {
+                let m = f64::from(l[0][i][j]);
+                (m > 0.0).then(|| f64::from(D_MAX_M) * (1.0 - m.min(1.0)) * row_elevation(j).cos())
+            };
+            let j =
+                (0..MAP_H).filter_map(|j| Some((rho_of(j)?, j))).min_by(|a, b| a.0.total_cmp(&b.0));
+            let how = j.map_or(CellMotion::None, |(_, j)| assoc.cell_motion(i, j));
+            let class = match (k.moving, how) {
+                (false, _) => 0,
+                (true, CellMotion::None) => 1,
+                (true, CellMotion::Match) => 2,
+                (true, CellMotion::Body) => 3,
+            };
+            let take = match self.fix {
+                Fix::None => false,
+                Fix::Static => class == 0,
+                Fix::Moving => class > 0,
+                Fix::Body => class == 3,
+                Fix::NoBody => class == 1 || class == 2,
+            };
+            if take {
+                *p = *k;
+            }
+            let rho = d.pos[0].hypot(d.pos[1]);
+            if rho > ERROR_NEAR_M || rho < 1e-6 {
+                continue;
+            }
+            let (u, t) = ([d.pos[0] / rho, d.pos[1] / rho], [-d.pos[1] / rho, d.pos[0] / rho]);
+            let dot = |x: [f64; 2], y: [f64; 2]| x[0] * y[0] + x[1] * y[1];
+            let (ea, er) = (dot(d.vel, t) - dot(k.vel, t), dot(d.vel, u) - dot(k.vel, u));
+            let big = f64::from(u8::from(ea.abs() > 1.0));
+            let (ta, tr) = (dot(k.vel, t), dot(k.vel, u));
+            let x = [1.0, ea * ea, er * er, ta * ta, tr * tr, big, big * ea * ea];
+            e[class].iter_mut().zip(x).for_each(|(s, x)| *s += x);
+        }
+        if let Ok(mut g) = ERR.lock() {
+            g.iter_mut().flatten().zip(e.iter().flatten()).for_each(|(g, e)| *g += e);
+        }
+        if self.fix == Fix::None {
+            return a;
+        }
+        let g = [f64::from(st[0]), f64::from(st[1])];
+        let gn = g[0].hypot(g[1]).max(1e-9);
+        let a = plan_among(&self.prm, obs.vehicle, &planned, [g[0] / gn, g[1] / gn], v);
+        // The pipeline keeps the planner's own command as its last action: the planner
+        // reads no last action.
+        [a[0], a[1], vertical_hold(v[2])]
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let usage = "usage: planner_probe VARIANT ROW [TRIALS] [SEED]";
     let check = args.first().map(String::as_str) == Some("map-check");
+    let error = args.first().map(String::as_str) == Some("map-error");
+    let fix = match std::env::var("FIX").as_deref() {
+        Err(_) | Ok("") => Fix::None,
+        Ok("static") => Fix::Static,
+        Ok("moving") => Fix::Moving,
+        Ok("body") => Fix::Body,
+        Ok("no-body") => Fix::NoBody,
+        Ok(f) => {
+            eprintln!("FIX={f}: one of static, moving, body, no-body");
+            std::process::exit(2);
+        }
+    };
+    if error && std::env::var_os("FLOW").is_none() {
+        eprintln!("map-error reads association's channels: set FLOW");
+        std::process::exit(2);
+    }
     let radial = match args.first().map(String::as_str) {
         Some("map-radial-exact") => Some(true),
         Some("map-radial") => Some(false),
         _ => None,
     };
     let (map, motion) = match args.first().map(String::as_str) {
-        Some("map" | "map-radial" | "map-radial-exact") => (true, false),
+        Some("map" | "map-radial" | "map-radial-exact" | "map-error") => (true, false),
         Some("map-motion" | "map-check" | "map-motion-along" | "map-motion-across") => (true, true),
         _ => (false, false),
     };
@@ -524,6 +664,9 @@ fn main() {
                 m.range_channel = true;
                 m.knows_motion = motion;
                 m.known_part = part;
+                if error {
+                    return Box::new(MotionError { inner: m, prm, fix });
+                }
                 Box::new(m)
             }
             (Some((policy, flow)), None) => {
@@ -599,6 +742,23 @@ fn main() {
                 e / n,
                 (ee / n).sqrt(),
                 (tt / n).sqrt()
+            );
+        }
+    }
+    if error {
+        let r = ERR.lock().map(|g| *g).unwrap_or_default();
+        for (name, [n, ea, er, ta, tr, nb, eb]) in ERROR_CLASSES.iter().zip(r) {
+            let rms = |x: f64| (x / n.max(1.0)).sqrt();
+            println!(
+                "{name} discs within {ERROR_NEAR_M} m: {n:.0}; velocity read, rms error across \
+                 the line of sight {:.3} m/s ({:.0} % of them over 1 m/s off, {:.0} % of its \
+                 square), along it {:.3} m/s; truth rms {:.3}, {:.3} m/s",
+                rms(ea),
+                100.0 * nb / n.max(1.0),
+                100.0 * eb / ea.max(1e-12),
+                rms(er),
+                rms(ta),
+                rms(tr)
             );
         }
     }
