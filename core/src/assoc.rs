@@ -79,8 +79,10 @@ pub struct AssocConfig {
 pub enum CellMotion {
     /// None: no point in the cell, or no match for it within the window and gate (it reads 0).
     None,
-    /// From its match, through the median of its surface ([`Motion::Nearest`], and
-    /// [`Motion::Rigid`] where its surface is not compact or no side of it is whole).
+    /// From its match (with a positive [`AssocConfig::median_tol_m`], the median of its
+    /// surface's): [`Motion::Nearest`], and [`Motion::Rigid`] where no body moved it (its
+    /// surface or its match's is not compact, no side of either is whole, or the body's
+    /// shift lies beyond the gate).
     Match,
     /// As part of a body ([`Motion::Rigid`]).
     Body,
@@ -960,7 +962,10 @@ impl Associator {
     }
 
     /// Per 36 x 6 cell of the last estimate, how its motion was found: [`CellMotion::None`]
-    /// before the first estimate and where the cell had no point or its point no match.
+    /// where the cell had no point or its point no match, out of the map, and from
+    /// [`Associator::clear`] (and so a reset, a new config or a non-finite position) until
+    /// the history spans the interval again. The flow stage may still zero a cell's output
+    /// that is not finite.
     pub fn cell_motion(&self, i: usize, j: usize) -> CellMotion {
         let s = &self.scratch;
         match (s.found.get(i).and_then(|c| c.get(j)), s.rigid.get(i).and_then(|c| c.get(j))) {
@@ -974,6 +979,8 @@ impl Associator {
     pub fn clear(&mut self) {
         self.len = 0;
         self.head = 0;
+        // Every cell reads CellMotion::None until the history spans the interval again.
+        self.scratch.found = [[false; MAP_H]; MAP_W];
     }
 
     /// The slot of the grid `k` ticks ago (0: the newest), if held.
@@ -986,8 +993,6 @@ impl Associator {
 impl FlowEstimator for Associator {
     fn estimate(&mut self, _image0: &FrameStack<'_>, _image1: &FrameStack<'_>, out: &mut RawFlow) {
         *out = RawFlow::ZERO;
-        // No cell found until the history holds the interval.
-        self.scratch.found = [[false; MAP_H]; MAP_W];
         let (Some(now), Some(past)) = (self.back(0), self.back(self.cfg.gap())) else { return };
         let (Some(g_now), Some(g_past)) = (self.grids.get(now), self.grids.get(past)) else {
             return;
@@ -1152,13 +1157,14 @@ mod tests {
 
     #[test]
     fn each_cell_says_how_its_motion_was_found() {
-        // A column 3 m out at 45 degrees sliding across, a wall 6 m ahead (x = 6).
+        // A column 3 m out sliding across from 45 degrees to about 51 (sector 4, 40-50
+        // degrees, sees its nearer half), a wall 6 m ahead (x = 6).
         let r = core::f32::consts::FRAC_1_SQRT_2;
         let g = |t: usize| {
             let c = [3.0 * r - 0.03 * t as f32 * r, 3.0 * r + 0.03 * t as f32 * r];
             grid([0.0; 3], 6.0, Some((c, 0.45)))
         };
-        let column = (45.0 / 10.0) as usize;
+        let column = 4;
         for (cfg, on_column) in
             [(AssocConfig::RIGID, CellMotion::Body), (AssocConfig::DEFAULT, CellMotion::Match)]
         {
@@ -1168,13 +1174,16 @@ mod tests {
                 // Until the history spans the interval, nothing is found.
                 assert_eq!(a.cell_motion(column, 0), CellMotion::None);
             }
-            run(&mut a, &g(10), [0.0; 3]);
+            let out = run(&mut a, &g(10), [0.0; 3]);
             assert_eq!(a.cell_motion(column, 0), on_column);
             // The wall straight ahead is wider than a body: matched, not moved as one.
             assert_eq!(a.cell_motion(0, 0), CellMotion::Match);
-            // Behind the drone nothing is in range; out of the map, nothing either.
+            // Behind the drone nothing is in range, and such a cell reads 0; out of the map,
+            // nothing either.
             assert_eq!(a.cell_motion(MAP_W / 2, 0), CellMotion::None);
+            assert!((0..FLOW_CHANNELS).all(|c| out.0[c][MAP_W / 2][0] == 0.0));
             assert_eq!(a.cell_motion(MAP_W, 0), CellMotion::None);
+            assert_eq!(a.cell_motion(0, MAP_H), CellMotion::None);
             // A history emptied by a bad position forgets them.
             run(&mut a, &g(10), [f32::NAN, 0.0, 0.0]);
             assert_eq!(a.cell_motion(column, 0), CellMotion::None);

@@ -39,7 +39,8 @@
 //! - `map-radial`: the same read from the policy input's flow;
 //! - `map-error` (with `FLOW`): the map planner reading association's channels, and each
 //!   tick the velocity it gives every disc within 6 m against the true velocity of what the
-//!   disc shows ([`p2m_sim::mapplan::know_motion`]), across and along the line of sight, rms
+//!   disc shows ([`p2m_sim::mapplan::shown_obstacle`]; a disc no obstacle explains is left
+//!   out), across and along the line of sight, rms
 //!   over static discs and over moving ones by how association found their cell's motion
 //!   ([`p2m_core::assoc::CellMotion`]: none, from its match, as a body); `FIX=static`,
 //!   `moving`, `body` or `no-body` plans with the true velocity of that class of disc
@@ -78,8 +79,8 @@ use p2m_sim::bench::{run_row, RunOptions};
 use p2m_sim::episode::{Controller, Observation, Outcome};
 use p2m_sim::flowgt::{px_per_rad, CellClass, FlowRecorder};
 use p2m_sim::mapplan::{
-    discs, discs_with_range, know_motion, plan_among, range_channel, row_elevation, vertical_hold,
-    Disc, MapExpert, MapPlannerParams, MotionPart,
+    discs, discs_with_range, know_motion, plan_among, range_channel, row_elevation, shown_obstacle,
+    vertical_hold, Disc, MapExpert, MapPlannerParams, MotionPart,
 };
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario;
@@ -470,8 +471,9 @@ enum Fix {
 
 /// The map planner reading association's channels, scoring each tick the velocity it
 /// gives each disc within [`ERROR_NEAR_M`] against the true velocity of what the disc
-/// shows ([`know_motion`]), across and along the line of sight; with `fix` it plans with
-/// the true velocity of one class of disc instead.
+/// shows ([`shown_obstacle`]; a disc no obstacle explains is left out), across and along
+/// the line of sight; with `fix` it plans with the true velocity of one class of disc
+/// instead.
 struct MotionError {
     inner: MapExpert<Associator>,
     prm: MapPlannerParams,
@@ -501,12 +503,17 @@ impl Controller for MotionError {
         let (l, st) = (pipe.lidar(), pipe.state_input());
         let v = [5.0 * f64::from(st[3]), 5.0 * f64::from(st[4]), 5.0 * f64::from(st[5])];
         let ds = discs_with_range(&self.prm, l, [v[0], v[1]], Some(&range_channel(pipe.flow())));
-        let mut known = ds.clone();
-        know_motion(&mut known, obs.world, obs.position);
         let assoc = pipe.flow().estimator();
         let mut e = [[0.0; 7]; 4];
         let mut planned = ds.clone();
-        for ((d, k), p) in ds.iter().zip(&known).zip(&mut planned) {
+        for (d, p) in ds.iter().zip(&mut planned) {
+            let rho = d.pos[0].hypot(d.pos[1]);
+            // What no obstacle explains has no truth to score against or plan with (nor
+            // has a disc on the drone, whose sector is not known).
+            let Some(o) = shown_obstacle(d, obs.world, obs.position) else { continue };
+            if rho < 1e-6 {
+                continue;
+            }
             let i = sector_of(d);
             // The row the disc was read from (`discs_with_range`'s: the nearest return).
             let rho_of = |j: usize| {
@@ -516,7 +523,7 @@ impl Controller for MotionError {
             let j =
                 (0..MAP_H).filter_map(|j| Some((rho_of(j)?, j))).min_by(|a, b| a.0.total_cmp(&b.0));
             let how = j.map_or(CellMotion::None, |(_, j)| assoc.cell_motion(i, j));
-            let class = match (k.moving, how) {
+            let class = match (o.is_dynamic(), how) {
                 (false, _) => 0,
                 (true, CellMotion::None) => 1,
                 (true, CellMotion::Match) => 2,
@@ -530,17 +537,16 @@ impl Controller for MotionError {
                 Fix::NoBody => class == 1 || class == 2,
             };
             if take {
-                *p = *k;
+                (p.vel, p.moving) = (o.vel, o.is_dynamic());
             }
-            let rho = d.pos[0].hypot(d.pos[1]);
-            if rho > ERROR_NEAR_M || rho < 1e-6 {
+            if rho > ERROR_NEAR_M {
                 continue;
             }
             let (u, t) = ([d.pos[0] / rho, d.pos[1] / rho], [-d.pos[1] / rho, d.pos[0] / rho]);
             let dot = |x: [f64; 2], y: [f64; 2]| x[0] * y[0] + x[1] * y[1];
-            let (ea, er) = (dot(d.vel, t) - dot(k.vel, t), dot(d.vel, u) - dot(k.vel, u));
+            let (ta, tr) = (dot(o.vel, t), dot(o.vel, u));
+            let (ea, er) = (dot(d.vel, t) - ta, dot(d.vel, u) - tr);
             let big = f64::from(u8::from(ea.abs() > 1.0));
-            let (ta, tr) = (dot(k.vel, t), dot(k.vel, u));
             let x = [1.0, ea * ea, er * er, ta * ta, tr * tr, big, big * ea * ea];
             e[class].iter_mut().zip(x).for_each(|(s, x)| *s += x);
         }
@@ -551,11 +557,14 @@ impl Controller for MotionError {
             return a;
         }
         let g = [f64::from(st[0]), f64::from(st[1])];
-        let gn = g[0].hypot(g[1]).max(1e-9);
-        let a = plan_among(&self.prm, obs.vehicle, &planned, [g[0] / gn, g[1] / gn], v);
+        let gn = g[0].hypot(g[1]);
+        // As the planner does: hover where the goal direction or the velocity is unknown.
+        if gn.is_nan() || gn <= 1e-6 || !v.iter().all(|x| x.is_finite()) {
+            return a;
+        }
         // The pipeline keeps the planner's own command as its last action: the planner
         // reads no last action.
-        [a[0], a[1], vertical_hold(v[2])]
+        plan_among(&self.prm, obs.vehicle, &planned, [g[0] / gn, g[1] / gn], v)
     }
 }
 
@@ -565,13 +574,21 @@ fn main() {
     let check = args.first().map(String::as_str) == Some("map-check");
     let error = args.first().map(String::as_str) == Some("map-error");
     let fix = match std::env::var("FIX").as_deref() {
-        Err(_) | Ok("") => Fix::None,
+        Err(std::env::VarError::NotPresent) | Ok("") => Fix::None,
+        Ok(_) | Err(_) if !error => {
+            eprintln!("FIX is map-error's");
+            std::process::exit(2);
+        }
         Ok("static") => Fix::Static,
         Ok("moving") => Fix::Moving,
         Ok("body") => Fix::Body,
         Ok("no-body") => Fix::NoBody,
         Ok(f) => {
             eprintln!("FIX={f}: one of static, moving, body, no-body");
+            std::process::exit(2);
+        }
+        Err(e) => {
+            eprintln!("FIX: {e}");
             std::process::exit(2);
         }
     };

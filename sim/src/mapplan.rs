@@ -104,34 +104,37 @@
 //! gives 68 and 67 % on t1-13d13s and 45 and 43 % on t1-25d over 6 and 8 ticks, 58 and 34 %
 //! over 10 (its default, chosen with the nearest matches and a median per disc).
 //!
-//! On the two dense dynamic rows it is the movers' motion the planner lacks, and mostly
-//! where association moved them as bodies (`planner_probe map-error`,
-//! `FLOW=association-rigid-7`, 30 trials, seed 0, t1-25d19s / t1-25d; the probe's own runs,
-//! not the benchmark's): reading association it flies 1 / 14; with the true velocity of
-//! every moving disc 17 / 22 (of every disc, `map-motion`, 17 / 21); of the moving discs
-//! whose cell association moved as a body 15 / 24, of the others 11 / 16; of the static
-//! discs only 4 / 8. Within 6 m the moving discs' velocity across the line of sight is
-//! 0.97 / 0.86 m/s rms off where a body moved them (about two thirds of them; the truth is
-//! 1.57 / 1.53 rms), 1.66 / 1.59 where their cell's own match did (the truth 1.72 / 1.65: as
-//! good as reading nothing); along it 0.96 / 0.80 and 1.21 / 1.18.
+//! On the two dense dynamic rows it is the movers' motion the planner lacks (`planner_probe
+//! map-error`, `FLOW=association-rigid-7`, 30 trials, seed 0, t1-25d19s / t1-25d; on the same
+//! trials `p2m bench --controller map-expert-range` flies the same 1 / 14, where 100 trials give
+//! 14 / 48 %): reading association it flies 1 / 14; with the true velocity of every moving disc
+//! 17 / 22 (of every disc, `map-motion`, 17 / 21); with that of the moving discs whose cell
+//! association moved as a body (two thirds of them) 15 / 24, of the other moving discs 11 / 16,
+//! of the static discs 4 / 8 (on t1-25d fewer than reading association; why was not
+//! measured). Within 6 m the moving discs' velocity across the line of sight is 0.97 / 0.86
+//! m/s rms off where a body moved them (their true velocity across it: 1.57 / 1.53 m/s rms),
+//! 1.67 / 1.59 where their cell's own match did (1.72 / 1.66: little better than reading
+//! nothing); along it 0.96 / 0.80 and 1.21 / 1.19. Most of the bodies' error is a tail: 18 /
+//! 16 % of those discs are more than 1 m/s off across and hold 79 / 73 % of its square.
 //!
-//! The bodies' error is a tail: on 10 trials of t1-25d, 15 % of those discs are more than
-//! 1 m/s off and hold 71 % of its square. Neither a shorter nor a longer interval narrows
-//! it (0.95 / 0.83 / 0.88 / 1.04 m/s over 4 / 7 / 10 / 14 ticks, 10 trials of t1-25d, where
-//! the static discs' error falls from 1.06 over 4 ticks to 0.59-0.63), so it is not the
-//! grid's quantisation alone; nor is it where the bodies are found: on 5 trials of t1-25d
-//! the 82 % of those discs moved by their centroids are 0.68 m/s rms off, 0.64 where both
-//! surfaces span as many columns (those moved by an end, 1.01-1.14). Tried on 10 trials of
-//! t1-25d19s or t1-25d, in probe builds not kept: segmenting within 0.2 or 0.3 m instead of
-//! 0.5 (the moving discs 1.18 and 1.17 m/s rms off across against 1.22); cutting a surface
-//! at a ridge of range along a row (two columns side by side; the share of moving discs
-//! moved as bodies stayed at 70-71 %); the mean of the bodies' motion over 7 and 10, 5, 7
-//! and 10, or 7 and 14 ticks (bodies 0.92 / 0.90 / 0.92 against 0.98); the mean of the two
-//! ends' shifts in place of the centroid's, ends that must agree within 0.3 m, or surfaces
-//! whose widths must agree within a cell (bodies 0.89 / 0.80 / 0.76 against 0.83, the last
-//! two by leaving a third and more of the bodies to their matches); the drone's mean
-//! velocity over the interval in place of its last (the static discs stayed 0.64 m/s off).
-//! None cut the tail, and none was kept.
+//! Neither a shorter nor a longer interval narrows the bodies' error (0.95 / 0.83 / 0.88 /
+//! 1.04 m/s over 4 / 7 / 10 / 14 ticks, 10 trials of t1-25d, where the static discs' error
+//! falls from 1.06 over 4 ticks to 0.59-0.64), so it is not the grid's quantisation alone;
+//! nor is it where the bodies are found: on 5 trials of t1-25d the 82 % of those discs
+//! moved by their centroids are 0.68 m/s rms off, 0.64 where both surfaces span as many
+//! columns (those moved by an end, 1.01-1.14). Tried, in probe builds not kept (10 trials,
+//! against the same build's 1.22 m/s rms across on t1-25d19s's moving discs, 0.98 on its
+//! bodies, 0.83 on t1-25d's bodies): segmenting within 0.2 or 0.3 m instead of 0.5 (moving
+//! discs 1.18, 1.17; t1-25d19s); cutting a surface at a ridge of range along a row, two
+//! columns side by side (the share of moving discs moved as bodies stayed at 70-71 %;
+//! t1-25d19s); the mean of the bodies' motion over 7 and 10, 5, 7 and 10, or 7 and 14 ticks
+//! (bodies 0.92 / 0.90 / 0.92; t1-25d19s); the mean of the two ends' shifts in place of the
+//! centroid's, ends that must agree within 0.3 m, or surfaces whose widths must agree within
+//! a cell (bodies 0.89 / 0.80 / 0.76; t1-25d, the last two by leaving a third and more of
+//! the bodies to their matches); and, not a change to the bodies, the drone's mean velocity
+//! over the interval in place of its last (the static discs stayed 0.64 m/s off; t1-25d).
+//! None lowered the bodies' error by more than 8 % but by handing bodies to their matches,
+//! and none was kept.
 
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG,
@@ -315,27 +318,38 @@ pub fn discs_with_range(
 /// 18 of the t1-7d7s trials and 4 of the t1-25d ones: what it lacks is the motion along the
 /// line of sight.
 pub fn know_motion(discs: &mut [Disc], world: &World, position: [f64; 3]) {
-    let sector = core::f64::consts::TAU / MAP_W as f64;
     for d in discs {
-        let rho = d.pos[0].hypot(d.pos[1]);
-        let theta = d.pos[1].atan2(d.pos[0]);
-        let mut best: Option<(f64, &crate::world::Obstacle)> = None;
-        for o in &world.obstacles {
-            let mut near = f64::INFINITY;
-            for k in 0..5 {
-                let a = theta + sector * (k as f64 / 4.0 - 0.5);
-                let q = [position[0] + rho * a.cos(), position[1] + rho * a.sin(), position[2]];
-                near = near.min(o.clearance(q).abs());
-            }
-            if near < MOTION_MATCH_M && best.is_none_or(|b| near < b.0) {
-                best = Some((near, o));
-            }
-        }
-        if let Some((_, o)) = best {
+        if let Some(o) = shown_obstacle(d, world, position) {
             d.vel = o.vel;
             d.moving = o.is_dynamic();
         }
     }
+}
+
+/// The obstacle of `world` disc `d` shows, as [`know_motion`] finds it: the one whose
+/// surface passes nearest to the disc's arc, within [`MOTION_MATCH_M`]; `None` where none
+/// does.
+pub fn shown_obstacle<'w>(
+    d: &Disc,
+    world: &'w World,
+    position: [f64; 3],
+) -> Option<&'w crate::world::Obstacle> {
+    let sector = core::f64::consts::TAU / MAP_W as f64;
+    let rho = d.pos[0].hypot(d.pos[1]);
+    let theta = d.pos[1].atan2(d.pos[0]);
+    let mut best: Option<(f64, &crate::world::Obstacle)> = None;
+    for o in &world.obstacles {
+        let mut near = f64::INFINITY;
+        for k in 0..5 {
+            let a = theta + sector * (k as f64 / 4.0 - 0.5);
+            let q = [position[0] + rho * a.cos(), position[1] + rho * a.sin(), position[2]];
+            near = near.min(o.clearance(q).abs());
+        }
+        if near < MOTION_MATCH_M && best.is_none_or(|b| near < b.0) {
+            best = Some((near, o));
+        }
+    }
+    best.map(|(_, o)| o)
 }
 
 /// Which part of the true motion [`know_motion_part`] gives a disc.
