@@ -108,7 +108,9 @@
 //! map-error`, `FLOW=association-rigid-7`, 30 trials, seed 0, t1-25d19s / t1-25d; on the same
 //! trials `p2m bench --controller map-expert-range` flies the same 1 / 14, where 100 trials give
 //! 14 / 48 %): reading association it flies 1 / 14; with the true velocity of every moving disc
-//! 17 / 22 (of every disc, `map-motion`, 17 / 21); with that of the moving discs whose cell
+//! 17 / 22 (of every disc, `map-motion`, 17 / 21; on the true obstacles, `exact`, 26 of the
+//! t1-25d19s trials, on the map's sectors filled from them with the true motion,
+//! `sector-disc-fill`, 21); with that of the moving discs whose cell
 //! association moved as a body (two thirds of them) 15 / 24, of the other moving discs 11 / 16,
 //! of the static discs 4 / 8 (on t1-25d fewer than reading association; why was not
 //! measured). Within 6 m the moving discs' velocity across the line of sight is 0.97 / 0.86
