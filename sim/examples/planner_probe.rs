@@ -79,8 +79,8 @@ use p2m_sim::bench::{run_row, RunOptions};
 use p2m_sim::episode::{Controller, Observation, Outcome};
 use p2m_sim::flowgt::{px_per_rad, CellClass, FlowRecorder};
 use p2m_sim::mapplan::{
-    discs, discs_with_range, know_motion, plan_among, range_channel, row_elevation, shown_obstacle,
-    vertical_hold, Disc, MapExpert, MapPlannerParams, MotionPart,
+    discs, discs_with_range, know_motion, nearest_return, plan_among, range_channel, row_elevation,
+    shown_obstacle, vertical_hold, Disc, MapExpert, MapPlannerParams, MotionPart,
 };
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario;
@@ -515,13 +515,8 @@ impl Controller for MotionError {
                 continue;
             }
             let i = sector_of(d);
-            // The row the disc was read from (`discs_with_range`'s: the nearest return).
-            let rho_of = |j: usize| {
-                let m = f64::from(l[0][i][j]);
-                (m > 0.0).then(|| f64::from(D_MAX_M) * (1.0 - m.min(1.0)) * row_elevation(j).cos())
-            };
-            let j =
-                (0..MAP_H).filter_map(|j| Some((rho_of(j)?, j))).min_by(|a, b| a.0.total_cmp(&b.0));
+            // The cell the disc was read from.
+            let j = nearest_return(l, i);
             let how = j.map_or(CellMotion::None, |(_, j)| assoc.cell_motion(i, j));
             let class = match (o.is_dynamic(), how) {
                 (false, _) => 0,

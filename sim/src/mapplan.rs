@@ -253,6 +253,26 @@ pub fn discs(prm: &MapPlannerParams, lidar: &Lidar, velocity: [f64; 2]) -> Vec<D
     discs_with_range(prm, lidar, velocity, None)
 }
 
+/// Sector `i`'s nearest return in a policy input, the one its disc is read from: its
+/// horizontal range, m, and its row; `None` where the sector has none (0 or not a number in
+/// every row).
+pub fn nearest_return(lidar: &Lidar, i: usize) -> Option<(f64, usize)> {
+    let d_max = f64::from(D_MAX_M);
+    let mut best: Option<(f64, usize)> = None;
+    for j in 0..MAP_H {
+        let m = f64::from(*lidar[0].get(i)?.get(j)?);
+        // Nothing in range (0), or not a number.
+        if m.is_nan() || m <= 0.0 {
+            continue;
+        }
+        let rho = d_max * (1.0 - m.min(1.0)) * row_elevation(j).cos();
+        if best.is_none_or(|b| rho < b.0) {
+            best = Some((rho, j));
+        }
+    }
+    best
+}
+
 /// [`discs`], and with `range` (each cell's change of range over the flow stage's pair, m)
 /// each disc's velocity along the line of sight too: the range rate of its cell, made
 /// horizontal (`/ cos` of the row's elevation), plus the drone's own velocity along the
@@ -264,26 +284,13 @@ pub fn discs_with_range(
     velocity: [f64; 2],
     range: Option<&RangeChange>,
 ) -> Vec<Disc> {
-    let d_max = f64::from(D_MAX_M);
     let sector = core::f64::consts::TAU / MAP_W as f64;
     // Azimuth flow: frame pixels over the pair spacing.
     let rad_per_px_s =
         core::f64::consts::TAU / FRAME_W as f64 * f64::from(TICK_HZ) / FLOW_GAP as f64;
     let mut out = Vec::with_capacity(MAP_W);
     for i in 0..MAP_W {
-        let mut best: Option<(f64, usize)> = None;
-        for j in 0..MAP_H {
-            let m = f64::from(lidar[0][i][j]);
-            // Nothing in range (0), or not a number.
-            if m.is_nan() || m <= 0.0 {
-                continue;
-            }
-            let rho = d_max * (1.0 - m.min(1.0)) * row_elevation(j).cos();
-            if best.is_none_or(|b| rho < b.0) {
-                best = Some((rho, j));
-            }
-        }
-        let Some((rho, j)) = best else { continue };
+        let Some((rho, j)) = nearest_return(lidar, i) else { continue };
         let theta = (i as f64 + 0.5) * sector;
         let (s, c) = theta.sin_cos();
         let omega = f64::from(lidar[2][i][j]) * f64::from(FLOW_SCALE_AZ) * rad_per_px_s;
