@@ -137,6 +137,32 @@
 //! over the interval in place of its last (the static discs stayed 0.64 m/s off; t1-25d).
 //! None lowered the bodies' error by more than 8 % but by handing bodies to their matches,
 //! and none was kept.
+//!
+//! The bodies' error across the line of sight is flat in range (0.88 / 0.81 / 0.80 / 0.89 /
+//! 0.90 m/s rms at 1-2 / 2-3 / 3-4 / 4-5 / 5-6 m; 1.06 within 1 m; 30 trials of t1-25d), and
+//! grows where another obstacle lies within 1 m of the disc's point: 0.73 m/s rms with none
+//! (78 % of the body discs), 1.15 with one, 1.57 with two. Tried on 2026-12-25 in probe
+//! builds not kept (t1-25d, seed 0; the bodies' 0.86 m/s rms, 0.73 uncrowded, and 14 of 30
+//! trials, 48 of 100, with none): each fine cell's point where it was measured in its cell
+//! instead of at the cell's centre (the nearest hit's direction carried from the geometry
+//! stage, 1/254 of a cell): 0.84, uncrowded 0.74, 9 of 30; the geometry's point window cut
+//! from 100 to 40 or 20 ms (less smear of a mover): 0.91 and 1.67 (sparser grids), 13 and 3
+//! of 30; each sector's velocity smoothed over ticks while it shows the same obstacle (the
+//! obstacle known from the world, a bound on what smoothing could give; 0.3 and 0.1 of the
+//! new value a tick): 0.82 and 0.92, 14 and 13 of 30; the motion along the line of sight
+//! taken from the matches' median or from the surfaces' nearest points in place of the
+//! centroids' (0.80 m/s rms along): 1.01 and 0.89. So the error is neither the cells'
+//! quantisation nor the window nor independent from tick to tick. One change narrowed it:
+//! each centroid pushed away from the drone by 0.64 / 0.8 / 1.0 of the two surfaces' mean
+//! half-width (a column's visible face has its centroid in front of its axis, and turns
+//! with the line of sight): uncrowded bodies 0.66 / 0.65 / 0.66 m/s rms across, 9 % of them
+//! more than 1 m/s off in place of 14 %, along the line of sight 0.82-0.84 (100 trials of
+//! t1-25d, against 0.74 and 0.79 without). Over 100 trials the planner flew 46 / 43 / 48 of
+//! t1-25d (48 without) and 19 / 21 / 23 of t1-25d19s (14 without): not kept, as it moves
+//! t1-25d nowhere and the shipped policy trained on the channels without it. What is left is
+//! the crowded bodies (one other obstacle within 1 m: 1.11-1.16 m/s rms with the push, 1.15
+//! without) and the movers no body moved (a quarter of the moving discs: 1.56 m/s rms off
+//! across, against their own 1.62).
 
 use p2m_core::dims::{
     D_MAX_M, FINE_H, FLOW_GAP, FLOW_SCALE_AZ, FLOW_SCALE_RANGE_M, FOV_EL_MAX_DEG, FOV_EL_MIN_DEG,
