@@ -142,6 +142,13 @@ int32_t p2m_pipeline_assoc_init_named(p2m_pipeline_assoc *p, const uint8_t *mode
 int32_t p2m_pipeline_assoc_tick(p2m_pipeline_assoc *p, int64_t now_us, const p2m_batch *batches, size_t n_batches,
                                 const p2m_state *state, const float goal_m[3], p2m_command *out);
 
+/* The flow stage the policy model file declares it was trained behind (p2m model
+ * flow-stage), NUL-terminated into out: its length, 0 (out[0] = NUL) where the file declares
+ * none, P2M_ERR_NULL for a NULL pointer, P2M_ERR_MODEL for a refused file. An association
+ * stage's name goes to p2m_pipeline_assoc_init_named; "network" is an int8 flow network
+ * (p2m_pipeline_int8_init); "none" and "block" fly on p2m_pipeline_init's storage. */
+int32_t p2m_model_flow_stage(const uint8_t *model, size_t model_len, char out[P2M_MAX_FLOW_NAME]);
+
 /* aarch64: the CPU has the dot-product instructions (FEAT_DotProd; on Linux
  * getauxval(AT_HWCAP) & HWCAP_ASIMDDP), which a no_std library cannot ask the OS. Call it
  * before p2m_pipeline_int8_init and the int8 network runs its sdot kernels; never call it on

@@ -22,6 +22,7 @@ use core::mem::{align_of, size_of};
 
 use p2m_core::assoc::Associator;
 use p2m_core::geometry::GeometryConfig;
+use p2m_core::model::ModelView;
 use p2m_core::qflow::QFlow;
 use p2m_core::{
     BlockMatcher, FlowEstimator, Mount, Pipeline, PipelineError, PointBatch, Pose, Quat,
@@ -445,6 +446,45 @@ pub unsafe extern "C" fn p2m_pipeline_assoc_init_named(
     };
     // SAFETY: the caller's contract.
     unsafe { init_assoc(p, model, model_len, window_ms, cfg) }
+}
+
+const _: () = assert!(p2m_core::model::FLOW_STAGE_MAX < MAX_FLOW_NAME, "a declaration fits");
+
+/// The flow stage the policy model file `model` declares it was trained behind
+/// ([`p2m_core::model::ModelView::flow_stage`], `p2m model flow-stage`), NUL-terminated into
+/// `out` (`P2M_MAX_FLOW_NAME` bytes): its length, 0 (and `out[0]` NUL) where the file
+/// declares none, `P2M_ERR_NULL` for a NULL `model` or `out`, `P2M_ERR_MODEL` for a file
+/// refused (damaged, or a declaration that is not a name). An association stage's name is
+/// what [`p2m_pipeline_assoc_init_named`] takes; `"network"` an int8 flow network
+/// ([`p2m_pipeline_int8_init`]); `"none"` and `"block"` the flow channels zero and block
+/// matching ([`p2m_pipeline_init`]).
+///
+/// # Safety
+/// `model` points to `model_len` readable bytes, `out` to `P2M_MAX_FLOW_NAME` writable ones.
+#[no_mangle]
+pub unsafe extern "C" fn p2m_model_flow_stage(
+    model: *const u8,
+    model_len: usize,
+    out: *mut core::ffi::c_char,
+) -> i32 {
+    if model.is_null() || out.is_null() {
+        return ERR_NULL;
+    }
+    // SAFETY: the caller's contract.
+    let bytes = unsafe { core::slice::from_raw_parts(model, model_len) };
+    // SAFETY: the caller's contract: `P2M_MAX_FLOW_NAME` writable bytes.
+    let dst = unsafe { core::slice::from_raw_parts_mut(out.cast::<u8>(), MAX_FLOW_NAME) };
+    dst[0] = 0;
+    match ModelView::parse(bytes).and_then(|v| v.flow_stage()) {
+        Err(_) => ERR_MODEL,
+        Ok(None) => 0,
+        Ok(Some(name)) => {
+            let n = name.len().min(MAX_FLOW_NAME - 1);
+            dst[..n].copy_from_slice(&name.as_bytes()[..n]);
+            dst[n] = 0;
+            n as i32
+        }
+    }
 }
 
 /// Builds a pipeline with motion by association in `p`, configured by what `cfg` gives

@@ -253,7 +253,37 @@ static int check_assoc(char **argv, const char *what) {
     return r;
 }
 
+/* Prints each file's declared flow stage, "(none)" where it declares none, or the error. */
+static int check_flow_stage(int argc, char **argv) {
+    char name[P2M_MAX_FLOW_NAME];
+    if (p2m_model_flow_stage(NULL, 0, name) != P2M_ERR_NULL) {
+        fprintf(stderr, "a NULL model was not refused\n");
+        return 1;
+    }
+    for (int i = 2; i < argc; i++) {
+        size_t len;
+        unsigned char *model = slurp(argv[i], &len);
+        int32_t r = p2m_model_flow_stage(model, len, name);
+        if (r > 0 && (size_t)r == strlen(name)) {
+            printf("flow stage: %s\n", name);
+        } else if (r == 0 && name[0] == 0) {
+            printf("flow stage: (none)\n");
+        } else if (r == P2M_ERR_MODEL) {
+            printf("flow stage: refused (P2M_ERR_MODEL)\n");
+        } else {
+            fprintf(stderr, "%s: unexpected %d\n", argv[i], r);
+            free(model);
+            return 1;
+        }
+        free(model);
+    }
+    return 0;
+}
+
 int main(int argc, char **argv) {
+    if (argc >= 2 && strcmp(argv[1], "--flow-stage") == 0) {
+        return check_flow_stage(argc, argv);
+    }
     if (argc >= 2 && strcmp(argv[1], "--assoc") == 0) {
         const char *what = "assoc";
         char label[64];

@@ -82,6 +82,35 @@ pub trait FlowEstimator {
     }
 }
 
+/// The name a policy file declares ([`crate::model::ModelView::flow_stage`]) for the flow
+/// stage `flow`, named as `models.flow`, `p2m bench --flow` and the trainer's `flow` name
+/// one: `flow` itself where it is an association stage ([`crate::assoc::AssocConfig::named`]),
+/// `none` or `block`; `network` for anything else (a file: an int8 flow network).
+pub fn declared_flow_stage(flow: &str) -> &str {
+    if crate::assoc::AssocConfig::named(flow).is_some() || matches!(flow, "none" | "block") {
+        flow
+    } else {
+        "network"
+    }
+}
+
+/// Whether the flow stage `flow` (named as [`declared_flow_stage`] takes it) is the one a
+/// policy file declares as `declared`: the same association config however written
+/// (`association-rigid` is `association-rigid-10`), `none` for `none`, `block` for `block`,
+/// any file for `network`. A declared name this build does not know matches nothing.
+pub fn flow_stage_matches(declared: &str, flow: &str) -> bool {
+    use crate::assoc::AssocConfig;
+    match (AssocConfig::named(declared), AssocConfig::named(flow)) {
+        (Some(a), Some(b)) => a == b,
+        (Some(_), None) | (None, Some(_)) => false,
+        (None, None) => match declared {
+            "none" | "block" => flow == declared,
+            "network" => !matches!(flow, "none" | "block"),
+            _ => false,
+        },
+    }
+}
+
 /// What a [`FlowEstimator`] fills in of a [`RawFlow`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FlowKind {
@@ -492,6 +521,25 @@ impl<E: FlowEstimator> FlowStage<E> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_declared_flow_stage_matches_the_same_stage_however_named() {
+        use super::{declared_flow_stage as name, flow_stage_matches as same};
+        assert_eq!(name("association-rigid-7"), "association-rigid-7");
+        assert_eq!(name("none"), "none");
+        assert_eq!(name("block"), "block");
+        assert_eq!(name("models/flow.p2mm"), "network");
+        assert_eq!(name("association-rigid-0"), "network", "not a stage: a file of that name");
+        assert!(same("association-rigid", "association-rigid-10"));
+        assert!(same("association-rigid-7", "association-rigid-7"));
+        assert!(!same("association-rigid-7", "association-rigid"));
+        assert!(!same("association-rigid-7", "association-7"));
+        assert!(!same("association-rigid-7", "none"));
+        assert!(same("none", "none") && !same("none", "block") && !same("none", "x.p2mm"));
+        assert!(same("network", "models/flow.p2mm") && !same("network", "none"));
+        assert!(!same("network", "association-rigid-7"));
+        assert!(!same("warp-drive", "warp-drive"), "an unknown declaration matches nothing");
+    }
+
     use super::*;
 
     /// A fully textured frame (hashed grey levels), shifted by whole pixels.

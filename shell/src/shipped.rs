@@ -1,5 +1,6 @@
 //! The shipped models, where the commands find them from the repository root, and the flow
-//! stage each observation layout flies with by default.
+//! stage a policy flies with where none is named: the one its file declares, else its
+//! observation layout's default.
 
 use p2m_core::nn::ObsLayout;
 
@@ -30,5 +31,55 @@ pub fn default_flow(layout: ObsLayout) -> &'static str {
     match layout {
         ObsLayout::Paper => SHIPPED_FLOW,
         ObsLayout::RangeFlow => SHIPPED_ASSOCIATION,
+    }
+}
+
+/// The flow stage a policy flies with where none is named: the one its file declares it was
+/// trained behind (`declared`, [`p2m_core::model::ModelView::flow_stage`]), else its layout's
+/// ([`default_flow`]). A policy declaring `network` (an int8 flow network, which it does not
+/// name) takes its layout's default where that is a network (the paper layout's
+/// models/flow.p2mm).
+///
+/// # Errors
+/// A declared name this build does not know, or `network` for a range-flow policy (whose
+/// network file must be named).
+pub fn undeclared_or(declared: Option<&str>, layout: ObsLayout) -> Result<&str, String> {
+    let fallback = default_flow(layout);
+    match declared {
+        None => Ok(fallback),
+        Some(d) if p2m_core::flow::flow_stage_matches(d, fallback) => Ok(fallback),
+        Some("network") => Err(format!(
+            "the policy was trained behind an int8 flow network, which it does not name: name \
+             the network file (for a {layout} policy, such as models/flow-range.p2mm)"
+        )),
+        Some(d) if p2m_core::flow::declared_flow_stage(d) == d && d != "network" => Ok(d),
+        Some(d) => {
+            Err(format!("the policy declares flow stage {d:?}, which this build does not know"))
+        }
+    }
+}
+
+/// The flow stage to fly `policy` (a model file's bytes, already checked) behind:
+/// `named` where it is given and is the one the file declares (or the file declares none),
+/// else [`undeclared_or`]. The declaration and the flow stage's name, for the log.
+///
+/// # Errors
+/// `named` is not the flow stage the file declares (with `what` naming the setting), or
+/// [`undeclared_or`]'s.
+pub fn flow_stage<'a>(
+    policy: &'a [u8],
+    named: Option<&'a str>,
+    layout: ObsLayout,
+    what: &str,
+) -> Result<(Option<&'a str>, &'a str), String> {
+    let declared = p2m_core::model::ModelView::parse(policy)
+        .and_then(|v| v.flow_stage())
+        .map_err(|e| format!("the policy's flow stage: {e}"))?;
+    match (named, declared) {
+        (Some(f), Some(d)) if !p2m_core::flow::flow_stage_matches(d, f) => Err(format!(
+            "{what} {f}, but the policy was trained behind {d}: unset {what} to fly it behind {d}"
+        )),
+        (Some(f), _) => Ok((declared, f)),
+        (None, _) => Ok((declared, undeclared_or(declared, layout)?)),
     }
 }

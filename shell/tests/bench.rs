@@ -488,3 +488,43 @@ fn a_range_flow_policy_needs_a_range_flow_stage() {
         assert!(e.contains("range-flow-4x36x6") && e.contains(&format!("--flow {flow}")), "{e}");
     }
 }
+
+/// A policy file's declared flow stage is the one it flies behind by default; `--flow`
+/// naming another flies that one, with a note naming both.
+#[test]
+fn a_policy_flies_behind_the_flow_stage_it_declares() {
+    let d = tmp("declared");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let model = d.join("declared.p2mm");
+    ok(p2m()
+        .args(["model", "flow-stage"])
+        .arg(root.join("fixtures/policy-range/policy.p2mm"))
+        .args(["--set", "association", "--out"])
+        .arg(&model)
+        .output()
+        .unwrap());
+    let short = short_fast_row(&d);
+    let run = |flow: Option<&str>| {
+        let json = d.join("r.json");
+        let mut c = p2m();
+        c.args(["bench", "--trials", "1", "--quiet", "--no-timing", "--scenario"]).arg(&short);
+        if let Some(f) = flow {
+            c.args(["--flow", f]);
+        }
+        let o = c.arg("--json").arg(&json).arg("--controller").arg(&model).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        ok(o);
+        let rows: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        (rows[0]["flow"].as_str().unwrap_or("").to_string(), err)
+    };
+    let (flow, err) = run(None);
+    assert_eq!(flow, "association", "the declared stage, not the layout's default");
+    assert!(!err.contains("note"), "{err}");
+    let (flow, err) = run(Some("none"));
+    assert_eq!(flow, "none");
+    assert!(
+        err.contains("trained behind flow stage association") && err.contains("--flow none"),
+        "{err}"
+    );
+}

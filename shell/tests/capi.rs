@@ -43,6 +43,25 @@ fn c_program_reproduces_the_rust_pipeline() {
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     assert!(text.contains("80 ticks") && text.contains("0 mismatches"), "{text}");
     assert!(text.contains("range-flow policy refused (P2M_ERR_LAYOUT)"), "{text}");
+    // The flow stage a policy file declares: the shipped one's, none (the fixtures), and a
+    // damaged file refused.
+    let damaged = target.join("damaged.p2mm");
+    let mut bytes = std::fs::read(root.join("models/policy.p2mm")).unwrap();
+    bytes.truncate(bytes.len() - 1);
+    std::fs::write(&damaged, bytes).unwrap();
+    let out = Command::new(&exe)
+        .arg("--flow-stage")
+        .arg(root.join("models/policy.p2mm"))
+        .arg(fx.join("policy/policy.p2mm"))
+        .arg(&damaged)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        text,
+        "flow stage: association-rigid-7\nflow stage: (none)\nflow stage: refused (P2M_ERR_MODEL)\n"
+    );
     // The int8 pipeline: the range-flow policy behind the range-flow network, bit for bit,
     // and refused behind the paper's network.
     let out = Command::new(&exe)

@@ -290,3 +290,58 @@ fn fly_replay_and_sitl_help_explain_every_flag() {
         }
     }
 }
+
+/// The flow stage a policy file declares is the one it flies behind where `models.flow` is
+/// unset; `models.flow` naming another is refused, naming both.
+#[test]
+fn a_declared_flow_stage_is_flown_and_another_refused() {
+    let dir = std::env::temp_dir().join(format!("p2m-flydeclared-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let policy = dir.join("declared.p2mm");
+    let (rc, _, err) = p2m(&[
+        "model",
+        "flow-stage",
+        "models/policy.p2mm",
+        "--set",
+        "association-rigid",
+        "--out",
+        policy.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let cfg = |flow: &str| {
+        format!(
+            "[models]\npolicy = \"{}\"\n{flow}[flight]\ngoal_m = [10.0, 0.0, 2.0]\n",
+            policy.display()
+        )
+    };
+    let unset = write(&dir, "unset.toml", &cfg(""));
+    let (rc, out, err) = p2m(&["fly", "--config", &unset, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("flow association-rigid;"), "the declared stage flies: {out}");
+    assert!(out.contains("trained behind flow stage association-rigid"), "{out}");
+    // The same stage however written flies; another is refused.
+    let same = write(&dir, "same.toml", &cfg("flow = \"association-rigid-10\"\n"));
+    let (rc, _, err) = p2m(&["fly", "--config", &same, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    let other = write(&dir, "other.toml", &cfg("flow = \"association-rigid-7\"\n"));
+    let (rc, _, err) = p2m(&["fly", "--config", &other, "--dry-run"]);
+    assert_eq!(rc, 2);
+    assert!(
+        err.contains("models.flow association-rigid-7")
+            && err.contains("trained behind association-rigid"),
+        "{err}"
+    );
+    // A file that declares none flies its layout's default, as before.
+    let (rc, out, err) = p2m(&[
+        "fly",
+        "--config",
+        &write(
+            &dir,
+            "old.toml",
+            &cfg("").replace(&policy.display().to_string(), "fixtures/policy-range/policy.p2mm"),
+        ),
+        "--dry-run",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("does not name its flow stage: association-rigid-7"), "{out}");
+}

@@ -219,3 +219,54 @@ fn unsupported_graphs_are_refused_naming_the_node() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("truncated"));
 }
+
+/// A policy file may declare the flow stage it was trained behind: `p2m model flow-stage`
+/// prints it and, with --set, writes it with every other tensor kept in its order and
+/// values; `import --flow-stage` writes it; a name no flow stage has is refused.
+#[test]
+fn a_policy_file_declares_its_flow_stage() {
+    use p2m_core::model::{ModelView, FLOW_STAGE_TENSOR};
+    let d = tmp("flow-stage");
+    let model = repo().join("fixtures/policy-range/policy.p2mm");
+    let m = model.to_str().unwrap();
+    let stdout = |o: &std::process::Output| String::from_utf8_lossy(&o.stdout).trim().to_string();
+    let o = p2m(&["model", "flow-stage", m]);
+    ok(&o);
+    assert_eq!(stdout(&o), "(none declared)");
+    let named = d.join("named.p2mm");
+    let n = named.to_str().unwrap();
+    ok(&p2m(&["model", "flow-stage", m, "--set", "association-rigid-7", "--out", n]));
+    let o = p2m(&["model", "flow-stage", n]);
+    ok(&o);
+    assert_eq!(stdout(&o), "association-rigid-7");
+    let (a, b) = (std::fs::read(&model).unwrap(), std::fs::read(&named).unwrap());
+    let (va, vb) = (ModelView::parse(&a).unwrap(), ModelView::parse(&b).unwrap());
+    assert_eq!(vb.len(), va.len() + 1);
+    for i in 0..va.len() {
+        let (x, y) = (va.entry(i).unwrap(), vb.entry(i).unwrap());
+        assert_eq!((x.name(), x.dtype, x.shape, x.rank), (y.name(), y.dtype, y.shape, y.rank));
+        let bits =
+            |t: &p2m_core::model::TensorView<'_>| t.f32s().map(f32::to_bits).collect::<Vec<_>>();
+        assert_eq!(bits(&x), bits(&y), "tensor {} kept", x.name());
+    }
+    assert_eq!(vb.entry(va.len()).unwrap().name(), FLOW_STAGE_TENSOR);
+    // Set again in place: the one declaration replaced, not added.
+    ok(&p2m(&["model", "flow-stage", n, "--set", "none"]));
+    let c = std::fs::read(&named).unwrap();
+    let vc = ModelView::parse(&c).unwrap();
+    assert_eq!((vc.len(), vc.flow_stage()), (vb.len(), Ok(Some("none"))));
+    // A name that is no flow stage: refused, the file untouched.
+    let o = p2m(&["model", "flow-stage", n, "--set", "warp-drive"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("\"warp-drive\""));
+    assert_eq!(std::fs::read(&named).unwrap(), c);
+    // Through ONNX, which does not carry it, and back with it.
+    let onnx = d.join("p.onnx");
+    ok(&p2m(&["model", "export", m, "--out", onnx.to_str().unwrap()]));
+    let back = d.join("back.p2mm");
+    let bk = back.to_str().unwrap();
+    let args = ["model", "import", onnx.to_str().unwrap(), "--out", bk, "--flow-stage", "network"];
+    ok(&p2m(&args));
+    let o = p2m(&["model", "flow-stage", bk]);
+    assert_eq!(stdout(&o), "network");
+}

@@ -5,7 +5,7 @@
 //! Variables carry the model file's names (`conv1.weight`, ...), so export is a copy.
 
 use p2m_core::dims::{MAP_H, MAP_W};
-use p2m_core::model::{encode, encoded_len, ModelKind, TensorOut};
+use p2m_core::model::{encode, encoded_len, ModelKind, TensorData, TensorOut};
 use p2m_core::nn::{
     Conv1Weights, ObsLayout, PolicyWeights, ACTION_LEN, FEAT, HIDDEN, LEAKY_SLOPE, LN_EPS,
     OBS_C_MAX, PH, PW, STATE_LEN,
@@ -218,12 +218,14 @@ impl PolicyNet {
     }
 
     /// The core model file of these weights, with the critic head and the log-std carried
-    /// (checked by the core's loader, not run in flight).
+    /// (checked by the core's loader, not run in flight), naming `flow_stage` as the flow
+    /// stage it was trained behind ([`p2m_core::model::ModelView::flow_stage`]; pass the
+    /// trainer's `flow` through [`p2m_core::flow::declared_flow_stage`]).
     ///
     /// # Errors
     /// The weights could not be read or encoded (a non-finite value is refused by the
-    /// loader, which this checks).
-    pub fn model_file(&self) -> Result<Vec<u8>, String> {
+    /// loader, which this checks), or `flow_stage` is not a name a file can carry.
+    pub fn model_file(&self, flow_stage: &str) -> Result<Vec<u8>, String> {
         let w = self.weights()?;
         let carried: Vec<Vec<f32>> = PolicyWeights::CARRIED
             .iter()
@@ -242,12 +244,20 @@ impl PolicyNet {
         for ((name, shape), data) in PolicyWeights::CARRIED.iter().zip(&carried) {
             list.push(TensorOut { name, shape, data: data.as_slice().into() });
         }
+        // Printable ASCII (which the loader checks below) is the same bytes as i8.
+        let stage: Vec<i8> = flow_stage.bytes().map(|b| b as i8).collect();
+        let stage_shape = [stage.len() as u32];
+        let name = p2m_core::model::FLOW_STAGE_TENSOR;
+        list.push(TensorOut { name, shape: &stage_shape, data: TensorData::I8(&stage) });
         let mut buf = vec![0u8; encoded_len(&list)];
         let n = encode(ModelKind::Policy, &list, &mut buf).map_err(|e| format!("encode: {e:?}"))?;
         buf.truncate(n);
         let mut check = Box::new(PolicyWeights::ZERO);
         let view = p2m_core::model::ModelView::parse(&buf).map_err(|e| e.to_string())?;
         check.load(&view).map_err(|e| e.to_string())?;
+        if view.flow_stage() != Ok(Some(flow_stage)) {
+            return Err(format!("flow stage {flow_stage:?}: not a name a model file can carry"));
+        }
         Ok(buf)
     }
 }

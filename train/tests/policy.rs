@@ -50,8 +50,10 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     assert!(c.stage.len() >= 2 && c.stage[0].beta == 1.0);
     assert_eq!(c.layout(), Some(p2m_core::nn::ObsLayout::Paper), "the paper's observation");
     assert_eq!(c.flow, "models/flow.p2mm");
+    assert_eq!(c.flow_stage(), "network", "its models declare an int8 flow network");
     let n = parse("train/paper/policy-noflow.toml");
     assert_eq!(n.flow, "none");
+    assert_eq!(n.flow_stage(), "none");
     // The ablation differs from the paper-layout policy in the flow and the outputs only.
     assert_eq!((&n.worlds, &n.fit, &n.stage, &n.eval), (&c.worlds, &c.fit, &c.stage, &c.eval));
     assert_eq!((n.map_teacher, n.map_teacher_knows_motion), (c.map_teacher, false));
@@ -97,6 +99,7 @@ fn the_shipped_configurations_parse_and_typos_name_their_key() {
     // That recipe over 7 ticks: the flow stage and the outputs differ, nothing else.
     let r7 = parse("train/policy-rigid7.toml");
     assert_eq!(r7.flow, "association-rigid-7");
+    assert_eq!(r7.flow_stage(), "association-rigid-7");
     let rigid7 =
         p2m_core::assoc::AssocConfig { gap_ticks: 7, ..p2m_core::assoc::AssocConfig::RIGID };
     assert_eq!(r7.flow_spec(), Ok(FlowSpec::Association(rigid7)));
@@ -258,7 +261,7 @@ fn datasets_round_trip_and_truncated_files_are_refused() {
 fn a_teacher_records_the_students_inputs_with_the_experts_labels() {
     let scn = builtin("t1-7d7s").unwrap();
     let flow = std::fs::read(root().join("models/flow.p2mm")).unwrap();
-    let student = PolicyNet::new(3, tch::Device::Cpu).model_file().unwrap();
+    let student = PolicyNet::new(3, tch::Device::Cpu).model_file("network").unwrap();
     let job = Job { scenario: scn.clone(), seed: 11 };
     let make = |j: &Job| {
         Teacher::new(
@@ -342,7 +345,8 @@ fn map_taught(
     } else {
         (FlowSpec::Model(std::fs::read(root().join("models/flow.p2mm")).unwrap()), ObsLayout::Paper)
     };
-    let student = PolicyNet::with_layout(3, tch::Device::Cpu, layout).model_file().unwrap();
+    let stage = if teach == MapLabels::ReadsRange { "association-rigid-7" } else { "network" };
+    let student = PolicyNet::with_layout(3, tch::Device::Cpu, layout).model_file(stage).unwrap();
     let job = Job { scenario: scn.clone(), seed };
     let prm = p2m_sim::mapplan::MapPlannerParams::default();
     let make = |j: &Job| {
@@ -456,7 +460,7 @@ fn exported_matches_core(layout: p2m_core::nn::ObsLayout) {
             }
         }
     });
-    let model = net.model_file().unwrap();
+    let model = net.model_file("association-rigid-7").unwrap();
     let n = 64;
     let mut rng = 1u64;
     let mut next = || {
@@ -472,6 +476,8 @@ fn exported_matches_core(layout: p2m_core::nn::ObsLayout) {
     let mut w = Box::new(p2m_core::nn::PolicyWeights::ZERO);
     w.load(&view).unwrap();
     assert_eq!(w.layout(), layout, "the file declares the layout");
+    assert_eq!(view.flow_stage(), Ok(Some("association-rigid-7")), "and its flow stage");
+    assert!(net.model_file("with space").unwrap_err().contains("not a name"));
     let worst = core_agreement(&net, &model, &d, n).unwrap();
     assert!(worst <= TCH_VS_CORE_M_S2, "{layout}: {worst:e}");
     // And it is a real comparison: another network's file disagrees.
@@ -558,7 +564,7 @@ fn ppo_fine_tuning_runs_and_logs_every_term() {
     .unwrap_err();
     assert!(e.contains("range channel"), "{e}");
     let net = PolicyNet::new(1, tch::Device::Cpu);
-    let before = net.model_file().unwrap();
+    let before = net.model_file("none").unwrap();
     let mut logs: Vec<IterLog> = Vec::new();
     let bar = indicatif::ProgressBar::hidden();
     finetune(&net, &ppo, &[(scn, 1)], &FlowSpec::None, 3, None, 2, &bar, &mut |l| {
@@ -579,7 +585,7 @@ fn ppo_fine_tuning_runs_and_logs_every_term() {
         assert!(l.terms[2] > 0.0 && l.terms[2] <= 1.0, "{l:?}");
         assert!((l.std - (-1.0f64).exp()).abs() < 0.05, "log-std starts where configured: {l:?}");
     }
-    let after = net.model_file().unwrap();
+    let after = net.model_file("none").unwrap();
     assert_ne!(before, after, "PPO changed the policy");
 
     let text = shipped_config() + "\n[ppo]\nframes = 10\nenvs = 2\nhorizon = 4\nepochs = 1\nminibatches = 1\nclip = 0.1\nentropy = 0.001\ngamma = 0.99\nlambda = 0.95\nlr = 1e-4\nlog_std = -1.0\ncritic_warmup = 0\nbc_weight = 0.5\ndobs = \"sideways\"\n";
@@ -589,4 +595,31 @@ fn ppo_fine_tuning_runs_and_logs_every_term() {
         .unwrap()
         .ppo
         .is_some());
+}
+
+/// Every shipped policy declares the flow stage its recipe trains behind (the trainer
+/// writes it; the files trained before 2026-12-25 were given it by `p2m model flow-stage
+/// --set`), so it flies behind that one by default.
+#[test]
+fn each_shipped_policy_declares_its_recipes_flow_stage() {
+    let mut checked = 0;
+    let dirs = [root().join("train"), root().join("train/paper")];
+    for entry in dirs.iter().flat_map(|d| std::fs::read_dir(d).unwrap()) {
+        let path = entry.unwrap().path();
+        let Ok(text) = std::fs::read_to_string(&path) else { continue };
+        if path.extension().is_none_or(|e| e != "toml") || !text.contains("[[stage]]") {
+            continue;
+        }
+        let c = Config::parse(&text, &path.display().to_string()).unwrap();
+        let model = root().join(&c.out);
+        // Outputs outside models/ are experiments, not shipped.
+        if !c.out.starts_with("models") || !model.exists() {
+            continue;
+        }
+        let bytes = std::fs::read(&model).unwrap();
+        let view = p2m_core::model::ModelView::parse(&bytes).unwrap();
+        assert_eq!(view.flow_stage(), Ok(Some(c.flow_stage())), "{}", c.out.display());
+        checked += 1;
+    }
+    assert!(checked >= 8, "the shipped policies were found: {checked}");
 }

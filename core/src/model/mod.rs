@@ -47,6 +47,12 @@ pub const MAX_TENSORS: usize = 64;
 pub const DATA_ALIGN: usize = 64;
 /// Alignment of each tensor inside the data.
 pub const TENSOR_ALIGN: usize = 16;
+/// The tensor in which a policy file may name the flow stage it was trained behind
+/// ([`ModelView::flow_stage`]): i8, rank 1, the name's ASCII bytes.
+pub const FLOW_STAGE_TENSOR: &str = "flow_stage";
+/// Longest flow-stage name a file may carry, bytes (with a NUL, it fits the C ABI's
+/// `P2M_MAX_FLOW_NAME`).
+pub const FLOW_STAGE_MAX: usize = 31;
 
 const CRC: crc::Crc<u64> = crc::Crc::<u64>::new(&crc::CRC_64_XZ);
 
@@ -181,6 +187,15 @@ pub enum ModelError {
         /// Element index.
         index: usize,
     },
+    /// A tensor that holds a name ([`FLOW_STAGE_TENSOR`]) is not one: a byte that is not
+    /// printable ASCII (its index), or more than [`FLOW_STAGE_MAX`] bytes or none (the
+    /// length).
+    BadName {
+        /// The tensor.
+        name: &'static str,
+        /// The byte's index, or the length.
+        index: usize,
+    },
 }
 
 impl fmt::Display for ModelError {
@@ -218,6 +233,11 @@ impl fmt::Display for ModelError {
             ModelError::OutOfRange { name, index } => {
                 write!(f, "tensor '{name}' element {index} is out of the kernels' range")
             }
+            ModelError::BadName { name, index } => write!(
+                f,
+                "tensor '{name}' is not a name of 1 to {FLOW_STAGE_MAX} printable ASCII bytes \
+                 (at byte {index})"
+            ),
         }
     }
 }
@@ -492,6 +512,34 @@ impl<'a> ModelView<'a> {
             return Err(ModelError::NonFinite { name, index });
         }
         Ok(t)
+    }
+
+    /// The flow stage the file says its policy was trained behind, as `p2m bench --flow`
+    /// and `models.flow` name one (`association-rigid-7`, `none`, `block`, or `network`
+    /// for an int8 flow network file); `None` where the file names none (every file
+    /// written before 2026-12-25, and ONNX imports).
+    ///
+    /// # Errors
+    /// [`ModelError::WrongDtype`] or [`ModelError::WrongShape`] for a [`FLOW_STAGE_TENSOR`]
+    /// that is not i8 of rank 1, [`ModelError::BadName`] for one that is not a name.
+    pub fn flow_stage(&self) -> Result<Option<&'a str>, ModelError> {
+        let name = FLOW_STAGE_TENSOR;
+        let Some(t) = self.find(name) else { return Ok(None) };
+        if t.dtype != Dtype::I8 {
+            return Err(ModelError::WrongDtype(name));
+        }
+        if t.rank != 1 {
+            let expected = [t.len() as u32, 1, 1, 1];
+            return Err(ModelError::WrongShape { name, expected, got: t.shape });
+        }
+        if t.data.is_empty() || t.data.len() > FLOW_STAGE_MAX {
+            return Err(ModelError::BadName { name, index: t.data.len() });
+        }
+        if let Some(index) = t.data.iter().position(|b| !b.is_ascii_graphic()) {
+            return Err(ModelError::BadName { name, index });
+        }
+        // Printable ASCII is UTF-8.
+        Ok(core::str::from_utf8(t.data).ok())
     }
 
     /// The tensor `name` of type `dtype` with exactly `shape` (any values).

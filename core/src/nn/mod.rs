@@ -416,6 +416,36 @@ impl PolicyWeights {
         self.layout().file_len()
     }
 
+    /// Bytes of the model file [`PolicyWeights::encode_naming`] writes for `flow_stage`.
+    pub fn file_len_naming(&self, flow_stage: Option<&str>) -> usize {
+        let Some(f) = flow_stage else { return self.file_len() };
+        let len = [f.len() as u32];
+        crate::model::encoded_len(&self.tensors_naming(f, &len))
+    }
+
+    /// The tensors of [`PolicyWeights::encode`], then `f`'s
+    /// [`crate::model::FLOW_STAGE_TENSOR`] (`len` its length).
+    fn tensors_naming<'a>(
+        &'a self,
+        f: &'a str,
+        len: &'a [u32; 1],
+    ) -> [crate::model::TensorOut<'a>; 21] {
+        let t = self.tensors();
+        let shapes = self.shapes();
+        // Printable ASCII bytes are below 128: as i8 they are the same bytes.
+        let data = crate::model::TensorData::I8(bytemuck::cast_slice(f.as_bytes()));
+        let name = crate::model::FLOW_STAGE_TENSOR;
+        let mut list = [crate::model::TensorOut { name, shape: len, data }; 21];
+        for (i, l) in list.iter_mut().take(20).enumerate() {
+            *l = crate::model::TensorOut {
+                name: shapes[i].0,
+                shape: shapes[i].1,
+                data: t[i].1.into(),
+            };
+        }
+        list
+    }
+
     /// Writes the weights as a core policy model file into `out` (at least
     /// [`Self::file_len`] bytes); returns its length. No allocation.
     ///
@@ -427,6 +457,31 @@ impl PolicyWeights {
         let list: [crate::model::TensorOut<'_>; 20] = core::array::from_fn(|i| {
             crate::model::TensorOut { name: shapes[i].0, shape: shapes[i].1, data: t[i].1.into() }
         });
+        crate::model::encode(ModelKind::Policy, &list, out)
+    }
+
+    /// [`PolicyWeights::encode`], the file also naming the flow stage the policy was
+    /// trained behind ([`crate::model::ModelView::flow_stage`]) where `flow_stage` is given,
+    /// as its last tensor. At least [`PolicyWeights::file_len_naming`] bytes.
+    ///
+    /// # Errors
+    /// [`EncodeError::BufferTooSmall`](crate::model::EncodeError) for a short buffer,
+    /// [`EncodeError::BadTensor`](crate::model::EncodeError) (index 20) for a name that is
+    /// not 1 to [`crate::model::FLOW_STAGE_MAX`] printable ASCII bytes.
+    pub fn encode_naming(
+        &self,
+        flow_stage: Option<&str>,
+        out: &mut [u8],
+    ) -> Result<usize, crate::model::EncodeError> {
+        let Some(f) = flow_stage else { return self.encode(out) };
+        if f.is_empty()
+            || f.len() > crate::model::FLOW_STAGE_MAX
+            || !f.bytes().all(|b| b.is_ascii_graphic())
+        {
+            return Err(crate::model::EncodeError::BadTensor { index: 20 });
+        }
+        let len = [f.len() as u32];
+        let list = self.tensors_naming(f, &len);
         crate::model::encode(ModelKind::Policy, &list, out)
     }
 
@@ -444,6 +499,8 @@ impl PolicyWeights {
                 got: view.kind(),
             });
         }
+        // A flow stage named badly is refused with the rest (the weights ignore it).
+        view.flow_stage()?;
         for (name, shape) in Self::CARRIED {
             if view.find(name).is_some() {
                 view.f32_tensor(name, shape4(shape))?;

@@ -336,3 +336,56 @@ fn the_model_file_declares_the_layout() {
         Err(E::WrongShape { name: "conv1.weight", expected: [4, 3, 5, 3], got: [4, 5, 5, 3] })
     );
 }
+
+#[test]
+fn a_policy_file_names_its_flow_stage_or_none() {
+    use crate::model::{ModelError as E, TensorData, TensorOut, FLOW_STAGE_MAX, FLOW_STAGE_TENSOR};
+    let w = random_weights(13);
+    // Without a name: the file encode writes, byte for byte, and no flow stage.
+    let mut plain = std::vec![0u8; w.file_len()];
+    w.encode(&mut plain).unwrap();
+    let mut same = std::vec![0u8; w.file_len_naming(None)];
+    assert_eq!(w.encode_naming(None, &mut same), Ok(plain.len()));
+    assert_eq!(plain, same);
+    assert_eq!(ModelView::parse(&plain).unwrap().flow_stage(), Ok(None));
+    // With one: the same weights, and the name back.
+    let name = "association-rigid-7";
+    let mut named = std::vec![0u8; w.file_len_naming(Some(name))];
+    assert_eq!(w.encode_naming(Some(name), &mut named), Ok(named.len()));
+    let view = ModelView::parse(&named).unwrap();
+    assert_eq!(view.flow_stage(), Ok(Some(name)));
+    let mut back = Box::new(PolicyWeights::ZERO);
+    back.load(&view).unwrap();
+    for ((_, a), (_, b)) in w.tensors().iter().zip(back.tensors()) {
+        assert_eq!(*a, b);
+    }
+    // A name the format cannot carry is refused when writing.
+    let long = "a".repeat(FLOW_STAGE_MAX + 1);
+    for bad in ["", "with space", "caf\u{e9}", long.as_str()] {
+        let mut buf = std::vec![0u8; w.file_len_naming(Some(bad)).max(w.file_len())];
+        let got = w.encode_naming(Some(bad), &mut buf);
+        assert_eq!(got, Err(crate::model::EncodeError::BadTensor { index: 20 }), "{bad:?}");
+    }
+    // And when reading, as typed errors: a file written by other means.
+    let with = |data: TensorData<'_>, shape: &[u32]| {
+        let t = TensorOut { name: FLOW_STAGE_TENSOR, shape, data };
+        let bytes = encode_policy(&w, &[t]);
+        let view = ModelView::parse(&bytes).unwrap();
+        let mut out = Box::new(PolicyWeights::ZERO);
+        (view.flow_stage().map(|f| f.map(std::string::String::from)), out.load(&view))
+    };
+    let nul = [b'n' as i8, 0, b'o' as i8];
+    let got = with(TensorData::I8(&nul), &[3]);
+    let e = E::BadName { name: FLOW_STAGE_TENSOR, index: 1 };
+    assert_eq!(got, (Err(e), Err(e)));
+    let long = [b'x' as i8; FLOW_STAGE_MAX + 1];
+    let got = with(TensorData::I8(&long), &[FLOW_STAGE_MAX as u32 + 1]);
+    let e = E::BadName { name: FLOW_STAGE_TENSOR, index: FLOW_STAGE_MAX + 1 };
+    assert_eq!(got, (Err(e), Err(e)));
+    let two = [b'n' as i8; 4];
+    let got = with(TensorData::I8(&two), &[2, 2]);
+    assert!(matches!(got.0, Err(E::WrongShape { name: FLOW_STAGE_TENSOR, .. })), "{got:?}");
+    let floats = [1.0f32; 2];
+    let got = with(TensorData::F32(&floats), &[2]);
+    assert_eq!(got, (Err(E::WrongDtype(FLOW_STAGE_TENSOR)), Err(E::WrongDtype(FLOW_STAGE_TENSOR))));
+}

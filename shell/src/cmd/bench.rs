@@ -15,7 +15,9 @@ use p2m_sim::plot::row_svg;
 use p2m_sim::policy::PolicyController;
 use p2m_sim::scenario::{self, Scenario, ROWS};
 
-use crate::shipped::{default_flow, PAPER_POLICY, SHIPPED_ASSOCIATION, SHIPPED_POLICY};
+use crate::shipped::{undeclared_or, PAPER_POLICY, SHIPPED_ASSOCIATION, SHIPPED_POLICY};
+use p2m_core::flow::flow_stage_matches;
+use p2m_core::model::ModelView;
 
 /// Run benchmark rows: N seeded trials each, in parallel on all cores, and report per row
 /// the success rate, average speed, tick latency, path ratio, safety distance and minimum
@@ -82,11 +84,13 @@ pub struct Args {
     /// (`p2m_core::assoc::Motion::Rigid`: the motion across the line of sight that the
     /// nearest matches miss), either with `-TICKS` for another interval than 10 ticks
     /// (`association-rigid-7`), or `none` (flow channels zero: for a policy trained without
-    /// flow). Default: by the policy's layout, `association-rigid-7` for a range-flow policy
-    /// (the shipped one's; a model file does not name its flow stage: name the one it was
-    /// trained on, `association-rigid` for models/policy-rigid10.p2mm, `association` for
-    /// models/policy-nearest.p2mm) and the int8 network models/flow.p2mm for a paper-layout
-    /// one (models/paper/policy.p2mm); for the map planners, `association-rigid-7`.
+    /// flow). Default: the one the policy file declares it was trained behind (`p2m model
+    /// flow-stage FILE`; every shipped policy does), else by its layout,
+    /// `association-rigid-7` for a range-flow policy and the int8 network models/flow.p2mm
+    /// for a paper-layout one (a file declaring an int8 network flies models/flow.p2mm
+    /// where it is of the paper layout, and needs the network named where it is not); for
+    /// the map planners, `association-rigid-7`. Naming another than the file declares flies
+    /// that one, with a note.
     #[arg(long, value_name = "MODEL|ONNX|block|association[-rigid][-TICKS]|none")]
     pub flow: Option<String>,
     /// Fly nothing: print earlier runs' JSON (`--json`) side by side, one column per file
@@ -223,10 +227,28 @@ pub fn controller_factory(
         .pipeline()
         .obs_layout();
     let (flow, flow_model) = match map_flow {
-        Some(named) => named,
+        Some((f, model)) => (f.to_string(), model),
         None => {
-            let f = flow.unwrap_or(default_flow(layout));
-            (f, load_flow(f)?)
+            // The flow stage the file declares (else its layout's); another one named by
+            // --flow flies, with a note (the ablations fly the shipped policy behind none).
+            let declared = ModelView::parse(&bytes)
+                .and_then(|v| v.flow_stage())
+                .map_err(|e| format!("{}: {e}", path.display()))?;
+            let f = match flow {
+                Some(f) => {
+                    if let Some(d) = declared.filter(|d| !flow_stage_matches(d, f)) {
+                        eprintln!(
+                            "p2m: note: {} was trained behind flow stage {d}; it flies behind \
+                             --flow {f}",
+                            path.display()
+                        );
+                    }
+                    f
+                }
+                None => undeclared_or(declared, layout)
+                    .map_err(|e| format!("{}: {e}", path.display()))?,
+            };
+            (f.to_string(), load_flow(f)?)
         }
     };
     let kernels = match &flow_model {
@@ -291,7 +313,7 @@ pub fn controller_factory(
         }),
         kernels,
         layout: Some(layout),
-        flow: Some(flow.to_string()),
+        flow: Some(flow),
     })
 }
 

@@ -71,7 +71,7 @@ pub fn run(a: &Args) -> Result<(), String> {
     if a.dry_run {
         // The policy's own checks (behind no flow, which any layout accepts) and the flow
         // stage, then the layout against the flow stage, as the flight's pipeline checks it.
-        let fly::Models { flow, flow_name, layout, .. } = fly::load_models(&cfg)?;
+        let fly::Models { flow, flow_name, declared, layout, .. } = fly::load_models(&cfg)?;
         if !layout.accepts(flow.kind()) {
             return Err(format!(
                 "models.policy {}: {} (models.flow {flow_name})",
@@ -83,9 +83,13 @@ pub fn run(a: &Args) -> Result<(), String> {
         println!(
             "{}: valid; would connect: {}",
             a.config.display(),
-            fly::describe(&cfg, goal, layout)
+            fly::describe(&cfg, goal, &flow_name)
         );
         println!("the policy reads the {layout} observation");
+        match declared {
+            Some(d) => println!("the policy was trained behind flow stage {d}"),
+            None => println!("the policy does not name its flow stage: {flow_name} by its layout"),
+        }
         if let fly::FlowChoice::Int8(net) = &flow {
             println!("{}", crate::flow_kernels::describe(net.kernels()));
         }

@@ -20,6 +20,26 @@ pub enum Cmd {
         /// The core model file to write.
         #[arg(long, value_name = "OUT")]
         out: PathBuf,
+        /// The flow stage the policy was trained behind, for the file to declare (as
+        /// `--flow` names one: `association-rigid-7`, `none`, `block`, or `network` for an
+        /// int8 flow network); ONNX does not carry it.
+        #[arg(long, value_name = "NAME")]
+        flow_stage: Option<String>,
+    },
+    /// Print the flow stage a policy model file declares it was trained behind; with
+    /// --set, write the file declaring NAME (every other tensor kept, byte for byte, in
+    /// its order; the declaration last, as the trainer writes it).
+    FlowStage {
+        /// The core model file.
+        #[arg(value_name = "FILE")]
+        input: PathBuf,
+        /// The flow stage to declare (as `--flow` names one: `association-rigid-7`,
+        /// `none`, `block`, or `network` for an int8 flow network).
+        #[arg(long, value_name = "NAME")]
+        set: Option<String>,
+        /// Where to write it (default: FILE itself).
+        #[arg(long, value_name = "OUT")]
+        out: Option<PathBuf>,
     },
     /// Write a core policy model file as ONNX (opset 17).
     Export {
@@ -58,6 +78,74 @@ pub enum Backend {
     Core,
     /// tract-onnx on the ONNX graph.
     Onnx,
+}
+
+/// `name` where it is a flow stage a policy file may declare
+/// ([`p2m_core::flow::declared_flow_stage`]'s names, `network` among them).
+fn known_flow_stage(name: &str) -> Result<&str, String> {
+    if name == "network" || p2m_core::flow::declared_flow_stage(name) == name {
+        Ok(name)
+    } else {
+        Err(format!(
+            "flow stage {name:?}: one of an association stage (association-rigid-7, \
+             association, ...), none, block or network (a file is declared as network)"
+        ))
+    }
+}
+
+/// The model file of `view` with every tensor but a flow-stage declaration kept, in
+/// order, then `name` declared.
+fn declaring(view: &ModelView<'_>, name: &str) -> Result<Vec<u8>, String> {
+    use p2m_core::model::{encode, encoded_len, Dtype, TensorData, TensorOut, FLOW_STAGE_TENSOR};
+    enum Owned {
+        F32(Vec<f32>),
+        I8(Vec<i8>),
+        I32(Vec<i32>),
+    }
+    let mut kept: Vec<(String, Vec<u32>, Owned)> = Vec::new();
+    for i in 0..view.len() {
+        let t = view.entry(i).map_err(|e| e.to_string())?;
+        if t.name() == FLOW_STAGE_TENSOR {
+            continue;
+        }
+        let data = match t.dtype {
+            Dtype::F32 => Owned::F32(t.f32s().collect()),
+            Dtype::I8 => Owned::I8(t.i8s().collect()),
+            Dtype::I32 => Owned::I32(t.i32s().collect()),
+            other => return Err(format!("tensor '{}': element type {other:?}", t.name())),
+        };
+        kept.push((t.name().to_string(), t.shape[..usize::from(t.rank)].to_vec(), data));
+    }
+    let stage: Vec<i8> = name.bytes().map(|b| b as i8).collect();
+    let stage_shape = [stage.len() as u32];
+    let mut list: Vec<TensorOut<'_>> = kept
+        .iter()
+        .map(|(n, shape, d)| TensorOut {
+            name: n,
+            shape,
+            data: match d {
+                Owned::F32(v) => TensorData::F32(v),
+                Owned::I8(v) => TensorData::I8(v),
+                Owned::I32(v) => TensorData::I32(v),
+            },
+        })
+        .collect();
+    list.push(TensorOut {
+        name: FLOW_STAGE_TENSOR,
+        shape: &stage_shape,
+        data: TensorData::I8(&stage),
+    });
+    let kind = p2m_core::model::ModelKind::Policy;
+    if view.kind() != kind.code() {
+        return Err(format!("model kind {}: only a policy declares a flow stage", view.kind()));
+    }
+    let mut buf = vec![0u8; encoded_len(&list)];
+    let n = encode(kind, &list, &mut buf).map_err(|e| e.to_string())?;
+    buf.truncate(n);
+    let mut check = Box::new(PolicyWeights::ZERO);
+    let v = ModelView::parse(&buf).map_err(|e| e.to_string())?;
+    check.load(&v).map_err(|e| e.to_string())?;
+    Ok(buf)
 }
 
 fn read(path: &Path) -> Result<Vec<u8>, String> {
@@ -107,10 +195,30 @@ fn read_npy(path: &Path, tail: &[u64]) -> Result<(usize, Vec<f32>), String> {
 /// Runs the command.
 pub fn run(cmd: &Cmd) -> Result<(), String> {
     match cmd {
-        Cmd::Import { input, out } => {
+        Cmd::Import { input, out, flow_stage } => {
             let w = onnx::import(&read(input)?).map_err(|e| format!("{}: {e}", input.display()))?;
-            write(out, &model_file(&w))?;
+            let f = flow_stage.as_deref().map(known_flow_stage).transpose()?;
+            let mut buf = vec![0u8; w.file_len_naming(f)];
+            let n = w.encode_naming(f, &mut buf).map_err(|e| format!("--flow-stage: {e}"))?;
+            buf.truncate(n);
+            write(out, &buf)?;
             println!("imported {} ({}) into {}", input.display(), w.layout(), out.display());
+        }
+        Cmd::FlowStage { input, set, out } => {
+            let bytes = read(input)?;
+            let view = ModelView::parse(&bytes).map_err(|e| format!("{}: {e}", input.display()))?;
+            let declared = view.flow_stage().map_err(|e| format!("{}: {e}", input.display()))?;
+            let Some(name) = set else {
+                match declared {
+                    Some(d) => println!("{d}"),
+                    None => println!("(none declared)"),
+                }
+                return Ok(());
+            };
+            let name = known_flow_stage(name)?;
+            let out = out.as_deref().unwrap_or(input);
+            write(out, &declaring(&view, name).map_err(|e| format!("{}: {e}", input.display()))?)?;
+            println!("{} declares flow stage {name}", out.display());
         }
         Cmd::Export { input, out } => {
             let w = load_weights(input)?;

@@ -7,7 +7,6 @@ use serde::Deserialize;
 
 use crate::fly::realtime::RealtimeConfig;
 use crate::fly::reckoning::Response;
-use p2m_core::nn::ObsLayout;
 use p2m_proto::livox::client::LivoxConfig;
 use p2m_proto::px4::Px4Config;
 
@@ -40,24 +39,14 @@ pub struct ModelsConfig {
     /// fine grids and the drone's positions; it gives the change of range too),
     /// `"association-rigid"` (the same with each compact surface moved as one body), either
     /// with `-TICKS` for another interval than 10 ticks (`"association-rigid-7"`), or
-    /// `"none"` (for a policy trained without flow). Unset: the one the policy's layout flies
-    /// with ([`ModelsConfig::flow_for`]); a model file does not name its flow stage, so a
-    /// policy trained on another (models/policy-rigid10.p2mm on `"association-rigid"`) needs
-    /// it named here.
+    /// `"none"` (for a policy trained without flow). Unset: the one the policy file declares
+    /// it was trained behind, else its layout's default (`crate::shipped::flow_stage`). Set
+    /// to another than the file declares, it is refused.
     pub flow: Option<String>,
     /// The int8 flow network's kernels: `"auto"` (the fastest this CPU has), or
     /// `"portable"`, `"avx2"`, `"avx-vnni"`, `"avx512-vnni"`, `"neon-dotprod"`; `P2M_FLOW_KERNELS`
     /// overrides it.
     pub flow_kernels: String,
-}
-
-impl ModelsConfig {
-    /// The flow stage a policy of `layout` flies with: `flow` where it is set, else
-    /// `"association-rigid-7"` for a range-flow policy (the shipped one) and the int8 network
-    /// models/flow.p2mm for a paper-layout one (models/paper/policy.p2mm).
-    pub fn flow_for(&self, layout: ObsLayout) -> &str {
-        self.flow.as_deref().unwrap_or(crate::shipped::default_flow(layout))
-    }
 }
 
 impl Default for ModelsConfig {

@@ -104,7 +104,10 @@ pub fn load_models(cfg: &FlyConfig) -> Result<Models, String> {
     // The policy's own checks behind no flow (which any layout accepts), for the layout
     // that picks the flow stage where `models.flow` is unset.
     let layout = configured_pipeline(cfg, &policy, p2m_core::NoFlow)?.obs_layout();
-    let flow_name = cfg.models.flow_for(layout).to_string();
+    let (declared, flow_name) =
+        crate::shipped::flow_stage(&policy, cfg.models.flow.as_deref(), layout, "models.flow")
+            .map_err(|e| format!("models.policy {}: {e}", p.display()))?;
+    let (declared, flow_name) = (declared.map(str::to_string), flow_name.to_string());
     let flow = match (flow_name.as_str(), p2m_core::assoc::AssocConfig::named(&flow_name)) {
         (_, Some(c)) => FlowChoice::Association(c),
         ("block", _) => FlowChoice::Block,
@@ -117,7 +120,7 @@ pub fn load_models(cfg: &FlyConfig) -> Result<Models, String> {
             FlowChoice::Int8(net)
         }
     };
-    Ok(Models { policy, flow, flow_name, layout })
+    Ok(Models { policy, flow, flow_name, declared, layout })
 }
 
 /// The models a flight configuration names, loaded ([`load_models`]).
@@ -126,8 +129,11 @@ pub struct Models {
     pub policy: Vec<u8>,
     /// The flow stage.
     pub flow: FlowChoice,
-    /// The flow stage's name: `models.flow`, or the policy's own where it is unset.
+    /// The flow stage's name: `models.flow`, or the one the policy declares (else its
+    /// layout's default) where that is unset ([`crate::shipped::flow_stage`]).
     pub flow_name: String,
+    /// The flow stage the policy file declares it was trained behind, if it does.
+    pub declared: Option<String>,
     /// The policy's observation layout.
     pub layout: ObsLayout,
 }
@@ -177,7 +183,7 @@ pub fn goal(cfg: &FlyConfig, opt: &FlyOptions) -> Result<[f32; 3], String> {
 }
 
 /// What it would connect to (for `--dry-run` and the first log line).
-pub fn describe(cfg: &FlyConfig, goal: [f32; 3], layout: ObsLayout) -> String {
+pub fn describe(cfg: &FlyConfig, goal: [f32; 3], flow: &str) -> String {
     let l = &cfg.lidar;
     format!(
         "Mid-360 at {}:{} (discovery {}), streams to {}:{{points {}, IMU {}, push {}}}; PX4 at {} (we are {}/{}, it is {}/{}, state from {:?}); policy {}, flow {}; goal ENU {:?} m within {} m; geofence {:?}..{:?} m; loop under {}",
@@ -195,7 +201,7 @@ pub fn describe(cfg: &FlyConfig, goal: [f32; 3], layout: ObsLayout) -> String {
         cfg.px4.target_component,
         cfg.px4.state,
         cfg.models.policy.display(),
-        cfg.models.flow_for(layout),
+        flow,
         goal,
         cfg.flight.goal_radius_m,
         cfg.flight.geofence_min_m,
@@ -217,13 +223,17 @@ pub fn run(cfg: &FlyConfig, opt: &FlyOptions, stop: Arc<AtomicBool>) -> Result<S
         FlowChoice::Int8(net) => {
             let k = net.kernels();
             tracing::info!(target: "p2m::fly", "the int8 flow network runs the {k} kernels");
-            let mut sum = fly_with(cfg, opt, goal, &policy, *net, stop)?;
+            let mut sum = fly_with(cfg, opt, goal, &policy, &flow_name, *net, stop)?;
             sum.flow_kernels = Some(k.name().to_string());
             sum
         }
-        FlowChoice::Block => fly_with(cfg, opt, goal, &policy, BlockMatcher::new(), stop)?,
-        FlowChoice::Association(c) => fly_with(cfg, opt, goal, &policy, associator(c)?, stop)?,
-        FlowChoice::None => fly_with(cfg, opt, goal, &policy, p2m_core::NoFlow, stop)?,
+        FlowChoice::Block => {
+            fly_with(cfg, opt, goal, &policy, &flow_name, BlockMatcher::new(), stop)?
+        }
+        FlowChoice::Association(c) => {
+            fly_with(cfg, opt, goal, &policy, &flow_name, associator(c)?, stop)?
+        }
+        FlowChoice::None => fly_with(cfg, opt, goal, &policy, &flow_name, p2m_core::NoFlow, stop)?,
     };
     sum.flow = flow_name;
     Ok(sum)
@@ -243,11 +253,12 @@ fn fly_with<E: FlowEstimator>(
     opt: &FlyOptions,
     goal: [f32; 3],
     policy: &[u8],
+    flow_name: &str,
     estimator: E,
     stop: Arc<AtomicBool>,
 ) -> Result<Summary, String> {
     let mut step = Step::new(cfg, policy, estimator, goal)?;
-    tracing::info!(target: "p2m::fly", "{}", describe(cfg, goal, step.pipeline().obs_layout()));
+    tracing::info!(target: "p2m::fly", "{}", describe(cfg, goal, flow_name));
 
     let epoch = Instant::now();
     let now_us = || epoch.elapsed().as_micros() as i64;

@@ -92,7 +92,7 @@ pub(crate) fn evaluate_stage(
     rep: &mut StageReport,
 ) -> Result<(), String> {
     let t = Instant::now();
-    let model = net.model_file()?;
+    let model = net.model_file(cfg.flow_stage())?;
     write(model_path, &model)?;
     let b = bar(cfg.eval.rows.len() * cfg.eval.trials, "trials");
     b.set_prefix("eval".to_string());

@@ -334,6 +334,12 @@ impl Config {
         }
     }
 
+    /// The name its models declare for the flow stage they train behind
+    /// ([`p2m_core::flow::declared_flow_stage`] of `flow`).
+    pub fn flow_stage(&self) -> &str {
+        p2m_core::flow::declared_flow_stage(&self.flow)
+    }
+
     /// The flow model bytes (`None` for "none").
     ///
     /// # Errors
@@ -468,7 +474,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
             }
             (d, v)
         } else {
-            let student = net.model_file()?;
+            let student = net.model_file(cfg.flow_stage())?;
             let js = jobs(&worlds, cfg.seed, k, st.flights);
             let b = bar(js.len(), "flights");
             b.set_prefix(st.name.clone());
@@ -628,7 +634,7 @@ pub fn train(cfg: &Config, config_path: &Path) -> Result<Vec<StageReport>, Strin
     }
 
     // Export.
-    let model = net.model_file()?;
+    let model = net.model_file(cfg.flow_stage())?;
     write(&cfg.out, &model)?;
     let w = net.weights()?;
     write(&cfg.onnx, &p2m_tract::policy::export(&w))?;
