@@ -223,7 +223,13 @@ fn a_model_that_fails_to_load_refuses_to_start() {
         (
             "models.flow",
             bf.display().to_string(),
-            format!("[models]\nflow = \"{}\"\n[flight]\ngoal_m = [1.0, 0.0, 2.0]\n", bf.display()),
+            // Behind the paper-layout policy, which declares an int8 network: the file's
+            // damage is what is refused, not the choice of stage.
+            format!(
+                "[models]\npolicy = \"models/paper/policy.p2mm\"\nflow = \"{}\"\n\
+                 [flight]\ngoal_m = [1.0, 0.0, 2.0]\n",
+                bf.display()
+            ),
         ),
     ] {
         let c = write(&dir, "m.toml", &cfg);
@@ -233,7 +239,7 @@ fn a_model_that_fails_to_load_refuses_to_start() {
             let (rc, _, err) = p2m(&args);
             assert_eq!(rc, 2, "{args:?}: {err}");
             assert!(
-                err.contains(key) && err.contains(&file),
+                err.contains(key) && err.contains(&file) && !err.contains("trained behind"),
                 "{args:?} names the key and the file: {err}"
             );
         }
