@@ -144,9 +144,10 @@ int32_t p2m_pipeline_assoc_tick(p2m_pipeline_assoc *p, int64_t now_us, const p2m
 
 /* The flow stage the policy model file declares it was trained behind (p2m model
  * flow-stage), NUL-terminated into out: its length, 0 (out[0] = NUL) where the file declares
- * none, P2M_ERR_NULL for a NULL pointer, P2M_ERR_MODEL for a refused file. An association
- * stage's name goes to p2m_pipeline_assoc_init_named; "network" is an int8 flow network
- * (p2m_pipeline_int8_init); "none" and "block" fly on p2m_pipeline_init's storage. */
+ * none, P2M_ERR_NULL for a NULL pointer, P2M_ERR_MODEL for a refused file (damaged, or not a
+ * policy). An association stage's name goes to p2m_pipeline_assoc_init_named; "network" is
+ * an int8 flow network (p2m_pipeline_int8_init); "block" is p2m_pipeline_init's block
+ * matching; "none" (the ablations') has no pipeline in this ABI. */
 int32_t p2m_model_flow_stage(const uint8_t *model, size_t model_len, char out[P2M_MAX_FLOW_NAME]);
 
 /* aarch64: the CPU has the dot-product instructions (FEAT_DotProd; on Linux

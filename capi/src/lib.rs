@@ -454,10 +454,10 @@ const _: () = assert!(p2m_core::model::FLOW_STAGE_MAX < MAX_FLOW_NAME, "a declar
 /// ([`p2m_core::model::ModelView::flow_stage`], `p2m model flow-stage`), NUL-terminated into
 /// `out` (`P2M_MAX_FLOW_NAME` bytes): its length, 0 (and `out[0]` NUL) where the file
 /// declares none, `P2M_ERR_NULL` for a NULL `model` or `out`, `P2M_ERR_MODEL` for a file
-/// refused (damaged, or a declaration that is not a name). An association stage's name is
-/// what [`p2m_pipeline_assoc_init_named`] takes; `"network"` an int8 flow network
-/// ([`p2m_pipeline_int8_init`]); `"none"` and `"block"` the flow channels zero and block
-/// matching ([`p2m_pipeline_init`]).
+/// refused (damaged, not a policy, or a declaration that is not a name). An association
+/// stage's name is what [`p2m_pipeline_assoc_init_named`] takes; `"network"` is an int8
+/// flow network ([`p2m_pipeline_int8_init`]); `"block"` block matching
+/// ([`p2m_pipeline_init`]); `"none"` (the ablations') has no pipeline in this ABI.
 ///
 /// # Safety
 /// `model` points to `model_len` readable bytes, `out` to `P2M_MAX_FLOW_NAME` writable ones.
@@ -475,15 +475,19 @@ pub unsafe extern "C" fn p2m_model_flow_stage(
     // SAFETY: the caller's contract: `P2M_MAX_FLOW_NAME` writable bytes.
     let dst = unsafe { core::slice::from_raw_parts_mut(out.cast::<u8>(), MAX_FLOW_NAME) };
     dst[0] = 0;
-    match ModelView::parse(bytes).and_then(|v| v.flow_stage()) {
-        Err(_) => ERR_MODEL,
-        Ok(None) => 0,
-        Ok(Some(name)) => {
-            let n = name.len().min(MAX_FLOW_NAME - 1);
-            dst[..n].copy_from_slice(&name.as_bytes()[..n]);
-            dst[n] = 0;
-            n as i32
-        }
+    let policy = p2m_core::model::ModelKind::Policy.code();
+    let view = ModelView::parse(bytes).ok().filter(|v| v.kind() == policy);
+    match view.map(|v| v.flow_stage()) {
+        None | Some(Err(_)) => ERR_MODEL,
+        Some(Ok(stage)) => match stage {
+            None => 0,
+            Some(name) => {
+                let n = name.len().min(MAX_FLOW_NAME - 1);
+                dst[..n].copy_from_slice(&name.as_bytes()[..n]);
+                dst[n] = 0;
+                n as i32
+            }
+        },
     }
 }
 

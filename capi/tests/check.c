@@ -11,7 +11,10 @@
  *     motion by association, for a policy of either layout (fixtures/capi/expected_assoc.bin:
  *     the range-flow policy; expected_assoc_paper.bin: the paper-layout one), with --rigid
  *     each compact surface moved as one body (expected_assoc_rigid.bin), or with --named the
- *     flow stage by name (expected_assoc_rigid7.bin: --named association-rigid-7). */
+ *     flow stage by name (expected_assoc_rigid7.bin: --named association-rigid-7);
+ *   check --flow-stage MODEL.p2mm...
+ *     prints the flow stage each file declares (p2m_model_flow_stage), "(none)", or
+ *     "refused (P2M_ERR_MODEL)"; a NULL model must be refused with P2M_ERR_NULL. */
 #define _DEFAULT_SOURCE /* mmap's MAP_ANONYMOUS under -std=c11 */
 #include <stdio.h>
 #include <stdlib.h>

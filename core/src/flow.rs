@@ -521,6 +521,8 @@ impl<E: FlowEstimator> FlowStage<E> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn a_declared_flow_stage_matches_the_same_stage_however_named() {
         use super::{declared_flow_stage as name, flow_stage_matches as same};
@@ -539,8 +541,6 @@ mod tests {
         assert!(!same("network", "association-rigid-7"));
         assert!(!same("warp-drive", "warp-drive"), "an unknown declaration matches nothing");
     }
-
-    use super::*;
 
     /// A fully textured frame (hashed grey levels), shifted by whole pixels.
     fn scene(shift_az: isize, shift_el: isize) -> GreyFrame {

@@ -50,9 +50,10 @@ pub fn undeclared_or(declared: Option<&str>, layout: ObsLayout) -> Result<&str, 
         Some(d) if p2m_core::flow::flow_stage_matches(d, fallback) => Ok(fallback),
         Some("network") => Err(format!(
             "the policy was trained behind an int8 flow network, which it does not name: name \
-             the network file (for a {layout} policy, such as models/flow-range.p2mm)"
+             the network file with --flow or models.flow (for a {layout} policy, such as \
+             models/flow-range.p2mm)"
         )),
-        Some(d) if p2m_core::flow::declared_flow_stage(d) == d && d != "network" => Ok(d),
+        Some(d) if p2m_core::flow::declared_flow_stage(d) == d => Ok(d),
         Some(d) => {
             Err(format!("the policy declares flow stage {d:?}, which this build does not know"))
         }
@@ -76,6 +77,9 @@ pub fn flow_stage<'a>(
         .and_then(|v| v.flow_stage())
         .map_err(|e| format!("the policy's flow stage: {e}"))?;
     match (named, declared) {
+        (_, Some(d)) if p2m_core::flow::declared_flow_stage(d) != d => {
+            Err(format!("the policy declares flow stage {d:?}, which this build does not know"))
+        }
         (Some(f), Some(d)) if !p2m_core::flow::flow_stage_matches(d, f) => Err(format!(
             "{what} {f}, but the policy was trained behind {d}: unset {what} to fly it behind {d}"
         )),

@@ -527,4 +527,22 @@ fn a_policy_flies_behind_the_flow_stage_it_declares() {
         err.contains("trained behind flow stage association") && err.contains("--flow none"),
         "{err}"
     );
+    // A range-flow policy trained behind a network it does not name: refused without one.
+    ok(p2m()
+        .args(["model", "flow-stage"])
+        .arg(&model)
+        .args(["--set", "network"])
+        .output()
+        .unwrap());
+    let o = p2m()
+        .args(["bench", "--trials", "1", "--quiet", "--no-timing", "--scenario"])
+        .arg(&short)
+        .arg("--controller")
+        .arg(&model)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("int8 flow network"), "{err}");
+    let (flow, _) = run(Some("models/flow-range.p2mm"));
+    assert_eq!(flow, "models/flow-range.p2mm");
 }

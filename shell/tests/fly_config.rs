@@ -350,4 +350,14 @@ fn a_declared_flow_stage_is_flown_and_another_refused() {
     ]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("does not name its flow stage: association-rigid-7"), "{out}");
+    // A range-flow policy declaring a network it does not name needs models.flow.
+    let (rc, _, err) = p2m(&["model", "flow-stage", policy.to_str().unwrap(), "--set", "network"]);
+    assert_eq!(rc, 0, "{err}");
+    let (rc, _, err) = p2m(&["fly", "--config", &unset, "--dry-run"]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("int8 flow network") && err.contains("models.flow"), "{err}");
+    let net = write(&dir, "net.toml", &cfg("flow = \"models/flow-range.p2mm\"\n"));
+    let (rc, out, err) = p2m(&["fly", "--config", &net, "--dry-run"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("flow models/flow-range.p2mm;"), "{out}");
 }

@@ -270,3 +270,67 @@ fn a_policy_file_declares_its_flow_stage() {
     let o = p2m(&["model", "flow-stage", bk]);
     assert_eq!(stdout(&o), "network");
 }
+
+/// `file` (a policy model file) re-written with `extra` tensors appended.
+fn with_tensors(file: &Path, extra: &[p2m_core::model::TensorOut<'_>]) -> Vec<u8> {
+    use p2m_core::model::{encode, encoded_len, ModelKind, ModelView, TensorOut};
+    let bytes = std::fs::read(file).unwrap();
+    let view = ModelView::parse(&bytes).unwrap();
+    let kept: Vec<(String, Vec<u32>, Vec<f32>)> = (0..view.len())
+        .map(|i| {
+            let t = view.entry(i).unwrap();
+            (t.name().to_string(), t.shape[..usize::from(t.rank)].to_vec(), t.f32s().collect())
+        })
+        .collect();
+    let mut list: Vec<TensorOut<'_>> = kept
+        .iter()
+        .map(|(n, s, d)| TensorOut { name: n, shape: s, data: d.as_slice().into() })
+        .collect();
+    list.extend_from_slice(extra);
+    let mut buf = vec![0u8; encoded_len(&list)];
+    let n = encode(ModelKind::Policy, &list, &mut buf).unwrap();
+    buf.truncate(n);
+    buf
+}
+
+/// `p2m model flow-stage --set` keeps tensors of every element type, mends a malformed
+/// declaration, and refuses a file that is no policy; --out needs --set.
+#[test]
+fn setting_a_flow_stage_keeps_every_tensor_and_mends_a_bad_one() {
+    use p2m_core::model::{ModelView, TensorData, TensorOut, FLOW_STAGE_TENSOR};
+    let d = tmp("flow-stage-types");
+    let fixture = repo().join("fixtures/policy-range/policy.p2mm");
+    let (bytes, words) = ([-3i8, 0, 7, 127], [i32::MIN, -1, 0, i32::MAX]);
+    // A declaration with a NUL in it: the loader refuses the file.
+    let nul = [b'n' as i8, 0];
+    let extra = [
+        TensorOut { name: "extra.i8", shape: &[4], data: TensorData::I8(&bytes) },
+        TensorOut { name: "extra.i32", shape: &[2, 2], data: TensorData::I32(&words) },
+        TensorOut { name: FLOW_STAGE_TENSOR, shape: &[2], data: TensorData::I8(&nul) },
+    ];
+    let bad = d.join("bad.p2mm");
+    std::fs::write(&bad, with_tensors(&fixture, &extra)).unwrap();
+    let b = bad.to_str().unwrap();
+    let o = p2m(&["model", "flow-stage", b]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("flow_stage"), "the tensor is named");
+    ok(&p2m(&["model", "flow-stage", b, "--set", "association-rigid"]));
+    let new = std::fs::read(&bad).unwrap();
+    let v = ModelView::parse(&new).unwrap();
+    assert_eq!(v.flow_stage(), Ok(Some("association-rigid")));
+    let find = |name: &str| v.find(name).unwrap();
+    assert_eq!(find("extra.i8").i8s().collect::<Vec<_>>(), bytes);
+    assert_eq!(find("extra.i32").i32s().collect::<Vec<_>>(), words);
+    assert_eq!((find("extra.i32").rank, find("extra.i32").shape), (2, [2, 2, 1, 1]));
+    let mut w = Box::new(p2m_core::nn::PolicyWeights::ZERO);
+    w.load(&v).unwrap();
+    // Not a policy: the flow network.
+    let net = repo().join("models/flow.p2mm");
+    for args in [&[][..], &["--set", "none", "--out", "/dev/null"][..]] {
+        let o = p2m(&[&["model", "flow-stage", net.to_str().unwrap()][..], args].concat());
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains("not a policy"), "{o:?}");
+    }
+    let o = p2m(&["model", "flow-stage", b, "--out", "/dev/null"]);
+    assert!(!o.status.success(), "--out without --set");
+}

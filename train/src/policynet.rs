@@ -226,6 +226,10 @@ impl PolicyNet {
     /// The weights could not be read or encoded (a non-finite value is refused by the
     /// loader, which this checks), or `flow_stage` is not a name a file can carry.
     pub fn model_file(&self, flow_stage: &str) -> Result<Vec<u8>, String> {
+        let fits = (1..=p2m_core::model::FLOW_STAGE_MAX).contains(&flow_stage.len());
+        if !fits || !flow_stage.bytes().all(|b| b.is_ascii_graphic()) {
+            return Err(format!("flow stage {flow_stage:?}: not a name a model file can carry"));
+        }
         let w = self.weights()?;
         let carried: Vec<Vec<f32>> = PolicyWeights::CARRIED
             .iter()
@@ -255,9 +259,6 @@ impl PolicyNet {
         let mut check = Box::new(PolicyWeights::ZERO);
         let view = p2m_core::model::ModelView::parse(&buf).map_err(|e| e.to_string())?;
         check.load(&view).map_err(|e| e.to_string())?;
-        if view.flow_stage() != Ok(Some(flow_stage)) {
-            return Err(format!("flow stage {flow_stage:?}: not a name a model file can carry"));
-        }
         Ok(buf)
     }
 }

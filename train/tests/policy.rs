@@ -477,7 +477,8 @@ fn exported_matches_core(layout: p2m_core::nn::ObsLayout) {
     w.load(&view).unwrap();
     assert_eq!(w.layout(), layout, "the file declares the layout");
     assert_eq!(view.flow_stage(), Ok(Some("association-rigid-7")), "and its flow stage");
-    assert!(net.model_file("with space").unwrap_err().contains("not a name"));
+    let e = net.model_file("with space").unwrap_err();
+    assert!(e.starts_with("flow stage \"with space\""), "refused before encoding: {e}");
     let worst = core_agreement(&net, &model, &d, n).unwrap();
     assert!(worst <= TCH_VS_CORE_M_S2, "{layout}: {worst:e}");
     // And it is a real comparison: another network's file disagrees.
@@ -598,7 +599,7 @@ fn ppo_fine_tuning_runs_and_logs_every_term() {
 }
 
 /// Every shipped policy declares the flow stage its recipe trains behind (the trainer
-/// writes it; the files trained before 2026-12-25 were given it by `p2m model flow-stage
+/// writes it; the files trained by earlier builds were given it by `p2m model flow-stage
 /// --set`), so it flies behind that one by default.
 #[test]
 fn each_shipped_policy_declares_its_recipes_flow_stage() {

@@ -236,7 +236,7 @@ impl fmt::Display for ModelError {
             ModelError::BadName { name, index } => write!(
                 f,
                 "tensor '{name}' is not a name of 1 to {FLOW_STAGE_MAX} printable ASCII bytes \
-                 (at byte {index})"
+                 (byte {index}, or its length)"
             ),
         }
     }
@@ -516,8 +516,8 @@ impl<'a> ModelView<'a> {
 
     /// The flow stage the file says its policy was trained behind, as `p2m bench --flow`
     /// and `models.flow` name one (`association-rigid-7`, `none`, `block`, or `network`
-    /// for an int8 flow network file); `None` where the file names none (every file
-    /// written before 2026-12-25, and ONNX imports).
+    /// for an int8 flow network file); `None` where the file names none (files written by
+    /// earlier builds, and ONNX imports without `--flow-stage`).
     ///
     /// # Errors
     /// [`ModelError::WrongDtype`] or [`ModelError::WrongShape`] for a [`FLOW_STAGE_TENSOR`]
@@ -538,8 +538,8 @@ impl<'a> ModelView<'a> {
         if let Some(index) = t.data.iter().position(|b| !b.is_ascii_graphic()) {
             return Err(ModelError::BadName { name, index });
         }
-        // Printable ASCII is UTF-8.
-        Ok(core::str::from_utf8(t.data).ok())
+        // Printable ASCII is UTF-8: the error cannot happen.
+        core::str::from_utf8(t.data).map(Some).map_err(|_| ModelError::BadName { name, index: 0 })
     }
 
     /// The tensor `name` of type `dtype` with exactly `shape` (any values).

@@ -237,11 +237,19 @@ pub fn controller_factory(
             let f = match flow {
                 Some(f) => {
                     if let Some(d) = declared.filter(|d| !flow_stage_matches(d, f)) {
-                        eprintln!(
+                        let note = format!(
                             "p2m: note: {} was trained behind flow stage {d}; it flies behind \
                              --flow {f}",
                             path.display()
                         );
+                        // Once a run, not once a row.
+                        static NOTED: std::sync::Mutex<Vec<String>> =
+                            std::sync::Mutex::new(Vec::new());
+                        let mut noted = NOTED.lock().unwrap_or_else(|e| e.into_inner());
+                        if !noted.contains(&note) {
+                            eprintln!("{note}");
+                            noted.push(note);
+                        }
                     }
                     f
                 }

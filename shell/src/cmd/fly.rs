@@ -86,9 +86,14 @@ pub fn run(a: &Args) -> Result<(), String> {
             fly::describe(&cfg, goal, &flow_name)
         );
         println!("the policy reads the {layout} observation");
-        match declared {
-            Some(d) => println!("the policy was trained behind flow stage {d}"),
-            None => println!("the policy does not name its flow stage: {flow_name} by its layout"),
+        match (declared, &cfg.models.flow) {
+            (Some(d), _) => println!("the policy was trained behind flow stage {d}"),
+            (None, Some(_)) => {
+                println!("the policy does not name its flow stage: models.flow does")
+            }
+            (None, None) => {
+                println!("the policy does not name its flow stage: {flow_name} by its layout")
+            }
         }
         if let fly::FlowChoice::Int8(net) = &flow {
             println!("{}", crate::flow_kernels::describe(net.kernels()));

@@ -37,8 +37,8 @@ pub enum Cmd {
         /// `none`, `block`, or `network` for an int8 flow network).
         #[arg(long, value_name = "NAME")]
         set: Option<String>,
-        /// Where to write it (default: FILE itself).
-        #[arg(long, value_name = "OUT")]
+        /// Where to write it (default: FILE itself); only with --set.
+        #[arg(long, value_name = "OUT", requires = "set")]
         out: Option<PathBuf>,
     },
     /// Write a core policy model file as ONNX (opset 17).
@@ -83,7 +83,7 @@ pub enum Backend {
 /// `name` where it is a flow stage a policy file may declare
 /// ([`p2m_core::flow::declared_flow_stage`]'s names, `network` among them).
 fn known_flow_stage(name: &str) -> Result<&str, String> {
-    if name == "network" || p2m_core::flow::declared_flow_stage(name) == name {
+    if p2m_core::flow::declared_flow_stage(name) == name {
         Ok(name)
     } else {
         Err(format!(
@@ -93,10 +93,14 @@ fn known_flow_stage(name: &str) -> Result<&str, String> {
     }
 }
 
-/// The model file of `view` with every tensor but a flow-stage declaration kept, in
-/// order, then `name` declared.
+/// The model file of `view` (a policy) with every tensor but a flow-stage declaration
+/// kept, in order, then `name` declared.
 fn declaring(view: &ModelView<'_>, name: &str) -> Result<Vec<u8>, String> {
     use p2m_core::model::{encode, encoded_len, Dtype, TensorData, TensorOut, FLOW_STAGE_TENSOR};
+    let kind = p2m_core::model::ModelKind::Policy;
+    if view.kind() != kind.code() {
+        return Err(format!("model kind {}: only a policy declares a flow stage", view.kind()));
+    }
     enum Owned {
         F32(Vec<f32>),
         I8(Vec<i8>),
@@ -135,10 +139,6 @@ fn declaring(view: &ModelView<'_>, name: &str) -> Result<Vec<u8>, String> {
         shape: &stage_shape,
         data: TensorData::I8(&stage),
     });
-    let kind = p2m_core::model::ModelKind::Policy;
-    if view.kind() != kind.code() {
-        return Err(format!("model kind {}: only a policy declares a flow stage", view.kind()));
-    }
     let mut buf = vec![0u8; encoded_len(&list)];
     let n = encode(kind, &list, &mut buf).map_err(|e| e.to_string())?;
     buf.truncate(n);
@@ -167,13 +167,6 @@ pub fn load_weights(path: &Path) -> Result<Box<PolicyWeights>, String> {
     } else {
         onnx::import(&bytes).map_err(|e| format!("{}: {e}", path.display()))
     }
-}
-
-/// A core model file for these weights.
-pub fn model_file(w: &PolicyWeights) -> Vec<u8> {
-    let mut buf = vec![0u8; w.file_len()];
-    w.encode(&mut buf).expect("file_len bytes always hold the policy");
-    buf
 }
 
 fn read_npy(path: &Path, tail: &[u64]) -> Result<(usize, Vec<f32>), String> {
@@ -207,14 +200,22 @@ pub fn run(cmd: &Cmd) -> Result<(), String> {
         Cmd::FlowStage { input, set, out } => {
             let bytes = read(input)?;
             let view = ModelView::parse(&bytes).map_err(|e| format!("{}: {e}", input.display()))?;
-            let declared = view.flow_stage().map_err(|e| format!("{}: {e}", input.display()))?;
+            let kind = p2m_core::model::ModelKind::Policy.code();
+            if view.kind() != kind {
+                return Err(format!(
+                    "{}: model kind {}, not a policy (only a policy declares a flow stage)",
+                    input.display(),
+                    view.kind()
+                ));
+            }
             let Some(name) = set else {
-                match declared {
+                match view.flow_stage().map_err(|e| format!("{}: {e}", input.display()))? {
                     Some(d) => println!("{d}"),
                     None => println!("(none declared)"),
                 }
                 return Ok(());
             };
+            // A malformed declaration is replaced, not refused: this is how it is mended.
             let name = known_flow_stage(name)?;
             let out = out.as_deref().unwrap_or(input);
             write(out, &declaring(&view, name).map_err(|e| format!("{}: {e}", input.display()))?)?;
