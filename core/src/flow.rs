@@ -94,6 +94,12 @@ pub fn declared_flow_stage(flow: &str) -> &str {
     }
 }
 
+/// Whether `name` is a flow stage a policy file may declare: one [`declared_flow_stage`]
+/// gives (`network` among them); a file's name is not one.
+pub fn flow_stage_known(name: &str) -> bool {
+    declared_flow_stage(name) == name
+}
+
 /// Whether the flow stage `flow` (named as [`declared_flow_stage`] takes it) is the one a
 /// policy file declares as `declared`: the same association config however written
 /// (`association-rigid` is `association-rigid-10`), `none` for `none`, `block` for `block`,

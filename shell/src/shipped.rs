@@ -53,11 +53,24 @@ pub fn undeclared_or(declared: Option<&str>, layout: ObsLayout) -> Result<&str, 
              the network file with --flow or models.flow (for a {layout} policy, such as \
              models/flow-range.p2mm)"
         )),
-        Some(d) if p2m_core::flow::declared_flow_stage(d) == d => Ok(d),
-        Some(d) => {
-            Err(format!("the policy declares flow stage {d:?}, which this build does not know"))
-        }
+        Some(d) if p2m_core::flow::flow_stage_known(d) => Ok(d),
+        Some(d) => Err(unknown(d)),
     }
+}
+
+fn unknown(declared: &str) -> String {
+    format!("the policy declares flow stage {declared:?}, which this build does not know")
+}
+
+/// The flow stage the policy model file `policy` declares
+/// ([`p2m_core::model::ModelView::flow_stage`]).
+///
+/// # Errors
+/// The file or its declaration is refused.
+pub fn declared(policy: &[u8]) -> Result<Option<&str>, String> {
+    p2m_core::model::ModelView::parse(policy)
+        .and_then(|v| v.flow_stage())
+        .map_err(|e| format!("the policy's flow stage: {e}"))
 }
 
 /// The flow stage to fly `policy` (a model file's bytes, already checked) behind:
@@ -73,13 +86,9 @@ pub fn flow_stage<'a>(
     layout: ObsLayout,
     what: &str,
 ) -> Result<(Option<&'a str>, &'a str), String> {
-    let declared = p2m_core::model::ModelView::parse(policy)
-        .and_then(|v| v.flow_stage())
-        .map_err(|e| format!("the policy's flow stage: {e}"))?;
+    let declared = declared(policy)?;
     match (named, declared) {
-        (_, Some(d)) if p2m_core::flow::declared_flow_stage(d) != d => {
-            Err(format!("the policy declares flow stage {d:?}, which this build does not know"))
-        }
+        (_, Some(d)) if !p2m_core::flow::flow_stage_known(d) => Err(unknown(d)),
         (Some(f), Some(d)) if !p2m_core::flow::flow_stage_matches(d, f) => Err(format!(
             "{what} {f}, but the policy was trained behind {d}: unset {what} to fly it behind {d}"
         )),

@@ -5,7 +5,7 @@
 //! Variables carry the model file's names (`conv1.weight`, ...), so export is a copy.
 
 use p2m_core::dims::{MAP_H, MAP_W};
-use p2m_core::model::{encode, encoded_len, ModelKind, TensorData, TensorOut};
+use p2m_core::model::{encode, encoded_len, ModelKind, TensorOut};
 use p2m_core::nn::{
     Conv1Weights, ObsLayout, PolicyWeights, ACTION_LEN, FEAT, HIDDEN, LEAKY_SLOPE, LN_EPS,
     OBS_C_MAX, PH, PW, STATE_LEN,
@@ -226,10 +226,11 @@ impl PolicyNet {
     /// The weights could not be read or encoded (a non-finite value is refused by the
     /// loader, which this checks), or `flow_stage` is not a name a file can carry.
     pub fn model_file(&self, flow_stage: &str) -> Result<Vec<u8>, String> {
-        let fits = (1..=p2m_core::model::FLOW_STAGE_MAX).contains(&flow_stage.len());
-        if !fits || !flow_stage.bytes().all(|b| b.is_ascii_graphic()) {
-            return Err(format!("flow stage {flow_stage:?}: not a name a model file can carry"));
-        }
+        let stage_len = [flow_stage.len() as u32];
+        let stage =
+            p2m_core::model::flow_stage_tensor(flow_stage, &stage_len).ok_or_else(|| {
+                format!("flow stage {flow_stage:?}: not a name a model file can carry")
+            })?;
         let w = self.weights()?;
         let carried: Vec<Vec<f32>> = PolicyWeights::CARRIED
             .iter()
@@ -248,11 +249,7 @@ impl PolicyNet {
         for ((name, shape), data) in PolicyWeights::CARRIED.iter().zip(&carried) {
             list.push(TensorOut { name, shape, data: data.as_slice().into() });
         }
-        // Printable ASCII (which the loader checks below) is the same bytes as i8.
-        let stage: Vec<i8> = flow_stage.bytes().map(|b| b as i8).collect();
-        let stage_shape = [stage.len() as u32];
-        let name = p2m_core::model::FLOW_STAGE_TENSOR;
-        list.push(TensorOut { name, shape: &stage_shape, data: TensorData::I8(&stage) });
+        list.push(stage);
         let mut buf = vec![0u8; encoded_len(&list)];
         let n = encode(ModelKind::Policy, &list, &mut buf).map_err(|e| format!("encode: {e:?}"))?;
         buf.truncate(n);

@@ -301,6 +301,19 @@ mod encode;
 
 pub use encode::{encode, encoded_len, EncodeError, TensorData, TensorOut};
 
+/// The [`FLOW_STAGE_TENSOR`] entry declaring `name` (`len` holding `name.len()`), or `None`
+/// where `name` is not 1 to [`FLOW_STAGE_MAX`] printable ASCII bytes: what a writer appends
+/// for [`ModelView::flow_stage`] to read.
+pub fn flow_stage_tensor<'a>(name: &'a str, len: &'a [u32; 1]) -> Option<TensorOut<'a>> {
+    let fits = (1..=FLOW_STAGE_MAX).contains(&name.len()) && len[0] as usize == name.len();
+    (fits && name.bytes().all(|b| b.is_ascii_graphic())).then(|| TensorOut {
+        name: FLOW_STAGE_TENSOR,
+        shape: len,
+        // Printable ASCII bytes are below 128: as i8 they are the same bytes.
+        data: TensorData::I8(bytemuck::cast_slice(name.as_bytes())),
+    })
+}
+
 fn u16_at(b: &[u8], f: Field) -> u16 {
     u16::from_le_bytes([b[f.start], b[f.start + 1]])
 }

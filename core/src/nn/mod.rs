@@ -420,30 +420,30 @@ impl PolicyWeights {
     pub fn file_len_naming(&self, flow_stage: Option<&str>) -> usize {
         let Some(f) = flow_stage else { return self.file_len() };
         let len = [f.len() as u32];
-        crate::model::encoded_len(&self.tensors_naming(f, &len))
+        match crate::model::flow_stage_tensor(f, &len) {
+            Some(t) => crate::model::encoded_len(&self.tensors_naming(t)),
+            None => self.file_len(),
+        }
     }
 
-    /// The tensors of [`PolicyWeights::encode`], then `f`'s
-    /// [`crate::model::FLOW_STAGE_TENSOR`] (`len` its length).
-    fn tensors_naming<'a>(
-        &'a self,
-        f: &'a str,
-        len: &'a [u32; 1],
-    ) -> [crate::model::TensorOut<'a>; 21] {
+    /// The tensors [`PolicyWeights::encode`] writes, in model-file order.
+    fn tensors_out(&self) -> [crate::model::TensorOut<'_>; 20] {
         let t = self.tensors();
         let shapes = self.shapes();
-        // Printable ASCII bytes are below 128: as i8 they are the same bytes.
-        let data = crate::model::TensorData::I8(bytemuck::cast_slice(f.as_bytes()));
-        let name = crate::model::FLOW_STAGE_TENSOR;
-        let mut list = [crate::model::TensorOut { name, shape: len, data }; 21];
-        for (i, l) in list.iter_mut().take(20).enumerate() {
-            *l = crate::model::TensorOut {
-                name: shapes[i].0,
-                shape: shapes[i].1,
-                data: t[i].1.into(),
-            };
-        }
-        list
+        core::array::from_fn(|i| crate::model::TensorOut {
+            name: shapes[i].0,
+            shape: shapes[i].1,
+            data: t[i].1.into(),
+        })
+    }
+
+    /// [`PolicyWeights::tensors_out`], then `stage` (a flow-stage declaration).
+    fn tensors_naming<'a>(
+        &'a self,
+        stage: crate::model::TensorOut<'a>,
+    ) -> [crate::model::TensorOut<'a>; 21] {
+        let w = self.tensors_out();
+        core::array::from_fn(|i| w.get(i).copied().unwrap_or(stage))
     }
 
     /// Writes the weights as a core policy model file into `out` (at least
@@ -452,12 +452,7 @@ impl PolicyWeights {
     /// # Errors
     /// [`EncodeError::BufferTooSmall`](crate::model::EncodeError) for a short buffer.
     pub fn encode(&self, out: &mut [u8]) -> Result<usize, crate::model::EncodeError> {
-        let t = self.tensors();
-        let shapes = self.shapes();
-        let list: [crate::model::TensorOut<'_>; 20] = core::array::from_fn(|i| {
-            crate::model::TensorOut { name: shapes[i].0, shape: shapes[i].1, data: t[i].1.into() }
-        });
-        crate::model::encode(ModelKind::Policy, &list, out)
+        crate::model::encode(ModelKind::Policy, &self.tensors_out(), out)
     }
 
     /// [`PolicyWeights::encode`], the file also naming the flow stage the policy was
@@ -474,15 +469,10 @@ impl PolicyWeights {
         out: &mut [u8],
     ) -> Result<usize, crate::model::EncodeError> {
         let Some(f) = flow_stage else { return self.encode(out) };
-        if f.is_empty()
-            || f.len() > crate::model::FLOW_STAGE_MAX
-            || !f.bytes().all(|b| b.is_ascii_graphic())
-        {
-            return Err(crate::model::EncodeError::BadTensor { index: 20 });
-        }
         let len = [f.len() as u32];
-        let list = self.tensors_naming(f, &len);
-        crate::model::encode(ModelKind::Policy, &list, out)
+        let stage = crate::model::flow_stage_tensor(f, &len)
+            .ok_or(crate::model::EncodeError::BadTensor { index: 20 })?;
+        crate::model::encode(ModelKind::Policy, &self.tensors_naming(stage), out)
     }
 
     /// Loads the weights from a checked policy file: the kind, the layout (`conv1.weight`

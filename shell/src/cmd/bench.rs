@@ -17,7 +17,6 @@ use p2m_sim::scenario::{self, Scenario, ROWS};
 
 use crate::shipped::{undeclared_or, PAPER_POLICY, SHIPPED_ASSOCIATION, SHIPPED_POLICY};
 use p2m_core::flow::flow_stage_matches;
-use p2m_core::model::ModelView;
 
 /// Run benchmark rows: N seeded trials each, in parallel on all cores, and report per row
 /// the success rate, average speed, tick latency, path ratio, safety distance and minimum
@@ -231,9 +230,8 @@ pub fn controller_factory(
         None => {
             // The flow stage the file declares (else its layout's); another one named by
             // --flow flies, with a note (the ablations fly the shipped policy behind none).
-            let declared = ModelView::parse(&bytes)
-                .and_then(|v| v.flow_stage())
-                .map_err(|e| format!("{}: {e}", path.display()))?;
+            let declared =
+                crate::shipped::declared(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
             let f = match flow {
                 Some(f) => {
                     if let Some(d) = declared.filter(|d| !flow_stage_matches(d, f)) {

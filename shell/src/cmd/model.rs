@@ -83,7 +83,7 @@ pub enum Backend {
 /// `name` where it is a flow stage a policy file may declare
 /// ([`p2m_core::flow::declared_flow_stage`]'s names, `network` among them).
 fn known_flow_stage(name: &str) -> Result<&str, String> {
-    if p2m_core::flow::declared_flow_stage(name) == name {
+    if p2m_core::flow::flow_stage_known(name) {
         Ok(name)
     } else {
         Err(format!(
@@ -120,8 +120,9 @@ fn declaring(view: &ModelView<'_>, name: &str) -> Result<Vec<u8>, String> {
         };
         kept.push((t.name().to_string(), t.shape[..usize::from(t.rank)].to_vec(), data));
     }
-    let stage: Vec<i8> = name.bytes().map(|b| b as i8).collect();
-    let stage_shape = [stage.len() as u32];
+    let stage_len = [name.len() as u32];
+    let stage = p2m_core::model::flow_stage_tensor(name, &stage_len)
+        .ok_or_else(|| format!("flow stage {name:?}: not a name a model file can carry"))?;
     let mut list: Vec<TensorOut<'_>> = kept
         .iter()
         .map(|(n, shape, d)| TensorOut {
@@ -134,11 +135,7 @@ fn declaring(view: &ModelView<'_>, name: &str) -> Result<Vec<u8>, String> {
             },
         })
         .collect();
-    list.push(TensorOut {
-        name: FLOW_STAGE_TENSOR,
-        shape: &stage_shape,
-        data: TensorData::I8(&stage),
-    });
+    list.push(stage);
     let mut buf = vec![0u8; encoded_len(&list)];
     let n = encode(kind, &list, &mut buf).map_err(|e| e.to_string())?;
     buf.truncate(n);
